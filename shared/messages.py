@@ -1,0 +1,283 @@
+"""Typed messages between the sensors, the front end, the back end and the user.
+
+Every message is a frozen-by-convention ``msgspec.Struct`` tagged with its type name, so one
+:func:`decode` call turns bytes (msgpack) into exactly one fully validated message or raises
+:class:`MessageError`. Validation happens in ``__post_init__``, which msgspec runs on decode too:
+fixed array lengths, finite numbers, symmetric covariances, image buffers of the stated size.
+Nothing half-decoded ever reaches the caller.
+
+Frames and units (``../shared/reference/MODEL.md``): times in seconds (float, sensor clock);
+body B is FRD; positions in metres; node frames N are gravity-aligned; quaternions Hamilton
+``xyzw``. Covariance matrices are flattened row-major; :meth:`matrix` gives them back as arrays.
+Edge and loop-closure covariances are 4x4 over ``[x, y, z, yaw]``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal, Union
+
+import msgspec
+import numpy as np
+
+__all__ = [
+    "MessageError", "ImuSample", "SonarSample", "RgbdFrame", "FilterState", "Edge", "Keyframe",
+    "LoopClosure", "Goal", "Ack", "Message", "encode", "decode", "decode_as",
+]
+
+F3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+F2 = Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)]
+F4 = Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)]
+F16 = Annotated[list[float], msgspec.Meta(min_length=16, max_length=16)]
+NodeId = Annotated[int, msgspec.Meta(ge=0)]
+
+
+class MessageError(ValueError):
+    """Bytes that are not a valid relnav message (the reason is in the text)."""
+
+
+def _finite(name: str, values) -> None:
+    if isinstance(values, (int, float)):
+        values = (values,)
+    for v in values:
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v!r}")
+
+
+def _check_cov(name: str, flat: list[float], n: int) -> None:
+    _finite(name, flat)
+    C = np.asarray(flat).reshape(n, n)
+    if not np.allclose(C, C.T, rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(C).max()))):
+        raise ValueError(f"{name} must be symmetric")
+    if np.any(np.diag(C) < 0):
+        raise ValueError(f"{name} has a negative variance")
+
+
+class _Msg(msgspec.Struct, tag=True, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class ImuSample(_Msg):
+    """Gyro (rad/s) and accelerometer specific force (m/s^2), both in B (FRD)."""
+
+    t: float
+    gyro: F3
+    accel: F3
+
+    def __post_init__(self) -> None:
+        _finite("t", self.t)
+        # NaN / inf samples are representable on purpose (drivers emit them); the filter rejects
+        # them with a counted warning. Only the timestamp must be a number.
+
+
+class SonarSample(_Msg):
+    """Range (m) along body +z to the floor. Drivers' out-of-range readings are not sent."""
+
+    t: float
+    range: float
+
+    def __post_init__(self) -> None:
+        _finite("t", self.t)
+
+
+class RgbdFrame(_Msg):
+    """A colour image (rgb8, H x W x 3) and a registered z-depth image (uint16 millimetres, 0 = hole)."""
+
+    t: float
+    width: Annotated[int, msgspec.Meta(ge=1)]
+    height: Annotated[int, msgspec.Meta(ge=1)]
+    color: bytes
+    depth: bytes
+    seq: int = 0
+
+    def __post_init__(self) -> None:
+        _finite("t", self.t)
+        if len(self.color) != self.width * self.height * 3:
+            raise ValueError(
+                f"color has {len(self.color)} bytes, expected {self.width}x{self.height}x3"
+            )
+        if len(self.depth) != self.width * self.height * 2:
+            raise ValueError(
+                f"depth has {len(self.depth)} bytes, expected {self.width}x{self.height}x2"
+            )
+
+    @classmethod
+    def from_arrays(cls, t: float, color: np.ndarray, depth_m: np.ndarray, seq: int = 0) -> "RgbdFrame":
+        h, w = depth_m.shape
+        d = np.where(np.isfinite(depth_m) & (depth_m > 0), np.round(depth_m * 1000.0), 0)
+        d = np.clip(d, 0, 65535).astype("<u2")
+        return cls(t=float(t), width=w, height=h, color=np.ascontiguousarray(color, dtype=np.uint8).tobytes(),
+                   depth=d.tobytes(), seq=seq)
+
+    def color_array(self) -> np.ndarray:
+        return np.frombuffer(self.color, dtype=np.uint8).reshape(self.height, self.width, 3)
+
+    def depth_mm(self) -> np.ndarray:
+        return np.frombuffer(self.depth, dtype="<u2").reshape(self.height, self.width)
+
+    def depth_m(self) -> np.ndarray:
+        """Depth in metres as float32, NaN where the sensor gave no return."""
+        d = self.depth_mm().astype(np.float32) * 1e-3
+        d[d == 0] = np.nan
+        return d
+
+
+class FilterState(_Msg):
+    """The relative MEKF's state at time ``t`` with its error-state covariance (order of MODEL.md)."""
+
+    t: float
+    node: NodeId
+    p_NB: F3
+    q_NB_xyzw: F4
+    v_B: F3
+    b_g: F3
+    b_a: F2
+    P: list[float]  # n x n row-major, n = 14 or 20
+    q_BC_xyzw: F4 | None = None
+    p_BC: F3 | None = None
+
+    def __post_init__(self) -> None:
+        _finite("t", self.t)
+        for name in ("p_NB", "q_NB_xyzw", "v_B", "b_g", "b_a"):
+            _finite(name, getattr(self, name))
+        n = int(round(math.sqrt(len(self.P))))
+        if n * n != len(self.P) or n not in (14, 20):
+            raise ValueError(f"P must be 14x14 or 20x20, got {len(self.P)} numbers")
+        _check_cov("P", self.P, n)
+
+    def matrix(self) -> np.ndarray:
+        n = int(round(math.sqrt(len(self.P))))
+        return np.asarray(self.P).reshape(n, n)
+
+
+class Edge(_Msg):
+    """Relative pose of node ``to_node`` in node ``from_node``'s frame: 4-DoF, ``[x, y, z, yaw]``."""
+
+    from_node: NodeId
+    to_node: NodeId
+    t: float  # image time of the new keyframe
+    translation: F3
+    yaw: float
+    covariance: F16  # 4x4 over [x, y, z, yaw], row-major
+
+    def __post_init__(self) -> None:
+        _finite("t", self.t)
+        _finite("translation", self.translation)
+        _finite("yaw", self.yaw)
+        _check_cov("covariance", self.covariance, 4)
+        if self.to_node == self.from_node:
+            raise ValueError("an edge must join two different nodes")
+
+    def matrix(self) -> np.ndarray:
+        return np.asarray(self.covariance).reshape(4, 4)
+
+
+class Keyframe(_Msg):
+    """What the back end needs of a keyframe for loop closure."""
+
+    node: NodeId
+    t: float
+    roll: float
+    pitch: float
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: Annotated[int, msgspec.Meta(ge=1)]
+    height: Annotated[int, msgspec.Meta(ge=1)]
+    T_BC: Annotated[list[float], msgspec.Meta(min_length=16, max_length=16)]
+    color: bytes = b""  # rgb8 or empty
+    depth: bytes = b""  # uint16 mm or empty
+    keypoints: list[float] = msgspec.field(default_factory=list)  # u, v, depth triples
+    descriptors: bytes = b""  # N x 32 ORB descriptors, uint8
+
+    def __post_init__(self) -> None:
+        for name in ("t", "roll", "pitch", "fx", "fy", "cx", "cy"):
+            _finite(name, getattr(self, name))
+        _finite("T_BC", self.T_BC)
+        if self.color and len(self.color) != self.width * self.height * 3:
+            raise ValueError("color size does not match width x height x 3")
+        if self.depth and len(self.depth) != self.width * self.height * 2:
+            raise ValueError("depth size does not match width x height x 2")
+        if len(self.keypoints) % 3:
+            raise ValueError("keypoints must be (u, v, depth) triples")
+        if self.descriptors and len(self.descriptors) != 32 * (len(self.keypoints) // 3):
+            raise ValueError("descriptors must be 32 bytes per keypoint")
+
+
+class LoopClosure(_Msg):
+    """A measured relative pose between two nodes (same layout as :class:`Edge`)."""
+
+    from_node: NodeId
+    to_node: NodeId
+    translation: F3
+    yaw: float
+    covariance: F16
+    source: str = "place-recognition"  # or "operator", "robot:<name>", ...
+    id: int = 0
+
+    def __post_init__(self) -> None:
+        _finite("translation", self.translation)
+        _finite("yaw", self.yaw)
+        _check_cov("covariance", self.covariance, 4)
+        if self.to_node == self.from_node:
+            raise ValueError("a loop closure must join two different nodes")
+
+    def matrix(self) -> np.ndarray:
+        return np.asarray(self.covariance).reshape(4, 4)
+
+
+class Goal(_Msg):
+    """A goal position (and yaw) in a frame: ``"node"`` (node ``node``'s frame) or ``"global"`` (W)."""
+
+    goal_id: int
+    frame: Literal["node", "global"]
+    position: F3
+    yaw: float = 0.0
+    node: NodeId = 0
+
+    def __post_init__(self) -> None:
+        _finite("position", self.position)
+        _finite("yaw", self.yaw)
+
+
+class Ack(_Msg):
+    """The back end has stored (journal flushed) the message ``kind`` with the given key."""
+
+    kind: Literal["edge", "keyframe", "loop_closure", "goal"]
+    key: int  # edge: to_node; keyframe: node; loop closure / goal: its id
+
+
+Message = Union[ImuSample, SonarSample, RgbdFrame, FilterState, Edge, Keyframe, LoopClosure, Goal, Ack]
+
+def _enc_hook(obj):
+    # Structs built from numpy values (``list(arr)``, ``float(np.float64)`` forgotten) still encode.
+    if isinstance(obj, (np.ndarray, np.generic)):
+        return obj.tolist()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_encoder = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+_decoder = msgspec.msgpack.Decoder(Message)
+
+
+def encode(msg: Message) -> bytes:
+    return _encoder.encode(msg)
+
+
+def decode(data: bytes) -> Message:
+    """Bytes -> one validated message, or :class:`MessageError` naming what is wrong."""
+    try:
+        return _decoder.decode(data)
+    except msgspec.ValidationError as e:
+        raise MessageError(f"invalid message: {e}") from None
+    except msgspec.DecodeError as e:
+        raise MessageError(f"malformed message: {e}") from None
+
+
+def decode_as(data: bytes, kind: type) -> Message:
+    """Like :func:`decode` but also insists on the message type."""
+    msg = decode(data)
+    if not isinstance(msg, kind):
+        raise MessageError(f"expected {kind.__name__}, got {type(msg).__name__}")
+    return msg
