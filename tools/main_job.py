@@ -1,0 +1,37 @@
+"""The README's main job: simulate the default flight (the `manual` scenario) and say where it is.
+
+    bash tools/setup.sh run [--out DIR] [--seed N]
+
+Re-running reuses a finished simulation in the same folder instead of overwriting it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tools.cli import main as relnav
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tools/setup.sh run", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/default"), help="output folder (default runs/default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenario", default="manual")
+    args = p.parse_args(argv)
+
+    sim_dir = args.out / f"{args.scenario}-seed{args.seed}"
+    if (sim_dir / "truth.csv").exists() and (sim_dir / "metadata.yaml").exists():
+        print(f"relnav: reusing the simulated flight in {sim_dir}", file=sys.stderr)
+    else:
+        rc = relnav(["simulate", "--scenario", args.scenario, "--seed", str(args.seed), "--out", str(sim_dir)])
+        if rc:
+            return rc
+    print(f"simulated flight (ROS 2 bag + truth.csv + vehicle.toml): {sim_dir.resolve()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
