@@ -11,6 +11,7 @@ import sys
 # (command, module, one-line help). Add a command by adding a line here.
 COMMANDS: list[tuple[str, str, str]] = [
     ("simulate", "tools.sim.command", "simulate an indoor flight and write it as a ROS 2 bag with truth"),
+    ("view", "tools.viewer", "serve a map or run in the browser (viser) and send operator goals"),
 ]
 
 

@@ -1,0 +1,217 @@
+"""Browser viewing of maps with viser, and operator goals from the browser.
+
+``relnav view PATH [--host 127.0.0.1] [--port 8080] [--connect ENDPOINT]`` serves a page showing a
+map: the keyframe nodes, odometry edges and loop closures of a pose graph, the vehicle's
+trajectory (and truth when known), optional point clouds. PATH is
+
+- a run folder written by ``relnav run`` (``global.tum``, ``edges.csv``, optional ``truth.tum``), or
+- a saved map folder or ``.g2o`` file (read through :mod:`backend.g2o` when it is present).
+
+The scene is drawn z-up in ENU (viser's convention); numbers shown to the operator are in W
+(north, east, down), like everything else in relnav. The "Send goal" button turns the entered
+position into a :class:`shared.messages.Goal` in global coordinates and hands it to ``on_goal``;
+with ``--connect`` it is published on ``operator/goal`` for the back end, which re-expresses it in
+current-node coordinates for the front end.
+"""
+
+from __future__ import annotations
+
+import csv
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from shared.geometry import R_ENU_NED, quat_to_rot, rot_z, se3
+from shared.messages import Goal
+
+__all__ = ["MapView", "load_map_view", "Viewer", "read_tum"]
+
+
+@dataclass
+class MapView:
+    """What the viewer draws, all in W (NED). ``edges`` and ``loops`` index into ``node_p_W``."""
+
+    node_p_W: np.ndarray  # (N, 3)
+    node_yaw: np.ndarray  # (N,)
+    edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), int))
+    loops: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), int))
+    trajectory_p_W: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    truth_p_W: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    points_W: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    point_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+    title: str = "relnav map"
+
+    def __post_init__(self) -> None:
+        self.node_p_W = np.asarray(self.node_p_W, float).reshape(-1, 3)
+        self.node_yaw = np.asarray(self.node_yaw, float).reshape(-1)
+        if len(self.node_yaw) != len(self.node_p_W):
+            raise ValueError("node_yaw and node_p_W differ in length")
+        for name in ("edges", "loops"):
+            a = np.asarray(getattr(self, name), int).reshape(-1, 2)
+            if a.size and (a.min() < 0 or a.max() >= len(self.node_p_W)):
+                raise ValueError(f"{name} refer to nodes that do not exist")
+            setattr(self, name, a)
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """TUM trajectory file -> (t (K,), p (K,3), q_xyzw (K,4)); errors name the file and line."""
+    path = Path(path)
+    rows = []
+    with path.open() as f:
+        for i, line in enumerate(f, 1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            parts = s.split()
+            if len(parts) != 8:
+                raise ValueError(f"{path}:{i}: a TUM line has 8 numbers, found {len(parts)}")
+            try:
+                rows.append([float(x) for x in parts])
+            except ValueError:
+                raise ValueError(f"{path}:{i}: not a number in {s!r}") from None
+    a = np.array(rows, float).reshape(-1, 8)
+    return a[:, 0], a[:, 1:4], a[:, 4:8]
+
+
+def _run_folder_view(folder: Path) -> MapView:
+    edges_csv = folder / "edges.csv"
+    global_tum = folder / "global.tum"
+    node_p = [np.zeros(3)]
+    node_yaw = [0.0]
+    edges = []
+    if edges_csv.exists():
+        with edges_csv.open() as f:
+            reader = csv.DictReader(f)
+            T = np.eye(4)
+            for i, row in enumerate(reader, 2):
+                try:
+                    x, y, z, yaw = (float(row[k]) for k in ("x", "y", "z", "yaw"))
+                except (KeyError, TypeError, ValueError):
+                    raise ValueError(f"{edges_csv}:{i}: expected columns x, y, z, yaw") from None
+                T = T @ se3(rot_z(yaw), [x, y, z])
+                node_p.append(T[:3, 3].copy())
+                node_yaw.append(float(np.arctan2(T[1, 0], T[0, 0])))
+                edges.append((len(node_p) - 2, len(node_p) - 1))
+    traj = read_tum(global_tum)[1] if global_tum.exists() else np.zeros((0, 3))
+    truth = read_tum(folder / "truth.tum")[1] if (folder / "truth.tum").exists() else np.zeros((0, 3))
+    if not edges_csv.exists() and not global_tum.exists():
+        raise FileNotFoundError(f"{folder}: no edges.csv or global.tum (is it a relnav run folder?)")
+    return MapView(np.array(node_p), np.array(node_yaw), np.array(edges, int).reshape(-1, 2),
+                   trajectory_p_W=traj, truth_p_W=truth, title=f"relnav run {folder.name}")
+
+
+def load_map_view(path: str | Path) -> MapView:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    if path.is_dir() and ((path / "edges.csv").exists() or (path / "global.tum").exists()):
+        return _run_folder_view(path)
+    try:
+        from backend import g2o  # noqa: F401  (the back end's reader knows every g2o form)
+    except ImportError:
+        g2o = None
+    if g2o is not None and hasattr(g2o, "map_view"):
+        return g2o.map_view(path)
+    raise ValueError(f"{path}: not a relnav run folder, saved map or g2o file")
+
+
+def _enu(p_W: np.ndarray) -> np.ndarray:
+    return (np.asarray(p_W, float).reshape(-1, 3) @ R_ENU_NED.T).astype(np.float32)
+
+
+class Viewer:
+    """A viser server showing one :class:`MapView`, with a goal form for the operator."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8080,
+                 on_goal: Callable[[Goal], None] | None = None):
+        import viser
+
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.port = self.server.get_port()
+        self.on_goal = on_goal
+        self._goal_id = 0
+        self._lock = threading.Lock()
+        gui = self.server.gui
+        self._info = gui.add_markdown("**relnav** — no map yet")
+        self._goal_in = gui.add_vector3("Goal N/E/D (m)", initial_value=(1.0, 0.0, -1.0), step=0.1)
+        self._send = gui.add_button("Send goal")
+        self._status = gui.add_markdown("")
+        self._send.on_click(lambda _event: self._send_goal())
+        self.server.scene.add_grid("/grid", width=20.0, height=20.0, cell_size=1.0)
+
+    def _send_goal(self) -> Goal:
+        with self._lock:
+            self._goal_id += 1
+            n, e, d = (float(v) for v in self._goal_in.value)
+            goal = Goal(goal_id=self._goal_id, frame="global", position=[n, e, d])
+        self._status.content = f"goal {goal.goal_id} sent: N {n:.2f} E {e:.2f} D {d:.2f}"
+        self.server.scene.add_icosphere("/goal", radius=0.12, color=(230, 60, 60),
+                                        position=tuple(_enu([n, e, d])[0]))
+        if self.on_goal is not None:
+            self.on_goal(goal)
+        return goal
+
+    def show(self, view: MapView) -> None:
+        scene = self.server.scene
+        P = _enu(view.node_p_W)
+        if len(P):
+            scene.add_point_cloud("/map/nodes", P, colors=(30, 120, 220), point_size=0.08, point_shape="circle")
+            for name, pairs, color in (("edges", view.edges, (40, 40, 40)), ("loops", view.loops, (220, 120, 0))):
+                if len(pairs):
+                    seg = np.stack([P[pairs[:, 0]], P[pairs[:, 1]]], axis=1)
+                    scene.add_line_segments(f"/map/{name}", seg, colors=color, thickness=0.02)
+        for name, traj, color in (("estimate", view.trajectory_p_W, (20, 160, 60)),
+                                  ("truth", view.truth_p_W, (160, 160, 160))):
+            if len(traj) >= 2:
+                T = _enu(traj[:: max(1, len(traj) // 5000)])
+                seg = np.stack([T[:-1], T[1:]], axis=1)
+                scene.add_line_segments(f"/trajectory/{name}", seg, colors=color, thickness=0.01)
+        if len(view.points_W):
+            scene.add_point_cloud("/map/points", _enu(view.points_W), colors=view.point_colors, point_size=0.02)
+        self._info.content = (f"**{view.title}** — {len(view.node_p_W)} nodes, {len(view.edges)} edges, "
+                              f"{len(view.loops)} loop closures")
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+# ---------------------------------------------------------------------------------------- CLI
+def add_arguments(p) -> None:
+    p.add_argument("path", help="run folder, saved map folder or g2o file")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--connect", default=None,
+                   help="zenoh endpoint of the back end (e.g. tcp/127.0.0.1:7447) to send goals to")
+
+
+def main(args) -> int:
+    import time
+
+    try:
+        view = load_map_view(args.path)
+    except (OSError, ValueError) as e:
+        print(f"relnav view: {e}")
+        return 2
+    bus = None
+    on_goal = None
+    if args.connect:
+        from shared.transport import Bus, TransportConfig
+
+        bus = Bus(TransportConfig(listen=[], connect=[args.connect]), name="viewer")
+        on_goal = lambda g: bus.publish("operator/goal", g)  # noqa: E731
+    viewer = Viewer(args.host, args.port, on_goal=on_goal)
+    viewer.show(view)
+    print(f"relnav view: http://{args.host}:{viewer.port}  (Ctrl-C to stop)", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()
+        if bus is not None:
+            bus.close()
+    return 0
