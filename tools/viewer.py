@@ -17,6 +17,7 @@ current-node coordinates for the front end.
 from __future__ import annotations
 
 import csv
+import sys
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -193,7 +194,7 @@ def main(args) -> int:
     try:
         view = load_map_view(args.path)
     except (OSError, ValueError) as e:
-        print(f"relnav view: {e}")
+        print(f"relnav view: {e}", file=sys.stderr)
         return 2
     bus = None
     on_goal = None
