@@ -25,7 +25,8 @@ from typing import Callable
 
 import numpy as np
 
-from shared.geometry import R_ENU_NED, quat_to_rot, rot_z, se3
+from shared.datasets import read_tum
+from shared.geometry import R_ENU_NED, rot_z, se3
 from shared.messages import Goal
 
 __all__ = ["MapView", "load_map_view", "Viewer", "read_tum"]
@@ -55,26 +56,6 @@ class MapView:
             if a.size and (a.min() < 0 or a.max() >= len(self.node_p_W)):
                 raise ValueError(f"{name} refer to nodes that do not exist")
             setattr(self, name, a)
-
-
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """TUM trajectory file -> (t (K,), p (K,3), q_xyzw (K,4)); errors name the file and line."""
-    path = Path(path)
-    rows = []
-    with path.open() as f:
-        for i, line in enumerate(f, 1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            parts = s.split()
-            if len(parts) != 8:
-                raise ValueError(f"{path}:{i}: a TUM line has 8 numbers, found {len(parts)}")
-            try:
-                rows.append([float(x) for x in parts])
-            except ValueError:
-                raise ValueError(f"{path}:{i}: not a number in {s!r}") from None
-    a = np.array(rows, float).reshape(-1, 8)
-    return a[:, 0], a[:, 1:4], a[:, 4:8]
 
 
 def _run_folder_view(folder: Path) -> MapView:

@@ -1,0 +1,124 @@
+"""The rotor-drag model on real data: fit mu/m on EuRoC V1_01 (AscTec Firefly hexacopter).
+
+Model (MODEL.md, paper eq. 12-13): the accelerometer's lateral channels read
+``a_lat = -(mu/m) v_lat + b``, where "lateral" is the plane perpendicular to the thrust axis and
+``v_lat`` is the body velocity in that plane. EuRoC's IMU frame S is not FRD (x points up, and
+the sensor is tilted about 20 degrees from the thrust axis), so the thrust axis is estimated as
+the mean direction of the specific force in flight and the lateral plane is taken perpendicular
+to it; the drag model is isotropic in that plane, so no other axis choice is needed.
+
+Velocity comes from the motion-capture truth (central differences of the position, rotated into
+S with the truth attitude). Both signals are averaged over a window (the IMU carries rotor
+vibration far above the drag's bandwidth); the fit is reported per window length, with the
+fraction of lateral specific-force variance the model explains (R^2) and RMS before and after.
+
+``relnav euroc-drag [DIR]`` prints the table (DIR defaults to ../shared/datasets/euroc-v1_01-imu).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shared.datasets import read_euroc_imu, read_tum
+from shared.geometry import quat_to_rot
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "euroc-v1_01-imu"
+
+
+@dataclass(frozen=True)
+class DragFit:
+    window_s: float
+    mu_over_m: float  # 1/s
+    bias: tuple[float, float]  # m/s^2 in the lateral basis
+    r2: float  # fraction of lateral specific-force variance explained
+    rms_before: float  # m/s^2, lateral specific force about its mean
+    rms_after: float  # m/s^2, residual
+    samples: int
+
+
+def thrust_axis(accel_S: np.ndarray) -> np.ndarray:
+    """Unit vector along the mean specific force (the thrust axis, pointing 'up' the thrust)."""
+    u = np.asarray(accel_S, float).mean(axis=0)
+    return u / np.linalg.norm(u)
+
+
+def lateral_basis(u: np.ndarray) -> np.ndarray:
+    """2x3 orthonormal rows spanning the plane perpendicular to ``u``."""
+    helper = np.eye(3)[np.argmin(np.abs(u))]
+    e1 = np.cross(u, helper)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(u, e1)])
+
+
+def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
+    if n <= 1:
+        return x
+    k = np.ones(n) / n
+    return np.column_stack([np.convolve(x[:, i], k, mode="valid") for i in range(x.shape[1])])
+
+
+def fit_drag(a_lat: np.ndarray, v_lat: np.ndarray, window: int = 1, window_s: float = 0.0) -> DragFit:
+    """Least squares ``a_lat = -k v_lat + b`` (one k for both axes, a bias per axis)."""
+    a = _moving_average(np.asarray(a_lat, float), window)
+    v = _moving_average(np.asarray(v_lat, float), window)
+    n = len(a)
+    A = np.zeros((2 * n, 3))
+    A[0::2, 0], A[1::2, 0] = -v[:, 0], -v[:, 1]
+    A[0::2, 1] = 1.0
+    A[1::2, 2] = 1.0
+    y = a.reshape(-1)
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    res = y - A @ coef
+    centred = (a - a.mean(axis=0)).reshape(-1)
+    return DragFit(window_s, float(coef[0]), (float(coef[1]), float(coef[2])),
+                   float(1.0 - res.var() / centred.var()), float(np.sqrt(np.mean(centred**2))),
+                   float(np.sqrt(np.mean(res**2))), n)
+
+
+def euroc_lateral_signals(folder: Path, trim_s: float = 5.0):
+    """Lateral specific force and lateral body velocity at the truth's times (200 Hz)."""
+    t_imu, _, acc = read_euroc_imu(folder / "imu0.csv")
+    t_gt, p_W, q_WS = read_tum(folder / "groundtruth-200hz.tum")
+    keep = (t_gt > t_imu[0] + trim_s) & (t_gt < t_imu[-1] - trim_s)
+    v_W = np.gradient(p_W, t_gt, axis=0)
+    R_WS = np.array([quat_to_rot(q) for q in q_WS])
+    v_S = np.einsum("kji,kj->ki", R_WS, v_W)
+    acc_gt = np.column_stack([np.interp(t_gt, t_imu, acc[:, i]) for i in range(3)])
+    acc_gt, v_S = acc_gt[keep], v_S[keep]
+    E = lateral_basis(thrust_axis(acc_gt))
+    return acc_gt @ E.T, v_S @ E.T, float(np.median(np.diff(t_gt)))
+
+
+def euroc_drag_table(folder: Path = DEFAULT_DIR, windows_s=(0.005, 0.1, 0.25, 0.5, 1.0)) -> list[DragFit]:
+    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder))
+    return [fit_drag(a_lat, v_lat, max(1, int(round(w / dt))), w) for w in windows_s]
+
+
+def format_table(fits: list[DragFit]) -> str:
+    lines = ["| averaging window (s) | mu/m (1/s) | R^2 explained | lateral RMS before (m/s^2) | after | samples |",
+             "|---|---|---|---|---|---|"]
+    for f in fits:
+        lines.append(f"| {f.window_s:.3f} | {f.mu_over_m:.3f} | {f.r2:.3f} | {f.rms_before:.3f} | "
+                     f"{f.rms_after:.3f} | {f.samples} |")
+    return "\n".join(lines)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("folder", nargs="?", default=str(DEFAULT_DIR),
+                   help="folder with imu0.csv and groundtruth-200hz.tum (EuRoC V1_01)")
+
+
+def main(args) -> int:
+    folder = Path(args.folder)
+    try:
+        fits = euroc_drag_table(folder)
+    except (OSError, ValueError) as e:
+        print(f"relnav euroc-drag: {e}", file=sys.stderr)
+        return 2
+    print(f"rotor-drag fit on {folder} (lateral plane perpendicular to the mean thrust axis)")
+    print(format_table(fits))
+    return 0
