@@ -1,0 +1,326 @@
+"""Incremental optimisation with iSAM2, off the caller's thread.
+
+:class:`Isam2Core` is the algorithm (no threads, no I/O): it takes edges and loop closures in
+batches, updates GTSAM's iSAM2 once per batch, and gives the estimate; ``batch_lm()`` re-solves
+the whole graph with Levenberg-Marquardt and restarts iSAM2 from that solution.
+
+:class:`IncrementalOptimizer` runs an :class:`Isam2Core` in a worker so that accepting an edge
+never waits for an optimisation: :meth:`~IncrementalOptimizer.add` only appends to a queue (O(1)).
+The worker drains everything queued, runs one iSAM2 update and publishes the estimate.
+
+Two worker kinds. ``"process"`` (default): a child process. GTSAM's Python bindings hold the GIL
+for the whole of an update (measured: a 0.47 s LM call stalls every other Python thread for
+0.46 s), so only a separate process keeps the accept path under a millisecond while an update runs.
+``"thread"``: a thread in this process, for deterministic tests and small graphs; its accept latency
+is bounded by the GIL, not by the queue.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import struct
+import threading
+import time
+from collections import deque
+
+import gtsam
+import numpy as np
+
+from backend.graph import PoseGraph, edge_pose3
+from shared.messages import Edge, LoopClosure, decode, encode
+
+__all__ = ["Isam2Core", "Snapshot", "IncrementalOptimizer"]
+
+
+class Snapshot:
+    """An optimised map: node ids (int64, n) and poses ``[x, y, z, yaw]`` in W (float64, n x 4),
+    with the sequence number of the last input it includes and the time it was published."""
+
+    __slots__ = ("seq", "nodes", "pose4", "t_published", "version")
+
+    def __init__(self, seq: int, nodes: np.ndarray, pose4: np.ndarray, version: int = 0):
+        self.seq = seq
+        self.nodes = nodes
+        self.pose4 = pose4
+        self.version = version
+        self.t_published = time.perf_counter()
+
+    def as_dict(self) -> dict[int, np.ndarray]:
+        return {int(n): p for n, p in zip(self.nodes, self.pose4)}
+
+    def to_bytes(self) -> bytes:
+        n = len(self.nodes)
+        return struct.pack("<qqq", self.seq, self.version, n) + self.nodes.astype("<i8").tobytes() + \
+            self.pose4.astype("<f8").tobytes()
+
+    @classmethod
+    def from_bytes(cls, b: bytes) -> "Snapshot":
+        seq, version, n = struct.unpack_from("<qqq", b)
+        nodes = np.frombuffer(b, dtype="<i8", count=n, offset=24)
+        pose4 = np.frombuffer(b, dtype="<f8", count=4 * n, offset=24 + 8 * n).reshape(n, 4)
+        return cls(seq, nodes, pose4, version)
+
+
+def _pose4_array(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    keys = np.array(sorted(values.keys()), dtype=np.int64)
+    M = gtsam.utilities.extractPose3(values)  # rows: R (row-major 9), t (3), in key order
+    order = np.argsort(np.array(list(values.keys()), dtype=np.int64))
+    M = M[order]
+    yaw = np.arctan2(M[:, 3], M[:, 0])  # R[1,0], R[0,0]
+    return keys, np.column_stack([M[:, 9:12], yaw])
+
+
+class Isam2Core:
+    """Pose graph + iSAM2. ``add(items)`` then ``update()``; ``snapshot()`` for the estimate."""
+
+    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1):
+        self.params = gtsam.ISAM2Params()
+        self.params.setRelinearizeThreshold(relinearize_threshold)
+        self.params.relinearizeSkip = relinearize_skip
+        self.isam = gtsam.ISAM2(self.params)
+        self.graph = PoseGraph()
+        self._sent_factors = 0
+        self._new_values = gtsam.Values()
+        self.seq = 0  # sequence number of the last input taken
+        self.version = 0
+        self.rejected: list[str] = []
+
+    def _pose(self, node: int) -> gtsam.Pose3:
+        if self._new_values.exists(node):
+            return self._new_values.atPose3(node)
+        return self.isam.calculateEstimatePose3(node)
+
+    def add(self, item, seq: int | None = None) -> None:
+        """Take one Edge or LoopClosure (not yet optimised: call :meth:`update`)."""
+        try:
+            if isinstance(item, Edge):
+                idx = self.graph.add_edge(item)
+                first = self.graph.first_node
+                if first is not None and not self.isam.valueExists(first) and not self._new_values.exists(first):
+                    self._new_values.insert(first, self.graph.estimate.atPose3(first))
+                for k in idx:  # new nodes start from the latest estimate of their parent
+                    r = self.graph.records[k]
+                    if not self._new_values.exists(r.j) and not self.isam.valueExists(r.j):
+                        self._new_values.insert(r.j, self._pose(r.i).compose(edge_pose3(r.translation, r.yaw)))
+            elif isinstance(item, LoopClosure):
+                self.graph.add_loop_closure(item)
+            else:
+                raise TypeError(f"cannot add {type(item).__name__}")
+        except ValueError as e:  # GraphError: reported, never fatal for the worker
+            self.rejected.append(str(e))
+        if seq is not None:
+            self.seq = seq
+
+    def update(self) -> bool:
+        """One iSAM2 update with everything added since the last one. Returns False if nothing new."""
+        n = self.graph.graph.size()
+        if n == self._sent_factors and self._new_values.size() == 0:
+            return False
+        new = gtsam.NonlinearFactorGraph()
+        for k in range(self._sent_factors, n):
+            new.add(self.graph.graph.at(k))
+        self.isam.update(new, self._new_values)
+        self._sent_factors = n
+        self._new_values = gtsam.Values()
+        self.version += 1
+        return True
+
+    def estimate(self) -> gtsam.Values:
+        return self.isam.calculateEstimate()
+
+    def snapshot(self) -> Snapshot:
+        nodes, pose4 = _pose4_array(self.estimate()) if self._sent_factors else (np.zeros(0, np.int64), np.zeros((0, 4)))
+        return Snapshot(self.seq, nodes, pose4, self.version)
+
+    def batch_lm(self) -> None:
+        """Levenberg-Marquardt on the whole graph from the current estimate, then restart iSAM2 there."""
+        self.update()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setRelativeErrorTol(1e-8)
+        vals = gtsam.LevenbergMarquardtOptimizer(self.graph.graph, self.estimate(), params).optimize()
+        self.isam = gtsam.ISAM2(self.params)
+        self.isam.update(self.graph.graph, vals)
+        self.version += 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Workers
+# ---------------------------------------------------------------------------------------------
+_EDGE, _BATCH, _QUIT = b"E", b"B", b"Q"
+
+
+def _worker_loop(get_all, publish, core_kwargs):
+    """Shared by both worker kinds: ``get_all(block)`` -> list of (seq, tag, payload)."""
+    core = Isam2Core(**core_kwargs)
+    while True:
+        items = get_all(True)
+        batch = quit_ = False
+        for seq, tag, payload in items:
+            if tag == _EDGE:
+                core.add(decode(payload), seq)
+            elif tag == _BATCH:
+                batch = True
+                core.seq = max(core.seq, seq)
+            elif tag == _QUIT:
+                quit_ = True
+        changed = core.update()
+        if batch:
+            core.batch_lm()
+            changed = True
+        if changed or batch:
+            publish(core.snapshot())
+        if quit_:
+            return
+
+
+def _process_main(conn_in, conn_out, core_kwargs):
+    buf: deque = deque()
+    lock = threading.Condition()
+
+    def reader():
+        while True:
+            try:
+                b = conn_in.recv_bytes()
+            except (EOFError, OSError):
+                b = struct.pack("<q", -1) + _QUIT
+            seq = struct.unpack_from("<q", b)[0]
+            with lock:
+                buf.append((seq, b[8:9], b[9:]))
+                lock.notify()
+            if b[8:9] == _QUIT:
+                return
+
+    threading.Thread(target=reader, daemon=True).start()
+
+    def get_all(block):
+        with lock:
+            while not buf:
+                lock.wait()
+            out = list(buf)
+            buf.clear()
+        return out
+
+    _worker_loop(get_all, lambda s: conn_out.send_bytes(s.to_bytes()), core_kwargs)
+    conn_out.close()
+
+
+class IncrementalOptimizer:
+    """iSAM2 in a worker. ``add(msg)`` is O(1); ``snapshot()`` is the latest optimised map.
+
+    ``lag`` records, for each published map, how long after its newest input was accepted it
+    became available here (seconds)."""
+
+    def __init__(self, kind: str = "process", **core_kwargs):
+        if kind not in ("process", "thread"):
+            raise ValueError(f"worker kind must be 'process' or 'thread', got {kind!r}")
+        self.kind = kind
+        self._seq = 0
+        self._submitted: dict[int, float] = {}
+        self._latest: Snapshot | None = None
+        self._cv = threading.Condition()
+        self.lags: list[float] = []
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        if kind == "thread":
+            def get_all(block):
+                out = [self._q.get()]
+                while True:
+                    try:
+                        out.append(self._q.get_nowait())
+                    except queue.Empty:
+                        return out
+            self._thread = threading.Thread(target=_worker_loop, args=(get_all, self._on_snapshot, core_kwargs),
+                                            daemon=True)
+            self._thread.start()
+        else:
+            ctx = mp.get_context("spawn")
+            a_in, b_in = ctx.Pipe(duplex=False)  # a_in: worker reads, b_in: we write
+            a_out, b_out = ctx.Pipe(duplex=False)
+            self._proc = ctx.Process(target=_process_main, args=(a_in, b_out, core_kwargs), daemon=True)
+            self._proc.start()
+            a_in.close()
+            b_out.close()
+            self._conn_in, self._conn_out = b_in, a_out
+            self._sender = threading.Thread(target=self._send_loop, daemon=True)
+            self._sender.start()
+            self._receiver = threading.Thread(target=self._recv_loop, daemon=True)
+            self._receiver.start()
+
+    # ------------------------------------------------------------------ accept path (O(1))
+    def _put(self, tag: bytes, payload: bytes) -> int:
+        self._seq += 1
+        seq = self._seq
+        self._submitted[seq] = time.perf_counter()
+        self._q.put((seq, tag, payload))
+        return seq
+
+    def add(self, msg: Edge | LoopClosure) -> int:
+        """Queue an edge or loop closure; returns its sequence number. Never waits for the optimiser."""
+        return self._put(_EDGE, encode(msg))
+
+    def request_batch(self) -> int:
+        """Ask for a batch Levenberg-Marquardt over the whole graph (runs in the worker)."""
+        return self._put(_BATCH, b"")
+
+    # ------------------------------------------------------------------ worker side plumbing
+    def _send_loop(self):
+        while True:
+            seq, tag, payload = self._q.get()
+            try:
+                self._conn_in.send_bytes(struct.pack("<q", seq) + tag + payload)
+            except OSError:
+                return
+            if tag == _QUIT:
+                return
+
+    def _recv_loop(self):
+        while True:
+            try:
+                b = self._conn_out.recv_bytes()
+            except (EOFError, OSError):
+                return
+            self._on_snapshot(Snapshot.from_bytes(b))
+
+    def _on_snapshot(self, snap: Snapshot) -> None:
+        now = time.perf_counter()
+        snap.t_published = now
+        t_sub = self._submitted.get(snap.seq)
+        if t_sub is not None:
+            self.lags.append(now - t_sub)
+        for s in [s for s in self._submitted if s <= snap.seq]:
+            del self._submitted[s]
+        with self._cv:
+            self._latest = snap
+            self._cv.notify_all()
+
+    # ------------------------------------------------------------------ queries
+    def snapshot(self) -> Snapshot | None:
+        return self._latest
+
+    def wait_for(self, seq: int | None = None, timeout: float = 60.0) -> Snapshot:
+        """Block until the published map includes input ``seq`` (default: everything queued so far)."""
+        seq = self._seq if seq is None else seq
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while self._latest is None or self._latest.seq < seq:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"optimiser did not reach input {seq} within {timeout} s")
+                self._cv.wait(left)
+            return self._latest
+
+    def close(self) -> None:
+        self._put(_QUIT, b"")
+        if self.kind == "thread":
+            self._thread.join(timeout=10)
+        else:
+            self._proc.join(timeout=10)
+            if self._proc.is_alive():
+                self._proc.terminate()
+            self._conn_out.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

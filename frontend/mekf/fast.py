@@ -1,0 +1,337 @@
+"""Numba kernels for the fixed-size hot path: propagation, the sonar and accelerometer updates, and
+processing a run of IMU intervals from the history (on-time steps and delayed-VO replays alike).
+
+Each kernel is the twin of a numpy reference function (``dynamics.propagate``,
+``measurements.sonar`` / ``accel_xy`` + ``update.kalman_update``); ``tests/test_mekf_filter.py``
+checks that a whole run agrees with the reference to ~1e-10. Arrays are float64, C-contiguous;
+``x`` and ``P`` are updated in place.
+
+``prm`` (float64 array): ``[mu_over_m, g, gamma, dt_max, sonar_var, accel_var, gate_chi2_1,
+gate_chi2_2, sonar_min_cos, use_sonar, use_accel]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC = range(11)
+# sonar / accel status codes (also the indices of the counts arrays)
+PENDING, ACCEPTED, GATED, SKIPPED = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def _rot(q):
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    R = np.empty((3, 3))
+    R[0, 0] = 1 - 2 * (y * y + z * z); R[0, 1] = 2 * (x * y - z * w); R[0, 2] = 2 * (x * z + y * w)
+    R[1, 0] = 2 * (x * y + z * w); R[1, 1] = 1 - 2 * (x * x + z * z); R[1, 2] = 2 * (y * z - x * w)
+    R[2, 0] = 2 * (x * z - y * w); R[2, 1] = 2 * (y * z + x * w); R[2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+@njit(cache=True)
+def _deriv(x, u, mu, g, out):
+    R = _rot(x[3:7])
+    vx, vy, vz = x[7], x[8], x[9]
+    wx, wy, wz = u[0] - x[10], u[1] - x[11], u[2] - x[12]
+    for i in range(3):
+        out[i] = R[i, 0] * vx + R[i, 1] * vy + R[i, 2] * vz
+    qx, qy, qz, qw = x[3], x[4], x[5], x[6]
+    # 1/2 q (x) [w, 0]  (Hamilton, xyzw)
+    out[3] = 0.5 * (qw * wx + qy * wz - qz * wy)
+    out[4] = 0.5 * (qw * wy - qx * wz + qz * wx)
+    out[5] = 0.5 * (qw * wz + qx * wy - qy * wx)
+    out[6] = 0.5 * (-qx * wx - qy * wy - qz * wz)
+    out[7] = vy * wz - vz * wy + R[2, 0] * g - mu * vx
+    out[8] = vz * wx - vx * wz + R[2, 1] * g - mu * vy
+    out[9] = vx * wy - vy * wx + R[2, 2] * g + u[3]
+    for i in range(10, x.size):
+        out[i] = 0.0
+
+
+@njit(cache=True)
+def _rk4(x, u0, um, u1, dt, mu, g):
+    nx = x.size
+    k1 = np.empty(nx); k2 = np.empty(nx); k3 = np.empty(nx); k4 = np.empty(nx)
+    _deriv(x, u0, mu, g, k1)
+    _deriv(x + 0.5 * dt * k1, um, mu, g, k2)
+    _deriv(x + 0.5 * dt * k2, um, mu, g, k3)
+    _deriv(x + dt * k3, u1, mu, g, k4)
+    xn = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    n = math.sqrt(xn[3] ** 2 + xn[4] ** 2 + xn[5] ** 2 + xn[6] ** 2)
+    s = -1.0 / n if xn[6] < 0 else 1.0 / n
+    for i in range(3, 7):
+        xn[i] *= s
+    return xn
+
+
+@njit(cache=True)
+def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
+    """One propagation step (dynamics.propagate_step); x, P in place. A is nonzero only in rows
+    0..8 and columns 3..11, so products with A use that 9x9 block ``As``."""
+    n = P.shape[0]
+    mu, g, gam = prm[MU], prm[GRAV], prm[GAMMA]
+    R = _rot(x[3:7])
+    vx, vy, vz = x[7], x[8], x[9]
+    wx, wy, wz = um[0] - x[10], um[1] - x[11], um[2] - x[12]
+    As = np.zeros((9, 9))  # As[i, j] = A[i, j + 3]
+    # dp row: -R [v]x on dth, R on dv
+    for i in range(3):
+        As[i, 0] = -(R[i, 1] * vz - R[i, 2] * vy)
+        As[i, 1] = -(R[i, 2] * vx - R[i, 0] * vz)
+        As[i, 2] = -(R[i, 0] * vy - R[i, 1] * vx)
+        As[i, 3] = R[i, 0]; As[i, 4] = R[i, 1]; As[i, 5] = R[i, 2]
+    # dth row: -[w]x, -I
+    As[3, 1] = wz; As[3, 2] = -wy; As[4, 0] = -wz; As[4, 2] = wx; As[5, 0] = wy; As[5, 1] = -wx
+    As[3, 6] = -1.0; As[4, 7] = -1.0; As[5, 8] = -1.0
+    # dv row: [R^T g]x on dth, -[w]x - D on dv, -[v]x on db_g
+    gx, gy, gz = R[2, 0] * g, R[2, 1] * g, R[2, 2] * g
+    As[6, 1] = -gz; As[6, 2] = gy; As[7, 0] = gz; As[7, 2] = -gx; As[8, 0] = -gy; As[8, 1] = gx
+    As[6, 3] = -mu; As[6, 4] = wz; As[6, 5] = -wy
+    As[7, 3] = -wz; As[7, 4] = -mu; As[7, 5] = wx
+    As[8, 3] = wy; As[8, 4] = -wx
+    As[6, 7] = vz; As[6, 8] = -vy; As[7, 6] = -vz; As[7, 8] = vx; As[8, 6] = vy; As[8, 7] = -vx
+    # Qc = gamma (B G B^T + Q), B rows 3..8: [-I | 0; -[v]x | -e_z]
+    Bs = np.zeros((6, 4))
+    Bs[0, 0] = -1.0; Bs[1, 1] = -1.0; Bs[2, 2] = -1.0
+    Bs[3, 1] = vz; Bs[3, 2] = -vy; Bs[4, 0] = -vz; Bs[4, 2] = vx; Bs[5, 0] = vy; Bs[5, 1] = -vx
+    Bs[5, 3] = -1.0
+    # Phi = I + E, E = A dt + (A dt)^2/2 + (A dt)^3/6, nonzero in rows 0..8, columns 0..11
+    A12 = np.zeros((12, 12))
+    for i in range(9):
+        for j in range(9):
+            A12[i, j + 3] = As[i, j] * dt
+    A2 = A12 @ A12
+    E = A12 + 0.5 * A2 + (A2 @ A12) / 6.0
+    E9 = E[0:9, :].copy()  # 9 x 12
+    # Qc = gamma (B G B^T + Q): nonzero block 3..8 plus the diagonal
+    Qc = np.zeros((n, n))
+    for i in range(6):
+        for j in range(6):
+            s = 0.0
+            for k in range(4):
+                s += Bs[i, k] * Gd[k] * Bs[j, k]
+            Qc[i + 3, j + 3] = gam * s
+    for i in range(n):
+        Qc[i, i] += gam * Qd[i]
+    # Phi M Phi^T = M + E M + (E M)^T + E M E^T, with M = P and M = Qc
+    Pn = P + 0.5 * dt * Qc
+    for M, w in ((P, 1.0), (Qc, 0.5 * dt)):
+        EM = E9 @ M[0:12, :]  # 9 x n
+        EME = EM[:, 0:12] @ E9.T  # 9 x 9
+        for i in range(9):
+            for j in range(n):
+                Pn[i, j] += w * EM[i, j]
+                Pn[j, i] += w * EM[i, j]
+        for i in range(9):
+            for j in range(9):
+                Pn[i, j] += w * EME[i, j]
+        if w == 1.0:
+            pass
+    # add Phi Qc Phi^T's identity part (Qc itself) once more: dt/2 (Phi Qc Phi^T + Qc)
+    for i in range(n):
+        for j in range(n):
+            Pn[i, j] += 0.5 * dt * Qc[i, j]
+    for i in range(n):
+        for j in range(i, n):
+            v = 0.5 * (Pn[i, j] + Pn[j, i])
+            P[i, j] = v
+            P[j, i] = v
+    xn = _rk4(x, u0, um, u1, dt, mu, g)
+    x[:] = xn
+
+
+@njit(cache=True)
+def _lerp(t, ta, ua, tb, ub):
+    if tb <= ta:
+        return ub.copy()
+    s = (t - ta) / (tb - ta)
+    return ua + s * (ub - ua)
+
+
+@njit(cache=True)
+def propagate(x, P, t0, t1, ta, ua, tb, ub, prm, Qd, Gd):
+    """Twin of dynamics.propagate (in place). ``ua``, ``ub``: 4-vectors [w_m, a_z]."""
+    span = t1 - t0
+    if span <= 0.0:
+        return
+    m = int(math.ceil(span / prm[DTMAX] - 1e-9))
+    if m < 1:
+        m = 1
+    h = span / m
+    for i in range(m):
+        s0 = t0 + i * h
+        _step(x, P, _lerp(s0, ta, ua, tb, ub), _lerp(s0 + 0.5 * h, ta, ua, tb, ub),
+              _lerp(s0 + h, ta, ua, tb, ub), h, prm, Qd, Gd)
+
+
+@njit(cache=True)
+def _inject(x, dx):
+    """Twin of state.inject (in place)."""
+    for i in range(3):
+        x[i] += dx[i]
+    for i in range(7, 10):
+        x[i] += dx[i - 1]
+    for i in range(10, 15):
+        x[i] += dx[i - 1]
+    _qright(x, 3, dx[3], dx[4], dx[5])
+    if dx.size == 20:
+        _qright(x, 15, dx[14], dx[15], dx[16])
+        for i in range(19, 22):
+            x[i] += dx[i - 2]
+
+
+@njit(cache=True)
+def _qright(x, o, a, b, c):
+    th = math.sqrt(a * a + b * b + c * c)
+    if th < 1e-8:
+        k = 0.5 - th * th / 48.0
+    else:
+        k = math.sin(0.5 * th) / th
+    ex, ey, ez, ew = k * a, k * b, k * c, math.cos(0.5 * th)
+    px, py, pz, pw = x[o], x[o + 1], x[o + 2], x[o + 3]
+    qx = pw * ex + px * ew + py * ez - pz * ey
+    qy = pw * ey - px * ez + py * ew + pz * ex
+    qz = pw * ez + px * ey - py * ex + pz * ew
+    qw = pw * ew - px * ex - py * ey - pz * ez
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    s = -1.0 / n if qw < 0 else 1.0 / n
+    x[o] = qx * s; x[o + 1] = qy * s; x[o + 2] = qz * s; x[o + 3] = qw * s
+
+
+@njit(cache=True)
+def kalman_update(x, P, r, H, R, gate):
+    """Twin of update.kalman_update (in place) for m = 1 or 2 measurements. Returns (accepted, d2).
+
+    Joseph form in rank-m arithmetic: ``M = P - K (H P)``, ``P <- M - (M H^T) K^T + K R K^T``,
+    which is exactly ``(I - K H) P (I - K H)^T + K R K^T``.
+    """
+    n = P.shape[0]
+    m = r.size
+    HP = H @ P  # m x n
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            s = R[i, j]
+            for k in range(n):
+                s += HP[i, k] * H[j, k]
+            S[i, j] = s
+    Si = np.empty((m, m))
+    if m == 1:
+        Si[0, 0] = 1.0 / S[0, 0]
+    else:
+        s01 = 0.5 * (S[0, 1] + S[1, 0])
+        det = S[0, 0] * S[1, 1] - s01 * s01
+        Si[0, 0] = S[1, 1] / det; Si[1, 1] = S[0, 0] / det
+        Si[0, 1] = -s01 / det; Si[1, 0] = -s01 / det
+    d2 = 0.0
+    for i in range(m):
+        for j in range(m):
+            d2 += r[i] * Si[i, j] * r[j]
+    if not np.isfinite(d2) or d2 > gate:
+        return False, d2
+    K = HP.T @ Si  # n x m  (P H^T S^-1)
+    M = P - K @ HP
+    MHt = M @ H.T
+    KR = K @ R
+    Pn = M - MHt @ K.T + KR @ K.T
+    for i in range(n):
+        for j in range(i, n):
+            v = 0.5 * (Pn[i, j] + Pn[j, i])
+            P[i, j] = v
+            P[j, i] = v
+    _inject(x, K @ r)
+    return True, d2
+
+
+@njit(cache=True)
+def sonar_update(x, P, z, d_node, prm):
+    """Twin of measurements.sonar + kalman_update. Returns a status code."""
+    n = P.shape[0]
+    R = _rot(x[3:7])
+    c = R[2, 2]
+    if c < prm[MINCOS]:
+        return SKIPPED
+    alt = -(x[2] + d_node)
+    H = np.zeros((1, n))
+    H[0, 2] = -1.0 / c
+    k = alt / (c * c)
+    # r3^T [e3]x = [R[2,1], -R[2,0], 0]
+    H[0, 3] = k * R[2, 1]
+    H[0, 4] = -k * R[2, 0]
+    r = np.array([z - alt / c])
+    Rm = np.array([[prm[SONVAR]]])
+    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE1])
+    return ACCEPTED if ok else GATED
+
+
+@njit(cache=True)
+def accel_update(x, P, ax, ay, prm):
+    """Twin of measurements.accel_xy + kalman_update. Returns a status code."""
+    n = P.shape[0]
+    mu = prm[MU]
+    H = np.zeros((2, n))
+    H[0, 6] = -mu; H[1, 7] = -mu; H[0, 12] = 1.0; H[1, 13] = 1.0
+    r = np.array([ax - (-mu * x[7] + x[13]), ay - (-mu * x[8] + x[14])])
+    Rm = np.zeros((2, 2))
+    Rm[0, 0] = prm[ACCVAR]; Rm[1, 1] = prm[ACCVAR]
+    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE2])
+    return ACCEPTED if ok else GATED
+
+
+@njit(cache=True)
+def process_intervals(k0, k1, x, P, d_node, imu_t, imu_u, cap, son_t, son_z, son_first, son_count,
+                      son_status, son_cap, acc_status, snap_x, snap_P, son_counts, acc_counts, prm, Qd, Gd):
+    """Process IMU intervals k0..k1 (global indices, slot = k % cap) from the state at t_{k0-1}.
+
+    Interval k = (t_{k-1}, t_k]: sonar samples with t < t_k in order (propagate to each, update),
+    propagate to t_k, x/y accelerometer update with sample k, sonar samples at t_k. The state after
+    interval k is stored in snap_x/snap_P[k % cap]. Status arrays record each measurement's outcome
+    and the counts are corrected when a replay changes it.
+    """
+    for k in range(k0, k1 + 1):
+        a = (k - 1) % cap
+        b = k % cap
+        ta, tb = imu_t[a], imu_t[b]
+        ua = np.empty(4); ub = np.empty(4)
+        ua[:3] = imu_u[a, :3]; ua[3] = imu_u[a, 5]
+        ub[:3] = imu_u[b, :3]; ub[3] = imu_u[b, 5]
+        t = ta
+        first, cnt = son_first[b], son_count[b]
+        done_accel = False
+        for j in range(first, first + cnt + 1):
+            if j < first + cnt:
+                s = j % son_cap
+                ts = son_t[s]
+            else:
+                s = -1
+                ts = tb
+            if ts >= tb and not done_accel:
+                propagate(x, P, t, tb, ta, ua, tb, ub, prm, Qd, Gd)
+                t = tb
+                st = SKIPPED
+                if prm[USEACC] > 0:
+                    st = accel_update(x, P, imu_u[b, 3], imu_u[b, 4], prm)
+                if acc_status[b] != PENDING:
+                    acc_counts[acc_status[b]] -= 1
+                acc_status[b] = st
+                acc_counts[st] += 1
+                done_accel = True
+            if s < 0:
+                break
+            propagate(x, P, t, ts, ta, ua, tb, ub, prm, Qd, Gd)
+            t = max(t, ts)
+            st = SKIPPED
+            if prm[USESON] > 0:
+                st = sonar_update(x, P, son_z[s], d_node, prm)
+            if son_status[s] != PENDING:
+                son_counts[son_status[s]] -= 1
+            son_status[s] = st
+            son_counts[st] += 1
+        snap_x[b, :] = x
+        snap_P[b, :, :] = P

@@ -1,0 +1,535 @@
+"""The relative MEKF: one class tying state, propagation, updates, delayed VO replay and keyframe
+resets together (MODEL.md; paper sections III.C-III.E). No I/O: messages in, messages out.
+
+Event handling (causal and deterministic):
+- ``on_imu(s)``: interval ``(t_{k-1}, t_k]`` is processed when sample k arrives: sonar samples and VO
+  results inside it are applied at their own times (the input is linearly interpolated between the
+  two samples), then the state reaches ``t_k`` and the x/y accelerometer update with sample k runs.
+- ``on_sonar(s)``, ``on_vo(r)`` with a time after the newest IMU sample wait for it; a VO result for an
+  older image is delayed: the filter restores the snapshot before the image's interval, applies it
+  there and replays every later interval (the same operations in the same order as on time, so the
+  answer is identical). A result older than the history is rejected and counted.
+- A VO result with ``new_keyframe`` resets the relative states at the image time (after its update)
+  and emits an :class:`shared.messages.Edge` (``pop_edges``).
+
+Bad input never raises: it is counted in ``counts`` (a Counter, keys below) and logged once per kind.
+Keys: imu_nonfinite, imu_time_not_increasing, imu_gap_bridged, sonar_nonfinite, sonar_out_of_range,
+sonar_late, sonar_out_of_order, sonar_overflow, vo_nonfinite, vo_bad_covariance, vo_wrong_node,
+vo_out_of_order, vo_too_old, vo_same_interval, vo_gated, vo_accepted, cov_repaired.
+Gate results of sonar and accelerometer updates are in ``sonar_counts`` / ``accel_counts``
+(index ``fast.ACCEPTED``, ``fast.GATED``, ``fast.SKIPPED``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from shared.config import VehicleConfig
+from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx, rot_from_euler_zyx
+from shared.messages import Edge, FilterState, ImuSample, SonarSample
+from frontend.config import FilterConfig
+from frontend.mekf import dynamics, fast, measurements, reset, update
+from frontend.mekf.dynamics import Params
+from frontend.mekf.global_chain import reexpress_goal
+from frontend.mekf.history import History
+from frontend.mekf.state import NE_EXT, make_state, sizes
+
+__all__ = ["VoResult", "RelativeMekf", "build_params"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class VoResult:
+    """A VO result: ``T_CrC`` (4x4, camera at ``t_img`` in keyframe ``node``'s camera frame) with
+    its 6x6 covariance in tangent order ``[omega, v]`` (right perturbation, ``T_meas = T_true Exp(n)``).
+    ``new_keyframe``: this image becomes keyframe ``node + 1``. ``T_CrC`` may be None for a keyframe
+    declaration without a measurement (the VO's very first image)."""
+
+    t_img: float
+    node: int
+    T_CrC: np.ndarray | None
+    cov: np.ndarray | None
+    new_keyframe: bool = False
+
+
+@dataclass
+class NodeInfo:
+    node: int
+    t: float
+    roll: float
+    pitch: float
+
+
+def build_params(cfg: FilterConfig, vehicle: VehicleConfig, n: int) -> tuple[Params, np.ndarray]:
+    """Model constants (dynamics.Params) and the kernel parameter array (fast.prm)."""
+    imu = vehicle.imu
+    G = np.array([imu.gyro_noise_density ** 2] * 3 + [imu.accel_noise_density ** 2])
+    Q = np.zeros(n)
+    Q[0:3], Q[3:6], Q[6:9] = cfg.q_pos, cfg.q_att, cfg.q_vel
+    Q[9:12] = imu.gyro_bias_walk ** 2
+    Q[12:14] = imu.accel_bias_walk ** 2
+    if n == NE_EXT:
+        Q[14:20] = cfg.q_calib
+    p = Params(mu_over_m=vehicle.airframe.mu_over_m, g=vehicle.airframe.gravity, gamma=cfg.gamma,
+               G_diag=G, Q_diag=Q, dt_max=cfg.max_step_s)
+    prm = np.zeros(11)
+    prm[fast.MU], prm[fast.GRAV], prm[fast.GAMMA], prm[fast.DTMAX] = p.mu_over_m, p.g, p.gamma, p.dt_max
+    prm[fast.SONVAR] = vehicle.sonar.noise_std ** 2
+    prm[fast.ACCVAR] = imu.accel_noise_density ** 2 * imu.rate_hz  # discrete variance of one sample
+    prm[fast.GATE1] = chi2.ppf(cfg.gate_prob, 1)
+    prm[fast.GATE2] = chi2.ppf(cfg.gate_prob, 2)
+    prm[fast.MINCOS] = cfg.sonar_max_tilt_cos
+    prm[fast.USESON] = 1.0 if cfg.use_sonar else 0.0
+    prm[fast.USEACC] = 1.0 if cfg.use_accel_drag else 0.0
+    return p, prm
+
+
+class _NumpyOps:
+    """The numpy reference kernels with the in-place interface of ``fast``."""
+
+    def __init__(self, p: Params, prm: np.ndarray):
+        self.p, self.prm = p, prm
+
+    def propagate(self, x, P, t0, t1, ta, ua, tb, ub):
+        xn, Pn = dynamics.propagate(x, P, t0, t1, ta, ua, tb, ub, self.p)
+        x[:], P[:] = xn, Pn
+
+    def _apply(self, x, P, r, H, R, gate):
+        xn, Pn, ok, _ = update.kalman_update(x, P, r, H, R, gate)
+        x[:], P[:] = xn, Pn
+        return fast.ACCEPTED if ok else fast.GATED
+
+    def sonar(self, x, P, z, d_node):
+        from shared.geometry import quat_to_rot
+
+        if quat_to_rot(x[3:7])[2, 2] < self.prm[fast.MINCOS]:
+            return fast.SKIPPED
+        r, H, R = measurements.sonar(x, z, d_node, self.prm[fast.SONVAR], P.shape[0])
+        return self._apply(x, P, r, H, R, self.prm[fast.GATE1])
+
+    def accel(self, x, P, ax, ay):
+        r, H, R = measurements.accel_xy(x, [ax, ay], self.p.mu_over_m, self.prm[fast.ACCVAR], P.shape[0])
+        return self._apply(x, P, r, H, R, self.prm[fast.GATE2])
+
+
+class _FastOps:
+    def __init__(self, p: Params, prm: np.ndarray):
+        self.p, self.prm = p, prm
+        self.Qd, self.Gd = np.ascontiguousarray(p.Q_diag), np.ascontiguousarray(p.G_diag)
+
+    def propagate(self, x, P, t0, t1, ta, ua, tb, ub):
+        fast.propagate(x, P, t0, t1, ta, ua, tb, ub, self.prm, self.Qd, self.Gd)
+
+    def sonar(self, x, P, z, d_node):
+        return fast.sonar_update(x, P, z, d_node, self.prm)
+
+    def accel(self, x, P, ax, ay):
+        return fast.accel_update(x, P, ax, ay, self.prm)
+
+
+class RelativeMekf:
+    """Relative MEKF. ``x0`` (true-state vector, see ``state``) and ``P0`` default to a level state
+    from the first accelerometer sample and the configured initial deviations; ``d_node0`` (global
+    down of node 0's origin, floor at 0) defaults to the first sonar range."""
+
+    def __init__(self, cfg: FilterConfig, vehicle: VehicleConfig, x0: np.ndarray | None = None,
+                 P0: np.ndarray | None = None, d_node0: float | None = None):
+        self.cfg, self.vehicle = cfg, vehicle
+        self.nx, self.n = sizes(cfg.use_extrinsics)
+        self.p, self.prm = build_params(cfg, vehicle, self.n)
+        self.ops = _FastOps(self.p, self.prm) if cfg.backend == "numba" else _NumpyOps(self.p, self.prm)
+        self.T_BC = vehicle.camera.T_BC
+        self._x0 = None if x0 is None else np.array(x0, dtype=float)
+        if self._x0 is not None and self._x0.size != self.nx:
+            raise ValueError(f"x0 has {self._x0.size} numbers, expected {self.nx}")
+        self.P = self._default_P0() if P0 is None else np.array(P0, dtype=float)
+        if self.P.shape != (self.n, self.n):
+            raise ValueError(f"P0 must be {self.n}x{self.n}, got {self.P.shape}")
+        self.x = np.zeros(self.nx)
+        cap = int(math.ceil(cfg.history_s * vehicle.imu.rate_hz * 1.5)) + 8
+        self.hist = History(cap, self.nx, self.n)
+        self.node = 0
+        self.d_node = d_node0
+        self.R_NBr = np.eye(3)
+        self.nodes: list[NodeInfo] = []
+        self.counts: Counter = Counter()
+        self.sonar_counts = np.zeros(4, dtype=np.int64)
+        self.accel_counts = np.zeros(4, dtype=np.int64)
+        self.goals: dict[int, tuple[np.ndarray, float]] = {}
+        self._edges: list[Edge] = []
+        self._pending_vo: list[VoResult] = []
+        self._pending_son = 0  # global index of the first sonar sample not yet given an interval
+        self._last_son_t = -math.inf
+        self._last_vo_t = -math.inf
+        self._since_check = 0
+        self._done = -1
+        self.record: list | None = None  # set to [] to record (t, node, x, P) at every IMU sample
+        self.last_vo_d2 = math.nan
+
+    # ------------------------------------------------------------------ helpers
+    def _default_P0(self) -> np.ndarray:
+        c = self.cfg
+        d = [c.init_std_pos] * 3 + [c.init_std_att] * 3 + [c.init_std_vel] * 3 + \
+            [c.init_std_gyro_bias] * 3 + [c.init_std_accel_bias] * 2
+        if self.n == NE_EXT:
+            d += [c.init_std_calib_rot] * 3 + [c.init_std_calib_pos] * 3
+        return np.diag(np.square(d))
+
+    def _warn(self, key: str, msg: str) -> None:
+        self.counts[key] += 1
+        if self.counts[key] == 1:
+            log.warning("%s (further cases are only counted under %r)", msg, key)
+
+    @property
+    def t(self) -> float:
+        """Time of the newest IMU sample (the state's time after :meth:`flush`)."""
+        return self.hist.t_of(self.hist.k) if self.hist.k >= 0 else math.nan
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(x, P)`` at :attr:`t` (copies)."""
+        self.flush()
+        return self.x.copy(), self.P.copy()
+
+    @property
+    def initialised(self) -> bool:
+        return self.hist.k >= 0
+
+    def pop_edges(self) -> list[Edge]:
+        e, self._edges = self._edges, []
+        return e
+
+    def set_goal(self, goal_id: int, position_N, yaw: float = 0.0) -> None:
+        """Hold a goal in current-node coordinates (re-expressed at every new node)."""
+        self.goals[goal_id] = (np.asarray(position_N, float).reshape(3), float(yaw))
+
+    def filter_state(self) -> FilterState:
+        self.flush()
+        x = self.x
+        kw = {}
+        if self.n == NE_EXT:
+            kw = dict(q_BC_xyzw=x[15:19].tolist(), p_BC=x[19:22].tolist())
+        return FilterState(t=self.t, node=self.node, p_NB=x[0:3].tolist(), q_NB_xyzw=x[3:7].tolist(),
+                           v_B=x[7:10].tolist(), b_g=x[10:13].tolist(), b_a=x[13:15].tolist(),
+                           P=self.P.ravel().tolist(), **kw)
+
+    def _check_spd(self) -> None:
+        """Keep P symmetric positive definite; repair (eigenvalue floor) if round-off broke it."""
+        P = 0.5 * (self.P + self.P.T)
+        try:
+            # exact zeros are legitimate (dp right after a reset): test with a negligible jitter
+            np.linalg.cholesky(P + np.eye(self.n) * (1e-15 * max(1.0, float(np.max(np.diag(P))))))
+            self.P[:] = P
+            return
+        except np.linalg.LinAlgError:
+            pass
+        w, V = np.linalg.eigh(P)
+        floor = 1e-12 * max(1.0, float(np.max(np.abs(w))))
+        self.P[:] = (V * np.maximum(w, floor)) @ V.T
+        self._warn("cov_repaired", "filter covariance lost positive definiteness; repaired")
+
+    # ------------------------------------------------------------------ inputs
+    def on_imu(self, s: ImuSample) -> None:
+        g, a = s.gyro, s.accel
+        if not all(math.isfinite(v) for v in (*g, *a)):
+            self._warn("imu_nonfinite", f"IMU sample at t={s.t:.6f} has NaN/inf values; dropped")
+            return
+        h = self.hist
+        if h.k < 0:
+            self._initialise(s)
+            return
+        t_prev = h.t_of(h.k)
+        if not s.t > t_prev:
+            self._warn("imu_time_not_increasing",
+                       f"IMU time {s.t:.6f} not after the previous {t_prev:.6f}; sample dropped")
+            return
+        if s.t - t_prev > self.cfg.max_imu_gap_s:
+            self._warn("imu_gap_bridged", f"IMU gap of {s.t - t_prev:.3f} s at t={s.t:.3f} bridged")
+        k = h.k + 1
+        b = h.slot(k)
+        h.imu_t[b] = s.t
+        h.imu_u[b, 0:3] = g
+        h.imu_u[b, 3:6] = a
+        h.acc_status[b] = fast.PENDING
+        first = self._pending_son
+        cnt = 0
+        while first + cnt < h.son_n and h.son_t[(first + cnt) % h.son_cap] <= s.t:
+            cnt += 1
+        h.son_first[b], h.son_count[b] = first, cnt
+        self._pending_son = first + cnt
+        h.k = k
+        if self._pending_vo and self._pending_vo[0].t_img <= s.t:
+            self.flush(k - 1)
+            self._process_vo_interval(k, self._pending_vo.pop(0))
+            self._emit(k, k)
+            self._done = k
+        elif k - self._done >= h.cap // 2:
+            self.flush()
+        h.forget_vo_before(h.oldest_restorable())
+
+    def flush(self, upto: int | None = None) -> None:
+        """Process every stored IMU interval not yet processed (up to ``upto``). Inputs are
+        processed lazily, in one compiled call per batch; reading the state flushes first."""
+        h = self.hist
+        k1 = h.k if upto is None else upto
+        if k1 <= self._done:
+            return
+        k0 = self._done + 1
+        self._process_range(k0, k1)
+        self._done = k1
+        self._emit(k0, k1)
+        self._since_check += k1 - k0 + 1
+        if self._since_check >= 100:
+            self._since_check = 0
+            self._check_spd()
+            h.snap_P[h.slot(k1)] = self.P
+
+    def _emit(self, k0: int, k1: int) -> None:
+        """Record the real-time outputs of intervals k0..k1 (first processing only)."""
+        if self.record is None:
+            return
+        h = self.hist
+        for k in range(k0, k1 + 1):
+            b = h.slot(k)
+            self.record.append((float(h.imu_t[b]), self.node, h.snap_x[b].copy(), h.snap_P[b].copy()))
+
+    def _initialise(self, s: ImuSample) -> None:
+        h = self.hist
+        if self._x0 is not None:
+            self.x = self._x0.copy()
+        else:
+            ax, ay, az = s.accel
+            roll = math.atan2(-ay, -az)
+            pitch = math.atan2(ax, math.hypot(ay, az))
+            ext = {}
+            if self.n == NE_EXT:
+                ext = dict(q_BC_xyzw=self.vehicle.camera.q_BC_xyzw, p_BC=self.vehicle.camera.p_BC)
+            self.x = make_state(q_NB_xyzw=quat_from_euler_zyx(roll, pitch, 0.0), **ext)
+        h.k = 0
+        self._done = 0
+        h.imu_t[0] = s.t
+        h.imu_u[0, 0:3] = s.gyro
+        h.imu_u[0, 3:6] = s.accel
+        h.snap_x[0], h.snap_P[0] = self.x, self.P
+        h.son_first[0] = h.son_count[0] = 0
+        self._emit(0, 0)
+        r, p, _ = euler_zyx_from_quat(self.x[3:7])
+        self.R_NBr = rot_from_euler_zyx(r, p, 0.0)
+        self.nodes.append(NodeInfo(0, s.t, float(r), float(p)))
+        # Samples that arrived before the first IMU sample are dropped with a count.
+        if h.son_n:
+            self._warn("sonar_late", "sonar samples before the first IMU sample dropped")
+            self._pending_son = h.son_n
+
+    def on_sonar(self, s: SonarSample) -> None:
+        h = self.hist
+        if not math.isfinite(s.range):
+            self._warn("sonar_nonfinite", f"sonar range at t={s.t:.6f} is NaN/inf; dropped")
+            return
+        sc = self.vehicle.sonar
+        if not sc.min_range <= s.range <= sc.max_range:
+            self._warn("sonar_out_of_range", f"sonar range {s.range:.3f} m outside "
+                       f"[{sc.min_range}, {sc.max_range}]; dropped")
+            return
+        if s.t < self._last_son_t:
+            self._warn("sonar_out_of_order", f"sonar time {s.t:.6f} before the previous one; dropped")
+            return
+        if self.d_node is None:
+            if not self.initialised:
+                return
+            # node 0's origin height from the first range (flat floor at global down 0)
+            from shared.geometry import quat_to_rot
+
+            self.flush()
+            self.d_node = -(s.range * quat_to_rot(self.x[3:7])[2, 2]) - float(self.x[2])
+            self._last_son_t = s.t
+            return
+        t_cur = self.t if self.initialised else -math.inf
+        late = self.initialised and s.t <= t_cur
+        if late and (t_cur - s.t > 1e-6 or self._pending_son < h.son_n):
+            self._warn("sonar_late", f"sonar sample at t={s.t:.6f} older than the filter time; dropped")
+            return
+        if h.son_n - self._oldest_needed_sonar() >= h.son_cap:
+            self._warn("sonar_overflow", "sonar buffer full (no IMU samples?); sample dropped")
+            return
+        j = h.son_n % h.son_cap
+        h.son_t[j] = t_cur if late else s.t
+        h.son_z[j] = s.range
+        h.son_status[j] = fast.PENDING
+        h.son_n += 1
+        self._last_son_t = s.t
+        if late:
+            self.flush()
+            # at the current time (after sample k's accelerometer update): the same order a replay uses
+            b = h.slot(h.k)
+            h.son_count[b] += 1
+            self._pending_son = h.son_n
+            st = self.ops.sonar(self.x, self.P, s.range, self.d_node) if self.cfg.use_sonar else fast.SKIPPED
+            h.son_status[j] = st
+            self.sonar_counts[st] += 1
+            h.snap_x[b], h.snap_P[b] = self.x, self.P
+
+    def _oldest_needed_sonar(self) -> int:
+        h = self.hist
+        if h.k < 0:
+            return 0
+        return int(h.son_first[h.slot(max(h.oldest_restorable() - 1, 0))])
+
+    def on_vo(self, vo: VoResult) -> None:
+        if not math.isfinite(vo.t_img):
+            self._warn("vo_nonfinite", "VO result with a non-finite time; dropped")
+            return
+        if vo.T_CrC is not None:
+            T = np.asarray(vo.T_CrC, float)
+            C = np.asarray(vo.cov, float) if vo.cov is not None else None
+            if T.shape != (4, 4) or C is None or C.shape != (6, 6) or not (np.all(np.isfinite(T)) and np.all(np.isfinite(C))):
+                self._warn("vo_nonfinite", f"VO result at t={vo.t_img:.6f} has a bad pose or covariance; dropped")
+                return
+            try:
+                np.linalg.cholesky(0.5 * (C + C.T))
+            except np.linalg.LinAlgError:
+                self._warn("vo_bad_covariance", f"VO covariance at t={vo.t_img:.6f} is not positive definite; dropped")
+                return
+        if vo.node != self.node:
+            self._warn("vo_wrong_node", f"VO result against node {vo.node}, filter is in node {self.node}; dropped")
+            return
+        if vo.t_img <= self._last_vo_t:
+            self._warn("vo_out_of_order", f"VO result at t={vo.t_img:.6f} not after the previous one; dropped")
+            return
+        if not self.initialised:
+            self._warn("vo_too_old", "VO result before the first IMU sample; dropped")
+            return
+        h = self.hist
+        self.flush()
+        if vo.t_img > self.t:
+            self._last_vo_t = vo.t_img
+            self._pending_vo.append(vo)
+            return
+        k0 = h.interval_of(vo.t_img)
+        if k0 is None:
+            self._warn("vo_too_old", f"VO result for t={vo.t_img:.6f} is older than the history "
+                       f"({self.cfg.history_s} s); dropped")
+            return
+        if k0 in h.vo_interval:
+            self._warn("vo_same_interval", f"second VO result in one IMU interval (t={vo.t_img:.6f}); dropped")
+            return
+        self._last_vo_t = vo.t_img
+        k_now = h.k
+        b = h.slot(k0 - 1)
+        self.x[:] = h.snap_x[b]
+        self.P[:] = h.snap_P[b]
+        self._process_vo_interval(k0, vo)
+        if k0 < k_now:
+            self._process_range(k0 + 1, k_now)
+
+    # ------------------------------------------------------------------ processing
+    def _process_range(self, k0: int, k1: int) -> None:
+        h = self.hist
+        d = 0.0 if self.d_node is None else self.d_node
+        prm = self.prm
+        if self.d_node is None:
+            prm = prm.copy()
+            prm[fast.USESON] = 0.0
+        if isinstance(self.ops, _FastOps):
+            fast.process_intervals(k0, k1, self.x, self.P, d, h.imu_t, h.imu_u, h.cap, h.son_t, h.son_z,
+                                   h.son_first, h.son_count, h.son_status, h.son_cap, h.acc_status,
+                                   h.snap_x, h.snap_P, self.sonar_counts, self.accel_counts, prm,
+                                   self.ops.Qd, self.ops.Gd)
+        else:
+            for k in range(k0, k1 + 1):
+                self._process_interval_py(k, None)
+
+    def _process_vo_interval(self, k: int, vo: VoResult) -> None:
+        self.hist.vo_interval[k] = vo
+        self._process_interval_py(k, vo)
+        self._check_spd()
+        h = self.hist
+        h.snap_P[h.slot(k)] = self.P
+
+    def _process_interval_py(self, k: int, vo: VoResult | None) -> None:
+        """Python twin of fast.process_intervals for one interval, with an optional VO result."""
+        h, x, P, ops = self.hist, self.x, self.P, self.ops
+        a, b = h.slot(k - 1), h.slot(k)
+        ta, tb = h.imu_t[a], h.imu_t[b]
+        ua = np.array([*h.imu_u[a, :3], h.imu_u[a, 5]])
+        ub = np.array([*h.imu_u[b, :3], h.imu_u[b, 5]])
+        events = [(h.son_t[j % h.son_cap], 0, j % h.son_cap)
+                  for j in range(h.son_first[b], h.son_first[b] + h.son_count[b])]
+        if vo is not None:
+            events.append((vo.t_img, 1, -1))
+        events.sort(key=lambda e: (e[0], e[1]))
+        events.append((tb, 2, -1))  # sentinel: the end of the interval
+        t = ta
+        done_accel = False
+        for ts, kind, s in events:
+            if ts >= tb and not done_accel:
+                ops.propagate(x, P, t, tb, ta, ua, tb, ub)
+                t = tb
+                st = ops.accel(x, P, h.imu_u[b, 3], h.imu_u[b, 4]) if self.cfg.use_accel_drag else fast.SKIPPED
+                if h.acc_status[b] != fast.PENDING:
+                    self.accel_counts[h.acc_status[b]] -= 1
+                h.acc_status[b] = st
+                self.accel_counts[st] += 1
+                done_accel = True
+            if kind == 2:
+                break
+            ops.propagate(x, P, t, ts, ta, ua, tb, ub)
+            t = max(t, ts)
+            if kind == 0:
+                st = fast.SKIPPED
+                if self.cfg.use_sonar and self.d_node is not None:
+                    st = ops.sonar(x, P, h.son_z[s], self.d_node)
+                if h.son_status[s] != fast.PENDING:
+                    self.sonar_counts[h.son_status[s]] -= 1
+                h.son_status[s] = st
+                self.sonar_counts[st] += 1
+            else:
+                self._apply_vo(vo)
+        h.snap_x[b], h.snap_P[b] = x, P
+
+    def _apply_vo(self, vo: VoResult) -> None:
+        x, P = self.x, self.P
+        if vo.T_CrC is not None:
+            mode = self.cfg.vo_mode
+            args = (x, np.asarray(vo.T_CrC, float), np.asarray(vo.cov, float), self.R_NBr, self.T_BC, self.n)
+            if mode == "full":
+                parts = [measurements.vo_full(*args)]
+                gates = [chi2.ppf(self.cfg.gate_prob, 6)]
+            else:
+                parts = measurements.vo_split(*args)
+                gates = [chi2.ppf(self.cfg.gate_prob, 3)] * 2
+            for i, gate in enumerate(gates):
+                if i > 0:  # split form: the attitude model at the state after the position update
+                    parts = measurements.vo_split(x, *args[1:])
+                r, H, R = parts[i]
+                xn, Pn, ok, d2 = update.kalman_update(x, P, r, H, R, gate)
+                self.last_vo_d2 = d2
+                if ok:
+                    x[:], P[:] = xn, Pn
+                    self.counts["vo_accepted"] += 1
+                else:
+                    self._warn("vo_gated", f"VO result at t={vo.t_img:.6f} failed the Mahalanobis gate (d2={d2:.1f})")
+        if vo.new_keyframe:
+            self._new_keyframe(vo.t_img)
+
+    def _new_keyframe(self, t_img: float) -> None:
+        x, P = self.x, self.P
+        trans, yaw, C = reset.edge_from_state(x, P)
+        self._edges.append(Edge(from_node=self.node, to_node=self.node + 1, t=float(t_img),
+                                translation=trans.tolist(), yaw=yaw, covariance=C.ravel().tolist()))
+        xn, Pn, R_NBr = reset.reset(x, P)
+        x[:], P[:] = xn, Pn
+        self.R_NBr = R_NBr
+        for gid, (g, gy) in list(self.goals.items()):
+            self.goals[gid] = reexpress_goal(g, gy, trans, yaw)
+        if self.d_node is not None:
+            self.d_node += float(trans[2])
+        self.node += 1
+        r, p, _ = euler_zyx_from_quat(x[3:7])
+        self.nodes.append(NodeInfo(self.node, float(t_img), float(r), float(p)))

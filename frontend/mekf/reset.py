@@ -1,0 +1,54 @@
+"""New keyframe (paper III.E, MODEL.md "New keyframe"): the edge and the reset of the relative states."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx, rot_from_euler_zyx
+from frontend.mekf.state import EP, ETH, XP, XQ
+
+__all__ = ["edge_jacobian", "edge_from_state", "reset_jacobian", "reset_state", "reset"]
+
+
+def edge_jacobian(x, n: int) -> np.ndarray:
+    """J (4 x n) of ``[p_NB, yaw(q_NB)]``: ``I3`` on dp, ``e_psi = [0, s_phi/c_theta, c_phi/c_theta]`` on dth."""
+    phi, theta, _ = euler_zyx_from_quat(x[XQ])
+    J = np.zeros((4, n))
+    J[0:3, EP] = np.eye(3)
+    J[3, ETH] = [0.0, np.sin(phi) / np.cos(theta), np.cos(phi) / np.cos(theta)]
+    return J
+
+
+def edge_from_state(x, P):
+    """Edge ``j -> j+1`` = ``(translation p^_NB (3), yaw psi^ (rad), 4x4 covariance J P J^T)``."""
+    J = edge_jacobian(x, P.shape[0])
+    C = J @ P @ J.T
+    return np.array(x[XP]), float(euler_zyx_from_quat(x[XQ])[2]), 0.5 * (C + C.T)
+
+
+def reset_jacobian(x, n: int) -> np.ndarray:
+    """N (n x n): identity, 0 on the dp block, on dth (Koch et al. 2020; = E^-1 diag(1,1,0) E)
+    ``[[1, s t, c t], [0, c^2, -c s], [0, -c s, s^2]]`` with ``s, c`` of roll and ``t = tan(pitch)``."""
+    phi, theta, _ = euler_zyx_from_quat(x[XQ])
+    s, c, t = np.sin(phi), np.cos(phi), np.tan(theta)
+    N = np.eye(n)
+    N[EP, EP] = 0.0
+    N[ETH, ETH] = [[1.0, s * t, c * t], [0.0, c * c, -c * s], [0.0, -c * s, s * s]]
+    return N
+
+
+def reset_state(x) -> np.ndarray:
+    """``p_NB <- 0``, ``q_NB <- q(phi, theta, 0)`` (roll and pitch kept, paper eqs 42-47)."""
+    phi, theta, _ = euler_zyx_from_quat(x[XQ])
+    xn = np.array(x, dtype=float)
+    xn[XP] = 0.0
+    xn[XQ] = quat_from_euler_zyx(phi, theta, 0.0)
+    return xn
+
+
+def reset(x, P):
+    """Reset at a new keyframe: returns ``(x+, P+ = N P N^T, R_NBr)`` with R_NBr the kept roll/pitch."""
+    N = reset_jacobian(x, P.shape[0])
+    Pn = N @ P @ N.T
+    phi, theta, _ = euler_zyx_from_quat(x[XQ])
+    return reset_state(x), 0.5 * (Pn + Pn.T), rot_from_euler_zyx(phi, theta, 0.0)

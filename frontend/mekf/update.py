@@ -1,0 +1,30 @@
+"""The Kalman update (paper eqs 25-31): Mahalanobis gate, gain, Joseph-form covariance, injection."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from frontend.mekf.state import inject
+
+__all__ = ["kalman_update"]
+
+
+def kalman_update(x, P, r, H, R, gate_chi2: float):
+    """Gate on ``d2 = r^T S^-1 r``; if ``d2 <= gate_chi2`` update, else leave ``x, P`` unchanged.
+
+    ``S = H P H^T + R``, ``K = P H^T S^-1``, ``dx = K r``;
+    Joseph form ``P <- (I - K H) P (I - K H)^T + K R K^T`` (keeps P symmetric PSD under round-off);
+    injection ``x <- x (+) dx`` (multiplicative on the quaternions).
+    Returns ``(x, P, accepted, d2)``.
+    """
+    S = H @ P @ H.T + R
+    S = 0.5 * (S + S.T)
+    Sinv_r = np.linalg.solve(S, r)
+    d2 = float(r @ Sinv_r)
+    if not np.isfinite(d2) or d2 > gate_chi2:
+        return x, P, False, d2
+    K = np.linalg.solve(S, H @ P).T  # = P H^T S^-1 (S, P symmetric)
+    IKH = np.eye(P.shape[0]) - K @ H
+    Pn = IKH @ P @ IKH.T + K @ R @ K.T
+    Pn = 0.5 * (Pn + Pn.T)
+    return inject(x, K @ r), Pn, True, d2

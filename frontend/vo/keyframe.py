@@ -1,0 +1,121 @@
+"""Keyframes: features with depth, back-projected into the keyframe camera frame Cr.
+
+Each keyframe feature carries its 3-D point ``P_Cr`` and that point's 3x3 covariance from the
+pixel localisation and the depth noise, so the refinement can propagate the keyframe's own
+measurement noise into the residuals (it is not negligible: at 3 m depth, sigma_z ~ 8 mm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from frontend.vo.features import Features
+from frontend.vo_config import VoConfig
+
+__all__ = ["Keyframe", "depth_sigma", "sample_depth", "back_project", "make_keyframe"]
+
+_NEIGHBOURS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """A keyframe image's features with depth (N of them), all in the keyframe camera Cr.
+
+    t: image time (s). feats: the features (uv, desc, scale), only those with good depth.
+    P_Cr: (N, 3) points (m). Sigma_P: (N, 3, 3) their covariances (m^2).
+    seq: a running keyframe number (0 for the first).
+    rgb, depth_m: the keyframe images (kept for the front end's keyframe messages); gray: (H, W)
+    uint8 for tracking.
+    """
+
+    t: float
+    seq: int
+    feats: Features
+    P_Cr: np.ndarray
+    Sigma_P: np.ndarray
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    gray: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.feats)
+
+
+def depth_sigma(z: np.ndarray, cfg: VoConfig) -> np.ndarray:
+    """1-sigma depth error (m) at depth z (m): ``a + b (z - 0.4)^2 + rel z`` (Kinect-like model
+    plus a relative term for interpolating depth at sub-pixel positions)."""
+    z = np.asarray(z, dtype=np.float64)
+    return cfg.depth_sigma_a + cfg.depth_sigma_b * (z - 0.4) ** 2 + cfg.depth_sigma_rel * z
+
+
+def sample_depth(depth_m: np.ndarray, uv: np.ndarray, cfg: VoConfig) -> np.ndarray:
+    """Depth (m) at sub-pixel positions uv (N, 2) by bilinear interpolation; NaN where any of the
+    3x3 pixels around is a hole or out of range, where the 3x3 depth range exceeds
+    ``depth_edge_rel * z`` (an occlusion edge), or outside the image."""
+    h, w = depth_m.shape
+    uv = np.asarray(uv, dtype=np.float64)
+    x0 = np.floor(uv[:, 0]).astype(np.int64)
+    y0 = np.floor(uv[:, 1]).astype(np.int64)
+    inside = (x0 >= 1) & (y0 >= 1) & (x0 < w - 2) & (y0 < h - 2)
+    out = np.full(uv.shape[0], np.nan)
+    if not np.any(inside):
+        return out
+    xi, yi = x0[inside], y0[inside]
+    patch = depth_m[(yi[:, None] + _NEIGHBOURS[:, 0]), (xi[:, None] + _NEIGHBOURS[:, 1])].astype(np.float64)
+    patch2 = depth_m[(yi[:, None] + 1 + _NEIGHBOURS[:, 0]), (xi[:, None] + 1 + _NEIGHBOURS[:, 1])].astype(np.float64)
+    both = np.concatenate([patch, patch2], axis=1)
+    with np.errstate(invalid="ignore"):
+        zmin, zmax = both.min(axis=1), both.max(axis=1)
+        good = (np.isfinite(zmin) & np.isfinite(zmax) & (zmin >= cfg.depth_min) & (zmax <= cfg.depth_max)
+                & (zmax - zmin <= cfg.depth_edge_rel * zmin))
+    fx = uv[inside, 0] - xi
+    fy = uv[inside, 1] - yi
+    d00 = depth_m[yi, xi]
+    d01 = depth_m[yi, xi + 1]
+    d10 = depth_m[yi + 1, xi]
+    d11 = depth_m[yi + 1, xi + 1]
+    z = (1 - fy) * ((1 - fx) * d00 + fx * d01) + fy * ((1 - fx) * d10 + fx * d11)
+    out[np.flatnonzero(inside)] = np.where(good, z, np.nan)
+    return out
+
+
+def back_project(uv: np.ndarray, z: np.ndarray, sigma_uv: np.ndarray, sigma_z: np.ndarray,
+                 K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole back-projection ``P = z K^-1 [u, v, 1]`` and its first-order covariance.
+
+    uv (N, 2) px, z (N,) m, sigma_uv (N,) px (isotropic), sigma_z (N,) m, K 3x3.
+    Returns P (N, 3) and Sigma_P (N, 3, 3) = J diag(s_u^2, s_v^2, s_z^2) J^T with
+    J = [dP/du, dP/dv, dP/dz] = [[z/fx, 0, x/z], [0, z/fy, y/z], [0, 0, 1]].
+    """
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    z = np.asarray(z, dtype=np.float64)
+    xn = (uv[:, 0] - cx) / fx
+    yn = (uv[:, 1] - cy) / fy
+    P = np.stack([xn * z, yn * z, z], axis=1)
+    n = P.shape[0]
+    J = np.zeros((n, 3, 3))
+    J[:, 0, 0] = z / fx
+    J[:, 1, 1] = z / fy
+    J[:, 0, 2] = xn
+    J[:, 1, 2] = yn
+    J[:, 2, 2] = 1.0
+    D = np.zeros((n, 3, 3))
+    D[:, 0, 0] = sigma_uv ** 2
+    D[:, 1, 1] = sigma_uv ** 2
+    D[:, 2, 2] = sigma_z ** 2
+    return P, J @ D @ np.transpose(J, (0, 2, 1))
+
+
+def make_keyframe(t: float, seq: int, feats: Features, rgb: np.ndarray, depth_m: np.ndarray,
+                  gray: np.ndarray, K: np.ndarray, cfg: VoConfig) -> Keyframe | None:
+    """The keyframe made of the features with valid depth, or None if fewer than
+    ``kf_min_features`` have it."""
+    z = sample_depth(depth_m, feats.uv, cfg)
+    ok = np.isfinite(z)
+    if np.count_nonzero(ok) < cfg.kf_min_features:
+        return None
+    f = Features(uv=feats.uv[ok], desc=feats.desc[ok], scale=feats.scale[ok])
+    P, S = back_project(f.uv, z[ok], cfg.pixel_sigma * f.scale, depth_sigma(z[ok], cfg), K)
+    return Keyframe(t=float(t), seq=seq, feats=f, P_Cr=P, Sigma_P=S, rgb=rgb, depth_m=depth_m, gray=gray)

@@ -1,0 +1,246 @@
+"""KeyframeVO: each RGB-D image against the current keyframe (paper Sec. II-B, III-D).
+
+Recipe for one image (:meth:`KeyframeVO.process_arrays`):
+1. reject bad input: out-of-order time, then the image checks (dark, overexposed, blank,
+   textureless, blurred, missing depth) -> no estimate, a counted reason;
+2. ORB features of the image; the first usable image becomes keyframe 0;
+3. match the keyframe's features (which have depth) to the image, gated by the prior pose's
+   predicted pixels when a prior is given;
+4. PnP + RANSAC (:mod:`.pnp`), then robust Gauss-Newton on reprojection and depth residuals with
+   a covariance (:mod:`.refine`); sanity checks (inliers, covariance size, jump size);
+5. keyframe policy: a new keyframe (this image) when the motion from the keyframe passes
+   ``kf_translation`` / ``kf_rotation`` or tracking gets weak (inliers or overlap below
+   thresholds). The estimate returned is still relative to the old keyframe (it is the edge).
+6. After a loss (a good image that cannot be tracked against the keyframe), the image becomes a
+   new keyframe at once: ``T_CrC=None``, ``new_keyframe=True``, ``failure=<reason>``; the filter
+   keeps the relative pose from the IMU for that edge.
+
+The prior (the filter's predicted T_CrC) is used only to gate matches and seed the pose search,
+never as a measurement, so the filter can fuse the VO result without counting its own
+prediction twice.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from shared.config import CameraConfig
+from shared.geometry import se3_inv, so3_log
+from shared.messages import RgbdFrame
+from frontend.vo import quality
+from frontend.vo.features import Features, detect, make_detector, match, track_klt
+from frontend.vo.keyframe import Keyframe, depth_sigma, make_keyframe, sample_depth
+from frontend.vo.pnp import pnp_ransac
+from frontend.vo.refine import refine_pose
+from frontend.vo_config import VoConfig
+
+__all__ = ["VoResult", "KeyframeVO"]
+
+
+@dataclass(frozen=True)
+class VoResult:
+    """The VO's answer for one image.
+
+    t_img: image time (s). T_CrC: 4x4 pose of the current camera C in the keyframe camera Cr
+    (of the keyframe that was current when the image arrived), or None (no estimate).
+    cov: 6x6 covariance of T_CrC in GTSAM tangent order [omega (rad), v (m)], right perturbation
+    ``T_meas = T_true Exp(n)``, n ~ N(0, cov); None with T_CrC. n_inliers: features used.
+    new_keyframe: this image is now the keyframe (later results are relative to it).
+    failure: why there is no estimate (one of :data:`frontend.vo.quality.REASONS`), or None.
+    keyframe_seq: running number of the keyframe T_CrC refers to (-1 before the first).
+    """
+
+    t_img: float
+    T_CrC: np.ndarray | None
+    cov: np.ndarray | None
+    n_inliers: int
+    new_keyframe: bool
+    failure: str | None
+    keyframe_seq: int = -1
+    info: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.T_CrC is not None
+
+
+class KeyframeVO:
+    """Keyframe RGB-D visual odometry for one pinhole camera.
+
+    ``vo = KeyframeVO(camera, VoConfig()); res = vo.process(frame, T_CrC_prior=None)``.
+    ``vo.counts`` counts every failure reason and ``"keyframe"`` / ``"ok"`` outcomes.
+    No I/O; not thread-safe (use one instance per thread).
+    """
+
+    def __init__(self, camera: CameraConfig, config: VoConfig | None = None):
+        self.camera = camera
+        self.cfg = config if config is not None else VoConfig()
+        self.K = camera.K
+        self._orb = make_detector(self.cfg)
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        self.keyframe: Keyframe | None = None
+        self._n_keyframes = 0
+        self._t_last: float | None = None
+        self.counts: Counter = Counter()
+
+    # ------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the keyframe (the next usable image becomes a new keyframe)."""
+        self.keyframe = None
+        self._t_last = None
+
+    def process(self, frame: RgbdFrame, T_CrC_prior: np.ndarray | None = None) -> VoResult:
+        """One :class:`shared.messages.RgbdFrame` (rgb8 + uint16 mm depth)."""
+        return self.process_arrays(frame.t, frame.color_array(), frame.depth_m(), T_CrC_prior)
+
+    def process_arrays(self, t: float, rgb: np.ndarray, depth_m: np.ndarray,
+                       T_CrC_prior: np.ndarray | None = None) -> VoResult:
+        """One image: rgb (H, W, 3) uint8, depth_m (H, W) float32 metres with NaN holes, time t (s);
+        T_CrC_prior optional 4x4 predicted pose in the current keyframe camera."""
+        self._check_input(rgb, depth_m, T_CrC_prior)
+        t = float(t)
+        if self._t_last is not None and not t > self._t_last:
+            return self._fail(t, quality.OUT_OF_ORDER)
+        self._t_last = t
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        reason = quality.check_image(gray, depth_m, self.cfg)
+        if reason is not None:
+            return self._fail(t, reason)
+        feats = detect(gray, self._orb, self.cfg)
+        if len(feats) < self.cfg.min_matches:
+            return self._fail(t, quality.FEW_FEATURES)
+        if self.keyframe is None:
+            return self._start_keyframe(t, feats, rgb, depth_m, gray, None)
+
+        kf = self.keyframe
+        est, reason, info = self._estimate(kf, feats, gray, depth_m, T_CrC_prior)
+        if est is None:
+            # lost: this (good) image becomes the new keyframe so tracking resumes from it
+            return self._start_keyframe(t, feats, rgb, depth_m, gray, reason, info)
+        T_CrC, cov, n_inl, overlap = est
+        angle = float(np.linalg.norm(so3_log(T_CrC[:3, :3])))
+        dist = float(np.linalg.norm(T_CrC[:3, 3]))
+        want_kf = (dist > self.cfg.kf_translation or angle > self.cfg.kf_rotation
+                   or n_inl < self.cfg.kf_min_inliers or overlap < self.cfg.kf_min_overlap)
+        new_kf = False
+        if want_kf:
+            nk = make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg)
+            if nk is not None:
+                self.keyframe, new_kf = nk, True
+                self._n_keyframes += 1
+                self.counts["keyframe"] += 1
+        self.counts["ok"] += 1
+        info.update(overlap=overlap, distance=dist, angle=angle)
+        return VoResult(t_img=t, T_CrC=T_CrC, cov=cov, n_inliers=n_inl, new_keyframe=new_kf,
+                        failure=None, keyframe_seq=kf.seq, info=info)
+
+    # ------------------------------------------------------------------------------------
+    def _estimate(self, kf: Keyframe, feats: Features, gray: np.ndarray, depth_m: np.ndarray, T_prior):
+        """(T_CrC, cov, n_inliers, overlap) or None, with a failure reason and diagnostics."""
+        cfg = self.cfg
+        uv_pred = None
+        if T_prior is not None:
+            uv_pred = _project_points(kf.P_Cr, se3_inv(T_prior), self.K)
+        pairs = match(kf.feats.desc, feats.desc, cfg, self._matcher, uv_pred, feats.uv)
+        info = {"n_matches": int(pairs.shape[0])}
+        if pairs.shape[0] < cfg.min_matches:
+            return None, quality.FEW_MATCHES, info
+        P = kf.P_Cr[pairs[:, 0]]
+        uv = feats.uv[pairs[:, 1]].astype(np.float64)
+        T0, mask = pnp_ransac(P, uv, self.K, cfg, T_prior)
+        info["n_ransac"] = int(mask.sum())
+        if T0 is None or mask.sum() < cfg.min_inliers or mask.sum() < cfg.min_inlier_ratio * pairs.shape[0]:
+            return None, quality.FEW_INLIERS, info
+        idx = np.flatnonzero(mask)
+        P, uv, pairs = P[idx], uv[idx], pairs[idx]
+        sig_uv = cfg.pixel_sigma * feats.scale[pairs[:, 1]].astype(np.float64)
+        res = self._refine(T0, kf, pairs[:, 0], uv, sig_uv, depth_m)
+        if res is None:
+            return None, quality.DEGENERATE, info
+        info["n_orb_inliers"] = int(res.inliers.sum())
+        if cfg.klt_refine:
+            # every keyframe feature, tracked from its own keyframe patch to where the pose puts it
+            uv_pred = _project_points(kf.P_Cr, se3_inv(res.T_CrC), self.K)
+            h, w = gray.shape
+            m = cfg.klt_window // 2 + 2
+            with np.errstate(invalid="ignore"):
+                vis = np.flatnonzero((uv_pred[:, 0] >= m) & (uv_pred[:, 0] < w - m)
+                                     & (uv_pred[:, 1] >= m) & (uv_pred[:, 1] < h - m))
+            uv_k, ok = track_klt(kf.gray, gray, kf.feats.uv[vis], uv_pred[vis], cfg)
+            idx = vis[ok]
+            info["n_klt"] = int(idx.size)
+            if idx.size >= cfg.min_inliers:
+                res_k = self._refine(res.T_CrC, kf, idx, uv_k[ok], np.full(idx.size, cfg.klt_pixel_sigma), depth_m)
+                if res_k is not None and res_k.inliers.sum() >= cfg.min_inliers:
+                    res = res_k
+        n_inl = int(res.inliers.sum())
+        info["s2"] = res.s2
+        if n_inl < cfg.min_inliers:
+            return None, quality.FEW_INLIERS, info
+        pos_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(res.cov[3:, 3:]))))
+        if pos_sigma > cfg.max_position_sigma:
+            return None, quality.DEGENERATE, info
+        if np.linalg.norm(res.T_CrC[:3, 3]) > cfg.max_translation:
+            return None, quality.IMPLAUSIBLE, info
+        overlap = n_inl / max(len(kf), 1)
+        return (res.T_CrC, res.cov, n_inl, overlap), None, info
+
+    def _refine(self, T0, kf: Keyframe, i_kf: np.ndarray, uv: np.ndarray, sig_uv: np.ndarray, depth_m):
+        """Gauss-Newton on keyframe features ``i_kf`` observed at ``uv`` (with current depth)."""
+        z_c = sz = None
+        if self.cfg.use_depth_residual:
+            z_c = sample_depth(depth_m, uv, self.cfg)
+            sz = depth_sigma(np.nan_to_num(z_c, nan=1.0), self.cfg)
+        return refine_pose(T0, kf.P_Cr[i_kf], kf.Sigma_P[i_kf], uv, sig_uv, self.K, self.cfg, z_c, sz)
+
+    def _start_keyframe(self, t, feats, rgb, depth_m, gray, reason, info=None) -> VoResult:
+        nk = make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg)
+        if reason is not None:
+            self.counts[reason] += 1
+        if nk is None:
+            # cannot even start a keyframe here: keep the old one (if any) for the next image
+            if reason is None:
+                self.counts[quality.MISSING_DEPTH] += 1
+                reason = quality.MISSING_DEPTH
+            return VoResult(t_img=t, T_CrC=None, cov=None, n_inliers=0, new_keyframe=False,
+                            failure=reason, keyframe_seq=self._seq(), info=info or {})
+        old = self._seq()
+        self.keyframe = nk
+        self._n_keyframes += 1
+        self.counts["keyframe"] += 1
+        return VoResult(t_img=t, T_CrC=None, cov=None, n_inliers=0, new_keyframe=True,
+                        failure=reason, keyframe_seq=old, info=info or {})
+
+    def _fail(self, t: float, reason: str) -> VoResult:
+        self.counts[reason] += 1
+        return VoResult(t_img=t, T_CrC=None, cov=None, n_inliers=0, new_keyframe=False,
+                        failure=reason, keyframe_seq=self._seq())
+
+    def _seq(self) -> int:
+        return self.keyframe.seq if self.keyframe is not None else -1
+
+    def _check_input(self, rgb, depth_m, T_prior) -> None:
+        h, w = self.camera.height, self.camera.width
+        if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.shape != (h, w, 3):
+            raise ValueError(f"VO: rgb must be a ({h}, {w}, 3) uint8 array (camera config), got "
+                             f"{getattr(rgb, 'shape', type(rgb))} {getattr(rgb, 'dtype', '')}")
+        if not isinstance(depth_m, np.ndarray) or depth_m.shape != (h, w) or depth_m.dtype.kind != "f":
+            raise ValueError(f"VO: depth must be a ({h}, {w}) float array in metres, got "
+                             f"{getattr(depth_m, 'shape', type(depth_m))} {getattr(depth_m, 'dtype', '')}")
+        if T_prior is not None:
+            T_prior = np.asarray(T_prior)
+            if T_prior.shape != (4, 4) or not np.all(np.isfinite(T_prior)):
+                raise ValueError("VO: T_CrC_prior must be a finite 4x4 transform or None")
+
+
+def _project_points(P_Cr: np.ndarray, T_CCr: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of keyframe points P_Cr seen from C (T_CCr); NaN behind the camera."""
+    p = P_Cr @ T_CCr[:3, :3].T + T_CCr[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], axis=1)
+    uv[p[:, 2] <= 0.05] = np.nan
+    return uv

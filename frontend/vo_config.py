@@ -1,0 +1,93 @@
+"""Configuration of the keyframe RGB-D visual odometry (``frontend/vo``), a msgspec struct.
+
+Every field has a default, so ``VoConfig()`` is the configuration the tests and benchmark use; a
+TOML file only needs the keys it changes (``shared.config.loads(text, VoConfig)``). Units: pixels,
+metres, radians, grey levels (0-255) unless a comment says otherwise.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import msgspec
+
+__all__ = ["VoConfig"]
+
+Pos = Annotated[float, msgspec.Meta(gt=0.0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
+Frac = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+PosInt = Annotated[int, msgspec.Meta(ge=1)]
+
+
+class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Keyframe RGB-D VO settings (features, PnP, refinement, covariance, keyframes, image checks)."""
+
+    # --- features (ORB: FAST corners + rotated BRIEF, OpenCV) ---
+    n_features: PosInt = 1000  # ORB features per image
+    n_levels: PosInt = 4  # ORB pyramid levels
+    scale_factor: Annotated[float, msgspec.Meta(gt=1.0, le=2.0)] = 1.3  # ORB pyramid ratio
+    fast_threshold: PosInt = 12  # FAST corner threshold (grey levels)
+    grid_cols: PosInt = 8  # keyframe features are spread over a grid_cols x grid_rows grid
+    grid_rows: PosInt = 6
+    subpixel: bool = False  # refine keypoints with cv2.cornerSubPix
+    max_hamming: PosInt = 64  # ORB descriptor distance accepted for a match (of 256 bits)
+    ratio_test: Frac = 0.85  # Lowe's ratio between best and second best match
+    prior_gate_px: Pos = 40.0  # with a prior pose, matches farther than this from the prediction are dropped
+
+    # --- sub-pixel tracking: after PnP, every keyframe feature is tracked (pyramidal Lucas-Kanade)
+    # from its keyframe patch to the pixel the pose predicts, and the pose is refined again on these ---
+    klt_refine: bool = True
+    klt_window: PosInt = 15  # px, LK window side
+    klt_levels: Annotated[int, msgspec.Meta(ge=0, le=5)] = 1  # LK pyramid levels above full resolution
+    klt_max_shift_px: Pos = 4.0  # px, an LK result farther than this from the prediction is dropped
+    klt_pixel_sigma: Pos = 0.25  # px, 1-sigma LK localisation
+
+    # --- depth of keyframe features ---
+    depth_min: NonNeg = 0.3  # m
+    depth_max: Pos = 6.0  # m
+    depth_edge_rel: Pos = 0.03  # a feature whose 3x3 depth range exceeds this fraction of z is on an edge
+
+    # --- PnP RANSAC (cv2.solvePnPRansac) ---
+    ransac_reproj_px: Pos = 3.0
+    ransac_iterations: PosInt = 200
+    ransac_confidence: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.999
+    min_matches: PosInt = 20  # fewer matches than this: "few_matches"
+    min_inliers: PosInt = 15  # fewer RANSAC/refinement inliers than this: "few_inliers"
+    min_inlier_ratio: Frac = 0.25  # inliers / matches below this: "few_inliers"
+    max_translation: Pos = 1.5  # m, a larger jump from the keyframe is rejected as "implausible"
+
+    # --- nonlinear least-squares refinement (Gauss-Newton on reprojection, Huber weights) ---
+    refine_iterations: PosInt = 8
+    huber_k: Pos = 1.5  # Huber threshold on the whitened residual (sigmas)
+    outlier_sigmas: Pos = 4.0  # whitened residual beyond this is an outlier after refinement
+    pixel_sigma: Pos = 0.7  # px, 1-sigma feature localisation at pyramid level 0 (grows with level)
+    use_depth_residual: bool = True  # also fit the current frame's depth at each feature
+    depth_sigma_a: NonNeg = 0.0012  # m, depth noise model sigma(z) = a + b (z - 0.4)^2
+    depth_sigma_b: NonNeg = 0.0019  # 1/m
+    depth_sigma_rel: NonNeg = 0.005  # extra relative depth error (interpolation at sub-pixel positions)
+    scale_by_residuals: bool = True  # multiply the covariance by the residual variance factor (>= 1 only)
+    cov_inflation: Pos = 1.0  # extra constant factor on the covariance (calibration; 1 = none)
+    max_position_sigma: Pos = 0.2  # m, an estimate less certain than this is rejected as "degenerate"
+
+    # --- keyframe policy (paper's code: 0.25 m or 0.15 rad) ---
+    kf_translation: Pos = 0.25  # m
+    kf_rotation: Pos = 0.15  # rad
+    kf_min_inliers: PosInt = 60  # weak tracking: fewer inliers than this
+    kf_min_overlap: Frac = 0.35  # weak tracking: fraction of keyframe features seen as inliers
+    kf_min_features: PosInt = 60  # a frame needs this many features with depth to become a keyframe
+
+    # --- image checks (quality.py) ---
+    dark_mean: NonNeg = 20.0  # mean grey below this: "dark"
+    bright_mean: NonNeg = 240.0  # mean grey above this: "overexposed"
+    blank_std: NonNeg = 4.0  # grey standard deviation below this: "blank"
+    texture_min: NonNeg = 2.0  # std of the Laplacian at 1/4 resolution below this: "textureless"
+    blur_ratio_min: NonNeg = 0.25  # fine / coarse Laplacian energy below this: "blurred"
+    min_depth_fraction: Frac = 0.2  # valid depth pixels below this fraction: "missing_depth"
+
+    def __post_init__(self) -> None:
+        if self.depth_max <= self.depth_min:
+            raise ValueError("vo.depth_max must exceed vo.depth_min")
+        if self.bright_mean <= self.dark_mean:
+            raise ValueError("vo.bright_mean must exceed vo.dark_mean")
+        if self.min_inliers < 6:
+            raise ValueError("vo.min_inliers must be at least 6 (a pose has 6 degrees of freedom)")

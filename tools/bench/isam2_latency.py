@@ -1,0 +1,133 @@
+"""iSAM2 latency benchmark: per-update time at 1,000 / 5,000 / 10,000 nodes, and the worker's
+accept latency and map lag at 5,000 nodes.
+
+    python -m tools.bench.isam2_latency [--sizes 1000,5000,10000] [--window 200]
+
+Graphs: a ``loop`` flight (backend.synthetic) with short loops (a lap every 30 nodes) or long loops
+(a lap every 1,000 nodes); "with LC" adds a loop closure to the revisited place every 5th node.
+The graph is grown in chunks up to ``size - window``, then ``window`` single-edge updates are timed
+(odometry edge, plus its loop closure when one is due, in the same update).
+Part 2 runs the process worker (backend.incremental.IncrementalOptimizer): 5,000 nodes with long
+loops are loaded, then edges (with their loop closures) arrive at 5 Hz; it reports the time
+``add()`` takes and how long after acceptance each edge is in a published map.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from backend import synthetic as S
+from backend.incremental import Isam2Core, IncrementalOptimizer
+
+
+def flight(n: int, lap: int, rng):
+    truth = S.loop_trajectory(n, radius=max(2.0, lap * 0.5 / (2 * np.pi)), laps=n / lap)
+    truth = np.array([S.relative4(truth[0], t) for t in truth])
+    edges = S.noisy_edges(truth, rng)
+    pairs = S.revisit_pairs(truth, every=5, max_dist=0.6, min_gap=lap // 2)
+    lcs = S.loop_closures(truth, pairs, rng)
+    by_node = {lc.to_node: lc for lc in lcs}
+    return edges, by_node
+
+
+def per_update(sizes, window, lap, with_lc, rng):
+    nmax = max(sizes)
+    edges, lcs = flight(nmax + 1, lap, rng)
+    core = Isam2Core()
+    out = {}
+    k = 0
+    for size in sorted(sizes):
+        start = size - window
+        while k < start:  # grow fast
+            stop = min(start, k + 200)
+            for e in edges[k:stop]:
+                core.add(e)
+                if with_lc and e.to_node in lcs:
+                    core.add(lcs[e.to_node])
+            core.update()
+            k = stop
+        times = []
+        for e in edges[k:size]:
+            t0 = time.perf_counter()
+            core.add(e)
+            if with_lc and e.to_node in lcs:
+                core.add(lcs[e.to_node])
+            core.update()
+            times.append(time.perf_counter() - t0)
+        k = size
+        out[size] = np.array(times)
+    return out
+
+
+def worker_run(n_load: int, n_live: int, rate_hz: float, lap: int, rng):
+    edges, lcs = flight(n_load + n_live + 1, lap, rng)
+    accept = []
+    with IncrementalOptimizer("process") as opt:
+        for e in edges[:n_load]:
+            opt.add(e)
+            if e.to_node in lcs:
+                opt.add(lcs[e.to_node])
+        opt.request_batch()
+        opt.wait_for(timeout=600)
+        n_lags = len(opt.lags)
+        period = 1.0 / rate_hz
+        t_next = time.perf_counter()
+        last = 0
+        for e in edges[n_load:n_load + n_live]:
+            while time.perf_counter() < t_next:
+                time.sleep(0.0005)
+            t_next += period
+            t0 = time.perf_counter()
+            last = opt.add(e)
+            accept.append(time.perf_counter() - t0)
+            if e.to_node in lcs:
+                t0 = time.perf_counter()
+                last = opt.add(lcs[e.to_node])
+                accept.append(time.perf_counter() - t0)
+        opt.wait_for(last, timeout=600)
+        lags = np.array(opt.lags[n_lags:])
+        # Burst: 1,000 edges as fast as possible (accept latency only; the worker falls behind).
+        burst = []
+        more, _ = flight(2000, lap, rng)
+        for e in more[:1000]:
+            e2 = type(e)(from_node=e.from_node + n_load + n_live, to_node=e.to_node + n_load + n_live, t=e.t,
+                         translation=e.translation, yaw=e.yaw, covariance=e.covariance)
+            t0 = time.perf_counter()
+            opt.add(e2)
+            burst.append(time.perf_counter() - t0)
+    return np.array(accept), lags, np.array(burst)
+
+
+def ms(x, q):
+    return 1e3 * float(np.percentile(x, q)) if len(x) else float("nan")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1000,5000,10000")
+    ap.add_argument("--window", type=int, default=200)
+    ap.add_argument("--live", type=int, default=100, help="edges fed at 5 Hz in part 2")
+    args = ap.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",")]
+    rng = np.random.default_rng(0)
+    print("Part 1: iSAM2 update time per new node (ms), Isam2Core, one core")
+    print(f"{'loops':6s} {'LC':4s} " + " ".join(f"{f'{s} med':>10s} {f'{s} p99':>10s}" for s in sizes))
+    for lap, name in ((30, "short"), (1000, "long")):
+        for with_lc in (False, True):
+            res = per_update(sizes, args.window, lap, with_lc, rng)
+            print(f"{name:6s} {'yes' if with_lc else 'no':4s} " +
+                  " ".join(f"{ms(res[s], 50):10.2f} {ms(res[s], 99):10.2f}" for s in sizes), flush=True)
+    print("\nPart 2: process worker at 5,000 nodes, long loops, loop closures, edges at 5 Hz")
+    accept, lags, burst = worker_run(5000, args.live, 5.0, 1000, rng)
+    print(f"accept (add) at 5 Hz : median {ms(accept, 50):.3f} ms, p99 {ms(accept, 99):.3f} ms, max {1e3 * accept.max():.3f} ms")
+    print(f"accept, 1000-edge burst: median {ms(burst, 50):.3f} ms, p99 {ms(burst, 99):.3f} ms, max {1e3 * burst.max():.3f} ms")
+    print(f"map lag (accepted -> in published map): median {ms(lags, 50):.1f} ms, p99 {ms(lags, 99):.1f} ms, "
+          f"max {1e3 * lags.max():.1f} ms over {len(lags)} maps")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
