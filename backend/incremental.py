@@ -72,10 +72,18 @@ def _pose4_array(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Isam2Core:
-    """Pose graph + iSAM2. ``add(items)`` then ``update()``; ``snapshot()`` for the estimate."""
+    """Pose graph + iSAM2. ``add(items)`` then ``update()``; ``snapshot()`` for the estimate.
 
-    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1):
+    Bad input (an edge from an unknown node to a known one, a loop closure to an unknown node) is
+    recorded in ``rejected`` and skipped; it never stops the worker."""
+
+    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1, factorization: str = "QR"):
         self.params = gtsam.ISAM2Params()
+        # QR, not Cholesky: on long chains without loop closures the yaw (and so position)
+        # uncertainty grows to tens of degrees / metres while roll and pitch stay held at 1e-5 rad;
+        # iSAM2's Cholesky then declares the system indeterminate (measured: a 3,600-node chain
+        # of the benchmark's long-loop flight). QR costs about 35% more per update and does not fail.
+        self.params.setFactorization(factorization)
         self.params.setRelinearizeThreshold(relinearize_threshold)
         self.params.relinearizeSkip = relinearize_skip
         self.isam = gtsam.ISAM2(self.params)

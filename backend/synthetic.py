@@ -69,14 +69,19 @@ def loop_closures(truth: np.ndarray, pairs, rng, sig_xy=0.05, sig_z=0.02, sig_ya
     return out
 
 
-def revisit_pairs(truth: np.ndarray, every: int = 5, max_dist: float = 0.5, min_gap: int = 20) -> list[tuple[int, int]]:
-    """Pairs (i, j), i < j - min_gap, whose true positions are within ``max_dist``: one per ``every``
-    nodes j (the nearest earlier node)."""
+def revisit_pairs(truth: np.ndarray, every: int = 5, max_dist: float = 0.5, min_gap: int = 20,
+                  window: int | None = None) -> list[tuple[int, int]]:
+    """Pairs (i, j) with ``j - window <= i < j - min_gap`` whose true positions are within
+    ``max_dist``: one per ``every`` nodes j (the nearest such earlier node). ``window=None``
+    searches the whole history (closures back to the first visit of a place)."""
     pairs = []
     for j in range(min_gap, len(truth), every):
-        d = np.linalg.norm(truth[: j - min_gap, :3] - truth[j, :3], axis=1)
-        if len(d) and d.min() < max_dist:
-            pairs.append((int(np.argmin(d)), j))
+        lo = 0 if window is None else max(0, j - window)
+        if j - min_gap <= lo:
+            continue
+        d = np.linalg.norm(truth[lo: j - min_gap, :3] - truth[j, :3], axis=1)
+        if d.min() < max_dist:
+            pairs.append((lo + int(np.argmin(d)), j))
     return pairs
 
 

@@ -46,7 +46,10 @@ class FilterConfig(_Section):
     history_s: Pos = 0.5  # s of history kept for delayed VO results
     max_step_s: Pos = 0.01  # s, longest single propagation step (longer intervals are subdivided)
     max_imu_gap_s: Pos = 0.05  # s, a longer gap between IMU samples is bridged with a counted warning
-    use_extrinsics: bool = False  # estimate q_BC, p_BC (20-element error state) or hold them fixed (14)
+    use_extrinsics: bool = False
+    # Carry the keyframe's roll/pitch error as 3 cloned error states (17/23 instead of 14/20):
+    # MODEL.md treats R_NBr as exact, which makes VO updates overconfident in roll and pitch.
+    keyframe_clone: bool = True  # estimate q_BC, p_BC (20-element error state) or hold them fixed (14)
     vo_mode: Literal["full", "split"] = "full"  # one 6-DoF VO update, or the paper's position + attitude
     use_accel_drag: bool = True  # x/y accelerometer updates through the rotor-drag model
     use_sonar: bool = True

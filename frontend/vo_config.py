@@ -58,14 +58,15 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
     # --- nonlinear least-squares refinement (Gauss-Newton on reprojection, Huber weights) ---
     refine_iterations: PosInt = 8
-    huber_k: Pos = 1.5  # Huber threshold on the whitened residual (sigmas)
+    huber_k: Pos = 2.5  # Huber threshold on the norm of a point's whitened residual
     outlier_sigmas: Pos = 4.0  # whitened residual beyond this is an outlier after refinement
     pixel_sigma: Pos = 0.7  # px, 1-sigma feature localisation at pyramid level 0 (grows with level)
     use_depth_residual: bool = True  # also fit the current frame's depth at each feature
     depth_sigma_a: NonNeg = 0.0012  # m, depth noise model sigma(z) = a + b (z - 0.4)^2
     depth_sigma_b: NonNeg = 0.0019  # 1/m
-    depth_sigma_rel: NonNeg = 0.005  # extra relative depth error (interpolation at sub-pixel positions)
-    scale_by_residuals: bool = True  # multiply the covariance by the residual variance factor (>= 1 only)
+    depth_sigma_rel: NonNeg = 0.0  # extra relative depth error (e.g. a real sensor's bias), sigma += rel * z
+    estimate_pixel_noise: bool = True  # fit the feature noise to the residuals (see refine.py)
+    scale_by_residuals: bool = True  # multiply the covariance by max(1, residual variance factor)
     cov_inflation: Pos = 1.0  # extra constant factor on the covariance (calibration; 1 = none)
     max_position_sigma: Pos = 0.2  # m, an estimate less certain than this is rejected as "degenerate"
 

@@ -277,3 +277,24 @@ def test_smaller_camera_and_bad_input(bare):
         r.render(np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(TypeError, match="CameraConfig"):
         Renderer(bare, {"width": 640})
+
+
+@pytest.mark.parametrize("layout", ["room", "lab"])
+def test_shell_shortcut_gives_the_embree_image(layout, room):
+    """Casting only the object pixels with Embree (the rest analytically on the shell) changes nothing,
+    including close to furniture, looking up/down, and from outside the room (Embree fallback)."""
+    world = room if layout == "room" else build_world(layout, seed=2)
+    fast = Renderer(world, CAM)
+    full = Renderer(world, CAM, shell_shortcut=False)
+    rng = np.random.default_rng(9)
+    poses = _random_poses(world.layout, 8, rng, margin=0.05)
+    poses += [T_look([0.0, 0.0, -1.0], pitch=np.radians(80)), T_look([0.0, 0.0, -1.0], pitch=np.radians(-85)),
+              T_look([world.layout.x_range[0] - 0.5, 0.0, -1.0])]  # the last one outside the room
+    b = world.layout.boxes[0]
+    poses.append(T_look([b.min_xyz[0] - 0.02, (b.min_xyz[1] + b.max_xyz[1]) / 2, b.min_xyz[2] - 0.01],
+                        yaw=0.3, pitch=-0.5))  # almost touching a box, its corners behind the camera
+    for T in poses:
+        a_rgb, a_z = fast.render(T)
+        b_rgb, b_z = full.render(T)
+        assert np.array_equal(a_rgb, b_rgb)
+        assert np.array_equal(a_z, b_z, equal_nan=True)

@@ -28,10 +28,10 @@ FILES = {"flight.mcap", "metadata.yaml", "truth.csv", "vehicle.toml", "scenario.
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim")
-    a = simulate("waypoints", root / "a" / "flight", duration_s=DUR, seed=SEED, width=W, height=H, progress=False)
+    a = simulate("manual", root / "a" / "flight", duration_s=DUR, seed=SEED, width=W, height=H, progress=False)
     # Re-run from the written scenario.toml (no overrides): must reproduce the flight byte for byte.
     b = simulate(a.out_dir / "scenario.toml", root / "b" / "flight", progress=False)
-    c = simulate("waypoints", root / "c" / "flight", duration_s=DUR, seed=SEED + 1, width=W, height=H, progress=False)
+    c = simulate("manual", root / "c" / "flight", duration_s=DUR, seed=SEED + 1, width=W, height=H, progress=False)
     return a, b, c
 
 
@@ -91,14 +91,13 @@ def test_vehicle_toml_round_trips_and_matches_bag(runs):
     _, info = raw(a.out_dir)["/camera/camera_info"][0]
     np.testing.assert_allclose(info.k.reshape(3, 3), v.camera.K)
     sc = load_scenario(str(a.out_dir / "scenario.toml"))
-    assert (sc.duration_s, sc.seed, sc.name) == (DUR, SEED, "waypoints")
+    assert (sc.duration_s, sc.seed, sc.name) == (DUR, SEED, "manual")
 
 
 def test_imu_at_rest_reads_minus_g_frd_plus_g_flu(tmp_path):
     """Hovering still (no take-off): the accelerometer reads the thrust's specific force, -g along
     FRD z after read_bag, +g along FLU z in the raw ROS message."""
-    (tmp_path / "still.toml").write_text('kind = "waypoints"\ntakeoff = false\nwaypoints = [[0.0, 0.0, 1.0]]\n'
-                                         'duration_s = 0.5\nseed = 3\n')
+    (tmp_path / "still.toml").write_text('kind = "hover"\ntakeoff = false\nduration_s = 0.5\nseed = 3\n')
     res = simulate(tmp_path / "still.toml", tmp_path / "still", width=32, height=24, progress=False)
     v = read_vehicle(res.out_dir)
     g = v.airframe.gravity
@@ -214,6 +213,10 @@ def test_cli_writes_into_empty_dir_and_prints_where(tmp_path, capsys):
     assert [round(m.t * 1e9) for m in imu] == [k * 5_000_000 for k in range(61)]
     assert cli_main(["simulate", "--scenario", "nosuch", "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert "unknown scenario" in capsys.readouterr().err
+    for bad, msg in [(["--width", "8"], "camera.width"), (["--imu-rate", "5000"], "imu-rate"), (["--seed", "-1"], "seed")]:
+        assert cli_main(["simulate", "--scenario", "hover", "--out", str(tmp_path / "x"), "--quiet", *bad]) == 2
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_default_size_frames(tmp_path):
@@ -226,3 +229,45 @@ def test_default_size_frames(tmp_path):
         col = f.color_array()
         assert col.std() > 10  # textured, not blank
         assert np.isfinite(f.depth_m()).mean() > 0.5
+
+
+def test_motion_blur_renders_over_the_exposure(tmp_path):
+    """With exposure_s > 0 the frame at t is rendered over the poses at t and t + exposure: frame
+    15 (t = 1.0 s, climbing) equals a re-render from truth.csv's poses at 1.00 s and 1.03 s, and
+    not the unblurred render at 1.00 s."""
+    from tools.sim.render import Renderer
+    from tools.sim.simulate import WORLD_SEED
+    from tools.sim.world import build_world
+
+    (tmp_path / "blur.toml").write_text('kind = "hover"\nduration_s = 1.1\nseed = 5\n'
+                                        '[vehicle_overrides]\n"camera.exposure_s" = 0.03\n')
+    res = simulate(tmp_path / "blur.toml", tmp_path / "blur", width=W, height=H, progress=False)
+    v = read_vehicle(res.out_dir)
+    assert v.camera.exposure_s == 0.03
+    k = 15
+    frame = [m for m in read_bag(res.out_dir) if isinstance(m, RgbdFrame)][k]
+    assert round(frame.t * 1e9) == 10**9
+    tr = read_truth(res.out_dir)
+
+    def T_WC(t):
+        i = int(np.argmin(np.abs(tr["t"] - t)))
+        assert abs(tr["t"][i] - t) < 1e-9
+        T = np.eye(4)
+        T[:3, :3] = quat_to_rot(tr["q_WB_xyzw"][i])
+        T[:3, 3] = tr["p_W"][i]
+        return T @ v.camera.T_BC
+
+    renderer = Renderer(build_world("room", seed=WORLD_SEED), v.camera)
+
+    def replay(blur: bool) -> np.ndarray:
+        # the camera's stream: SeedSequence(seed).spawn(4)[3]; frames draw a pose-independent amount
+        rng = np.random.default_rng(np.random.SeedSequence(5).spawn(4)[3])
+        for _ in range(k):
+            renderer.render_sensor(T_WC(0.0), rng)
+        rgb, _ = renderer.render_sensor(T_WC(1.0), rng, T_WC_end=T_WC(1.03) if blur else None)
+        return rgb.astype(float)
+
+    got = frame.color_array().astype(float)
+    err_blur = np.abs(got - replay(True)).mean()
+    err_sharp = np.abs(got - replay(False)).mean()
+    assert err_blur < 0.5 and err_sharp > 2 * err_blur + 0.2

@@ -109,6 +109,7 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
     A2 = A12 @ A12
     E = A12 + 0.5 * A2 + (A2 @ A12) / 6.0
     E9 = E[0:9, :].copy()  # 9 x 12
+    E9T = E9.T.copy()
     # Qc = gamma (B G B^T + Q): nonzero block 3..8 plus the diagonal
     Qc = np.zeros((n, n))
     for i in range(6):
@@ -122,8 +123,8 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
     # Phi M Phi^T = M + E M + (E M)^T + E M E^T, with M = P and M = Qc
     Pn = P + 0.5 * dt * Qc
     for M, w in ((P, 1.0), (Qc, 0.5 * dt)):
-        EM = E9 @ M[0:12, :]  # 9 x n
-        EME = EM[:, 0:12] @ E9.T  # 9 x 9
+        EM = E9 @ np.ascontiguousarray(M[0:12, :])  # 9 x n
+        EME = np.ascontiguousarray(EM[:, 0:12]) @ E9T  # 9 x 9
         for i in range(9):
             for j in range(n):
                 Pn[i, j] += w * EM[i, j]
@@ -131,8 +132,6 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
         for i in range(9):
             for j in range(9):
                 Pn[i, j] += w * EME[i, j]
-        if w == 1.0:
-            pass
     # add Phi Qc Phi^T's identity part (Qc itself) once more: dt/2 (Phi Qc Phi^T + Qc)
     for i in range(n):
         for j in range(n):
@@ -180,10 +179,14 @@ def _inject(x, dx):
     for i in range(10, 15):
         x[i] += dx[i - 1]
     _qright(x, 3, dx[3], dx[4], dx[5])
-    if dx.size == 20:
+    nm = 14
+    if x.size == 26:  # extrinsics
+        nm = 20
         _qright(x, 15, dx[14], dx[15], dx[16])
         for i in range(19, 22):
             x[i] += dx[i - 2]
+    if dx.size > nm:  # keyframe attitude clone -> q_NBr (the last four numbers)
+        _qright(x, x.size - 4, dx[nm], dx[nm + 1], dx[nm + 2])
 
 
 @njit(cache=True)

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from shared.config import VehicleConfig
-from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx, rot_from_euler_zyx
+from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx
 from shared.messages import Edge, FilterState, ImuSample, SonarSample
 from frontend.config import FilterConfig
 from frontend.mekf import dynamics, fast, measurements, reset, update
@@ -75,7 +75,7 @@ def build_params(cfg: FilterConfig, vehicle: VehicleConfig, n: int) -> tuple[Par
     Q[0:3], Q[3:6], Q[6:9] = cfg.q_pos, cfg.q_att, cfg.q_vel
     Q[9:12] = imu.gyro_bias_walk ** 2
     Q[12:14] = imu.accel_bias_walk ** 2
-    if n == NE_EXT:
+    if cfg.use_extrinsics:
         Q[14:20] = cfg.q_calib
     p = Params(mu_over_m=vehicle.airframe.mu_over_m, g=vehicle.airframe.gravity, gamma=cfg.gamma,
                G_diag=G, Q_diag=Q, dt_max=cfg.max_step_s)
@@ -142,13 +142,12 @@ class RelativeMekf:
     def __init__(self, cfg: FilterConfig, vehicle: VehicleConfig, x0: np.ndarray | None = None,
                  P0: np.ndarray | None = None, d_node0: float | None = None):
         self.cfg, self.vehicle = cfg, vehicle
-        self.nx, self.n = sizes(cfg.use_extrinsics)
+        self.nx, self.n = sizes(cfg.use_extrinsics, cfg.keyframe_clone)
+        self.n_model = NE_EXT if cfg.use_extrinsics else 14
         self.p, self.prm = build_params(cfg, vehicle, self.n)
         self.ops = _FastOps(self.p, self.prm) if cfg.backend == "numba" else _NumpyOps(self.p, self.prm)
         self.T_BC = vehicle.camera.T_BC
-        self._x0 = None if x0 is None else np.array(x0, dtype=float)
-        if self._x0 is not None and self._x0.size != self.nx:
-            raise ValueError(f"x0 has {self._x0.size} numbers, expected {self.nx}")
+        self._x0 = None if x0 is None else self._complete_x0(x0)
         self.P = self._default_P0() if P0 is None else np.array(P0, dtype=float)
         if self.P.shape != (self.n, self.n):
             raise ValueError(f"P0 must be {self.n}x{self.n}, got {self.P.shape}")
@@ -157,7 +156,6 @@ class RelativeMekf:
         self.hist = History(cap, self.nx, self.n)
         self.node = 0
         self.d_node = d_node0
-        self.R_NBr = np.eye(3)
         self.nodes: list[NodeInfo] = []
         self.counts: Counter = Counter()
         self.sonar_counts = np.zeros(4, dtype=np.int64)
@@ -174,13 +172,44 @@ class RelativeMekf:
         self.last_vo_d2 = math.nan
 
     # ------------------------------------------------------------------ helpers
+    def _complete_x0(self, x0) -> np.ndarray:
+        """Accept x0 with or without the trailing q_NBr (then the initial roll/pitch)."""
+        x0 = np.array(x0, dtype=float)
+        if x0.size == self.nx - 4:
+            r, p, _ = euler_zyx_from_quat(x0[3:7])
+            x0 = np.concatenate([x0, quat_from_euler_zyx(r, p, 0.0)])
+        if x0.size != self.nx:
+            raise ValueError(f"x0 has {x0.size} numbers, expected {self.nx - 4} or {self.nx}")
+        return x0
+
+    def set_initial_state(self, x0) -> None:
+        """Replace the initial state before the first IMU sample."""
+        if self.initialised:
+            raise RuntimeError("set_initial_state after the first IMU sample")
+        self._x0 = self._complete_x0(x0)
+
+    @property
+    def R_NBr(self) -> np.ndarray:
+        """The current keyframe's roll/pitch rotation used by the VO model."""
+        from shared.geometry import quat_to_rot
+
+        return quat_to_rot(self.x[-4:])
+
     def _default_P0(self) -> np.ndarray:
         c = self.cfg
         d = [c.init_std_pos] * 3 + [c.init_std_att] * 3 + [c.init_std_vel] * 3 + \
             [c.init_std_gyro_bias] * 3 + [c.init_std_accel_bias] * 2
-        if self.n == NE_EXT:
+        if self.cfg.use_extrinsics:
             d += [c.init_std_calib_rot] * 3 + [c.init_std_calib_pos] * 3
-        return np.diag(np.square(d))
+        P = np.diag(np.square(d))
+        if self.n > len(d):  # clone of the initial attitude error: node 0's R_NBr is the initial estimate
+            m = len(d)
+            P = np.pad(P, (0, 3))
+            Pi = np.diag([1.0, 1.0, 0.0])  # the roll/pitch part of the attitude error (near level)
+            P[m:, m:] = Pi @ P[3:6, 3:6] @ Pi
+            P[m:, 3:6] = Pi @ P[3:6, 3:6]
+            P[3:6, m:] = P[3:6, 3:6] @ Pi
+        return P
 
     def _warn(self, key: str, msg: str) -> None:
         self.counts[key] += 1
@@ -213,11 +242,12 @@ class RelativeMekf:
         self.flush()
         x = self.x
         kw = {}
-        if self.n == NE_EXT:
+        if self.cfg.use_extrinsics:
             kw = dict(q_BC_xyzw=x[15:19].tolist(), p_BC=x[19:22].tolist())
+        nm = self.n_model
         return FilterState(t=self.t, node=self.node, p_NB=x[0:3].tolist(), q_NB_xyzw=x[3:7].tolist(),
                            v_B=x[7:10].tolist(), b_g=x[10:13].tolist(), b_a=x[13:15].tolist(),
-                           P=self.P.ravel().tolist(), **kw)
+                           P=self.P[:nm, :nm].ravel().tolist(), **kw)
 
     def _check_spd(self) -> None:
         """Keep P symmetric positive definite; repair (eigenvalue floor) if round-off broke it."""
@@ -308,9 +338,11 @@ class RelativeMekf:
             roll = math.atan2(-ay, -az)
             pitch = math.atan2(ax, math.hypot(ay, az))
             ext = {}
-            if self.n == NE_EXT:
+            if self.cfg.use_extrinsics:
                 ext = dict(q_BC_xyzw=self.vehicle.camera.q_BC_xyzw, p_BC=self.vehicle.camera.p_BC)
             self.x = make_state(q_NB_xyzw=quat_from_euler_zyx(roll, pitch, 0.0), **ext)
+        r, p, _ = euler_zyx_from_quat(self.x[3:7])
+        self.x[-4:] = quat_from_euler_zyx(r, p, 0.0)  # node 0's R_NBr: the initial roll/pitch
         h.k = 0
         self._done = 0
         h.imu_t[0] = s.t
@@ -319,8 +351,6 @@ class RelativeMekf:
         h.snap_x[0], h.snap_P[0] = self.x, self.P
         h.son_first[0] = h.son_count[0] = 0
         self._emit(0, 0)
-        r, p, _ = euler_zyx_from_quat(self.x[3:7])
-        self.R_NBr = rot_from_euler_zyx(r, p, 0.0)
         self.nodes.append(NodeInfo(0, s.t, float(r), float(p)))
         # Samples that arrived before the first IMU sample are dropped with a count.
         if h.son_n:
@@ -497,7 +527,7 @@ class RelativeMekf:
         x, P = self.x, self.P
         if vo.T_CrC is not None:
             mode = self.cfg.vo_mode
-            args = (x, np.asarray(vo.T_CrC, float), np.asarray(vo.cov, float), self.R_NBr, self.T_BC, self.n)
+            args = (x, np.asarray(vo.T_CrC, float), np.asarray(vo.cov, float), self.T_BC, self.n)
             if mode == "full":
                 parts = [measurements.vo_full(*args)]
                 gates = [chi2.ppf(self.cfg.gate_prob, 6)]
@@ -523,9 +553,8 @@ class RelativeMekf:
         trans, yaw, C = reset.edge_from_state(x, P)
         self._edges.append(Edge(from_node=self.node, to_node=self.node + 1, t=float(t_img),
                                 translation=trans.tolist(), yaw=yaw, covariance=C.ravel().tolist()))
-        xn, Pn, R_NBr = reset.reset(x, P)
+        xn, Pn = reset.reset(x, P)
         x[:], P[:] = xn, Pn
-        self.R_NBr = R_NBr
         for gid, (g, gy) in list(self.goals.items()):
             self.goals[gid] = reexpress_goal(g, gy, trans, yaw)
         if self.d_node is not None:

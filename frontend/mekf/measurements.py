@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared.geometry import quat_to_rot, se3, se3_adjoint, se3_inv, se3_log, skew
-from frontend.mekf.state import EBA, EP, EPC, ETH, ETHC, EV, XBA, XP, XPC, XQ, XQC, XV
+from frontend.mekf.state import EBA, EP, EPC, ETH, ETHC, XBA, XP, XPC, XQ, XQC, XV, has_ext, model_dim
 
 __all__ = ["sonar", "accel_xy", "vo_predict", "vo_full", "vo_split"]
 
@@ -39,43 +39,49 @@ def accel_xy(x, a_xy, mu_over_m: float, var: float, n: int):
     return np.asarray(a_xy, float) - h, H, var * np.eye(2)
 
 
-def vo_predict(x, R_NBr, T_BC_fixed):
-    """Predicted ``T_CrC = (T_NBr T_BC)^-1 T_NB T_BC`` with ``T_NBr = (R_NBr, 0)`` (MODEL.md VO)."""
-    T_BC = se3(quat_to_rot(x[XQC]), x[XPC]) if x.size >= 22 else T_BC_fixed
+def vo_predict(x, T_BC_fixed):
+    """Predicted ``T_CrC = (T_NBr T_BC)^-1 T_NB T_BC`` with ``T_NBr = (R_NBr, 0)`` (MODEL.md VO);
+    ``R_NBr`` is the state's last quaternion (the keyframe's roll and pitch)."""
+    T_BC = se3(quat_to_rot(x[XQC]), x[XPC]) if has_ext(x) else T_BC_fixed
     T_NB = se3(quat_to_rot(x[XQ]), x[XP])
-    T_NCr = se3(R_NBr, np.zeros(3)) @ T_BC
+    T_NCr = se3(quat_to_rot(x[-4:]), np.zeros(3)) @ T_BC
     return se3_inv(T_NCr) @ T_NB @ T_BC, T_BC
 
 
-def vo_full(x, T_CrC_meas, cov6, R_NBr, T_BC_fixed, n: int):
+def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, n: int):
     """One 6-DoF VO update: ``r = Log(T^_CrC^-1 T_meas)``, tangent ``[omega, v]``, R = cov6.
 
-    With body twist ``xi_B = [dth; R_NB^T dp]`` and extrinsic twist ``xi_c = [dth_c; R_BC^T dp_c]``:
-    ``r ~= Ad(T_CB) xi_B + (I - Ad(T^_CrC^-1)) xi_c + n``.
+    With body twist ``xi_B = [dth; R_NB^T dp]``, extrinsic twist ``xi_c = [dth_c; R_BC^T dp_c]`` and
+    keyframe twist ``xi_r = [dth_r; 0]``:
+    ``r ~= Ad(T_CB) xi_B + (I - Ad(T^_CrC^-1)) xi_c - Ad(T^_CrC^-1) Ad(T_CB) xi_r + n``.
     """
-    T_hat, T_BC = vo_predict(x, R_NBr, T_BC_fixed)
+    T_hat, T_BC = vo_predict(x, T_BC_fixed)
     r = se3_log(se3_inv(T_hat) @ T_CrC_meas)
     R_NB = quat_to_rot(x[XQ])
     Ad_CB = se3_adjoint(se3_inv(T_BC))
+    Ad_inv = se3_adjoint(se3_inv(T_hat))
     H = np.zeros((6, n))
     H[:, ETH] = Ad_CB[:, 0:3]
     H[:, EP] = Ad_CB[:, 3:6] @ R_NB.T
-    if n >= 20:
-        M = np.eye(6) - se3_adjoint(se3_inv(T_hat))
+    nm = model_dim(x)
+    if nm == 20:
+        M = np.eye(6) - Ad_inv
         H[:, ETHC] = M[:, 0:3]
         H[:, EPC] = M[:, 3:6] @ T_BC[:3, :3].T
+    if n > nm:
+        H[:, nm:nm + 3] = -(Ad_inv @ Ad_CB)[:, 0:3]
     return r, H, np.asarray(cov6, float)
 
 
-def vo_split(x, T_CrC_meas, cov6, R_NBr, T_BC_fixed, n: int):
+def vo_split(x, T_CrC_meas, cov6, T_BC_fixed, n: int):
     """The paper's split form (eqs 36-41): a position update then an attitude update, each with
     its own block of the covariance (cross terms dropped). Returns ``[(r_p, H_p, R_p), (r_q, H_q, R_q)]``.
 
     position: ``r_p = t_meas - t^`` (in Cr), ``R_p = R_meas S_vv R_meas^T``;
     attitude: ``r_q = Log(R^^T R_meas)``, ``R_q = S_ww``.
     """
-    T_hat, _ = vo_predict(x, R_NBr, T_BC_fixed)
-    r6, H6, S = vo_full(x, T_CrC_meas, cov6, R_NBr, T_BC_fixed, n)
+    T_hat, _ = vo_predict(x, T_BC_fixed)
+    r6, H6, S = vo_full(x, T_CrC_meas, cov6, T_BC_fixed, n)
     Rm = np.asarray(T_CrC_meas)[:3, :3]
     r_p = np.asarray(T_CrC_meas)[:3, 3] - T_hat[:3, 3]
     H_p = T_hat[:3, :3] @ H6[3:6]

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx, rot_from_euler_zyx
-from frontend.mekf.state import EP, ETH, XP, XQ
+from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx
+from frontend.mekf.state import EP, ETH, XP, XQ, model_dim
 
-__all__ = ["edge_jacobian", "edge_from_state", "reset_jacobian", "reset_state", "reset"]
+__all__ = ["edge_jacobian", "edge_from_state", "reset_jacobian", "reset_jacobian_model", "reset_state", "reset"]
 
 
 def edge_jacobian(x, n: int) -> np.ndarray:
@@ -27,6 +27,17 @@ def edge_from_state(x, P):
 
 
 def reset_jacobian(x, n: int) -> np.ndarray:
+    """Reset Jacobian over the whole error state; with the keyframe clone (``n > model_dim``) the
+    old clone's columns are zero and the new clone's rows copy the reset attitude error."""
+    nm = model_dim(x)
+    N = np.zeros((n, n))
+    N[:nm, :nm] = reset_jacobian_model(x, nm)
+    if n > nm:
+        N[nm:nm + 3, :nm] = N[ETH, :nm]
+    return N
+
+
+def reset_jacobian_model(x, n: int) -> np.ndarray:
     """N (n x n): identity, 0 on the dp block, on dth (Koch et al. 2020; = E^-1 diag(1,1,0) E)
     ``[[1, s t, c t], [0, c^2, -c s], [0, -c s, s^2]]`` with ``s, c`` of roll and ``t = tan(pitch)``."""
     phi, theta, _ = euler_zyx_from_quat(x[XQ])
@@ -43,12 +54,12 @@ def reset_state(x) -> np.ndarray:
     xn = np.array(x, dtype=float)
     xn[XP] = 0.0
     xn[XQ] = quat_from_euler_zyx(phi, theta, 0.0)
+    xn[-4:] = xn[XQ]  # the new keyframe's roll and pitch (R_NBr)
     return xn
 
 
 def reset(x, P):
-    """Reset at a new keyframe: returns ``(x+, P+ = N P N^T, R_NBr)`` with R_NBr the kept roll/pitch."""
+    """Reset at a new keyframe: returns ``(x+, P+ = N P N^T)``; x+ holds the new R_NBr."""
     N = reset_jacobian(x, P.shape[0])
     Pn = N @ P @ N.T
-    phi, theta, _ = euler_zyx_from_quat(x[XQ])
-    return reset_state(x), 0.5 * (Pn + Pn.T), rot_from_euler_zyx(phi, theta, 0.0)
+    return reset_state(x), 0.5 * (Pn + Pn.T)

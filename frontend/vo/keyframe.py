@@ -24,7 +24,9 @@ class Keyframe:
     """A keyframe image's features with depth (N of them), all in the keyframe camera Cr.
 
     t: image time (s). feats: the features (uv, desc, scale), only those with good depth.
-    P_Cr: (N, 3) points (m). Sigma_P: (N, 3, 3) their covariances (m^2).
+    P_Cr: (N, 3) points (m). Sigma_P: (N, 3, 3) their covariances (m^2) from the feature's pixel
+    noise and the depth noise; Sigma_P_depth: the depth part alone, for tracks that follow the
+    keyframe patch itself (Lucas-Kanade), whose pixel is exact by definition.
     seq: a running keyframe number (0 for the first).
     rgb, depth_m: the keyframe images (kept for the front end's keyframe messages); gray: (H, W)
     uint8 for tracking.
@@ -35,6 +37,7 @@ class Keyframe:
     feats: Features
     P_Cr: np.ndarray
     Sigma_P: np.ndarray
+    Sigma_P_depth: np.ndarray
     rgb: np.ndarray
     depth_m: np.ndarray
     gray: np.ndarray
@@ -50,18 +53,23 @@ def depth_sigma(z: np.ndarray, cfg: VoConfig) -> np.ndarray:
     return cfg.depth_sigma_a + cfg.depth_sigma_b * (z - 0.4) ** 2 + cfg.depth_sigma_rel * z
 
 
-def sample_depth(depth_m: np.ndarray, uv: np.ndarray, cfg: VoConfig) -> np.ndarray:
-    """Depth (m) at sub-pixel positions uv (N, 2) by bilinear interpolation; NaN where any of the
-    3x3 pixels around is a hole or out of range, where the 3x3 depth range exceeds
-    ``depth_edge_rel * z`` (an occlusion edge), or outside the image."""
+def sample_depth(depth_m: np.ndarray, uv: np.ndarray, cfg: VoConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (m) at sub-pixel positions uv (N, 2) by bilinear interpolation, and the factor by
+    which interpolation scales the variance of independent per-pixel depth noise
+    (``sum of squared bilinear weights``, 1/4 at a pixel corner, 1 at a pixel centre).
+
+    Depth is NaN where any of the 4x4 pixels around is a hole or out of range, where their depth
+    range exceeds ``depth_edge_rel * z`` (an occlusion edge), or outside the image.
+    """
     h, w = depth_m.shape
     uv = np.asarray(uv, dtype=np.float64)
     x0 = np.floor(uv[:, 0]).astype(np.int64)
     y0 = np.floor(uv[:, 1]).astype(np.int64)
     inside = (x0 >= 1) & (y0 >= 1) & (x0 < w - 2) & (y0 < h - 2)
     out = np.full(uv.shape[0], np.nan)
+    var_factor = np.ones(uv.shape[0])
     if not np.any(inside):
-        return out
+        return out, var_factor
     xi, yi = x0[inside], y0[inside]
     patch = depth_m[(yi[:, None] + _NEIGHBOURS[:, 0]), (xi[:, None] + _NEIGHBOURS[:, 1])].astype(np.float64)
     patch2 = depth_m[(yi[:, None] + 1 + _NEIGHBOURS[:, 0]), (xi[:, None] + 1 + _NEIGHBOURS[:, 1])].astype(np.float64)
@@ -72,13 +80,13 @@ def sample_depth(depth_m: np.ndarray, uv: np.ndarray, cfg: VoConfig) -> np.ndarr
                 & (zmax - zmin <= cfg.depth_edge_rel * zmin))
     fx = uv[inside, 0] - xi
     fy = uv[inside, 1] - yi
-    d00 = depth_m[yi, xi]
-    d01 = depth_m[yi, xi + 1]
-    d10 = depth_m[yi + 1, xi]
-    d11 = depth_m[yi + 1, xi + 1]
-    z = (1 - fy) * ((1 - fx) * d00 + fx * d01) + fy * ((1 - fx) * d10 + fx * d11)
-    out[np.flatnonzero(inside)] = np.where(good, z, np.nan)
-    return out
+    w00, w01, w10, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+    z = (w00 * depth_m[yi, xi] + w01 * depth_m[yi, xi + 1] + w10 * depth_m[yi + 1, xi]
+         + w11 * depth_m[yi + 1, xi + 1])
+    idx = np.flatnonzero(inside)
+    out[idx] = np.where(good, z, np.nan)
+    var_factor[idx] = w00 ** 2 + w01 ** 2 + w10 ** 2 + w11 ** 2
+    return out, var_factor
 
 
 def back_project(uv: np.ndarray, z: np.ndarray, sigma_uv: np.ndarray, sigma_z: np.ndarray,
@@ -112,10 +120,13 @@ def make_keyframe(t: float, seq: int, feats: Features, rgb: np.ndarray, depth_m:
                   gray: np.ndarray, K: np.ndarray, cfg: VoConfig) -> Keyframe | None:
     """The keyframe made of the features with valid depth, or None if fewer than
     ``kf_min_features`` have it."""
-    z = sample_depth(depth_m, feats.uv, cfg)
+    z, vf = sample_depth(depth_m, feats.uv, cfg)
     ok = np.isfinite(z)
     if np.count_nonzero(ok) < cfg.kf_min_features:
         return None
     f = Features(uv=feats.uv[ok], desc=feats.desc[ok], scale=feats.scale[ok])
-    P, S = back_project(f.uv, z[ok], cfg.pixel_sigma * f.scale, depth_sigma(z[ok], cfg), K)
-    return Keyframe(t=float(t), seq=seq, feats=f, P_Cr=P, Sigma_P=S, rgb=rgb, depth_m=depth_m, gray=gray)
+    sz = depth_sigma(z[ok], cfg) * np.sqrt(vf[ok])
+    P, S = back_project(f.uv, z[ok], cfg.pixel_sigma * f.scale, sz, K)
+    _, S_depth = back_project(f.uv, z[ok], np.zeros(len(f)), sz, K)
+    return Keyframe(t=float(t), seq=seq, feats=f, P_Cr=P, Sigma_P=S, Sigma_P_depth=S_depth,
+                    rgb=rgb, depth_m=depth_m, gray=gray)

@@ -157,28 +157,14 @@ class KeyframeVO:
             return None, quality.FEW_INLIERS, info
         idx = np.flatnonzero(mask)
         P, uv, pairs = P[idx], uv[idx], pairs[idx]
-        sig_uv = cfg.pixel_sigma * feats.scale[pairs[:, 1]].astype(np.float64)
-        res = self._refine(T0, kf, pairs[:, 0], uv, sig_uv, depth_m)
+        res = self._track_klt(T0, kf, gray, depth_m, info) if cfg.klt_refine else None
+        if res is None:  # no sub-pixel tracking: refine on the ORB matches themselves
+            sig_uv = cfg.pixel_sigma * feats.scale[pairs[:, 1]].astype(np.float64)
+            res = self._refine(T0, kf, pairs[:, 0], uv, sig_uv, depth_m)
         if res is None:
             return None, quality.DEGENERATE, info
-        info["n_orb_inliers"] = int(res.inliers.sum())
-        if cfg.klt_refine:
-            # every keyframe feature, tracked from its own keyframe patch to where the pose puts it
-            uv_pred = _project_points(kf.P_Cr, se3_inv(res.T_CrC), self.K)
-            h, w = gray.shape
-            m = cfg.klt_window // 2 + 2
-            with np.errstate(invalid="ignore"):
-                vis = np.flatnonzero((uv_pred[:, 0] >= m) & (uv_pred[:, 0] < w - m)
-                                     & (uv_pred[:, 1] >= m) & (uv_pred[:, 1] < h - m))
-            uv_k, ok = track_klt(kf.gray, gray, kf.feats.uv[vis], uv_pred[vis], cfg)
-            idx = vis[ok]
-            info["n_klt"] = int(idx.size)
-            if idx.size >= cfg.min_inliers:
-                res_k = self._refine(res.T_CrC, kf, idx, uv_k[ok], np.full(idx.size, cfg.klt_pixel_sigma), depth_m)
-                if res_k is not None and res_k.inliers.sum() >= cfg.min_inliers:
-                    res = res_k
         n_inl = int(res.inliers.sum())
-        info["s2"] = res.s2
+        info.update(s2=res.s2, k_pixel=res.k_pixel)
         if n_inl < cfg.min_inliers:
             return None, quality.FEW_INLIERS, info
         pos_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(res.cov[3:, 3:]))))
@@ -189,13 +175,36 @@ class KeyframeVO:
         overlap = n_inl / max(len(kf), 1)
         return (res.T_CrC, res.cov, n_inl, overlap), None, info
 
-    def _refine(self, T0, kf: Keyframe, i_kf: np.ndarray, uv: np.ndarray, sig_uv: np.ndarray, depth_m):
-        """Gauss-Newton on keyframe features ``i_kf`` observed at ``uv`` (with current depth)."""
+    def _track_klt(self, T0, kf: Keyframe, gray, depth_m, info):
+        """Every keyframe feature tracked (LK) from its keyframe patch to the pixel that the pose
+        T0 predicts, then the pose refined on these tracks; None if too few tracks."""
+        cfg = self.cfg
+        uv_pred = _project_points(kf.P_Cr, se3_inv(T0), self.K)
+        h, w = gray.shape
+        m = cfg.klt_window // 2 + 2
+        with np.errstate(invalid="ignore"):
+            vis = np.flatnonzero((uv_pred[:, 0] >= m) & (uv_pred[:, 0] < w - m)
+                                 & (uv_pred[:, 1] >= m) & (uv_pred[:, 1] < h - m))
+        uv_k, ok = track_klt(kf.gray, gray, kf.feats.uv[vis], uv_pred[vis], cfg)
+        idx = vis[ok]
+        info["n_klt"] = int(idx.size)
+        if idx.size < cfg.min_inliers:
+            return None
+        res = self._refine(T0, kf, idx, uv_k[ok], np.full(idx.size, cfg.klt_pixel_sigma), depth_m, True)
+        if res is None or res.inliers.sum() < cfg.min_inliers:
+            return None
+        return res
+
+    def _refine(self, T0, kf: Keyframe, i_kf: np.ndarray, uv: np.ndarray, sig_uv: np.ndarray, depth_m,
+                patch_track: bool = False):
+        """Gauss-Newton on keyframe features ``i_kf`` observed at ``uv`` (with current depth);
+        ``patch_track``: uv tracks the keyframe patch itself (no keyframe pixel noise)."""
         z_c = sz = None
         if self.cfg.use_depth_residual:
-            z_c = sample_depth(depth_m, uv, self.cfg)
-            sz = depth_sigma(np.nan_to_num(z_c, nan=1.0), self.cfg)
-        return refine_pose(T0, kf.P_Cr[i_kf], kf.Sigma_P[i_kf], uv, sig_uv, self.K, self.cfg, z_c, sz)
+            z_c, vf = sample_depth(depth_m, uv, self.cfg)
+            sz = depth_sigma(np.nan_to_num(z_c, nan=1.0), self.cfg) * np.sqrt(vf)
+        Sigma_P = (kf.Sigma_P_depth if patch_track else kf.Sigma_P)[i_kf]
+        return refine_pose(T0, kf.P_Cr[i_kf], Sigma_P, uv, sig_uv, self.K, self.cfg, z_c, sz)
 
     def _start_keyframe(self, t, feats, rgb, depth_m, gray, reason, info=None) -> VoResult:
         nk = make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg)

@@ -13,7 +13,7 @@ __all__ = ["pnp_ransac"]
 
 def pnp_ransac(P_Cr: np.ndarray, uv_C: np.ndarray, K: np.ndarray, cfg: VoConfig,
                T_CrC_guess: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray]:
-    """RANSAC PnP (EPnP minimal sets, then an iterative fit on the inliers).
+    """RANSAC PnP (EPnP minimal sets, then OpenCV's iterative Levenberg-Marquardt fit on the inliers).
 
     P_Cr: (N, 3) points in the keyframe camera Cr (m). uv_C: (N, 2) their pixels in the current
     image. K: 3x3. T_CrC_guess: optional 4x4 initial pose (current camera in Cr).
@@ -27,7 +27,7 @@ def pnp_ransac(P_Cr: np.ndarray, uv_C: np.ndarray, K: np.ndarray, cfg: VoConfig,
     obj = np.ascontiguousarray(P_Cr, dtype=np.float64)
     img = np.ascontiguousarray(uv_C, dtype=np.float64)
     kwargs = dict(iterationsCount=cfg.ransac_iterations, reprojectionError=cfg.ransac_reproj_px,
-                  confidence=cfg.ransac_confidence, flags=cv2.SOLVEPNP_EPNP)
+                  confidence=cfg.ransac_confidence, flags=cv2.SOLVEPNP_ITERATIVE)
     if T_CrC_guess is not None:
         T_CCr = se3_inv(T_CrC_guess)
         rvec0, _ = cv2.Rodrigues(T_CCr[:3, :3])

@@ -4,18 +4,25 @@ Model (right perturbation, GTSAM order ``xi = [omega, v]``): ``T_CrC = T^ Exp(xi
 point P (in Cr) appears in the current camera at ``p = T_CrC^-1 P = Exp(-xi) p^``, so to first
 order ``p = p^ + [p^]x omega - v`` and ``dp/dxi = [[p^]x, -I]``.
 
-Measurements per point i: its pixel ``uv_i`` in the current image (sigma ``s_i`` px) and,
-optionally, the current depth ``z_i`` there (sigma ``sz_i``). The residual
-``r_i = [uv_i - pi(p_i), z_i - p_i.z]`` has covariance (first order, the keyframe point's own
-error ``Sigma_P`` eliminated):
+Measurements per point i: its pixel ``uv_i`` in the current image (sigma ``k s_i`` px) and,
+optionally, the current depth ``z_i`` there (sigma ``sz_i`` m, the sensor's depth model). The
+residual ``r_i = [uv_i - pi(p_i), z_i - p_i.z]`` has covariance (first order, the keyframe
+point's own error ``Sigma_P,i`` eliminated):
 
-    C_i = diag(s_i^2, s_i^2, sz_i^2) + G_i R^T Sigma_P,i R G_i^T,   G_i = d[pi(p); p.z]/dp
+    C_i(k) = diag(k^2 s_i^2, k^2 s_i^2, sz_i^2) + G_i R^T Sigma_P,i R G_i^T,   G_i = d[pi(p); p.z]/dp
 
 which is exactly the Schur complement of estimating the point jointly from its keyframe
-measurement. Residuals are whitened by ``C_i^-1/2``, Huber-weighted per point on the whitened
-norm, and the normal equations solved in ``xi``. The covariance is the inverse Gauss-Newton
-Hessian ``(sum J_i^T W_i J_i)^-1``, scaled by the residual variance factor
-``s^2 = sum e_i^2 / (m - 6)`` over inliers when ``scale_by_residuals``.
+measurement. Residuals are whitened by ``C_i^-1/2`` and Huber-weighted per point on the whitened
+norm; the normal equations are solved in ``xi``.
+
+Covariance: the inverse Gauss-Newton Hessian ``(sum_i J_i^T C_i^-1 J_i)^-1`` over the inliers.
+The one unknown of the noise model is the feature localisation noise: it depends on texture,
+blur and the tracker. It is estimated from the residuals (variance-component estimation with
+the depth noise held at the sensor model): ``k`` is chosen so the residual variance factor
+``s^2 = sum_i r_i^T C_i(k)^-1 r_i / (m - 6)`` equals 1. Scaling the whole covariance by ``s^2``
+instead would also shrink the depth-noise part whenever the tracker is more precise than
+assumed, and the covariance would be overconfident. If ``k`` hits its bounds, the covariance is
+still multiplied by ``max(1, s^2)`` (never shrunk).
 """
 
 from __future__ import annotations
@@ -29,21 +36,20 @@ from frontend.vo_config import VoConfig
 
 __all__ = ["RefineResult", "refine_pose", "point_jacobians"]
 
+_K_MIN, _K_MAX = 0.05, 20.0  # bounds of the pixel-noise factor k
+
 
 @dataclass(frozen=True)
 class RefineResult:
     """T_CrC (4x4), cov (6x6, [omega, v], rad^2/m^2), inlier mask (N,), residual variance factor
-    s2 (dimensionless, 1 when the noise model is right), chi2 per point (N,) whitened."""
+    s2 (1 when the noise model fits), pixel-noise factor k, whitened chi2 per point (N,)."""
 
     T_CrC: np.ndarray
     cov: np.ndarray
     inliers: np.ndarray
     s2: float
+    k_pixel: float
     chi2: np.ndarray
-
-
-def _project(p: np.ndarray, K: np.ndarray) -> np.ndarray:
-    return np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], axis=1)
 
 
 def point_jacobians(p_C: np.ndarray, K: np.ndarray, with_depth: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -68,55 +74,62 @@ def point_jacobians(p_C: np.ndarray, K: np.ndarray, with_depth: bool) -> tuple[n
     return G, G @ D
 
 
-def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C: np.ndarray,
-                sigma_uv: np.ndarray, K: np.ndarray, cfg: VoConfig,
-                z_C: np.ndarray | None = None, sigma_z: np.ndarray | None = None) -> RefineResult | None:
-    """Robust Gauss-Newton from T0_CrC. Returns None if the problem is singular or diverges.
+class _Problem:
+    """The least-squares problem of :func:`refine_pose` (arrays fixed, pose and weights vary)."""
 
-    P_Cr (N, 3) m, Sigma_P (N, 3, 3) m^2, uv_C (N, 2) px, sigma_uv (N,) px, K 3x3; z_C (N,) m
-    current depth at uv_C (NaN where unknown: those points get only the reprojection residual,
-    by giving their depth residual an enormous variance) and sigma_z (N,) m.
-    """
-    with_depth = z_C is not None
-    n = P_Cr.shape[0]
-    T = np.array(T0_CrC, dtype=float)
-    m = 3 if with_depth else 2
-    if with_depth:
-        z_ok = np.isfinite(z_C)
-        z_meas = np.where(z_ok, z_C, 0.0)
-        sz2 = np.where(z_ok, np.asarray(sigma_z, float) ** 2, 1e12)
-    meas_var = np.zeros((n, m, m))
-    meas_var[:, 0, 0] = meas_var[:, 1, 1] = np.asarray(sigma_uv, float) ** 2
-    if with_depth:
-        meas_var[:, 2, 2] = sz2
-    active = np.ones(n, bool)
+    def __init__(self, P_Cr, Sigma_P, uv_C, sigma_uv, K, z_C, sigma_z):
+        self.P, self.Sigma_P, self.uv, self.K = P_Cr, Sigma_P, uv_C, K
+        self.n = P_Cr.shape[0]
+        self.with_depth = z_C is not None
+        self.m = 3 if self.with_depth else 2
+        self.s2_uv = np.asarray(sigma_uv, float) ** 2
+        if self.with_depth:
+            self.z_ok = np.isfinite(z_C)
+            self.z = np.where(self.z_ok, z_C, 0.0)
+            # a point without current depth gets only the reprojection residual (huge variance)
+            self.sz2 = np.where(self.z_ok, np.asarray(sigma_z, float) ** 2, 1e12)
+        else:
+            self.z_ok = np.zeros(self.n, bool)
 
-    def linearise(T):
+    def residuals(self, T):
+        """(r (N, m), J (N, m, 6), G R^T (N, m, 3)) at T, or None if a point is behind the camera."""
         R, t = T[:3, :3], T[:3, 3]
-        p = (P_Cr - t) @ R  # rows: R^T (P - t)
+        p = (self.P - t) @ R  # rows: R^T (P - t)
         if np.any(p[:, 2] <= 1e-3):
             return None
-        G, J = point_jacobians(p, K, with_depth)
-        r = np.empty((n, m))
-        r[:, :2] = uv_C - _project(p, K)
-        if with_depth:
-            r[:, 2] = np.where(z_ok, z_meas - p[:, 2], 0.0)
-        GR = G @ R.T  # d residual-prediction / dP (Cr)
-        C = meas_var + GR @ Sigma_P @ np.transpose(GR, (0, 2, 1))
-        L = np.linalg.cholesky(C)
-        Li = np.linalg.inv(L)  # whitening: e = L^-1 r
-        e = np.einsum("nij,nj->ni", Li, r)
-        Jw = Li @ J
-        return e, Jw
+        G, J = point_jacobians(p, self.K, self.with_depth)
+        r = np.empty((self.n, self.m))
+        r[:, 0] = self.uv[:, 0] - (self.K[0, 0] * p[:, 0] / p[:, 2] + self.K[0, 2])
+        r[:, 1] = self.uv[:, 1] - (self.K[1, 1] * p[:, 1] / p[:, 2] + self.K[1, 2])
+        if self.with_depth:
+            r[:, 2] = np.where(self.z_ok, self.z - p[:, 2], 0.0)
+        return r, J, G @ R.T
 
-    def solve(T, active, iters):
+    def parts(self, GR):
+        """Residual covariance parts: pixel (N, m, m) per unit k^2, and the rest (N, m, m)."""
+        A = np.zeros((self.n, self.m, self.m))
+        A[:, 0, 0] = A[:, 1, 1] = self.s2_uv
+        B = GR @ self.Sigma_P @ np.transpose(GR, (0, 2, 1))
+        if self.with_depth:
+            B[:, 2, 2] += self.sz2
+        return A, B
+
+    @staticmethod
+    def whitener(A, B, k2):
+        """L^-1 with L L^T = k^2 A + B, batched."""
+        return np.linalg.inv(np.linalg.cholesky(k2 * A + B))
+
+    def gauss_newton(self, T, Li, active, iters, huber_k):
+        """Robust GN with fixed whitening Li; returns T (or None on a singular system)."""
         for _ in range(iters):
-            lin = linearise(T)
+            lin = self.residuals(T)
             if lin is None:
                 return None
-            e, Jw = lin
+            r, J, _ = lin
+            e = np.einsum("nij,nj->ni", Li, r)
+            Jw = Li @ J
             chi = np.sqrt(np.einsum("ni,ni->n", e, e))
-            w = np.where(chi <= cfg.huber_k, 1.0, cfg.huber_k / np.maximum(chi, 1e-12)) * active
+            w = np.where(chi <= huber_k, 1.0, huber_k / np.maximum(chi, 1e-12)) * active
             H = np.einsum("n,nki,nkj->ij", w, Jw, Jw)
             g = np.einsum("n,nki,nk->i", w, Jw, e)
             try:
@@ -124,43 +137,90 @@ def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C:
             except np.linalg.LinAlgError:
                 return None
             T = T @ se3_exp(dx)
-            if np.linalg.norm(dx) < 1e-8:
+            if np.linalg.norm(dx) < 1e-7:
                 break
         return T
 
-    T = solve(T, active, cfg.refine_iterations)
-    if T is None:
+    def dof(self, active) -> int:
+        return 2 * int(active.sum()) + int(np.count_nonzero(self.z_ok & active)) - 6
+
+
+def _chi2(Li, r):
+    e = np.einsum("nij,nj->ni", Li, r)
+    return np.einsum("ni,ni->n", e, e)
+
+
+def _fit_pixel_factor(prob: _Problem, r, A, B, active) -> float:
+    """k^2 with sum of chi2 over ``active`` = dof (bisection in log k, clamped to bounds)."""
+    ra, Aa, Ba = r[active], A[active], B[active]
+    target = prob.dof(active)
+    lo, hi = np.log(_K_MIN ** 2), np.log(_K_MAX ** 2)
+
+    def excess(lk2):
+        return _chi2(prob.whitener(Aa, Ba, np.exp(lk2)), ra).sum() - target
+
+    if excess(lo) <= 0:
+        return float(np.exp(lo))
+    if excess(hi) >= 0:
+        return float(np.exp(hi))
+    for _ in range(14):  # chi2 decreases with k: bisect to about 1% in k
+        mid = 0.5 * (lo + hi)
+        if excess(mid) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp(0.5 * (lo + hi)))
+
+
+def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C: np.ndarray,
+                sigma_uv: np.ndarray, K: np.ndarray, cfg: VoConfig,
+                z_C: np.ndarray | None = None, sigma_z: np.ndarray | None = None) -> RefineResult | None:
+    """Robust Gauss-Newton from T0_CrC, outlier rejection, pixel-noise estimation, covariance.
+
+    P_Cr (N, 3) m, Sigma_P (N, 3, 3) m^2, uv_C (N, 2) px, sigma_uv (N,) px (prior pixel sigmas,
+    rescaled by the estimated factor k), K 3x3; z_C (N,) m current depth at uv_C (NaN where
+    unknown) and sigma_z (N,) m. Returns None if the problem is singular or diverges.
+    """
+    prob = _Problem(P_Cr, Sigma_P, uv_C, sigma_uv, K, z_C, sigma_z)
+    m = prob.m
+    thresh = cfg.outlier_sigmas ** 2 * m
+    T = np.array(T0_CrC, dtype=float)
+    active = np.ones(prob.n, bool)
+    k2 = 1.0
+    for stage in range(2):
+        lin = prob.residuals(T)
+        if lin is None:
+            return None
+        A, B = prob.parts(lin[2])
+        if stage == 1 and cfg.estimate_pixel_noise:
+            k2 = _fit_pixel_factor(prob, lin[0], A, B, active)
+        Li = prob.whitener(A, B, k2)
+        T = prob.gauss_newton(T, Li, active, cfg.refine_iterations, cfg.huber_k)
+        if T is None:
+            return None
+        lin = prob.residuals(T)
+        if lin is None:
+            return None
+        active = _chi2(Li, lin[0]) < thresh
+        if prob.dof(active) < 6:
+            return None
+    r, J, GR = lin
+    A, B = prob.parts(GR)
+    Li = prob.whitener(A, B, k2)
+    chi2 = _chi2(Li, r)
+    active = chi2 < thresh
+    if prob.dof(active) < 6:
         return None
-    # drop outliers on the whitened residual, then re-fit on the inliers only
-    lin = linearise(T)
-    if lin is None:
-        return None
-    chi2 = np.einsum("ni,ni->n", lin[0], lin[0])
-    active = chi2 < cfg.outlier_sigmas ** 2 * m
-    if np.count_nonzero(active) < 6:
-        return None
-    T = solve(T, active, 3)
-    if T is None:
-        return None
-    lin = linearise(T)
-    if lin is None:
-        return None
-    e, Jw = lin
-    chi2 = np.einsum("ni,ni->n", e, e)
-    active = chi2 < cfg.outlier_sigmas ** 2 * m
-    k = int(np.count_nonzero(active))
-    if k < 6:
-        return None
-    H = np.einsum("nki,nkj->ij", Jw[active], Jw[active])
-    dof = 2 * k - 6 + (int(np.count_nonzero(z_ok[active])) if with_depth else 0)
-    s2 = float(chi2[active].sum() / max(dof, 1))
+    Jw = Li[active] @ J[active]
+    H = np.einsum("nki,nkj->ij", Jw, Jw)
+    s2 = float(chi2[active].sum() / prob.dof(active))
     try:
         cov = np.linalg.inv(H)
     except np.linalg.LinAlgError:
         return None
     if cfg.scale_by_residuals:
-        cov = cov * s2
+        cov = cov * max(1.0, s2)
     cov = 0.5 * (cov + cov.T) * cfg.cov_inflation
     if not np.all(np.isfinite(cov)) or not np.all(np.isfinite(T)):
         return None
-    return RefineResult(T_CrC=T, cov=cov, inliers=active, s2=s2, chi2=chi2)
+    return RefineResult(T_CrC=T, cov=cov, inliers=active, s2=s2, k_pixel=float(np.sqrt(k2)), chi2=chi2)

@@ -6,7 +6,9 @@ accept latency and map lag at 5,000 nodes.
 Graphs: a ``loop`` flight (backend.synthetic) with short loops (a lap every 30 nodes) or long loops
 (a lap every 1,000 nodes); "with LC" adds a loop closure to the revisited place every 5th node.
 The graph is grown in chunks up to ``size - window``, then ``window`` single-edge updates are timed
-(odometry edge, plus its loop closure when one is due, in the same update).
+(odometry edge, plus its loop closure when one is due, in the same update). Loop closures join
+a node to the same place on the previous lap; "room" rows join it to the place's *first* visit
+(many laps of one small room: every closure reaches back to the start of the graph).
 Part 2 runs the process worker (backend.incremental.IncrementalOptimizer): 5,000 nodes with long
 loops are loaded, then edges (with their loop closures) arrive at 5 Hz; it reports the time
 ``add()`` takes and how long after acceptance each edge is in a published map.
@@ -23,19 +25,21 @@ from backend import synthetic as S
 from backend.incremental import Isam2Core, IncrementalOptimizer
 
 
-def flight(n: int, lap: int, rng):
+def flight(n: int, lap: int, rng, window: int | None = -1):
+    """``window``: -1 = closures to the previous lap only; None = to the first visit of the place."""
     truth = S.loop_trajectory(n, radius=max(2.0, lap * 0.5 / (2 * np.pi)), laps=n / lap)
     truth = np.array([S.relative4(truth[0], t) for t in truth])
     edges = S.noisy_edges(truth, rng)
-    pairs = S.revisit_pairs(truth, every=5, max_dist=0.6, min_gap=lap // 2)
+    pairs = S.revisit_pairs(truth, every=5, max_dist=0.6, min_gap=lap // 2,
+                            window=int(1.5 * lap) if window == -1 else window)
     lcs = S.loop_closures(truth, pairs, rng)
     by_node = {lc.to_node: lc for lc in lcs}
     return edges, by_node
 
 
-def per_update(sizes, window, lap, with_lc, rng):
+def per_update(sizes, window, lap, with_lc, rng, lc_window=-1):
     nmax = max(sizes)
-    edges, lcs = flight(nmax + 1, lap, rng)
+    edges, lcs = flight(nmax + 1, lap, rng, lc_window)
     core = Isam2Core()
     out = {}
     k = 0
@@ -115,9 +119,9 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     print("Part 1: iSAM2 update time per new node (ms), Isam2Core, one core")
     print(f"{'loops':6s} {'LC':4s} " + " ".join(f"{f'{s} med':>10s} {f'{s} p99':>10s}" for s in sizes))
-    for lap, name in ((30, "short"), (1000, "long")):
-        for with_lc in (False, True):
-            res = per_update(sizes, args.window, lap, with_lc, rng)
+    for lap, name, lc_window in ((30, "short", -1), (1000, "long", -1), (30, "room", None)):
+        for with_lc in ((False, True) if name != "room" else (True,)):
+            res = per_update(sizes, args.window, lap, with_lc, rng, lc_window)
             print(f"{name:6s} {'yes' if with_lc else 'no':4s} " +
                   " ".join(f"{ms(res[s], 50):10.2f} {ms(res[s], 99):10.2f}" for s in sizes), flush=True)
     print("\nPart 2: process worker at 5,000 nodes, long loops, loop closures, edges at 5 Hz")

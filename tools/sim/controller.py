@@ -81,6 +81,15 @@ def _rot_from_quat(q) -> np.ndarray:
     ])
 
 
+def _cross(a, b) -> np.ndarray:
+    """3-vector cross product (np.cross is ~20x slower on single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
 def _rotvec_from_rot(R) -> np.ndarray:
     """Log of a rotation matrix (rotation vector), robust up to angles near pi."""
     c = np.clip(0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0), -1.0, 1.0)
@@ -122,7 +131,7 @@ class Controller:
         sxy = np.hypot(v_cmd[0], v_cmd[1])
         if sxy > gn.max_speed_xy:
             v_cmd[:2] *= gn.max_speed_xy / sxy
-        v_cmd[2] = np.clip(v_cmd[2], -gn.max_speed_z, gn.max_speed_z)
+        v_cmd[2] = _clip(v_cmd[2], -gn.max_speed_z, gn.max_speed_z)
 
         # velocity -> acceleration command (+ reference feed-forward)
         e_v = v_cmd - v_W
@@ -144,20 +153,21 @@ class Controller:
 
         # desired attitude from b3 and the reference yaw (columns = body axes in W)
         b1c = np.array([np.cos(target.yaw), np.sin(target.yaw), 0.0])
-        b2 = np.cross(b3_des, b1c)
+        b2 = _cross(b3_des, b1c)
         b2 /= np.linalg.norm(b2)
-        b1 = np.cross(b2, b3_des)
+        b1 = _cross(b2, b3_des)
         R_des = np.column_stack([b1, b2, b3_des])
 
         # specific thrust: project the thrust vector on the actual body -z axis
-        thrust = float(np.clip(-F @ R[:, 2], gn.thrust_min, gn.thrust_max))
+        thrust = _clip(float(-F @ R[:, 2]), gn.thrust_min, gn.thrust_max)
 
         # attitude error (body frame) -> body rates, + yaw-rate feed-forward
         e_R = _rotvec_from_rot(R.T @ R_des)
         omega = np.array([gn.k_att * e_R[0], gn.k_att * e_R[1], gn.k_yaw * e_R[2]])
         omega += R.T @ np.array([0.0, 0.0, target.yaw_rate])
-        omega[:2] = np.clip(omega[:2], -gn.max_rate_xy, gn.max_rate_xy)
-        omega[2] = np.clip(omega[2], -gn.max_rate_z, gn.max_rate_z)
+        omega[0] = _clip(omega[0], -gn.max_rate_xy, gn.max_rate_xy)
+        omega[1] = _clip(omega[1], -gn.max_rate_xy, gn.max_rate_xy)
+        omega[2] = _clip(omega[2], -gn.max_rate_z, gn.max_rate_z)
         return Command(omega_B=omega, thrust=thrust)
 
 

@@ -34,7 +34,7 @@ from shared.config import CameraConfig
 from shared.geometry import se3_exp, se3_inv, se3_log
 from tools.sim.world import World
 
-__all__ = ["Renderer", "pixel_rays", "depth_sigma", "GRAZING_DEG", "LIGHTS_W", "MAX_BLUR_SUBFRAMES"]
+__all__ = ["Renderer", "pixel_rays", "depth_sigma", "object_mask", "GRAZING_DEG", "LIGHTS_W", "MAX_BLUR_SUBFRAMES"]
 
 #: Returns whose ray makes less than this angle with the surface plane are depth holes (deg).
 GRAZING_DEG = 12.0
@@ -43,8 +43,9 @@ LIGHTS_W = ((np.array([0.3, 0.2, 1.0]), 0.35), (np.array([-0.6, 0.8, 0.3]), 0.2)
 AMBIENT = 0.6
 #: Point light below the ceiling centre: intensity at 1 m, and its height below the ceiling (m).
 POINT_LIGHT = (0.2, 0.4)
-#: Most sub-frames averaged for motion blur.
-MAX_BLUR_SUBFRAMES = 9
+#: Motion blur: most sub-frames averaged, and the image motion (px) between sub-frames aimed for.
+MAX_BLUR_SUBFRAMES = 7
+BLUR_STEP_PX = 2.5
 
 
 def _normal_table() -> np.ndarray:
@@ -92,6 +93,99 @@ def _fill_rays(R, p, xn, yn, rays):
             rays[i, 3] = R[0, 0] * x + R[0, 1] * y + R[0, 2]
             rays[i, 4] = R[1, 0] * x + R[1, 1] * y + R[1, 2]
             rays[i, 5] = R[2, 0] * x + R[2, 1] * y + R[2, 2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _shell_or_rays(R, p, xn, yn, lo, hi, shell_ids, mask, rays, idx, t32, prim):
+    """Split the pixels: those outside ``mask`` see the room shell (a convex box, intersected
+    here analytically: ``t32``, ``prim`` = 2 * surface id); those inside get a ray in ``rays``
+    (compacted; ``idx`` = their pixel index) for Embree. Returns the number of rays."""
+    W = xn.shape[0]
+    k = 0
+    for r in range(yn.shape[0]):
+        y = yn[r]
+        for c in range(W):
+            x = xn[c]
+            i = r * W + c
+            d0 = R[0, 0] * x + R[0, 1] * y + R[0, 2]
+            d1 = R[1, 0] * x + R[1, 1] * y + R[1, 2]
+            d2 = R[2, 0] * x + R[2, 1] * y + R[2, 2]
+            if mask[i]:
+                rays[k, 0] = p[0]
+                rays[k, 1] = p[1]
+                rays[k, 2] = p[2]
+                rays[k, 3] = d0
+                rays[k, 4] = d1
+                rays[k, 5] = d2
+                idx[k] = i
+                k += 1
+                continue
+            tmin = np.inf
+            face = 0
+            for a in range(3):
+                da = d0 if a == 0 else (d1 if a == 1 else d2)
+                if da > 0.0:
+                    t = (hi[a] - p[a]) / da
+                    if t < tmin:
+                        tmin = t
+                        face = shell_ids[a, 1]
+                elif da < 0.0:
+                    t = (lo[a] - p[a]) / da
+                    if t < tmin:
+                        tmin = t
+                        face = shell_ids[a, 0]
+            t32[i] = tmin
+            prim[i] = 2 * face
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def _scatter(idx, t_hit, prim_hit, t32, prim):
+    for k in range(idx.shape[0]):
+        t32[idx[k]] = t_hit[k]
+        prim[idx[k]] = prim_hit[k]
+
+
+def object_mask(boxes: np.ndarray, T_WC: np.ndarray, camera: CameraConfig, near: float = 1e-3) -> np.ndarray:
+    """(H*W,) bool: pixels whose rays may hit one of the axis-aligned ``boxes`` (G, 2, 3) in W.
+
+    Conservative: each box is clipped to the half-space ``z_C >= near`` (its corners in front
+    and the points where its edges cross ``z_C = near``), projected, and the bounding rectangle
+    of those points, grown by one pixel, is marked.
+    """
+    H, W = camera.height, camera.width
+    mask = np.zeros((H, W), bool)
+    if len(boxes) == 0:
+        return mask.reshape(-1)
+    R_CW = T_WC[:3, :3].T
+    sel = np.array([[(k >> a) & 1 for a in range(3)] for k in range(8)])  # (8, 3) corner choice
+    corners_W = np.where(sel[None] == 1, boxes[:, 1:2, :], boxes[:, 0:1, :])  # (G, 8, 3)
+    P = (corners_W - T_WC[:3, 3]) @ R_CW.T  # (G, 8, 3) in C
+    edges = np.array([(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1])
+    A, B = P[:, edges[:, 0]], P[:, edges[:, 1]]  # (G, 12, 3)
+    za, zb = A[..., 2], B[..., 2]
+    cross = (za - near) * (zb - near) < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(cross, (near - za) / (zb - za), 0.0)
+    X = A + s[..., None] * (B - A)  # (G, 12, 3)
+    pts = np.concatenate([P, X], axis=1)  # (G, 20, 3)
+    valid = np.concatenate([P[..., 2] >= near, cross], axis=1)
+    z = np.where(valid, pts[..., 2], 1.0)
+    u = camera.fx * pts[..., 0] / z + camera.cx
+    v = camera.fy * pts[..., 1] / z + camera.cy
+    big = 1e9
+    u0 = np.where(valid, u, big).min(1)
+    u1 = np.where(valid, u, -big).max(1)
+    v0 = np.where(valid, v, big).min(1)
+    v1 = np.where(valid, v, -big).max(1)
+    for g in np.flatnonzero(valid.any(1)):
+        c0 = int(max(0.0, np.floor(u0[g]) - 1))
+        c1 = int(min(W, np.ceil(u1[g]) + 2))
+        r0 = int(max(0.0, np.floor(v0[g]) - 1))
+        r1 = int(min(H, np.ceil(v1[g]) + 2))
+        if c1 > c0 and r1 > r0:
+            mask[r0:r1, c0:c1] = True
+    return mask.reshape(-1)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -147,12 +241,13 @@ def _shade(t32, prim, R, p, xn, yn, fx, N, D, EU, EV, U0, V0, light, texel_m, of
             w = widths[lev, s]
             h = heights[lev, s]
             off = offs[lev, s]
-            fu = u / sz - 0.5
-            fv = v / sz - 0.5
-            j0 = int(np.floor(fu))
-            i0 = int(np.floor(fv))
-            au = np.float32(fu - j0)
-            av = np.float32(fv - i0)
+            inv = 1.0 / sz
+            fu = u * inv + 0.5  # texel-centre coordinates + 1, so that int() is floor() for u >= -0.5 texel
+            fv = v * inv + 0.5
+            j0 = int(fu) - 1
+            i0 = int(fv) - 1
+            au = np.float32(fu - (j0 + 1))
+            av = np.float32(fv - (i0 + 1))
             j1 = min(max(j0 + 1, 0), w - 1)
             i1 = min(max(i0 + 1, 0), h - 1)
             j0 = min(max(j0, 0), w - 1)
@@ -161,9 +256,10 @@ def _shade(t32, prim, R, p, xn, yn, fx, N, D, EU, EV, U0, V0, light, texel_m, of
             r01, g01, b01 = _texel(texels, off, w, i0, j1)
             r10, g10, b10 = _texel(texels, off, w, i1, j0)
             r11, g11, b11 = _texel(texels, off, w, i1, j1)
-            w00 = (1 - au) * (1 - av)
-            w01 = au * (1 - av)
-            w10 = (1 - au) * av
+            one = np.float32(1.0)
+            w00 = (one - au) * (one - av)
+            w01 = au * (one - av)
+            w10 = (one - au) * av
             w11 = au * av
             cr = r00 * w00 + r01 * w01 + r10 * w10 + r11 * w11
             cg = g00 * w00 + g01 * w01 + g10 * w10 + g11 * w11
@@ -215,10 +311,14 @@ class Renderer:
     """Ray-cast RGB-D renderer for one camera model.
 
     ``nthreads`` is passed to Embree's ray caster (0 = all cores); the per-pixel loops run on
-    the calling thread.
+    the calling thread. With ``shell_shortcut`` (the default) only the pixels whose rays may
+    meet an object inside the room (furniture, decorations: a conservative screen rectangle per
+    object) are cast with Embree; the others see the room's shell, a convex box intersected
+    analytically, which gives the same image at about half the cost. Cameras outside the room
+    always use Embree for every pixel.
     """
 
-    def __init__(self, world: World, camera: CameraConfig, nthreads: int = 1):
+    def __init__(self, world: World, camera: CameraConfig, nthreads: int = 1, shell_shortcut: bool = True):
         if not isinstance(camera, CameraConfig):
             raise TypeError(f"camera must be a shared.config.CameraConfig, not {type(camera).__name__}")
         if int(nthreads) < 0:
@@ -231,6 +331,8 @@ class Renderer:
         n = camera.height * camera.width
         self._rays = np.empty((n, 6), np.float32)
         self._rays_t = o3d.core.Tensor.from_numpy(self._rays)  # shares memory with _rays
+        self._idx = np.empty(n, np.int64)
+        self.shell_shortcut = bool(shell_shortcut)
         # per-surface lighting: ambient + directional Lambert terms
         light = np.full(len(world.surfaces), AMBIENT)
         for d, intensity in LIGHTS_W:
@@ -252,14 +354,33 @@ class Renderer:
             raise ValueError("T_WC's rotation block is not orthonormal")
         return T
 
+    def _cast(self, R, p):
+        """First hits of all pixel rays: (t32 (H*W,) float32 ray parameter, inf on a miss;
+        primitive ids (H*W,) uint32 = 2 * surface id [+ 1])."""
+        lo, hi = self.world.shell_bounds
+        inside = bool(np.all(p > lo + 1e-6) and np.all(p < hi - 1e-6))
+        if not (self.shell_shortcut and inside):
+            _fill_rays(R, p, self.xn, self.yn, self._rays)
+            res = self.world.scene.cast_rays(self._rays_t, nthreads=self.nthreads)
+            return res["t_hit"].numpy(), res["primitive_ids"].numpy()
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, p
+        mask = object_mask(self.world.object_boxes, T, self.camera)
+        n = mask.shape[0]
+        t32 = np.empty(n, np.float32)
+        prim = np.empty(n, np.uint32)
+        k = _shell_or_rays(R, p, self.xn, self.yn, lo, hi, self.world.shell_ids, mask, self._rays,
+                           self._idx, t32, prim)
+        if k:
+            res = self.world.scene.cast_rays(o3d.core.Tensor.from_numpy(self._rays[:k]), nthreads=self.nthreads)
+            _scatter(self._idx[:k], res["t_hit"].numpy(), res["primitive_ids"].numpy(), t32, prim)
+        return t32, prim
+
     def _render_flat(self, T_WC):
         """(rgb (H*W, 3) uint8, depth (H*W,) float32, cos incidence (H*W,) float32)."""
         R = np.ascontiguousarray(T_WC[:3, :3])
         p = np.ascontiguousarray(T_WC[:3, 3])
-        _fill_rays(R, p, self.xn, self.yn, self._rays)
-        res = self.world.scene.cast_rays(self._rays_t, nthreads=self.nthreads)
-        t32 = res["t_hit"].numpy()
-        prim = res["primitive_ids"].numpy()
+        t32, prim = self._cast(R, p)
         n = t32.shape[0]
         rgb = np.empty((n, 3), np.uint8)
         depth = np.empty(n, np.float32)
@@ -278,12 +399,14 @@ class Renderer:
         return rgb.reshape(H, W, 3), depth.reshape(H, W)
 
     def blur_subframes(self, T_WC, T_WC_end) -> int:
-        """Number of sub-frames for a blurred exposure: about one per 1.5 px of image motion, odd."""
+        """Number of sub-frames for a blurred exposure: odd, about one per ``BLUR_STEP_PX`` of the
+        largest image motion (rotation at the image corners plus translation seen at 1 m), at
+        most ``MAX_BLUR_SUBFRAMES``."""
         xi = se3_log(se3_inv(T_WC) @ T_WC_end)
         f = max(self.camera.fx, self.camera.fy)
         half_diag = np.hypot(self.camera.width, self.camera.height) / 2 / f
-        motion_px = f * (np.linalg.norm(xi[:3]) * (1 + half_diag) + np.linalg.norm(xi[3:]) / 0.5)
-        n = int(np.ceil(motion_px / 1.5))
+        motion_px = f * (np.linalg.norm(xi[:3]) * (1 + half_diag ** 2) + np.linalg.norm(xi[3:]) / 1.0)
+        n = int(np.ceil(motion_px / BLUR_STEP_PX))
         n = max(1, min(MAX_BLUR_SUBFRAMES, n))
         return n if n % 2 == 1 else n + 1
 

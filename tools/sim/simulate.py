@@ -41,6 +41,7 @@ from shared.config import VehicleConfig, dump
 __all__ = ["SimulationError", "SimulationResult", "simulate", "check_out_dir", "prepare", "WORLD_SEED"]
 
 WORLD_SEED = 0  # the room's textures; fixed so that every flight sees the same room
+MAX_IMU_RATE_HZ = 1000.0  # the rate the vehicle dynamics are integrated at
 
 
 class SimulationError(ValueError):
@@ -99,6 +100,11 @@ def prepare(scenario, *, duration_s: float | None = None, seed: int | None = Non
         changes["duration_s"] = float(duration_s)
     if seed is not None:
         changes["seed"] = int(seed)
+    if int(changes.get("seed", sc.seed)) < 0:
+        raise SimulationError(f"--seed must be >= 0, got {changes.get('seed', sc.seed)}")
+    if imu_rate_hz is not None and not (0 < imu_rate_hz <= MAX_IMU_RATE_HZ):
+        raise SimulationError(f"--imu-rate must be in (0, {MAX_IMU_RATE_HZ:g}] Hz (the dynamics run at "
+                              f"{MAX_IMU_RATE_HZ:g} Hz), got {imu_rate_hz}")
     base = effective_vehicle(sc)
     over = dict(sc.vehicle_overrides)
     over.update(_camera_overrides(base, width, height))

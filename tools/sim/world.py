@@ -248,6 +248,34 @@ class World:
     u0: np.ndarray  # (S,)
     v0: np.ndarray  # (S,)
 
+    @functools.cached_property
+    def shell_ids(self) -> np.ndarray:
+        """(3, 2) surface ids of the room shell: ``[axis, 0]`` the face at the low bound of W axis
+        ``axis`` (south wall, west wall, ceiling), ``[axis, 1]`` the high bound (north, east, floor)."""
+        by_name = {s.name: i for i, s in enumerate(self.surfaces)}
+        return np.array([[by_name["wall-south"], by_name["wall-north"]],
+                         [by_name["wall-west"], by_name["wall-east"]],
+                         [by_name["ceiling"], by_name["floor"]]], np.int64)
+
+    @functools.cached_property
+    def shell_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Room interior ``(lo (3,), hi (3,))`` in W: ``[x0, y0, -height]``, ``[x1, y1, 0]``."""
+        lay = self.layout
+        return (np.array([lay.x_range[0], lay.y_range[0], -lay.height]),
+                np.array([lay.x_range[1], lay.y_range[1], 0.0]))
+
+    @functools.cached_property
+    def object_boxes(self) -> np.ndarray:
+        """(G, 2, 3) axis-aligned bounds ``[min, max]`` in W of every object inside the shell
+        (furniture and decorations), one per surface group."""
+        groups: dict[str, list[np.ndarray]] = {}
+        shell = set(self.shell_ids.ravel().tolist())
+        for i, s in enumerate(self.surfaces):
+            if i not in shell:
+                groups.setdefault(s.group, []).append(s.corners())
+        out = [np.stack([np.min(np.concatenate(c), 0), np.max(np.concatenate(c), 0)]) for c in groups.values()]
+        return np.array(out).reshape(-1, 2, 3)
+
     def raycast(self, origins, directions, nthreads: int = 0):
         """First hits of rays ``origins + t * directions`` (both (N, 3) in W).
 
