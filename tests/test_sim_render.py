@@ -7,6 +7,7 @@ import cv2
 import msgspec
 import numpy as np
 import pytest
+from scipy.stats import norm
 
 from shared.config import CameraConfig
 from shared.geometry import R_B_OPTICAL_FORWARD, rot_from_euler_zyx, se3, se3_inv
@@ -129,7 +130,8 @@ def test_looking_north_image_right_is_east():
 def _random_poses(layout, n, rng, margin=0.5):
     out = []
     while len(out) < n:
-        p = np.array([rng.uniform(*layout.x_range), rng.uniform(*layout.y_range), -rng.uniform(0.5, layout.height - 0.5)])
+        p = np.array([rng.uniform(*layout.x_range), rng.uniform(*layout.y_range),
+                      -rng.uniform(0.5, layout.height - 0.5)])
         if layout.is_free(p, margin):
             out.append(T_look(p, yaw=rng.uniform(-np.pi, np.pi), pitch=np.radians(rng.uniform(-10, 10)),
                               roll=np.radians(rng.uniform(-5, 5))))
@@ -170,6 +172,10 @@ def test_depth_noise_statistics(bare):
     assert abs(e.std() / expected - 1) < 0.10
     assert abs(e.mean()) < 3 * expected / np.sqrt(e.size) + 1e-6
     np.testing.assert_allclose(np.round(z[ok] * 1000), z[ok] * 1000, atol=1e-3)  # millimetres
+    # Gaussian shape: |e| <= k mm  <=>  |noise| < (k + 0.5) mm (the ideal depth is a whole number of mm)
+    for k in (2, 6, 12):
+        p_ref = 2 * norm.cdf((k + 0.5) * 1e-3 / sigma) - 1
+        assert abs(np.mean(np.abs(e) < (k + 0.01) * 1e-3) - p_ref) < 0.005, k
     # a different model: constant 5 mm noise
     cam5 = msgspec.structs.replace(cam, depth_noise_a=0.005, depth_noise_b=0.0, depth_hole_prob=0.1)
     _, z5 = Renderer(bare, cam5).render_sensor(T, np.random.default_rng(1))
@@ -298,3 +304,44 @@ def test_shell_shortcut_gives_the_embree_image(layout, room):
         b_rgb, b_z = full.render(T)
         assert np.array_equal(a_rgb, b_rgb)
         assert np.array_equal(a_z, b_z, equal_nan=True)
+
+
+def test_colour_is_the_wall_texture_upright(bare):
+    """Fronto-parallel at the distance where one pixel is one texel: the image is the wall's
+    texture (sampled independently with cv2.remap), times a smooth light, not mirrored or flipped."""
+    i = next(k for k, s in enumerate(bare.surfaces) if s.name == "wall-north")
+    s, tex = bare.surfaces[i], bare.atlas.images[i].astype(np.float32)
+    texel = bare.atlas.texel_m[i]
+    d = texel * CAM_CENTRED.fx  # metres per pixel == texel at this distance
+    p = np.array([4.0 - d, -0.4, -1.5])
+    rgb, _ = Renderer(bare, CAM_CENTRED).render(T_look(p))
+    H, W = rgb.shape[:2]
+    c, r = np.meshgrid(np.arange(W), np.arange(H))
+    y = p[1] + (c - CAM_CENTRED.cx) / CAM_CENTRED.fx * d  # W east of each pixel's wall point
+    z = p[2] + (r - CAM_CENTRED.cy) / CAM_CENTRED.fy * d  # W down
+    u, v = y - s.o[1], z - s.o[2]  # the wall's right axis is east, its down axis is W down
+    ref = cv2.remap(tex, (u / texel - 0.5).astype(np.float32), (v / texel - 0.5).astype(np.float32),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    g_ref = cv2.cvtColor(ref, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    ratio = np.median(g / np.maximum(g_ref, 1.0))
+    assert 0.6 < ratio < 1.3  # the light factor
+    assert np.corrcoef(g.ravel(), g_ref.ravel())[0, 1] > 0.97
+    assert np.corrcoef(g.ravel(), g_ref[:, ::-1].ravel())[0, 1] < 0.5
+    assert np.corrcoef(g.ravel(), g_ref[::-1, :].ravel())[0, 1] < 0.5
+
+
+def test_lighting_does_not_depend_on_the_viewer(bare):
+    """The same wall point seen from two mirror-image poses (same distance and incidence, so the
+    same mip level) has the same colour: Lambertian shading, no view-dependent terms."""
+    r = Renderer(bare, CAM_CENTRED)
+    q = np.array([4.0, 0.2, -1.3])  # a point on the north wall
+    for ang in (20.0, 35.0):
+        cols = []
+        for sgn in (1.0, -1.0):
+            yaw = np.radians(sgn * ang)
+            p = q - 1.8 * np.array([np.cos(yaw), np.sin(yaw), 0.0])
+            rgb, depth = r.render(T_look(p, yaw=yaw))
+            assert depth[240, 320] == pytest.approx(1.8, abs=1e-6)  # the optical axis hits q
+            cols.append(rgb[240, 320].astype(int))
+        assert np.abs(cols[0] - cols[1]).max() <= 1, cols

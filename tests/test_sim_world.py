@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tools.sim.layouts import LAB, ROOM, Box, Layout
+from tools.sim.layouts import LAB, OFFICE, ROOM, Box, Layout
 from tools.sim.textures import grey
 from tools.sim.world import build_world
 
@@ -21,10 +21,16 @@ def lab():
     return build_world("lab", seed=3)
 
 
+@pytest.fixture(scope="module")
+def bare_room():
+    return build_world("room", seed=0, decorations=False)
+
+
 def _free_points(layout, n, rng, margin=0.3):
     pts = []
     while len(pts) < n:
-        p = np.array([rng.uniform(*layout.x_range), rng.uniform(*layout.y_range), -rng.uniform(0.05, layout.height - 0.05)])
+        p = np.array([rng.uniform(*layout.x_range), rng.uniform(*layout.y_range),
+                      -rng.uniform(0.05, layout.height - 0.05)])
         if layout.is_free(p, margin):
             pts.append(p)
     return np.array(pts)
@@ -59,7 +65,7 @@ def test_ray_down_hits_floor_at_one_metre(room):
     np.testing.assert_allclose(n[0], [0.0, 0.0, -1.0])
 
 
-def test_ray_north_hits_north_wall(room):
+def test_ray_north_hits_north_wall(room, bare_room):
     # At 0.2 m height nothing stands between the origin and the north wall (x = 4) along y = 0.
     t, _, sid = room.raycast([[0.0, 0.0, -0.2]], [[1.0, 0.0, 0.0]])
     assert t[0] == pytest.approx(4.0, abs=1e-12)
@@ -70,15 +76,16 @@ def test_ray_north_hits_north_wall(room):
     assert s.name == "wall-north" or s.group.startswith("decor:north")
     assert 3.95 <= t[0] <= 4.0
     assert t[0] == pytest.approx(s.o[0], abs=1e-12)  # the hit surface's plane is x = t
-    bare = build_world("room", seed=0, decorations=False)
+    bare = bare_room
     t, _, sid = bare.raycast([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]], [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
     np.testing.assert_allclose(t, [4.0, 4.0], atol=1e-12)
     assert [bare.surfaces[i].name for i in sid] == ["wall-north", "wall-south"]
 
 
-@pytest.mark.parametrize("layout", [ROOM, LAB], ids=lambda x: x.name)
-def test_box_tops_at_their_heights(layout):
-    world = build_world(layout, seed=0, decorations=False)
+@pytest.mark.parametrize("layout", [ROOM, LAB, OFFICE], ids=lambda x: x.name)
+def test_box_tops_at_their_heights(layout, bare_room, lab):
+    world = {"room": bare_room, "lab": lab}.get(layout.name) or build_world(layout, seed=0, decorations=False)
+    assert layout.is_free((0.0, 0.0, -1.0))
     for b in layout.boxes:
         if b.min_xyz[2] <= -layout.height + 1e-9:
             continue  # reaches the ceiling: no visible top
@@ -90,9 +97,9 @@ def test_box_tops_at_their_heights(layout):
         np.testing.assert_allclose(n[0], [0, 0, -1])
 
 
-@pytest.mark.parametrize("which", ["room", "lab"])
+@pytest.mark.parametrize("which", ["room", "lab", "office"])
 def test_raycast_matches_brute_force(which, room, lab):
-    world = room if which == "room" else lab
+    world = {"room": room, "lab": lab}.get(which) or build_world(which, seed=1)
     rng = np.random.default_rng(5)
     o = _free_points(world.layout, 1500, rng)
     d = rng.normal(size=(1500, 3)) * rng.uniform(0.2, 3.0, (1500, 1))  # non-unit lengths on purpose
@@ -131,11 +138,11 @@ def test_textures_have_contrast(room, lab):
                 continue  # the 1-3 cm edges of decorations
             assert grey(img.astype(float)).std() >= 30.0, s.name
             # and at mid scale (what is seen from ~4 m): level 2 of the mip pyramid
-            lev = 2
-            a = world.atlas
             i = world.surfaces.index(s)
-            off, w, h = a.offset[lev, i], a.width[lev, i], a.height[lev, i]
-            img2 = a.texels[off:off + w * h].view(np.uint8).reshape(h, w, 4)[..., :3]
+            img2, texel2 = world.atlas.level_image(i, level=2)
+            assert texel2 == pytest.approx(4 * world.atlas.texel_m[i])
+            assert img2.shape[0] == pytest.approx(img.shape[0] / 4, abs=1)
+            assert abs(float(img2.astype(float).mean()) - float(img.astype(float).mean())) < 2.0  # area averages
             assert grey(img2.astype(float)).std() >= 25.0, s.name
 
 
@@ -188,15 +195,29 @@ def test_meshes_cover_the_layout(room):
     assert np.all(nrm[:, 2] < 0)
 
 
+SMALL = Layout("small", (-1.5, 1.5), (-1.2, 1.2), 2.4, (Box("cube", "metal", (0.3, -0.3, -0.6), (0.9, 0.3, 0.0)),))
+
+
 def test_deterministic_given_seed():
-    a = build_world("room", seed=11)
-    b = build_world("room", seed=11)
-    c = build_world("room", seed=12)
+    a = build_world(SMALL, seed=11)
+    b = build_world(SMALL, seed=11)
+    c = build_world(SMALL, seed=12)
     assert np.array_equal(a.atlas.texels, b.atlas.texels)
-    assert [s.name for s in a.surfaces] == [s.name for s in b.surfaces]
+    assert [(s.name, s.kind) for s in a.surfaces] == [(s.name, s.kind) for s in b.surfaces]
+    assert all(np.array_equal(s.o, t.o) and s.su == t.su for s, t in zip(a.surfaces, b.surfaces))
     floor_a = a.atlas.images[0]
     floor_c = c.atlas.images[0]
     assert floor_a.shape == floor_c.shape and not np.array_equal(floor_a, floor_c)
+
+
+def test_small_room_decorations_fit():
+    for seed in range(4):
+        w = build_world(SMALL, seed=seed)
+        for s in w.surfaces:
+            c = s.corners()
+            assert np.all(c[:, 0] >= -1.5 - 1e-9) and np.all(c[:, 0] <= 1.5 + 1e-9), s.name
+            assert np.all(c[:, 1] >= -1.2 - 1e-9) and np.all(c[:, 1] <= 1.2 + 1e-9), s.name
+            assert np.all(c[:, 2] >= -2.4 - 1e-9) and np.all(c[:, 2] <= 1e-9), s.name
 
 
 def test_custom_layout_and_bad_input():
@@ -204,9 +225,10 @@ def test_custom_layout_and_bad_input():
     w = build_world(lay, seed=0, decorations=False)
     t, _, sid = w.raycast([[0.0, 0.0, -0.2]], [[1.0, 0.0, 0.0]])
     assert t[0] == pytest.approx(0.2, abs=1e-12) and w.surfaces[sid[0]].name == "box:cube:south"
-    with pytest.raises(ValueError, match="unknown layout 'nowhere'.*known: lab, room"):
+    with pytest.raises(ValueError, match="unknown layout 'nowhere'.*known: lab, office, room"):
         build_world("nowhere")
     with pytest.raises(ValueError, match="box 'out' is not inside the room"):
-        build_world(Layout("bad", (-1.0, 1.0), (-1.0, 1.0), 2.0, (Box("out", "wood", (0.5, 0.5, -1.0), (1.5, 0.8, 0.0)),)))
+        out = Box("out", "wood", (0.5, 0.5, -1.0), (1.5, 0.8, 0.0))
+        build_world(Layout("bad", (-1.0, 1.0), (-1.0, 1.0), 2.0, (out,)))
     with pytest.raises(ValueError, match=r"must both be \(N, 3\)"):
         w.raycast(np.zeros((2, 3)), np.zeros((3, 3)))

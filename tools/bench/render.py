@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     for res, mode, fw, fc in rows:
         print(f"{res:<11} {mode:<20} {fw:16.1f} {fc:15.1f}")
     goal = next(fc for res, mode, _, fc in rows if res == "640x480" and mode == "sensor")
-    print(f"\ngoal: sensor at 640x480 >= 15 frames/s on one core: {'met' if goal >= 15 else 'NOT met'} ({goal:.1f} by CPU time)")
+    verdict = "met" if goal >= 15 else "NOT met"
+    print(f"\ngoal: sensor at 640x480 >= 15 frames/s on one core: {verdict} ({goal:.1f} by CPU time)")
     return 0
 
 

@@ -77,7 +77,24 @@ LAB = Layout(
     ),
 )
 
-LAYOUTS: dict[str, Layout] = {ROOM.name: ROOM, LAB.name: LAB}
+#: A smaller, cluttered office (desks, shelves, a filing cabinet and a column), for short-range VO.
+OFFICE = Layout(
+    name="office",
+    x_range=(-3.0, 3.5),
+    y_range=(-2.5, 2.5),
+    height=2.7,
+    boxes=(
+        Box("desk-a", "wood", (1.6, -2.5, -0.75), (3.1, -1.7, 0.0)),
+        Box("desk-b", "wood", (-2.2, 1.7, -0.75), (-0.7, 2.5, 0.0)),
+        Box("bookshelf", "wood", (3.1, 0.3, -1.9), (3.5, 1.8, 0.0)),
+        Box("filing", "metal", (-3.0, -2.5, -1.3), (-2.5, -1.9, 0.0)),
+        Box("column", "concrete", (-1.1, -0.9, -2.7), (-0.7, -0.5, 0.0)),
+        Box("printer", "plastic", (1.0, 1.9, -0.9), (1.6, 2.5, 0.0)),
+        Box("bin", "paper", (0.2, -2.5, -0.45), (0.6, -2.1, 0.0)),
+    ),
+)
+
+LAYOUTS: dict[str, Layout] = {ROOM.name: ROOM, LAB.name: LAB, OFFICE.name: OFFICE}
 
 
 def get_layout(name: str) -> Layout:

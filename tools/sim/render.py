@@ -21,7 +21,11 @@ Sensor model (:meth:`Renderer.render_sensor`):
   ``[depth_min, depth_max]``. Depth of a blurred frame comes from the mid-exposure pose.
 
 Speed: the per-pixel work (ray set-up, plane refinement, texture lookup, shading, noise) is a
-numba loop; ray casting is Embree via Open3D. See ``python -m tools.bench.render``.
+numba loop; ray casting is Embree via Open3D (``World.scene``), for the pixels whose rays may meet
+an object inside the room, while the others are intersected analytically with the room's shell
+(see :class:`Renderer`). About 30 frames/s at 640 x 480 on one core; ``python -m tools.bench.render``.
+Gaussian noise is drawn through a 16-bit inverse-CDF table (:data:`NORMAL_TABLE`).
+A ``Renderer`` reuses internal buffers: use one per thread.
 """
 
 from __future__ import annotations
@@ -414,7 +418,8 @@ class Renderer:
         """Sensor image at pose ``T_WC`` (start of exposure when ``T_WC_end`` is given).
 
         Returns ``rgb (H, W, 3) uint8`` and measured z-depth ``(H, W) float32`` (m, NaN = hole).
-        Random draws come from ``rng`` only, in a fixed order, so equal generators give equal images.
+        Random draws come from ``rng`` only, in a fixed order and a fixed amount per call (whatever
+        the pose or blur), so equal generators give equal images and frame streams stay aligned.
         """
         cam = self.camera
         T0 = self._check_pose(T_WC)

@@ -147,16 +147,21 @@ def _scatter_shapes(img: np.ndarray, rng: np.random.Generator, n: int, size_px: 
 
 
 def _speckle(img: np.ndarray, rng: np.random.Generator, density: float, amp: float, radius_px=(0.5, 2.5)) -> None:
-    """Random dark/light dots (a fraction ``density`` of texels), amplitude ``amp`` grey levels."""
+    """Add soft round dark/light dots (pores, flecks) in place: about ``density`` of the area is
+    covered, radii spread over ``radius_px`` (texels), peak amplitude up to ``amp`` grey levels."""
     h, w = img.shape[:2]
-    n = int(density * h * w / max(np.mean(radius_px) ** 2 * 3, 1))
-    ys, xs = rng.integers(0, h, n), rng.integers(0, w, n)
-    rs = rng.uniform(*radius_px, n)
-    sg = rng.choice([-1.0, 1.0], n) * rng.uniform(0.4, 1.0, n) * amp
-    for y, x, r, s in zip(ys, xs, rs, sg):
-        ri = int(np.ceil(r))
-        sl = img[max(0, y - ri):y + ri + 1, max(0, x - ri):x + ri + 1]
-        sl += _F32(s)
+    radii = np.geomspace(max(radius_px[0], 0.5), max(radius_px[1], 0.5), 3)
+    for r in radii:
+        n = int(density * h * w / (np.pi * r * r) / len(radii))
+        if n == 0:
+            continue
+        imp = np.zeros((h, w), _F32)
+        ys, xs = rng.integers(0, h, n), rng.integers(0, w, n)
+        sg = rng.choice(np.array([-1.0, 1.0], _F32), n) * rng.uniform(0.4, 1.0, n).astype(_F32)
+        np.add.at(imp, (ys, xs), sg * _F32(amp * 2 * np.pi * r * r))  # unit peak after the blur
+        k = int(2 * np.ceil(3 * r) + 1)
+        blob = cv2.GaussianBlur(imp, (k, k), float(r))
+        img += blob[..., None]
 
 
 # --------------------------------------------------------------------------------------------
@@ -318,14 +323,16 @@ def blockwork(h, w, texel, rng):
         while x < w:
             cv2.line(img, (int(x), int(y)), (int(x), int(y + bh)), dark, 3)
             if rng.random() < 0.3:  # a block with a different shade
-                img[int(y) + 2:int(y + bh) - 1, max(int(x) + 2, 0):max(int(x + bw) - 1, 0)] *= _F32(rng.uniform(0.7, 1.2))
+                rows = slice(int(y) + 2, int(y + bh) - 1)
+                img[rows, max(int(x) + 2, 0):max(int(x + bw) - 1, 0)] *= _F32(rng.uniform(0.7, 1.2))
             x += bw * rng.uniform(0.95, 1.05)
         y += bh
         row += 1
     for _ in range(int(w * texel / 0.5)):  # marks, scribbles
         pts = np.cumsum(rng.normal(0, 0.02 / texel, (int(rng.integers(3, 12)), 2)), 0) + \
             [rng.uniform(0, w), rng.uniform(0, h)]
-        cv2.polylines(img, [pts.astype(np.int32)], False, _rand_colour(rng, 20, 120), int(rng.integers(1, 4)), cv2.LINE_AA)
+        colour = _rand_colour(rng, 20, 120)
+        cv2.polylines(img, [pts.astype(np.int32)], False, colour, int(rng.integers(1, 4)), cv2.LINE_AA)
     _speckle(img, rng, 0.03, 45.0)
     return _skirting(img, texel, rng)
 
@@ -494,7 +501,8 @@ def door(h, w, texel, rng):
     sy, sx = int(0.3 * h), int(0.3 * w)
     cv2.rectangle(img, (sx, sy), (sx + int(0.2 / texel), sy + int(0.08 / texel)), (240, 240, 240), -1)
     _text_block(img, rng, sx + 3, sy, sx + int(0.2 / texel) - 3, sy + int(0.08 / texel), 0.02 / texel, (20, 20, 120))
-    img[h - int(0.2 / texel):] = _col((170, 170, 165)) * (1 + 0.15 * value_noise(int(0.2 / texel), w, 1, 30, rng))[..., None]
+    kick = int(0.2 / texel)
+    img[h - kick:] = _col((170, 170, 165)) * (1 + 0.15 * value_noise(kick, w, 1, 30, rng))[..., None]
     return img
 
 
@@ -512,11 +520,14 @@ def whiteboard(h, w, texel, rng):
             _text_block(img, rng, x0, y0, min(w, x0 + int(rng.uniform(0.2, 0.6) / texel)),
                         min(h, y0 + int(rng.uniform(0.03, 0.2) / texel)), rng.uniform(0.02, 0.05) / texel, ink)
         elif k < 0.7:
-            pts = np.cumsum(rng.normal(0, 0.05 / texel, (int(rng.integers(4, 12)), 2)), 0) + [rng.uniform(0, w), rng.uniform(0, h)]
+            pts = np.cumsum(rng.normal(0, 0.05 / texel, (int(rng.integers(4, 12)), 2)), 0)
+            pts = pts + [rng.uniform(0, w), rng.uniform(0, h)]
             cv2.polylines(img, [pts.astype(np.int32)], rng.random() < 0.3, ink, 3, cv2.LINE_AA)
         else:
             x0, y0 = int(rng.uniform(0, 0.8) * w), int(rng.uniform(0, 0.8) * h)
-            cv2.rectangle(img, (x0, y0), (x0 + int(rng.uniform(0.05, 0.3) / texel), y0 + int(rng.uniform(0.05, 0.2) / texel)), ink, 3)
+            x1 = x0 + int(rng.uniform(0.05, 0.3) / texel)
+            y1 = y0 + int(rng.uniform(0.05, 0.2) / texel)
+            cv2.rectangle(img, (x0, y0), (x1, y1), ink, 3)
     f = max(3, int(0.02 / texel))
     img[:f], img[-f:], img[:, :f], img[:, -f:] = 150, 150, 150, 150
     return img
@@ -532,7 +543,7 @@ def corkboard(h, w, texel, rng):
         nw, nh = int(rng.uniform(0.08, 0.25) / texel), int(rng.uniform(0.08, 0.3) / texel)
         x0, y0 = int(rng.uniform(0, 1) * (w - nw)), int(rng.uniform(0, 1) * (h - nh))
         cv2.rectangle(img, (x0, y0), (x0 + nw, y0 + nh), _rand_colour(rng, 170, 250), -1)
-        _text_block(img, rng, x0 + 3, y0 + 3, x0 + nw - 3, y0 + nh - 3, rng.uniform(0.008, 0.015) / texel, (20, 20, 40))
+        _text_block(img, rng, x0 + 3, y0 + 3, x0 + nw - 3, y0 + nh - 3, rng.uniform(0.012, 0.02) / texel, (20, 20, 40))
         cv2.circle(img, (x0 + nw // 2, y0 + 6), max(3, int(0.006 / texel)), _rand_colour(rng, 0, 255), -1, cv2.LINE_AA)
     f = max(3, int(0.025 / texel))
     img[:f], img[-f:], img[:, :f], img[:, -f:] = 90, 90, 90, 90

@@ -164,7 +164,7 @@ def _decorations(layout: Layout, rng: np.random.Generator) -> list[Surface]:
                 h = float(rng.uniform(*hr))
                 hc = h / 2 if cr is None else float(rng.uniform(*cr))
                 hlo, hhi = hc - h / 2, hc + h / 2
-                if hhi > H - 0.15 or hlo < (0.0 if cr is None else 0.3):
+                if hhi > H - 0.15 or hlo < (0.0 if cr is None else 0.3) or w > length - 0.4:
                     continue
                 lo_a = float(rng.uniform(a0 + 0.2, a1 - 0.2 - w))
                 hi_a = lo_a + w
@@ -225,6 +225,16 @@ class TextureAtlas:
                     cur = cv2.resize(cur, (nw, nh), interpolation=cv2.INTER_AREA)
         self.texels = np.concatenate(chunks)
         self.images = images  # level-0 RGB uint8 (h, w, 3), one per surface
+
+    def level_image(self, surface: int, cell: float | None = None, level: int | None = None):
+        """RGB (h, w, 3) uint8 image of ``surface`` at mip ``level`` (or the coarsest level whose
+        texel is at most ``cell`` metres), and that level's texel size (m)."""
+        if level is None:
+            ratio = 1.0 if cell is None else max(cell / self.texel_m[surface], 1.0)
+            level = min(self.levels - 1, int(np.floor(np.log2(ratio))))
+        off, w, h = self.offset[level, surface], self.width[level, surface], self.height[level, surface]
+        img = self.texels[off:off + w * h].view(np.uint8).reshape(h, w, 4)[..., :3]
+        return img, float(self.texel_m[surface] * 2 ** level)
 
     @property
     def nbytes(self) -> int:
@@ -324,7 +334,8 @@ class World:
             V, F, C = [], [], []
             base = 0
             for i in ids:
-                v, f, c = _face_grid(self.surfaces[i], self.atlas.images[i], self.atlas.texel_m[i], 0.1)
+                img, texel = self.atlas.level_image(i, cell=0.1)
+                v, f, c = _face_grid(self.surfaces[i], img, texel, 0.1)
                 V.append(v)
                 F.append(f + base)
                 C.append(c)
@@ -413,7 +424,8 @@ def build_world(layout: str | Layout = "room", seed: int = 0, decorations: bool 
 def _check_layout(lay: Layout) -> None:
     (x0, x1), (y0, y1) = lay.x_range, lay.y_range
     if not (x1 > x0 and y1 > y0 and lay.height > 0):
-        raise ValueError(f"layout {lay.name!r}: empty room (x_range {lay.x_range}, y_range {lay.y_range}, height {lay.height})")
+        raise ValueError(f"layout {lay.name!r}: empty room (x_range {lay.x_range}, "
+                         f"y_range {lay.y_range}, height {lay.height})")
     for b in lay.boxes:
         if not isinstance(b, Box) or not all(b.max_xyz[i] > b.min_xyz[i] for i in range(3)):
             raise ValueError(f"layout {lay.name!r}: box {getattr(b, 'name', b)!r} has max <= min")
