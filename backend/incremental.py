@@ -30,7 +30,7 @@ import numpy as np
 from backend.graph import PoseGraph, edge_pose3
 from shared.messages import Edge, LoopClosure, decode, encode
 
-__all__ = ["Isam2Core", "Snapshot", "IncrementalOptimizer"]
+__all__ = ["Isam2Core", "Snapshot", "IncrementalOptimizer", "SyncOptimizer"]
 
 
 class Snapshot:
@@ -77,15 +77,14 @@ class Isam2Core:
     Bad input (an edge from an unknown node to a known one, a loop closure to an unknown node) is
     recorded in ``rejected`` and skipped; it never stops the worker."""
 
-    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1, factorization: str = "QR"):
+    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1,
+                 factorization: str = "CHOLESKY"):
         self.params = gtsam.ISAM2Params()
-        # QR, not Cholesky: on long chains without loop closures the yaw (and so position)
-        # uncertainty grows to tens of degrees / metres while roll and pitch stay held at 1e-5 rad;
-        # iSAM2's Cholesky then declares the system indeterminate (measured: a 3,600-node chain
-        # of the benchmark's long-loop flight). QR costs about 35% more per update and does not fail.
         self.params.setFactorization(factorization)
         self.params.setRelinearizeThreshold(relinearize_threshold)
         self.params.relinearizeSkip = relinearize_skip
+        self.fallbacks = 0
+        self._last = gtsam.Values()
         self.isam = gtsam.ISAM2(self.params)
         self.graph = PoseGraph()
         self._sent_factors = 0
@@ -128,14 +127,39 @@ class Isam2Core:
         new = gtsam.NonlinearFactorGraph()
         for k in range(self._sent_factors, n):
             new.add(self.graph.graph.at(k))
-        self.isam.update(new, self._new_values)
+        try:
+            self.isam.update(new, self._new_values)
+        except RuntimeError:
+            # Cholesky declared the system indeterminate. This happens on long chains without loop
+            # closures: yaw, and so position, uncertainty grows to tens of degrees / metres while
+            # roll and pitch stay held at 1e-5 rad (measured: a 3,600-node chain of the benchmark's
+            # long-loop flight). Restart iSAM2 with QR (about 1.5x slower per update, robust) from
+            # the last estimate.
+            if self.params.getFactorization() == "QR":
+                raise
+            self._restart_qr()
         self._sent_factors = n
         self._new_values = gtsam.Values()
         self.version += 1
         return True
 
+    def _restart_qr(self) -> None:
+        self.fallbacks += 1
+        self.params.setFactorization("QR")
+        vals = gtsam.Values()
+        for k in self.graph.estimate.keys():
+            if self._new_values.exists(k):
+                vals.insert(k, self._new_values.atPose3(k))
+            elif self._last.exists(k):
+                vals.insert(k, self._last.atPose3(k))
+            else:
+                vals.insert(k, self.graph.estimate.atPose3(k))
+        self.isam = gtsam.ISAM2(self.params)
+        self.isam.update(self.graph.graph, vals)
+
     def estimate(self) -> gtsam.Values:
-        return self.isam.calculateEstimate()
+        self._last = self.isam.calculateEstimate()
+        return self._last
 
     def snapshot(self) -> Snapshot:
         nodes, pose4 = _pose4_array(self.estimate()) if self._sent_factors else (np.zeros(0, np.int64), np.zeros((0, 4)))
@@ -152,10 +176,54 @@ class Isam2Core:
         self.version += 1
 
 
+class SyncOptimizer:
+    """The :class:`IncrementalOptimizer` interface without a worker: each ``add`` updates at once.
+    For deterministic offline runs and tests."""
+
+    def __init__(self, **core_kwargs):
+        self._kw = core_kwargs
+        self.core = Isam2Core(**core_kwargs)
+        self._seq = 0
+        self._snap: Snapshot | None = None
+
+    def add(self, msg) -> int:
+        self._seq += 1
+        self.core.add(msg, self._seq)
+        self.core.update()
+        self._snap = None
+        return self._seq
+
+    def rebuild(self, items) -> int:
+        self.core = Isam2Core(**self._kw)
+        for m in items:
+            self._seq += 1
+            self.core.add(m, self._seq)
+        self.core.update()
+        self.core.batch_lm()
+        self._snap = None
+        return self._seq
+
+    def request_batch(self) -> int:
+        self.core.batch_lm()
+        self._snap = None
+        return self._seq
+
+    def snapshot(self) -> Snapshot | None:
+        if self._snap is None and self.core.version:
+            self._snap = self.core.snapshot()
+        return self._snap
+
+    def wait_for(self, seq=None, timeout=0.0) -> Snapshot | None:
+        return self.snapshot()
+
+    def close(self) -> None:
+        pass
+
+
 # ---------------------------------------------------------------------------------------------
 # Workers
 # ---------------------------------------------------------------------------------------------
-_EDGE, _BATCH, _QUIT = b"E", b"B", b"Q"
+_EDGE, _BATCH, _QUIT, _RESET = b"E", b"B", b"Q", b"R"
 
 
 def _worker_loop(get_all, publish, core_kwargs):
@@ -165,7 +233,11 @@ def _worker_loop(get_all, publish, core_kwargs):
         items = get_all(True)
         batch = quit_ = False
         for seq, tag, payload in items:
-            if tag == _EDGE:
+            if tag == _RESET:  # start over (the inputs that follow rebuild the graph)
+                core = Isam2Core(**core_kwargs)
+                core.seq = seq
+                batch = True
+            elif tag == _EDGE:
                 core.add(decode(payload), seq)
             elif tag == _BATCH:
                 batch = True
@@ -269,6 +341,14 @@ class IncrementalOptimizer:
     def request_batch(self) -> int:
         """Ask for a batch Levenberg-Marquardt over the whole graph (runs in the worker)."""
         return self._put(_BATCH, b"")
+
+    def rebuild(self, items) -> int:
+        """Replace the whole graph by ``items`` (edges and loop closures), solved in one batch."""
+        self._put(_RESET, b"")
+        seq = self._seq
+        for m in items:
+            seq = self.add(m)
+        return seq
 
     # ------------------------------------------------------------------ worker side plumbing
     def _send_loop(self):

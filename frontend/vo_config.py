@@ -33,11 +33,13 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     max_hamming: PosInt = 64  # ORB descriptor distance accepted for a match (of 256 bits)
     ratio_test: Frac = 0.85  # Lowe's ratio between best and second best match
     prior_gate_px: Pos = 40.0  # with a prior pose, matches farther than this from the prediction are dropped
+    prior_tracking: bool = True  # with a prior, first try LK from the predicted pixels (no ORB); ORB if that fails
+    prior_klt_levels: Annotated[int, msgspec.Meta(ge=0, le=5)] = 3  # LK pyramid levels on that path
 
     # --- sub-pixel tracking: after PnP, every keyframe feature is tracked (pyramidal Lucas-Kanade)
     # from its keyframe patch to the pixel the pose predicts, and the pose is refined again on these ---
     klt_refine: bool = True
-    klt_window: PosInt = 15  # px, LK window side
+    klt_window: PosInt = 9  # px, LK window side
     klt_levels: Annotated[int, msgspec.Meta(ge=0, le=5)] = 1  # LK pyramid levels above full resolution
     klt_max_shift_px: Pos = 4.0  # px, an LK result farther than this from the prediction is dropped
     klt_pixel_sigma: Pos = 0.25  # px, 1-sigma LK localisation
@@ -67,7 +69,7 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     depth_sigma_rel: NonNeg = 0.0  # extra relative depth error (e.g. a real sensor's bias), sigma += rel * z
     estimate_pixel_noise: bool = True  # fit the feature noise to the residuals (see refine.py)
     scale_by_residuals: bool = True  # multiply the covariance by max(1, residual variance factor)
-    cov_inflation: Pos = 1.0  # extra constant factor on the covariance (calibration; 1 = none)
+    cov_inflation: Pos = 2.0  # constant factor on the covariance, calibrated on rendered pairs (refine.py)
     max_position_sigma: Pos = 0.2  # m, an estimate less certain than this is rejected as "degenerate"
 
     # --- keyframe policy (paper's code: 0.25 m or 0.15 rad) ---
@@ -81,8 +83,9 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     dark_mean: NonNeg = 20.0  # mean grey below this: "dark"
     bright_mean: NonNeg = 240.0  # mean grey above this: "overexposed"
     blank_std: NonNeg = 4.0  # grey standard deviation below this: "blank"
-    texture_min: NonNeg = 2.0  # std of the Laplacian at 1/4 resolution below this: "textureless"
-    blur_ratio_min: NonNeg = 0.25  # fine / coarse Laplacian energy below this: "blurred"
+    texture_min: NonNeg = 2.0  # std of the Laplacian at 1/8 resolution below this: "textureless"
+    blur_ratio_min: NonNeg = 0.2  # fine / coarse band energy (see quality.py) below this: "blurred"
+    image_noise_std: NonNeg = 2.0  # grey levels, the camera's pixel noise (removed from the blur measure)
     min_depth_fraction: Frac = 0.2  # valid depth pixels below this fraction: "missing_depth"
 
     def __post_init__(self) -> None:

@@ -97,3 +97,24 @@ def test_process_worker_accepts_while_optimising():
         assert len(snap.nodes) == 3000
     times = np.array(times)
     assert np.median(times) < 1e-3 and np.percentile(times, 99) < 1e-3, times.max()
+
+
+def test_cholesky_failure_on_a_long_chain_falls_back_to_qr():
+    """3,800 nodes of odometry only, 80 m laps: iSAM2's Cholesky declares the system indeterminate
+    near node 3,600 (yaw uncertainty ~60 degrees against roll/pitch held at 1e-5 rad); the core
+    restarts with QR and ends at the batch LM solution."""
+    from tools.bench.isam2_latency import flight
+
+    edges, _ = flight(3801, 1000, np.random.default_rng(0))
+    core = Isam2Core()
+    for k in range(0, 3800, 200):
+        for e in edges[k:k + 200]:
+            core.add(e)
+        core.update()
+    assert core.fallbacks == 1 and core.params.getFactorization() == "QR"
+    pg = PoseGraph()
+    for e in edges[:3800]:
+        pg.add_edge(e)
+    v = pg.optimize()
+    ref = gtsam.utilities.extractPose3(v)[:, 9:]
+    assert np.abs(core.snapshot().pose4[:, :3] - ref).max() < 1e-3

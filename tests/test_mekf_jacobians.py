@@ -27,7 +27,14 @@ def random_state(rng, ext):
                         0.1 * rng.normal(size=2)])
     if ext:
         x = np.concatenate([x, quat_normalize(rng.normal(size=4)), 0.2 * rng.normal(size=3)])
-    return x
+    # q_NBr (keyframe roll and pitch) and d_node (node down) always end the state
+    return np.concatenate([x, quat_from_rot(rot_from_euler_zyx(0.3 * rng.normal(), 0.3 * rng.normal(), 0.0)),
+                           [rng.normal()]])
+
+
+def dims(ext, clone):
+    nm = 20 if ext else 14
+    return nm, nm + (4 if clone else 0)
 
 
 def boxplus(x, dx):
@@ -38,9 +45,13 @@ def boxplus(x, dx):
     y[7:10] += dx[6:9]
     y[10:13] += dx[9:12]
     y[13:15] += dx[12:14]
-    if dx.size == 20:
+    nm = 20 if x.size == 27 else 14
+    if nm == 20:
         y[15:19] = quat_from_rot(quat_to_rot(x[15:19]) @ so3_exp(dx[14:17]))
         y[19:22] += dx[17:20]
+    if dx.size > nm:  # keyframe clones: R_NBr = R^_NBr Exp(dth_r), d_node = d^_node + dd
+        y[-5:-1] = quat_from_rot(quat_to_rot(x[-5:-1]) @ so3_exp(dx[nm:nm + 3]))
+        y[-1] += dx[nm + 3]
     return y
 
 
@@ -92,9 +103,9 @@ def params(n):
     return Params(mu_over_m=MU, g=G, gamma=1.0, G_diag=np.ones(4), Q_diag=np.zeros(n))
 
 
-@pytest.mark.parametrize("ext", [False, True])
-def test_A_and_B_match_finite_differences(ext):
-    n = 20 if ext else 14
+@pytest.mark.parametrize("ext,clone", [(False, False), (True, True)])
+def test_A_and_B_match_finite_differences(ext, clone):
+    _, n = dims(ext, clone)
     worst_A = worst_B = 0.0
     for _ in range(N_STATES):
         x = random_state(rng, ext)
@@ -122,7 +133,7 @@ def test_rk4_matches_tight_ode_solution():
         w = u[:3] - y[10:13]
         dq = 0.5 * quat_mul(y[3:7], np.array([*w, 0.0]))
         pdot, _, vdot = true_rates(y, u, np.zeros(4))
-        return np.concatenate([pdot, dq, vdot, np.zeros(5)])
+        return np.concatenate([pdot, dq, vdot, np.zeros(y.size - 10)])
 
     sol = solve_ivp(f, (0, dt), x, rtol=1e-13, atol=1e-14).y[:, -1]
 
@@ -143,19 +154,20 @@ def test_rk4_matches_tight_ode_solution():
 
 
 # ---------------------------------------------------------------- measurements
-def h_sonar(x, d_node):
+def h_sonar(x):
     R = quat_to_rot(x[3:7])
-    return np.array([-(x[2] + d_node) / R[2, 2]])
+    return np.array([-(x[2] + x[-1]) / R[2, 2]])
 
 
-def test_sonar_H():
+@pytest.mark.parametrize("clone", [False, True])
+def test_sonar_H(clone):
+    _, n = dims(False, clone)
     worst = 0.0
     for _ in range(N_STATES):
         x = random_state(rng, False)
         x[2] = -abs(x[2]) - 0.3
-        d = 0.5 * rng.normal()
-        _, H, _ = measurements.sonar(x, 1.0, d, 1e-4, 14)
-        H_fd = num_jac(lambda e: h_sonar(boxplus(x, e), d), 14)
+        _, H, _ = measurements.sonar(x, 1.0, 1e-4, n)
+        H_fd = num_jac(lambda e: h_sonar(boxplus(x, e)), n)
         worst = max(worst, rel_err(H, H_fd))
     assert worst < 1e-5, worst
 
@@ -170,28 +182,28 @@ def test_accel_H():
     assert worst < 1e-5, worst
 
 
-def T_CrC_true(x, R_NBr, T_BC):
-    if x.size == 22:
+def T_CrC_true(x, T_BC):
+    if x.size == 27:
         T_BC = se3(quat_to_rot(x[15:19]), x[19:22])
+    R_NBr = quat_to_rot(x[-5:-1])
     T_NB = se3(quat_to_rot(x[3:7]), x[0:3])
     return se3_inv(se3(R_NBr, np.zeros(3)) @ T_BC) @ T_NB @ T_BC
 
 
-@pytest.mark.parametrize("ext", [False, True])
-def test_vo_full_and_split_H(ext):
-    n = 20 if ext else 14
+@pytest.mark.parametrize("ext,clone", [(False, False), (True, False), (False, True), (True, True)])
+def test_vo_full_and_split_H(ext, clone):
+    _, n = dims(ext, clone)
     worst_full = worst_p = worst_q = 0.0
-    for _ in range(N_STATES):
+    for _ in range(N_STATES // 2):
         x = random_state(rng, ext)
-        R_NBr = rot_from_euler_zyx(0.3 * rng.normal(), 0.3 * rng.normal(), 0.0)
         T_BC = se3(so3_exp(rng.normal(size=3)), 0.2 * rng.normal(size=3))
-        T0 = T_CrC_true(x, R_NBr, T_BC)
-        _, H, _ = measurements.vo_full(x, T0, np.eye(6), R_NBr, T_BC, n)
-        H_fd = num_jac(lambda e: se3_log(se3_inv(T0) @ T_CrC_true(boxplus(x, e), R_NBr, T_BC)), n)
+        T0 = T_CrC_true(x, T_BC)
+        _, H, _ = measurements.vo_full(x, T0, np.eye(6), T_BC, n)
+        H_fd = num_jac(lambda e: se3_log(se3_inv(T0) @ T_CrC_true(boxplus(x, e), T_BC)), n)
         worst_full = max(worst_full, rel_err(H, H_fd))
-        (_, Hp, _), (_, Hq, _) = measurements.vo_split(x, T0, np.eye(6), R_NBr, T_BC, n)
-        Hp_fd = num_jac(lambda e: T_CrC_true(boxplus(x, e), R_NBr, T_BC)[:3, 3], n)
-        Hq_fd = num_jac(lambda e: so3_log(T0[:3, :3].T @ T_CrC_true(boxplus(x, e), R_NBr, T_BC)[:3, :3]), n)
+        (_, Hp, _), (_, Hq, _) = measurements.vo_split(x, T0, np.eye(6), T_BC, n)
+        Hp_fd = num_jac(lambda e: T_CrC_true(boxplus(x, e), T_BC)[:3, 3], n)
+        Hq_fd = num_jac(lambda e: so3_log(T0[:3, :3].T @ T_CrC_true(boxplus(x, e), T_BC)[:3, :3]), n)
         worst_p = max(worst_p, rel_err(Hp, Hp_fd))
         worst_q = max(worst_q, rel_err(Hq, Hq_fd))
     assert max(worst_full, worst_p, worst_q) < 1e-5, (worst_full, worst_p, worst_q)
@@ -199,12 +211,11 @@ def test_vo_full_and_split_H(ext):
 
 def test_vo_residual_is_log_of_error():
     x = random_state(rng, False)
-    R_NBr = rot_from_euler_zyx(0.1, -0.2, 0.0)
     T_BC = se3(so3_exp([0.1, 0.2, 0.3]), [0.1, 0, 0.05])
     xi = np.array([0.01, -0.02, 0.03, 0.04, -0.05, 0.06])
     from shared.geometry import se3_exp
-    Tm = T_CrC_true(x, R_NBr, T_BC) @ se3_exp(xi)
-    r, _, _ = measurements.vo_full(x, Tm, np.eye(6), R_NBr, T_BC, 14)
+    Tm = T_CrC_true(x, T_BC) @ se3_exp(xi)
+    r, _, _ = measurements.vo_full(x, Tm, np.eye(6), T_BC, 14)
     assert np.allclose(r, xi, atol=1e-12)
 
 
@@ -212,33 +223,39 @@ def test_vo_residual_is_log_of_error():
 def reset_true(x):
     r, p, _ = euler_zyx_from_rot(quat_to_rot(x[3:7]))
     y = np.array(x, float)
+    y[-1] = x[-1] + x[2]  # the new node's global down
     y[0:3] = 0
     y[3:7] = quat_from_rot(rot_from_euler_zyx(r, p, 0.0))
+    y[-5:-1] = y[3:7]  # the new keyframe's R_NBr
     return y
 
 
-def boxminus(y, x):
-    d = np.zeros(14 if y.size == 15 else 20)
+def boxminus(y, x, n):
+    nm = 20 if x.size == 27 else 14
+    d = np.zeros(n)
     d[0:3] = y[0:3] - x[0:3]
     d[3:6] = so3_log(quat_to_rot(x[3:7]).T @ quat_to_rot(y[3:7]))
     d[6:9] = y[7:10] - x[7:10]
     d[9:12] = y[10:13] - x[10:13]
     d[12:14] = y[13:15] - x[13:15]
-    if d.size == 20:
+    if nm == 20:
         d[14:17] = so3_log(quat_to_rot(x[15:19]).T @ quat_to_rot(y[15:19]))
         d[17:20] = y[19:22] - x[19:22]
+    if n > nm:
+        d[nm:nm + 3] = so3_log(quat_to_rot(x[-5:-1]).T @ quat_to_rot(y[-5:-1]))
+        d[nm + 3] = y[-1] - x[-1]
     return d
 
 
-@pytest.mark.parametrize("ext", [False, True])
-def test_reset_jacobian_N(ext):
-    n = 20 if ext else 14
+@pytest.mark.parametrize("ext,clone", [(False, False), (True, False), (False, True), (True, True)])
+def test_reset_jacobian_N(ext, clone):
+    _, n = dims(ext, clone)
     worst = 0.0
-    for _ in range(N_STATES):
+    for _ in range(N_STATES // 2):
         x = random_state(rng, ext)
         x0 = reset_true(x)
         N = reset.reset_jacobian(x, n)
-        N_fd = num_jac(lambda e: boxminus(reset_true(boxplus(x, e)), x0), n)
+        N_fd = num_jac(lambda e: boxminus(reset_true(boxplus(x, e)), x0, n), n)
         worst = max(worst, rel_err(N, N_fd))
     assert worst < 1e-5, worst
 

@@ -11,6 +11,8 @@ import sys
 # (command, module, one-line help). Add a command by adding a line here.
 COMMANDS: list[tuple[str, str, str]] = [
     ("simulate", "tools.sim.command", "simulate an indoor flight and write it as a ROS 2 bag with truth"),
+    ("run", "tools.run", "run the front end (relative MEKF) over a recording; --vo synthetic draws VO from the truth"),
+    ("consistency", "tools.consistency", "Monte Carlo NEES of the relative MEKF over simulated flights (plot with chi-square bounds)"),
     ("optimize", "tools.optimize", "optimise a saved map or a g2o pose graph offline (chordal init + LM)"),
     ("euroc-drag", "tools.euroc_drag", "fit the rotor-drag coefficient mu/m on EuRoC IMU + motion-capture data"),
     ("view", "tools.viewer", "serve a map or run in the browser (viser) and send operator goals"),

@@ -101,41 +101,63 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
     Bs[0, 0] = -1.0; Bs[1, 1] = -1.0; Bs[2, 2] = -1.0
     Bs[3, 1] = vz; Bs[3, 2] = -vy; Bs[4, 0] = -vz; Bs[4, 2] = vx; Bs[5, 0] = vy; Bs[5, 1] = -vx
     Bs[5, 3] = -1.0
-    # Phi = I + E, E = A dt + (A dt)^2/2 + (A dt)^3/6, nonzero in rows 0..8, columns 0..11
-    A12 = np.zeros((12, 12))
+    # Phi = I + E, E = A dt + (A dt)^2/2 + (A dt)^3/6. A (hence E) is nonzero only in rows 0..8 and
+    # columns 3..11 (As[i, j] = A[i, j + 3]); with Ad = As dt, powers are As-block products.
+    Ad = As * dt
+    Ad2 = np.zeros((9, 9))  # (A dt)^2 block: sum over k in 3..8 of A[i, k] A[k, j + 3]
     for i in range(9):
-        for j in range(9):
-            A12[i, j + 3] = As[i, j] * dt
-    A2 = A12 @ A12
-    E = A12 + 0.5 * A2 + (A2 @ A12) / 6.0
-    E9 = E[0:9, :].copy()  # 9 x 12
-    E9T = E9.T.copy()
-    # Qc = gamma (B G B^T + Q): nonzero block 3..8 plus the diagonal
-    Qc = np.zeros((n, n))
+        for k in range(6):
+            a = Ad[i, k]
+            if a != 0.0:
+                for j in range(9):
+                    Ad2[i, j] += a * Ad[k + 3, j]
+    E = Ad + 0.5 * Ad2
+    for i in range(9):
+        for k in range(6):
+            a = Ad2[i, k]
+            if a != 0.0:
+                for j in range(9):
+                    E[i, j] += a * Ad[k + 3, j] / 6.0
+    # Qc = gamma (B G B^T + Q): block 3..8 plus the diagonal
+    Qb = np.zeros((6, 6))
     for i in range(6):
         for j in range(6):
             s = 0.0
             for k in range(4):
                 s += Bs[i, k] * Gd[k] * Bs[j, k]
-            Qc[i + 3, j + 3] = gam * s
+            Qb[i, j] = gam * s
+    # P <- Phi P Phi^T + dt/2 (Phi Qc Phi^T + Qc), Phi M Phi^T = M + E M + (E M)^T + E M E^T,
+    # accumulated for M = P + dt/2 Qc, plus dt/2 Qc once more.
+    h = 0.5 * dt
+    M = P.copy()
+    for i in range(6):
+        for j in range(6):
+            M[i + 3, j + 3] += h * Qb[i, j]
     for i in range(n):
-        Qc[i, i] += gam * Qd[i]
-    # Phi M Phi^T = M + E M + (E M)^T + E M E^T, with M = P and M = Qc
-    Pn = P + 0.5 * dt * Qc
-    for M, w in ((P, 1.0), (Qc, 0.5 * dt)):
-        EM = E9 @ np.ascontiguousarray(M[0:12, :])  # 9 x n
-        EME = np.ascontiguousarray(EM[:, 0:12]) @ E9T  # 9 x 9
-        for i in range(9):
-            for j in range(n):
-                Pn[i, j] += w * EM[i, j]
-                Pn[j, i] += w * EM[i, j]
-        for i in range(9):
-            for j in range(9):
-                Pn[i, j] += w * EME[i, j]
-    # add Phi Qc Phi^T's identity part (Qc itself) once more: dt/2 (Phi Qc Phi^T + Qc)
-    for i in range(n):
+        M[i, i] += h * gam * Qd[i]
+    EM = np.zeros((9, n))  # E (9 x cols 3..11) times M rows 3..11
+    for i in range(9):
+        for k in range(9):
+            a = E[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    EM[i, j] += a * M[k + 3, j]
+    Pn = M.copy()
+    for i in range(9):
         for j in range(n):
-            Pn[i, j] += 0.5 * dt * Qc[i, j]
+            Pn[i, j] += EM[i, j]
+            Pn[j, i] += EM[i, j]
+    for i in range(9):
+        for j in range(9):
+            s = 0.0
+            for k in range(9):
+                s += EM[i, k + 3] * E[j, k]
+            Pn[i, j] += s
+    for i in range(6):
+        for j in range(6):
+            Pn[i + 3, j + 3] += h * Qb[i, j]
+    for i in range(n):
+        Pn[i, i] += h * gam * Qd[i]
     for i in range(n):
         for j in range(i, n):
             v = 0.5 * (Pn[i, j] + Pn[j, i])
@@ -180,13 +202,14 @@ def _inject(x, dx):
         x[i] += dx[i - 1]
     _qright(x, 3, dx[3], dx[4], dx[5])
     nm = 14
-    if x.size == 26:  # extrinsics
+    if x.size == 27:  # extrinsics
         nm = 20
         _qright(x, 15, dx[14], dx[15], dx[16])
         for i in range(19, 22):
             x[i] += dx[i - 2]
-    if dx.size > nm:  # keyframe attitude clone -> q_NBr (the last four numbers)
-        _qright(x, x.size - 4, dx[nm], dx[nm + 1], dx[nm + 2])
+    if dx.size > nm:  # keyframe clones -> q_NBr (x[-5:-1]) and d_node (x[-1])
+        _qright(x, x.size - 5, dx[nm], dx[nm + 1], dx[nm + 2])
+        x[x.size - 1] += dx[nm + 3]
 
 
 @njit(cache=True)
@@ -216,7 +239,13 @@ def kalman_update(x, P, r, H, R, gate):
     """
     n = P.shape[0]
     m = r.size
-    HP = H @ P  # m x n
+    HP = np.zeros((m, n))
+    for i in range(m):
+        for k in range(n):
+            a = H[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    HP[i, j] += a * P[k, j]
     S = np.empty((m, m))
     for i in range(m):
         for j in range(m):
@@ -238,31 +267,67 @@ def kalman_update(x, P, r, H, R, gate):
             d2 += r[i] * Si[i, j] * r[j]
     if not np.isfinite(d2) or d2 > gate:
         return False, d2
-    K = HP.T @ Si  # n x m  (P H^T S^-1)
-    M = P - K @ HP
-    MHt = M @ H.T
-    KR = K @ R
-    Pn = M - MHt @ K.T + KR @ K.T
+    K = np.zeros((n, m))  # P H^T S^-1
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for k in range(m):
+                s += HP[k, i] * Si[k, j]
+            K[i, j] = s
+    M = P.copy()
+    for i in range(n):
+        for k in range(m):
+            a = K[i, k]
+            for j in range(n):
+                M[i, j] -= a * HP[k, j]
+    MHt = np.zeros((n, m))
+    for i in range(n):
+        for k in range(m):
+            s = 0.0
+            for j in range(n):
+                s += M[i, j] * H[k, j]
+            MHt[i, k] = s
+    KR = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            s = 0.0
+            for k in range(m):
+                s += K[i, k] * R[k, j]
+            KR[i, j] = s
     for i in range(n):
         for j in range(i, n):
-            v = 0.5 * (Pn[i, j] + Pn[j, i])
+            s = M[i, j]
+            t = M[j, i]
+            for k in range(m):
+                s += -MHt[i, k] * K[j, k] + KR[i, k] * K[j, k]
+                t += -MHt[j, k] * K[i, k] + KR[j, k] * K[i, k]
+            v = 0.5 * (s + t)
             P[i, j] = v
             P[j, i] = v
-    _inject(x, K @ r)
+    dx = np.zeros(n)
+    for i in range(n):
+        s = 0.0
+        for k in range(m):
+            s += K[i, k] * r[k]
+        dx[i] = s
+    _inject(x, dx)
     return True, d2
 
 
 @njit(cache=True)
-def sonar_update(x, P, z, d_node, prm):
+def sonar_update(x, P, z, prm):
     """Twin of measurements.sonar + kalman_update. Returns a status code."""
     n = P.shape[0]
     R = _rot(x[3:7])
     c = R[2, 2]
     if c < prm[MINCOS]:
         return SKIPPED
-    alt = -(x[2] + d_node)
+    alt = -(x[2] + x[x.size - 1])
     H = np.zeros((1, n))
     H[0, 2] = -1.0 / c
+    nm = 20 if x.size == 27 else 14
+    if n > nm:
+        H[0, nm + 3] = -1.0 / c
     k = alt / (c * c)
     # r3^T [e3]x = [R[2,1], -R[2,0], 0]
     H[0, 3] = k * R[2, 1]
@@ -288,7 +353,7 @@ def accel_update(x, P, ax, ay, prm):
 
 
 @njit(cache=True)
-def process_intervals(k0, k1, x, P, d_node, imu_t, imu_u, cap, son_t, son_z, son_first, son_count,
+def process_intervals(k0, k1, x, P, imu_t, imu_u, cap, son_t, son_z, son_first, son_count,
                       son_status, son_cap, acc_status, snap_x, snap_P, son_counts, acc_counts, prm, Qd, Gd):
     """Process IMU intervals k0..k1 (global indices, slot = k % cap) from the state at t_{k0-1}.
 
@@ -331,7 +396,7 @@ def process_intervals(k0, k1, x, P, d_node, imu_t, imu_u, cap, son_t, son_z, son
             t = max(t, ts)
             st = SKIPPED
             if prm[USESON] > 0:
-                st = sonar_update(x, P, son_z[s], d_node, prm)
+                st = sonar_update(x, P, son_z[s], prm)
             if son_status[s] != PENDING:
                 son_counts[son_status[s]] -= 1
             son_status[s] = st

@@ -15,7 +15,8 @@ Event handling (causal and deterministic):
 Bad input never raises: it is counted in ``counts`` (a Counter, keys below) and logged once per kind.
 Keys: imu_nonfinite, imu_time_not_increasing, imu_gap_bridged, sonar_nonfinite, sonar_out_of_range,
 sonar_late, sonar_out_of_order, sonar_overflow, vo_nonfinite, vo_bad_covariance, vo_wrong_node,
-vo_out_of_order, vo_too_old, vo_same_interval, vo_gated, vo_accepted, cov_repaired.
+vo_out_of_order, vo_too_old, vo_same_interval, vo_gated, cov_repaired; and (not warnings)
+vo_accepted (updates applied) and vo_replayed (results applied through the history).
 Gate results of sonar and accelerometer updates are in ``sonar_counts`` / ``accel_counts``
 (index ``fast.ACCEPTED``, ``fast.GATED``, ``fast.SKIPPED``).
 """
@@ -106,12 +107,12 @@ class _NumpyOps:
         x[:], P[:] = xn, Pn
         return fast.ACCEPTED if ok else fast.GATED
 
-    def sonar(self, x, P, z, d_node):
+    def sonar(self, x, P, z):
         from shared.geometry import quat_to_rot
 
         if quat_to_rot(x[3:7])[2, 2] < self.prm[fast.MINCOS]:
             return fast.SKIPPED
-        r, H, R = measurements.sonar(x, z, d_node, self.prm[fast.SONVAR], P.shape[0])
+        r, H, R = measurements.sonar(x, z, self.prm[fast.SONVAR], P.shape[0])
         return self._apply(x, P, r, H, R, self.prm[fast.GATE1])
 
     def accel(self, x, P, ax, ay):
@@ -127,8 +128,8 @@ class _FastOps:
     def propagate(self, x, P, t0, t1, ta, ua, tb, ub):
         fast.propagate(x, P, t0, t1, ta, ua, tb, ub, self.prm, self.Qd, self.Gd)
 
-    def sonar(self, x, P, z, d_node):
-        return fast.sonar_update(x, P, z, d_node, self.prm)
+    def sonar(self, x, P, z):
+        return fast.sonar_update(x, P, z, self.prm)
 
     def accel(self, x, P, ax, ay):
         return fast.accel_update(x, P, ax, ay, self.prm)
@@ -155,7 +156,8 @@ class RelativeMekf:
         cap = int(math.ceil(cfg.history_s * vehicle.imu.rate_hz * 1.5)) + 8
         self.hist = History(cap, self.nx, self.n)
         self.node = 0
-        self.d_node = d_node0
+        self._d_known = d_node0 is not None
+        self._d0 = 0.0 if d_node0 is None else float(d_node0)
         self.nodes: list[NodeInfo] = []
         self.counts: Counter = Counter()
         self.sonar_counts = np.zeros(4, dtype=np.int64)
@@ -175,11 +177,10 @@ class RelativeMekf:
     def _complete_x0(self, x0) -> np.ndarray:
         """Accept x0 with or without the trailing q_NBr (then the initial roll/pitch)."""
         x0 = np.array(x0, dtype=float)
-        if x0.size == self.nx - 4:
-            r, p, _ = euler_zyx_from_quat(x0[3:7])
-            x0 = np.concatenate([x0, quat_from_euler_zyx(r, p, 0.0)])
+        if x0.size == self.nx - 5:
+            x0 = np.concatenate([x0, [0, 0, 0, 1.0, 0.0]])  # q_NBr, d_node: set at the first sample
         if x0.size != self.nx:
-            raise ValueError(f"x0 has {x0.size} numbers, expected {self.nx - 4} or {self.nx}")
+            raise ValueError(f"x0 has {x0.size} numbers, expected {self.nx - 5} or {self.nx}")
         return x0
 
     def set_initial_state(self, x0) -> None:
@@ -193,7 +194,12 @@ class RelativeMekf:
         """The current keyframe's roll/pitch rotation used by the VO model."""
         from shared.geometry import quat_to_rot
 
-        return quat_to_rot(self.x[-4:])
+        return quat_to_rot(self.x[-5:-1])
+
+    @property
+    def d_node(self) -> float | None:
+        """Global down of the current node's origin (floor at 0), None before it is known."""
+        return float(self.x[-1]) if self._d_known else None
 
     def _default_P0(self) -> np.ndarray:
         c = self.cfg
@@ -204,11 +210,12 @@ class RelativeMekf:
         P = np.diag(np.square(d))
         if self.n > len(d):  # clone of the initial attitude error: node 0's R_NBr is the initial estimate
             m = len(d)
-            P = np.pad(P, (0, 3))
+            P = np.pad(P, (0, 4))
             Pi = np.diag([1.0, 1.0, 0.0])  # the roll/pitch part of the attitude error (near level)
-            P[m:, m:] = Pi @ P[3:6, 3:6] @ Pi
-            P[m:, 3:6] = Pi @ P[3:6, 3:6]
-            P[3:6, m:] = P[3:6, 3:6] @ Pi
+            P[3:6, m:m + 3] = P[3:6, 3:6] @ Pi
+            P[m:m + 3, 3:6] = Pi @ P[3:6, 3:6]
+            P[m:m + 3, m:m + 3] = Pi @ P[3:6, 3:6] @ Pi
+            P[m + 3, m + 3] = 1e-12  # node 0's down: given (d_node0) or set by the first sonar range
         return P
 
     def _warn(self, key: str, msg: str) -> None:
@@ -267,7 +274,7 @@ class RelativeMekf:
     # ------------------------------------------------------------------ inputs
     def on_imu(self, s: ImuSample) -> None:
         g, a = s.gyro, s.accel
-        if not all(math.isfinite(v) for v in (*g, *a)):
+        if not math.isfinite(g[0] + g[1] + g[2] + a[0] + a[1] + a[2]):  # NaN/inf propagate through a sum
             self._warn("imu_nonfinite", f"IMU sample at t={s.t:.6f} has NaN/inf values; dropped")
             return
         h = self.hist
@@ -301,7 +308,8 @@ class RelativeMekf:
             self._done = k
         elif k - self._done >= h.cap // 2:
             self.flush()
-        h.forget_vo_before(h.oldest_restorable())
+        if h.vo_interval and not k & 63:
+            h.forget_vo_before(h.oldest_restorable())
 
     def flush(self, upto: int | None = None) -> None:
         """Process every stored IMU interval not yet processed (up to ``upto``). Inputs are
@@ -342,7 +350,8 @@ class RelativeMekf:
                 ext = dict(q_BC_xyzw=self.vehicle.camera.q_BC_xyzw, p_BC=self.vehicle.camera.p_BC)
             self.x = make_state(q_NB_xyzw=quat_from_euler_zyx(roll, pitch, 0.0), **ext)
         r, p, _ = euler_zyx_from_quat(self.x[3:7])
-        self.x[-4:] = quat_from_euler_zyx(r, p, 0.0)  # node 0's R_NBr: the initial roll/pitch
+        self.x[-5:-1] = quat_from_euler_zyx(r, p, 0.0)  # node 0's R_NBr: the initial roll/pitch
+        self.x[-1] = self._d0
         h.k = 0
         self._done = 0
         h.imu_t[0] = s.t
@@ -377,7 +386,13 @@ class RelativeMekf:
             from shared.geometry import quat_to_rot
 
             self.flush()
-            self.d_node = -(s.range * quat_to_rot(self.x[3:7])[2, 2]) - float(self.x[2])
+            d = -(s.range * quat_to_rot(self.x[3:7])[2, 2]) - float(self.x[2])
+            self._d_known = True
+            h.snap_x[:, -1] = d  # every held snapshot (replays restore them)
+            self.x[-1] = d
+            if self.n > self.n_model:
+                nd = self.n_model + 3
+                h.snap_P[:, nd, nd] = self.P[nd, nd] = self.vehicle.sonar.noise_std ** 2
             self._last_son_t = s.t
             return
         t_cur = self.t if self.initialised else -math.inf
@@ -400,7 +415,7 @@ class RelativeMekf:
             b = h.slot(h.k)
             h.son_count[b] += 1
             self._pending_son = h.son_n
-            st = self.ops.sonar(self.x, self.P, s.range, self.d_node) if self.cfg.use_sonar else fast.SKIPPED
+            st = self.ops.sonar(self.x, self.P, s.range) if self.cfg.use_sonar else fast.SKIPPED
             h.son_status[j] = st
             self.sonar_counts[st] += 1
             h.snap_x[b], h.snap_P[b] = self.x, self.P
@@ -442,6 +457,17 @@ class RelativeMekf:
             self._pending_vo.append(vo)
             return
         k0 = h.interval_of(vo.t_img)
+        if k0 is None and h.oldest_restorable() == 1 and abs(vo.t_img - h.imu_t[0]) <= 1e-9:
+            # an image taken exactly at the first IMU sample: apply it to the initial state
+            self._last_vo_t = vo.t_img
+            self.counts["vo_replayed"] += 1
+            self.x[:], self.P[:] = h.snap_x[0], h.snap_P[0]
+            h.vo_interval[0] = vo
+            self._apply_vo(vo)
+            h.snap_x[0], h.snap_P[0] = self.x, self.P
+            if h.k >= 1:
+                self._process_range(1, h.k)
+            return
         if k0 is None:
             self._warn("vo_too_old", f"VO result for t={vo.t_img:.6f} is older than the history "
                        f"({self.cfg.history_s} s); dropped")
@@ -450,6 +476,7 @@ class RelativeMekf:
             self._warn("vo_same_interval", f"second VO result in one IMU interval (t={vo.t_img:.6f}); dropped")
             return
         self._last_vo_t = vo.t_img
+        self.counts["vo_replayed"] += 1
         k_now = h.k
         b = h.slot(k0 - 1)
         self.x[:] = h.snap_x[b]
@@ -461,13 +488,12 @@ class RelativeMekf:
     # ------------------------------------------------------------------ processing
     def _process_range(self, k0: int, k1: int) -> None:
         h = self.hist
-        d = 0.0 if self.d_node is None else self.d_node
         prm = self.prm
-        if self.d_node is None:
+        if not self._d_known:
             prm = prm.copy()
             prm[fast.USESON] = 0.0
         if isinstance(self.ops, _FastOps):
-            fast.process_intervals(k0, k1, self.x, self.P, d, h.imu_t, h.imu_u, h.cap, h.son_t, h.son_z,
+            fast.process_intervals(k0, k1, self.x, self.P, h.imu_t, h.imu_u, h.cap, h.son_t, h.son_z,
                                    h.son_first, h.son_count, h.son_status, h.son_cap, h.acc_status,
                                    h.snap_x, h.snap_P, self.sonar_counts, self.accel_counts, prm,
                                    self.ops.Qd, self.ops.Gd)
@@ -493,7 +519,9 @@ class RelativeMekf:
                   for j in range(h.son_first[b], h.son_first[b] + h.son_count[b])]
         if vo is not None:
             events.append((vo.t_img, 1, -1))
-        events.sort(key=lambda e: (e[0], e[1]))
+        # ties: sonar before VO inside the interval; at t_k itself the VO goes first, as on time
+        # (a result there arrived before sample k; a sonar stamped t_k arrives after it)
+        events.sort(key=lambda e: (e[0], e[1] if e[0] < tb else -e[1]))
         events.append((tb, 2, -1))  # sentinel: the end of the interval
         t = ta
         done_accel = False
@@ -513,8 +541,8 @@ class RelativeMekf:
             t = max(t, ts)
             if kind == 0:
                 st = fast.SKIPPED
-                if self.cfg.use_sonar and self.d_node is not None:
-                    st = ops.sonar(x, P, h.son_z[s], self.d_node)
+                if self.cfg.use_sonar and self._d_known:
+                    st = ops.sonar(x, P, h.son_z[s])
                 if h.son_status[s] != fast.PENDING:
                     self.sonar_counts[h.son_status[s]] -= 1
                 h.son_status[s] = st
@@ -557,8 +585,6 @@ class RelativeMekf:
         x[:], P[:] = xn, Pn
         for gid, (g, gy) in list(self.goals.items()):
             self.goals[gid] = reexpress_goal(g, gy, trans, yaw)
-        if self.d_node is not None:
-            self.d_node += float(trans[2])
         self.node += 1
         r, p, _ = euler_zyx_from_quat(x[3:7])
         self.nodes.append(NodeInfo(self.node, float(t_img), float(r), float(p)))

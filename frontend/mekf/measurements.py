@@ -9,24 +9,27 @@ from __future__ import annotations
 import numpy as np
 
 from shared.geometry import quat_to_rot, se3, se3_adjoint, se3_inv, se3_log, skew
-from frontend.mekf.state import EBA, EP, EPC, ETH, ETHC, XBA, XP, XPC, XQ, XQC, XV, has_ext, model_dim
+from frontend.mekf.state import EBA, EP, EPC, ETH, ETHC, XBA, XD, XP, XPC, XQ, XQC, XQR, XV, has_ext, model_dim
 
 __all__ = ["sonar", "accel_xy", "vo_predict", "vo_full", "vo_split"]
 
 
-def sonar(x, z_range: float, d_node: float, var: float, n: int):
-    """Sonar range along body +z to a flat floor at global down 0.
+def sonar(x, z_range: float, var: float, n: int):
+    """Sonar range along body +z to a flat floor at global down 0; ``d_node = x[-1]``.
 
     altitude = -(p_z + d_node);  h = altitude / (R_NB)_zz  (tilted range axis; paper eq. 32 without tilt).
     """
     R = quat_to_rot(x[XQ])
     c = R[2, 2]
-    alt = -(x[2] + d_node)
+    alt = -(x[2] + x[XD])
     h = alt / c
     H = np.zeros((1, n))
     H[0, 2] = -1.0 / c
     # (R Exp(dth))_zz ~= c - r3^T [e3]x dth,  r3 = third row of R
     H[0, ETH] = alt / (c * c) * (R[2, :] @ skew([0.0, 0.0, 1.0]))
+    nm = model_dim(x)
+    if n > nm:
+        H[0, nm + 3] = -1.0 / c  # node-down clone
     return np.array([z_range - h]), H, np.array([[var]])
 
 
@@ -44,7 +47,7 @@ def vo_predict(x, T_BC_fixed):
     ``R_NBr`` is the state's last quaternion (the keyframe's roll and pitch)."""
     T_BC = se3(quat_to_rot(x[XQC]), x[XPC]) if has_ext(x) else T_BC_fixed
     T_NB = se3(quat_to_rot(x[XQ]), x[XP])
-    T_NCr = se3(quat_to_rot(x[-4:]), np.zeros(3)) @ T_BC
+    T_NCr = se3(quat_to_rot(x[XQR]), np.zeros(3)) @ T_BC
     return se3_inv(T_NCr) @ T_NB @ T_BC, T_BC
 
 

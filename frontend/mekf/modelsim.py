@@ -139,17 +139,21 @@ def merge_events(flight: Flight, vo) -> list:
     return ev
 
 
-def initial_state(flight: Flight, P0: np.ndarray, rng: np.random.Generator | None):
+def initial_state(flight: Flight, P0: np.ndarray, rng: np.random.Generator | None, camera=None):
     """Filter x0 = the truth at t=0 in node 0 (yaw 0), perturbed by a draw from P0 on attitude
-    (roll/pitch), velocity and biases (``rng`` None: no perturbation)."""
+    (roll/pitch), velocity and biases (``rng`` None: no perturbation); with ``camera`` (a
+    CameraConfig) the true extrinsics are included."""
     from frontend.mekf.state import make_state
 
     R_rel = rot_z(-np.arctan2(flight.R_WB[0, 1, 0], flight.R_WB[0, 0, 0])) @ flight.R_WB[0]
-    e = np.zeros(P0.shape[0]) if rng is None else np.linalg.cholesky(P0) @ rng.normal(size=P0.shape[0])
+    P0 = P0[:14, :14]
+    e = np.zeros(14) if rng is None else np.linalg.cholesky(P0) @ rng.normal(size=14)
     e[0:3] = 0.0
     R_hat = R_rel @ so3_exp(-e[3:6])
     return make_state(q_NB_xyzw=quat_from_rot(R_hat), v_B=flight.v_B[0] - e[6:9],
-                      b_g=flight.b_g[0] - e[9:12], b_a=flight.b_a[0] - e[12:14])
+                      b_g=flight.b_g[0] - e[9:12], b_a=flight.b_a[0] - e[12:14],
+                      q_BC_xyzw=None if camera is None else camera.q_BC_xyzw,
+                      p_BC=None if camera is None else camera.p_BC)
 
 
 __all__ += ["initial_state"]

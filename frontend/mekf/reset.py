@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx
-from frontend.mekf.state import EP, ETH, XP, XQ, model_dim
+from frontend.mekf.state import EP, ETH, XD, XP, XQ, XQR, model_dim
 
 __all__ = ["edge_jacobian", "edge_from_state", "reset_jacobian", "reset_jacobian_model", "reset_state", "reset"]
 
@@ -33,7 +33,9 @@ def reset_jacobian(x, n: int) -> np.ndarray:
     N = np.zeros((n, n))
     N[:nm, :nm] = reset_jacobian_model(x, nm)
     if n > nm:
-        N[nm:nm + 3, :nm] = N[ETH, :nm]
+        N[nm:nm + 3, :nm] = N[ETH, :nm]  # new R_NBr error = the reset attitude error
+        N[nm + 3, nm + 3] = 1.0  # new node down = old node down + p_z
+        N[nm + 3, 2] = 1.0
     return N
 
 
@@ -49,12 +51,14 @@ def reset_jacobian_model(x, n: int) -> np.ndarray:
 
 
 def reset_state(x) -> np.ndarray:
-    """``p_NB <- 0``, ``q_NB <- q(phi, theta, 0)`` (roll and pitch kept, paper eqs 42-47)."""
+    """``p_NB <- 0``, ``q_NB <- q(phi, theta, 0)`` (roll and pitch kept, paper eqs 42-47);
+    ``R_NBr <- q(phi, theta, 0)``, ``d_node <- d_node + p_z``."""
     phi, theta, _ = euler_zyx_from_quat(x[XQ])
     xn = np.array(x, dtype=float)
+    xn[XD] = x[XD] + x[2]  # the new node origin's global down
     xn[XP] = 0.0
     xn[XQ] = quat_from_euler_zyx(phi, theta, 0.0)
-    xn[-4:] = xn[XQ]  # the new keyframe's roll and pitch (R_NBr)
+    xn[XQR] = xn[XQ]  # the new keyframe's roll and pitch (R_NBr)
     return xn
 
 

@@ -104,12 +104,14 @@ def match(desc_ref: np.ndarray, desc_cur: np.ndarray, cfg: VoConfig, matcher,
 
 
 def track_klt(gray_ref: np.ndarray, gray_cur: np.ndarray, uv_ref: np.ndarray, uv_init: np.ndarray,
-              cfg: VoConfig) -> tuple[np.ndarray, np.ndarray]:
+              cfg: VoConfig, levels: int | None = None, max_shift: float | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel positions in ``gray_cur`` of the patches at ``uv_ref`` in ``gray_ref`` (pyramidal
     Lucas-Kanade started at ``uv_init``, e.g. the pixels predicted by a pose).
 
     uv_ref, uv_init: (N, 2) px. Returns ``(uv_cur (N, 2) float64, ok (N,) bool)``; ``ok`` is False
-    where LK failed or moved more than ``klt_max_shift_px`` from ``uv_init``.
+    where LK failed or moved more than ``max_shift`` (default ``klt_max_shift_px``) from ``uv_init``.
+    ``levels`` overrides ``klt_levels`` (pyramid levels above full resolution).
     """
     n = uv_ref.shape[0]
     if n == 0:
@@ -118,9 +120,10 @@ def track_klt(gray_ref: np.ndarray, gray_cur: np.ndarray, uv_ref: np.ndarray, uv
     p1 = np.ascontiguousarray(uv_init, np.float32).reshape(-1, 1, 2).copy()
     win = (cfg.klt_window, cfg.klt_window)
     p1, status, _ = cv2.calcOpticalFlowPyrLK(
-        gray_ref, gray_cur, p0, p1, winSize=win, maxLevel=cfg.klt_levels,
+        gray_ref, gray_cur, p0, p1, winSize=win, maxLevel=cfg.klt_levels if levels is None else levels,
         criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.01),
         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     uv = p1.reshape(-1, 2).astype(np.float64)
-    ok = status.reshape(-1).astype(bool) & (np.linalg.norm(uv - uv_init, axis=1) <= cfg.klt_max_shift_px)
+    gate = cfg.klt_max_shift_px if max_shift is None else max_shift
+    ok = status.reshape(-1).astype(bool) & (np.linalg.norm(uv - uv_init, axis=1) <= gate)
     return uv, ok

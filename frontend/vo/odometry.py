@@ -3,11 +3,14 @@
 Recipe for one image (:meth:`KeyframeVO.process_arrays`):
 1. reject bad input: out-of-order time, then the image checks (dark, overexposed, blank,
    textureless, blurred, missing depth) -> no estimate, a counted reason;
-2. ORB features of the image; the first usable image becomes keyframe 0;
-3. match the keyframe's features (which have depth) to the image, gated by the prior pose's
-   predicted pixels when a prior is given;
-4. PnP + RANSAC (:mod:`.pnp`), then robust Gauss-Newton on reprojection and depth residuals with
-   a covariance (:mod:`.refine`); sanity checks (inliers, covariance size, jump size);
+2. the first usable image becomes keyframe 0 (its ORB features with good depth);
+3. with a prior (the filter's predicted T_CrC): track every keyframe feature by pyramidal
+   Lucas-Kanade from the pixel the prior predicts, then RANSAC PnP on the tracks (no ORB on this
+   image at all: the fast path). Without a prior, or if that fails: ORB features of the image,
+   matched to the keyframe's (gated by the prior's predicted pixels when there is one), PnP +
+   RANSAC, then every keyframe feature tracked (LK) from the pixel that pose predicts;
+4. robust Gauss-Newton on the tracks' reprojection and depth residuals with a covariance
+   (:mod:`.refine`); sanity checks (inliers, covariance size, jump size);
 5. keyframe policy: a new keyframe (this image) when the motion from the keyframe passes
    ``kf_translation`` / ``kf_rotation`` or tracking gets weak (inliers or overlap below
    thresholds). The estimate returned is still relative to the old keyframe (it is the edge).
@@ -15,9 +18,8 @@ Recipe for one image (:meth:`KeyframeVO.process_arrays`):
    new keyframe at once: ``T_CrC=None``, ``new_keyframe=True``, ``failure=<reason>``; the filter
    keeps the relative pose from the IMU for that edge.
 
-The prior (the filter's predicted T_CrC) is used only to gate matches and seed the pose search,
-never as a measurement, so the filter can fuse the VO result without counting its own
-prediction twice.
+The prior is used only to find correspondences and seed the pose search, never as a
+measurement, so the filter can fuse the VO result without counting its own prediction twice.
 """
 
 from __future__ import annotations
@@ -110,14 +112,26 @@ class KeyframeVO:
         reason = quality.check_image(gray, depth_m, self.cfg)
         if reason is not None:
             return self._fail(t, reason)
-        feats = detect(gray, self._orb, self.cfg)
-        if len(feats) < self.cfg.min_matches:
-            return self._fail(t, quality.FEW_FEATURES)
         if self.keyframe is None:
+            feats = detect(gray, self._orb, self.cfg)
+            if len(feats) < self.cfg.min_matches:
+                return self._fail(t, quality.FEW_FEATURES)
             return self._start_keyframe(t, feats, rgb, depth_m, gray, None)
 
         kf = self.keyframe
-        est, reason, info = self._estimate(kf, feats, gray, depth_m, T_CrC_prior)
+        feats = None
+        est = None
+        if T_CrC_prior is not None and self.cfg.prior_tracking:
+            # fast path: track the keyframe features straight from the pixels the prior predicts
+            est, reason, info = self._estimate_from_prior(kf, gray, depth_m, np.asarray(T_CrC_prior, float))
+            if est is not None:
+                info["path"] = "prior"
+        if est is None:
+            feats = detect(gray, self._orb, self.cfg)
+            if len(feats) < self.cfg.min_matches:
+                return self._fail(t, quality.FEW_FEATURES)
+            est, reason, info = self._estimate(kf, feats, gray, depth_m, T_CrC_prior)
+            info["path"] = "orb"
         if est is None:
             # lost: this (good) image becomes the new keyframe so tracking resumes from it
             return self._start_keyframe(t, feats, rgb, depth_m, gray, reason, info)
@@ -128,6 +142,8 @@ class KeyframeVO:
                    or n_inl < self.cfg.kf_min_inliers or overlap < self.cfg.kf_min_overlap)
         new_kf = False
         if want_kf:
+            if feats is None:
+                feats = detect(gray, self._orb, self.cfg)
             nk = make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg)
             if nk is not None:
                 self.keyframe, new_kf = nk, True
@@ -163,6 +179,11 @@ class KeyframeVO:
             res = self._refine(T0, kf, pairs[:, 0], uv, sig_uv, depth_m)
         if res is None:
             return None, quality.DEGENERATE, info
+        return self._check_estimate(kf, res, info)
+
+    def _check_estimate(self, kf: Keyframe, res, info):
+        """Sanity checks of a refined pose: enough inliers, a usable covariance, a plausible jump."""
+        cfg = self.cfg
         n_inl = int(res.inliers.sum())
         info.update(s2=res.s2, k_pixel=res.k_pixel)
         if n_inl < cfg.min_inliers:
@@ -175,7 +196,20 @@ class KeyframeVO:
         overlap = n_inl / max(len(kf), 1)
         return (res.T_CrC, res.cov, n_inl, overlap), None, info
 
-    def _track_klt(self, T0, kf: Keyframe, gray, depth_m, info):
+    def _estimate_from_prior(self, kf: Keyframe, gray, depth_m, T_prior):
+        """Like :meth:`_estimate`, without ORB: pyramidal LK of every keyframe feature from the
+        pixel the prior pose predicts (up to ``prior_gate_px`` away), RANSAC PnP on the tracks,
+        then the same refinement and checks."""
+        cfg = self.cfg
+        res = self._track_klt(T_prior, kf, gray, depth_m, {}, levels=cfg.prior_klt_levels,
+                              max_shift=cfg.prior_gate_px, ransac=True)
+        info: dict = {}
+        if res is None:
+            return None, quality.FEW_INLIERS, info
+        return self._check_estimate(kf, res, info)
+
+    def _track_klt(self, T0, kf: Keyframe, gray, depth_m, info, levels: int | None = None,
+                   max_shift: float | None = None, ransac: bool = False):
         """Every keyframe feature tracked (LK) from its keyframe patch to the pixel that the pose
         T0 predicts, then the pose refined on these tracks; None if too few tracks."""
         cfg = self.cfg
@@ -185,12 +219,17 @@ class KeyframeVO:
         with np.errstate(invalid="ignore"):
             vis = np.flatnonzero((uv_pred[:, 0] >= m) & (uv_pred[:, 0] < w - m)
                                  & (uv_pred[:, 1] >= m) & (uv_pred[:, 1] < h - m))
-        uv_k, ok = track_klt(kf.gray, gray, kf.feats.uv[vis], uv_pred[vis], cfg)
-        idx = vis[ok]
+        uv_k, ok = track_klt(kf.gray, gray, kf.feats.uv[vis], uv_pred[vis], cfg, levels, max_shift)
+        idx, uv_k = vis[ok], uv_k[ok]
         info["n_klt"] = int(idx.size)
         if idx.size < cfg.min_inliers:
             return None
-        res = self._refine(T0, kf, idx, uv_k[ok], np.full(idx.size, cfg.klt_pixel_sigma), depth_m, True)
+        if ransac:  # tracks started far from the truth may have slipped: keep a consistent set
+            T0, mask = pnp_ransac(kf.P_Cr[idx], uv_k, self.K, cfg, T0)
+            if T0 is None or mask.sum() < cfg.min_inliers or mask.sum() < cfg.min_inlier_ratio * idx.size:
+                return None
+            idx, uv_k = idx[mask], uv_k[mask]
+        res = self._refine(T0, kf, idx, uv_k, np.full(idx.size, cfg.klt_pixel_sigma), depth_m, True)
         if res is None or res.inliers.sum() < cfg.min_inliers:
             return None
         return res
@@ -207,6 +246,8 @@ class KeyframeVO:
         return refine_pose(T0, kf.P_Cr[i_kf], Sigma_P, uv, sig_uv, self.K, self.cfg, z_c, sz)
 
     def _start_keyframe(self, t, feats, rgb, depth_m, gray, reason, info=None) -> VoResult:
+        if feats is None:
+            feats = detect(gray, self._orb, self.cfg)
         nk = make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg)
         if reason is not None:
             self.counts[reason] += 1

@@ -4,11 +4,13 @@ Each check is a cheap statistic of the grey image or the depth image (a few mill
 640 x 480). Failure reasons are short strings, the same ones :class:`~frontend.vo.KeyframeVO`
 counts in ``KeyframeVO.counts``.
 
-Blur and texture are told apart by band-pass energies (std of the Laplacian) at two scales:
-- coarse ``L8``: at 1/8 resolution (three ``pyrDown``), the image's large-scale structure;
-- fine ``L2``: at 1/2 resolution (one ``pyrDown``, which also averages away most sensor noise).
+Blur and texture are told apart by band-pass energies at two scales: the std of the Laplacian
+and of the second differences along x and along y, each at 1/2 resolution (one ``pyrDown``,
+which also averages away most sensor noise: "fine") and at 1/8 resolution (three: "coarse").
 A texture-less image (flat wall, smooth gradient) has little energy even at the coarse scale;
-a blurred image keeps its coarse structure but loses the fine one, so ``L2 / L8`` drops.
+a blurred image keeps its coarse structure but loses the fine one, so ``fine / coarse`` drops,
+isotropically (defocus: the Laplacian) or along the motion (motion blur: x or y differences).
+The camera's pixel-noise energy (``image_noise_std``) is removed from the fine energies first.
 """
 
 from __future__ import annotations
@@ -41,25 +43,53 @@ REASONS = (DARK, OVEREXPOSED, BLANK, TEXTURELESS, BLURRED, MISSING_DEPTH, FEW_FE
            FEW_MATCHES, FEW_INLIERS, DEGENERATE, IMPLAUSIBLE, OUT_OF_ORDER)
 
 
-def image_stats(gray: np.ndarray, depth_m: np.ndarray, depth_min: float, depth_max: float) -> dict:
+def _std(img) -> float:
+    return float(cv2.meanStdDev(img)[1][0, 0])
+
+
+_OPS = (lambda g: cv2.Laplacian(g, cv2.CV_32F),
+        lambda g: cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=1),
+        lambda g: cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=1))
+
+
+def _noise_gains() -> np.ndarray:
+    """Std of each fine-scale operator's output per unit std of white pixel noise (measured once
+    on a fixed-seed noise image: pyrDown then the operator)."""
+    noise = np.random.default_rng(12345).normal(0.0, 1.0, (480, 640)).astype(np.float32)
+    g2 = cv2.pyrDown(noise)
+    return np.array([_std(op(g2)) for op in _OPS])
+
+
+_NOISE_GAINS = _noise_gains()
+
+
+def image_stats(gray: np.ndarray, depth_m: np.ndarray, depth_min: float, depth_max: float,
+                noise_std: float = 0.0) -> dict:
     """Statistics the checks use.
 
-    gray: HxW uint8. depth_m: HxW float32 metres, NaN (or <= 0) for holes.
-    Returns mean and std of grey (0-255), Laplacian std at 1/2 (``lap_fine``) and 1/8
-    (``lap_coarse``) resolution, and the fraction of depth pixels in [depth_min, depth_max].
+    gray: HxW uint8. depth_m: HxW float32 metres, NaN (or <= 0) for holes. noise_std: the
+    camera's pixel noise (grey levels), whose share of the fine-scale energy is removed first.
+    Returns mean and std of grey (0-255); ``lap_coarse``, the Laplacian std at 1/8 resolution;
+    ``sharpness``, the smallest fine / coarse energy ratio of the Laplacian and of the x and y
+    second differences; and ``depth_fraction``, the share of depth pixels in [depth_min, depth_max].
     """
     g2 = cv2.pyrDown(gray)
     g8 = cv2.pyrDown(cv2.pyrDown(g2))
     mean, std = cv2.meanStdDev(g2)
-    lap_fine = float(cv2.meanStdDev(cv2.Laplacian(g2, cv2.CV_16S))[1][0, 0])
-    lap_coarse = float(cv2.meanStdDev(cv2.Laplacian(g8, cv2.CV_16S))[1][0, 0])
+    ratios = []
+    lap_coarse = 0.0
+    for op, gain in zip(_OPS, _NOISE_GAINS):
+        fine, coarse = _std(op(g2)), _std(op(g8))
+        fine = np.sqrt(max(fine * fine - (gain * noise_std) ** 2, 0.0))
+        if not ratios:
+            lap_coarse = coarse
+        ratios.append(fine / max(coarse, 1e-6))
     d = depth_m[::4, ::4]
     with np.errstate(invalid="ignore"):
         valid = np.count_nonzero((d >= depth_min) & (d <= depth_max))
     return {
-        "mean": float(mean[0, 0]), "std": float(std[0, 0]),
-        "lap_fine": lap_fine, "lap_coarse": lap_coarse,
-        "depth_fraction": valid / d.size,
+        "mean": float(mean[0, 0]), "std": float(std[0, 0]), "lap_coarse": lap_coarse,
+        "sharpness": float(min(ratios)), "depth_fraction": valid / d.size,
     }
 
 
@@ -69,7 +99,7 @@ def check_image(gray: np.ndarray, depth_m: np.ndarray, cfg: VoConfig) -> str | N
     Order: dark, overexposed, blank, textureless, blurred, missing depth (an all-black image is
     "dark", an all-white one "overexposed", a flat grey one "blank").
     """
-    s = image_stats(gray, depth_m, cfg.depth_min, cfg.depth_max)
+    s = image_stats(gray, depth_m, cfg.depth_min, cfg.depth_max, cfg.image_noise_std)
     if s["mean"] < cfg.dark_mean:
         return DARK
     if s["mean"] > cfg.bright_mean:
@@ -78,7 +108,7 @@ def check_image(gray: np.ndarray, depth_m: np.ndarray, cfg: VoConfig) -> str | N
         return BLANK
     if s["lap_coarse"] < cfg.texture_min:
         return TEXTURELESS
-    if s["lap_fine"] < cfg.blur_ratio_min * s["lap_coarse"]:
+    if s["sharpness"] < cfg.blur_ratio_min:
         return BLURRED
     if s["depth_fraction"] < cfg.min_depth_fraction:
         return MISSING_DEPTH

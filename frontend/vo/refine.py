@@ -126,12 +126,14 @@ class _Problem:
             if lin is None:
                 return None
             r, J, _ = lin
-            e = np.einsum("nij,nj->ni", Li, r)
-            Jw = Li @ J
-            chi = np.sqrt(np.einsum("ni,ni->n", e, e))
+            e = np.matmul(Li, r[:, :, None])[:, :, 0]
+            Jw = np.matmul(Li, J)
+            chi = np.sqrt(np.sum(e * e, axis=1))
             w = np.where(chi <= huber_k, 1.0, huber_k / np.maximum(chi, 1e-12)) * active
-            H = np.einsum("n,nki,nkj->ij", w, Jw, Jw)
-            g = np.einsum("n,nki,nk->i", w, Jw, e)
+            Jf = Jw.reshape(-1, 6)
+            wf = np.repeat(w, self.m)
+            H = (Jf * wf[:, None]).T @ Jf
+            g = Jf.T @ (wf * e.reshape(-1))
             try:
                 dx = np.linalg.solve(H, g)
             except np.linalg.LinAlgError:
@@ -146,30 +148,34 @@ class _Problem:
 
 
 def _chi2(Li, r):
-    e = np.einsum("nij,nj->ni", Li, r)
-    return np.einsum("ni,ni->n", e, e)
+    e = np.matmul(Li, r[:, :, None])[:, :, 0]
+    return np.sum(e * e, axis=1)
 
 
 def _fit_pixel_factor(prob: _Problem, r, A, B, active) -> float:
-    """k^2 with sum of chi2 over ``active`` = dof (bisection in log k, clamped to bounds)."""
+    """k^2 with sum of chi2 over ``active`` = dof: Newton's method in log k^2, clamped to bounds.
+
+    f(s) = sum_i r_i^T C_i^-1 r_i - dof with C_i = e^s A_i + B_i; f decreases with s and
+    f'(s) = -e^s sum_i (C_i^-1 r_i)^T A_i (C_i^-1 r_i).
+    """
     ra, Aa, Ba = r[active], A[active], B[active]
     target = prob.dof(active)
     lo, hi = np.log(_K_MIN ** 2), np.log(_K_MAX ** 2)
-
-    def excess(lk2):
-        return _chi2(prob.whitener(Aa, Ba, np.exp(lk2)), ra).sum() - target
-
-    if excess(lo) <= 0:
-        return float(np.exp(lo))
-    if excess(hi) >= 0:
-        return float(np.exp(hi))
-    for _ in range(14):  # chi2 decreases with k: bisect to about 1% in k
-        mid = 0.5 * (lo + hi)
-        if excess(mid) > 0:
-            lo = mid
-        else:
-            hi = mid
-    return float(np.exp(0.5 * (lo + hi)))
+    s = 0.0
+    for _ in range(8):
+        Ci = np.linalg.inv(np.exp(s) * Aa + Ba)
+        y = np.einsum("nij,nj->ni", Ci, ra)
+        f = float(np.einsum("ni,ni->", ra, y)) - target
+        df = -np.exp(s) * float(np.einsum("ni,nij,nj->", y, Aa, y))
+        if df >= 0.0:
+            break
+        step = -f / df
+        s_new = float(np.clip(s + np.clip(step, -2.0, 2.0), lo, hi))
+        if abs(s_new - s) < 0.01:
+            s = s_new
+            break
+        s = s_new
+    return float(np.exp(s))
 
 
 def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C: np.ndarray,
@@ -211,8 +217,8 @@ def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C:
     active = chi2 < thresh
     if prob.dof(active) < 6:
         return None
-    Jw = Li[active] @ J[active]
-    H = np.einsum("nki,nkj->ij", Jw, Jw)
+    Jf = (Li[active] @ J[active]).reshape(-1, 6)
+    H = Jf.T @ Jf
     s2 = float(chi2[active].sum() / prob.dof(active))
     try:
         cov = np.linalg.inv(H)

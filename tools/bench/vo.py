@@ -4,13 +4,18 @@
 
 Pairs (keyframe image, current image) are rendered in the simulator's room (tools.sim) at
 random free poses; the current camera is moved from the keyframe camera by a random rotation
-and translation whose sizes are the gap level times (0.3 m, 20 deg), levels 1/3, 2/3 and 1.
+and translation whose sizes are the gap level times (0.3 m, 20 deg), levels 0.05 (inside a
+dense method's convergence basin), 1/3, 2/3 and 1, each size drawn in [0.5, 1] x the level.
 Images carry the sensor model (grey noise, Kinect-like depth noise, holes) and the current image
 has motion blur (exposure 8 ms at 1.5 m/s and 1.5 rad/s in random directions).
 
+Methods: relnav without a prior; relnav with a filter-like prior (truth perturbed by 1 deg and
+2 cm per axis: its LK fast path, no ORB); Open3D Intensity and Hybrid from the identity.
 Per method and gap level: failures (no estimate), gross errors (> 10 cm or > 5 deg), median and
 95th percentile of the translation (cm) and rotation (deg) errors over the returned estimates,
-and milliseconds per frame on one core (cv2.setNumThreads(1), Open3D on one thread). relnav's
+and milliseconds per frame on one core (cv2.setNumThreads(1), OMP_NUM_THREADS=1): wall clock
+("ms/frame") and the process's CPU time ("cpu ms", which on a shared machine is the fairer
+number; it exceeds the wall time if a library uses more than one thread). relnav's
 time is the call for the current image (detection, matching, PnP, refinement, image checks);
 making a keyframe costs about the same and happens once per several images.
 Then the NEES table of relnav's covariance: mean and median of ``e^T cov^-1 e`` with
@@ -123,19 +128,29 @@ def nees(e: np.ndarray, cov: np.ndarray) -> tuple[float, float, float]:
     return full, rot, tra
 
 
-def run_relnav(pairs: list[Pair], camera: CameraConfig, config=None) -> list[dict]:
-    """relnav's KeyframeVO on each pair (a fresh instance: keyframe image, then current image)."""
+def noisy_prior(T_CrC: np.ndarray, rng: np.random.Generator, sigma_rot: float = np.radians(1.0),
+                sigma_trans: float = 0.02) -> np.ndarray:
+    """A filter-like prediction: the truth perturbed by N(0, 1 deg) per axis and N(0, 2 cm) per axis."""
+    return T_CrC @ se3_exp(np.concatenate([rng.normal(0, sigma_rot, 3), rng.normal(0, sigma_trans, 3)]))
+
+
+def run_relnav(pairs: list[Pair], camera: CameraConfig, config=None,
+               prior_rng: np.random.Generator | None = None) -> list[dict]:
+    """relnav's KeyframeVO on each pair (a fresh instance: keyframe image, then current image).
+    With ``prior_rng``, each current image gets a :func:`noisy_prior` of its truth."""
     from frontend.vo import KeyframeVO
 
     rows = []
     for p in pairs:
+        prior = noisy_prior(p.T_CrC, prior_rng) if prior_rng is not None else None
         vo = KeyframeVO(camera, config)
         t0 = time.perf_counter()
         vo.process_arrays(0.0, p.rgb_r, p.depth_r)
-        t1 = time.perf_counter()
-        res = vo.process_arrays(0.1, p.rgb_c, p.depth_c)
-        t2 = time.perf_counter()
-        row = {"level": p.level, "ms": 1e3 * (t2 - t1), "ms_kf": 1e3 * (t1 - t0), "failure": res.failure}
+        t1, c1 = time.perf_counter(), time.process_time()
+        res = vo.process_arrays(0.1, p.rgb_c, p.depth_c, T_CrC_prior=prior)
+        t2, c2 = time.perf_counter(), time.process_time()
+        row = {"level": p.level, "ms": 1e3 * (t2 - t1), "cpu_ms": 1e3 * (c2 - c1), "ms_kf": 1e3 * (t1 - t0),
+               "failure": res.failure}
         if res.ok:
             e = pose_error(p.T_CrC, res.T_CrC)
             row.update(e=e, cov=res.cov, n_inliers=res.n_inliers)
@@ -165,7 +180,7 @@ def run_open3d(pairs: list[Pair], camera: CameraConfig, method: str) -> list[dic
 
     rows = []
     for p in pairs:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             res = odo.rgbd_odometry_multi_scale(rgbd(p.rgb_c, p.depth_c), rgbd(p.rgb_r, p.depth_r), K,
                                                 o3d.core.Tensor(np.eye(4)), 1000.0, camera.depth_max, crit, m)
@@ -173,8 +188,8 @@ def run_open3d(pairs: list[Pair], camera: CameraConfig, method: str) -> list[dic
             ok = bool(np.all(np.isfinite(T)) and res.fitness > 0)
         except RuntimeError:  # "Singular 6x6 linear system detected, tracking failed."
             ok = False
-        t1 = time.perf_counter()
-        row = {"level": p.level, "ms": 1e3 * (t1 - t0), "failure": None}
+        t1, c1 = time.perf_counter(), time.process_time()
+        row = {"level": p.level, "ms": 1e3 * (t1 - t0), "cpu_ms": 1e3 * (c1 - c0), "failure": None}
         if ok:
             row["e"] = pose_error(p.T_CrC, T)
         else:
@@ -192,7 +207,8 @@ def summarize(rows: list[dict]) -> dict:
     gross = int(np.count_nonzero((te > GROSS_TRANS * 100) | (re > np.degrees(GROSS_ROT)))) if got else 0
     q = lambda a, p: float(np.percentile(a, p)) if a.size else float("nan")  # noqa: E731
     return {"n": n, "fail": (n - len(got)) / n, "gross": gross / n, "t_med": q(te, 50), "t_p95": q(te, 95),
-            "r_med": q(re, 50), "r_p95": q(re, 95), "ms": float(np.median([r["ms"] for r in rows]))}
+            "r_med": q(re, 50), "r_p95": q(re, 95), "ms": float(np.median([r["ms"] for r in rows])),
+            "cpu_ms": float(np.median([r["cpu_ms"] for r in rows]))}
 
 
 def nees_table(rows: list[dict]) -> dict:
@@ -235,12 +251,14 @@ def main(argv: list[str] | None = None) -> int:
     renderer = make_renderer(args.seed)
     camera = renderer.camera
     rng = np.random.default_rng(args.seed)
-    levels = (1 / 3, 2 / 3, 1.0)
+    levels = (0.05, 1 / 3, 2 / 3, 1.0)
     print(f"rendering {args.pairs} pairs x {len(levels)} gap levels at {camera.width}x{camera.height} ...",
           file=sys.stderr)
     pairs = {lv: sample_pairs(renderer, args.pairs, lv, rng) for lv in levels}
 
-    methods = {"relnav": lambda ps: run_relnav(ps, camera)}
+    prior_rng = np.random.default_rng(args.seed + 1)
+    methods = {"relnav": lambda ps: run_relnav(ps, camera),
+               "relnav + prior": lambda ps: run_relnav(ps, camera, prior_rng=prior_rng)}
     if not args.no_open3d:
         methods["open3d-Intensity"] = lambda ps: run_open3d(ps, camera, "Intensity")
         methods["open3d-Hybrid"] = lambda ps: run_open3d(ps, camera, "Hybrid")
@@ -248,14 +266,14 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\nVO accuracy and speed, {args.pairs} pairs per gap, noise + blur, one core")
     print(f"{'method':18s} {'gap (m / deg)':>14s} {'fail':>6s} {'gross':>6s} {'t med cm':>9s} {'t p95 cm':>9s} "
-          f"{'r med deg':>10s} {'r p95 deg':>10s} {'ms/frame':>9s}")
+          f"{'r med deg':>10s} {'r p95 deg':>10s} {'ms/frame':>9s} {'cpu ms':>7s}")
     for name, by_level in results.items():
         for lv in levels + ("all",):
             rows = by_level[lv] if lv != "all" else [r for v in by_level.values() for r in v]
             s = summarize(rows)
             gap = f"{MAX_TRANS * lv:.2f} / {np.degrees(MAX_ROT) * lv:4.1f}" if lv != "all" else "all"
             print(f"{name:18s} {gap:>14s} {s['fail']:6.1%} {s['gross']:6.1%} {s['t_med']:9.3f} {s['t_p95']:9.3f} "
-                  f"{s['r_med']:10.3f} {s['r_p95']:10.3f} {s['ms']:9.1f}")
+                  f"{s['r_med']:10.3f} {s['r_p95']:10.3f} {s['ms']:9.1f} {s['cpu_ms']:7.1f}")
     kf_ms = float(np.median([r["ms_kf"] for v in results["relnav"].values() for r in v]))
     print(f"(relnav keyframe image: {kf_ms:.1f} ms median; gap = largest translation / rotation of the level,"
           " sizes drawn in [0.5, 1] x that)")
@@ -265,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     for lv in levels + ("all",):
         rows = results["relnav"][lv] if lv != "all" else [r for v in results["relnav"].values() for r in v]
         t = nees_table(rows)
+        if t["n"] == 0:
+            continue
         gap = f"{MAX_TRANS * lv:.2f} / {np.degrees(MAX_ROT) * lv:4.1f}" if lv != "all" else "all"
         print(f"{gap:>14s} {t['n']:4d} {t['mean']:6.2f} {t['median']:7.2f} {t['rot_mean']:6.2f} "
               f"{t['trans_mean']:6.2f} {t['in95']:6.1%} {t['rot_in95']:9.1%}")

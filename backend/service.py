@@ -1,0 +1,181 @@
+"""The back end as one object: messages in, messages out, no I/O of its own.
+
+``BackEnd.handle(msg)`` takes an ``Edge``, ``Keyframe``, ``LoopClosure`` or ``Goal`` and returns
+the messages to send back: the ``Ack`` (only after the journal, if one is given, has stored the
+message durably) and, when the map or the current node changed, every goal re-expressed in the
+current node's frame (``Goal(frame="node")``). ``poll()`` returns goals after a map update
+published asynchronously by the optimiser worker. The process wrapper only moves bytes.
+
+Loop closures from any source are screened (PCM against the odometry, ``backend/loop_closure.py``)
+before they reach the optimiser; when a new loop closure changes which set is consistent, the
+optimiser is rebuilt from the odometry and the new consistent set. ``robust_batch()`` runs GNC over
+the whole graph and drops what GNC rejects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from backend.goals import GoalError, GoalManager
+from backend.graph import GraphError, PoseGraph, compose4
+from backend.incremental import SyncOptimizer
+from backend.loop_closure import LoopClosureManager
+from backend.outliers import gnc_optimize
+from backend.store import ack_for
+from shared.messages import Edge, Goal, Keyframe, LoopClosure
+
+__all__ = ["BackEnd"]
+
+
+class BackEnd:
+    """``journal``: a ``backend.store.Journal`` (or None: nothing is stored, acks are immediate);
+    ``optimizer``: ``SyncOptimizer()`` (default) or ``IncrementalOptimizer()`` (worker process)."""
+
+    def __init__(self, journal=None, optimizer=None, pcm_probability: float = 0.99, gnc_probability: float = 0.99):
+        self.journal = journal
+        self.opt = optimizer if optimizer is not None else SyncOptimizer()
+        self.odometry = PoseGraph()  # odometry only: PCM's chain and the dead-reckoned tail
+        self.edges: list[Edge] = []
+        self.keyframes: dict[int, Keyframe] = {}
+        self.loops = LoopClosureManager(pcm_probability)
+        self.in_graph: dict[int, LoopClosure] = {}  # loop closures given to the optimiser
+        self.goals = GoalManager()
+        self.gnc_probability = gnc_probability
+        self.current_node: int | None = None
+        self._goal_version = -1
+        self.errors: list[str] = []
+
+    # ------------------------------------------------------------------ inputs
+    def handle(self, msg) -> list:
+        """One input message -> the messages to send (Ack first, then goals)."""
+        if isinstance(msg, Edge):
+            return self._edge(msg)
+        if isinstance(msg, Keyframe):
+            return self._store(msg) + []
+        if isinstance(msg, LoopClosure):
+            return self._loop_closure(msg)
+        if isinstance(msg, Goal):
+            return self._goal(msg)
+        self.errors.append(f"back end ignores {type(msg).__name__} messages")
+        return []
+
+    def _store(self, msg) -> list:
+        if isinstance(msg, Keyframe):
+            self.keyframes[msg.node] = msg
+        return [self.journal.append(msg) if self.journal is not None else ack_for(msg)]
+
+    def _edge(self, e: Edge, replay: bool = False) -> list:
+        try:
+            added = self.odometry.add_edge(e)
+        except GraphError as err:
+            self.errors.append(str(err))
+            return [] if replay else [ack_for(e)]  # acknowledged so the front end stops resending it
+        out = [] if replay else self._store(e)
+        if not added:
+            return out  # a resend (already stored before a restart): acknowledge again, nothing else
+        self.edges.append(e)
+        if not replay:
+            self.opt.add(e)
+        if self.current_node is None or e.to_node > self.current_node:
+            self.current_node = e.to_node
+        return out if replay else out + self._goals_out(force=True)
+
+    def _loop_closure(self, lc: LoopClosure, replay: bool = False) -> list:
+        out = [] if replay else self._store(lc)
+        if not self.loops.submit(lc):
+            return out
+        if not replay:
+            self._apply_screening()
+            out += self._goals_out(force=False)
+        return out
+
+    def _goal(self, g: Goal, replay: bool = False) -> list:
+        out = [] if replay else self._store(g)
+        try:
+            self.goals.set_goal(g, self.poses())
+        except GoalError as err:
+            self.errors.append(str(err))
+            return out
+        return out if replay else out + self._goals_out(force=True)
+
+    # ------------------------------------------------------------------ screening and optimisation
+    def _apply_screening(self) -> None:
+        try:
+            accepted, _ = self.loops.screen(self.odometry)
+        except ValueError as err:  # odometry not (yet) a single chain
+            self.errors.append(str(err))
+            return
+        acc = {lc.id: lc for lc in accepted}
+        if set(self.in_graph) - set(acc):
+            self.in_graph = acc
+            self.opt.rebuild([*self.edges, *acc.values()])
+            return
+        for k, lc in acc.items():
+            if k not in self.in_graph:
+                self.in_graph[k] = lc
+                self.opt.add(lc)
+
+    def robust_batch(self) -> list:
+        """GNC over odometry + screened loop closures; loop closures GNC rejects leave the graph.
+        Returns the goals in the current node's frame."""
+        pg = PoseGraph()
+        for e in self.edges:
+            pg.add_edge(e)
+        ids = []
+        for k, lc in self.in_graph.items():
+            pg.add_loop_closure(lc)
+            ids.append(k)
+        if ids:
+            _, w = gnc_optimize(pg, self.gnc_probability)
+            w_lc = w[pg.loop_closure_factor_indices()]
+            self.in_graph = {k: self.in_graph[k] for k, wk in zip(ids, w_lc) if wk > 0.5}
+        self.opt.rebuild([*self.edges, *self.in_graph.values()])
+        return self._goals_out(force=True)
+
+    def poll(self) -> list:
+        """Goals re-expressed after an asynchronous map update (empty if the map did not change)."""
+        return self._goals_out(force=False)
+
+    # ------------------------------------------------------------------ map and goals
+    def poses(self) -> dict[int, np.ndarray]:
+        """Node poses ``[x, y, z, yaw]`` in W: the optimised map, plus nodes the optimiser has not
+        published yet, dead-reckoned from their newest optimised ancestor."""
+        snap = self.opt.snapshot()
+        poses = snap.as_dict() if snap is not None else {}
+        if not poses and self.odometry.first_node is not None:
+            poses[self.odometry.first_node] = np.zeros(4)
+        for e in self.edges:
+            if e.to_node not in poses and e.from_node in poses:
+                poses[e.to_node] = compose4(poses[e.from_node], [*e.translation, e.yaw])
+        return poses
+
+    def _goals_out(self, force: bool) -> list:
+        snap = self.opt.snapshot()
+        version = -1 if snap is None else snap.version
+        if not self.goals.goals or self.current_node is None or (not force and version == self._goal_version):
+            return []
+        self._goal_version = version
+        return self.goals.outgoing(self.current_node, self.poses())
+
+    # ------------------------------------------------------------------ restart
+    def restore(self, messages) -> None:
+        """Rebuild from journal records (no acks, no journaling), then solve once."""
+        for m in messages:
+            if isinstance(m, Edge):
+                self._edge(m, replay=True)
+            elif isinstance(m, LoopClosure):
+                self._loop_closure(m, replay=True)
+            elif isinstance(m, Keyframe):
+                self.keyframes[m.node] = m
+        accepted = []
+        if self.loops.candidates:
+            try:
+                accepted, _ = self.loops.screen(self.odometry)
+            except ValueError as err:
+                self.errors.append(str(err))
+        self.in_graph = {lc.id: lc for lc in accepted}
+        if self.edges:
+            self.opt.rebuild([*self.edges, *self.in_graph.values()])
+        for m in messages:  # goals last: they anchor to the rebuilt map
+            if isinstance(m, Goal):
+                self._goal(m, replay=True)

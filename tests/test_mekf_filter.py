@@ -1,0 +1,229 @@
+"""The RelativeMekf as a whole: compiled kernels against the numpy reference, bad input,
+covariance health, goals and the global chain, and consistency on a simulation of its own model."""
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.config import VehicleConfig
+from shared.geometry import quat_to_rot, rot_z, se3, se3_inv, so3_log
+from shared.messages import Edge, ImuSample, SonarSample
+from frontend.config import FilterConfig, SyntheticVoConfig
+from frontend.mekf import modelsim
+from frontend.mekf.filter import RelativeMekf, VoResult
+from frontend.mekf.global_chain import GlobalChain, reexpress_goal
+from frontend.synthetic_vo import draw_vo, node_frames, relative_truth
+
+VEH = VehicleConfig()
+
+
+def scenario(seed, duration, vo_cfg=None, **fly):
+    rng = np.random.default_rng(seed)
+    fl = modelsim.simulate_flight(VEH, duration, rng, **fly)
+    vo = draw_vo(fl.t[fl.img_idx], fl.T_WB(fl.img_idx), VEH.camera.T_BC, vo_cfg or SyntheticVoConfig(), rng)
+    return fl, vo, rng
+
+
+def make(fl, rng=None, **kw):
+    f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]))
+    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, VEH.camera if f.cfg.use_extrinsics else None))
+    return f
+
+
+@pytest.fixture(scope="module")
+def short():
+    return scenario(3, 6.0)
+
+
+# ------------------------------------------------------------------ fast path == reference
+@pytest.mark.parametrize("ext", [False, True])
+def test_numba_kernels_equal_numpy_reference(short, ext):
+    fl, vo, _ = short
+    ev = [e for e in modelsim.merge_events(fl, vo) if e[0] <= 3.0]
+    outs = []
+    for backend in ("numba", "numpy"):
+        f = make(fl, backend=backend, use_extrinsics=ext)
+        ts, nodes, xs, Ps, edges = modelsim.run_filter(f, ev)
+        outs.append((xs, Ps, nodes, f))
+    (xa, Pa, na, fa), (xb, Pb, nb, fb) = outs
+    assert fa.node >= 3 and fa.counts["vo_accepted"] > 20
+    assert np.array_equal(na, nb)
+    assert np.max(np.abs(xa - xb)) < 1e-10
+    assert np.max(np.abs(Pa - Pb)) < 1e-10
+    assert np.array_equal(fa.sonar_counts, fb.sonar_counts) and np.array_equal(fa.accel_counts, fb.accel_counts)
+
+
+# ------------------------------------------------------------------ bad input
+def test_bad_imu_samples_are_rejected_and_counted(short):
+    fl, vo, _ = short
+    imu = [s for s in fl.imu if s.t <= 1.0]
+    clean, dirty = make(fl), make(fl)
+    for s in imu:
+        clean.on_imu(s)
+    for i, s in enumerate(imu):
+        dirty.on_imu(s)
+        if i == 10:
+            dirty.on_imu(ImuSample(t=s.t + 0.001, gyro=[math.nan, 0, 0], accel=[0, 0, -9.8]))
+            dirty.on_imu(ImuSample(t=s.t + 0.002, gyro=[0, 0, 0], accel=[math.inf, 0, -9.8]))
+        if i == 20:
+            dirty.on_imu(s)  # repeated time stamp
+            dirty.on_imu(ImuSample(t=s.t - 0.05, gyro=[0, 0, 0], accel=[0, 0, -9.8]))  # backwards
+    assert dirty.counts["imu_nonfinite"] == 2
+    assert dirty.counts["imu_time_not_increasing"] == 2
+    xa, Pa = clean.state()
+    xb, Pb = dirty.state()
+    assert np.array_equal(xa, xb) and np.array_equal(Pa, Pb)
+
+
+def test_imu_gap_is_bridged_with_a_count_and_grows_the_covariance(short):
+    fl, _, _ = short
+    imu = [s for s in fl.imu if s.t <= 0.605]  # up to the first sample after the gap
+    full, gap = make(fl), make(fl)
+    for s in imu:
+        full.on_imu(s)
+        if not 0.3 < s.t < 0.6:
+            gap.on_imu(s)
+    assert gap.counts["imu_gap_bridged"] == 1 and full.counts["imu_gap_bridged"] == 0
+    (xa, Pa), (xb, Pb) = full.state(), gap.state()
+    assert np.all(np.isfinite(xb)) and gap.t == full.t
+    # the bridged filter missed 0.3 s of accelerometer updates: its velocity is less certain
+    assert np.trace(Pb[6:9, 6:9]) > 1.2 * np.trace(Pa[6:9, 6:9])
+    # and the bridge (interpolated input) still lands near the full solution
+    assert np.linalg.norm(xa[7:10] - xb[7:10]) < 0.1
+
+
+def test_bad_sonar_and_vo_are_rejected_and_counted(short):
+    fl, vo, _ = short
+    f = make(fl)
+    for s in [s for s in fl.imu if s.t <= 0.5]:
+        f.on_imu(s)
+    f.on_sonar(SonarSample(t=0.6, range=math.nan))
+    f.on_sonar(SonarSample(t=0.6, range=50.0))  # beyond max_range
+    f.on_sonar(SonarSample(t=0.1, range=1.2))  # older than the filter time
+    assert f.counts["sonar_nonfinite"] == 1 and f.counts["sonar_out_of_range"] == 1
+    assert f.counts["sonar_late"] == 1
+    bad_cov = np.diag([1e-4] * 5 + [-1e-4])
+    f.on_vo(VoResult(t_img=0.45, node=0, T_CrC=np.eye(4), cov=bad_cov))
+    f.on_vo(VoResult(t_img=0.46, node=0, T_CrC=np.full((4, 4), np.nan), cov=np.eye(6)))
+    assert f.counts["vo_bad_covariance"] == 1 and f.counts["vo_nonfinite"] == 1
+    # a gross VO outlier fails the Mahalanobis gate and leaves the state alone
+    x0, P0 = f.state()
+    f.on_vo(VoResult(t_img=0.47, node=0, T_CrC=se3(np.eye(3), [5.0, 0, 0]), cov=np.eye(6) * 1e-4))
+    assert f.counts["vo_gated"] == 1
+    x1, P1 = f.state()  # (the replay after restoring repeats the same steps: round-off only)
+    assert np.max(np.abs(x0 - x1)) < 1e-12 and np.max(np.abs(P0 - P1)) < 1e-12
+
+
+def test_sonar_outliers_are_gated(short):
+    fl, vo, _ = short
+    f = make(fl)
+    rng = np.random.default_rng(0)
+    n_out = 0
+    for _, _, m in modelsim.merge_events(fl, vo):
+        if isinstance(m, SonarSample) and rng.uniform() < 0.1:
+            m = SonarSample(t=m.t, range=m.range + 0.5)  # a reflection off something else
+            n_out += 1
+        {ImuSample: f.on_imu, SonarSample: f.on_sonar}.get(type(m), f.on_vo)(m)
+    from frontend.mekf import fast
+    assert n_out > 10
+    assert f.sonar_counts[fast.GATED] >= n_out
+    assert f.sonar_counts[fast.GATED] <= n_out + 3
+
+
+def test_covariance_repair_restores_positive_definiteness(short):
+    fl, _, _ = short
+    f = make(fl)
+    for s in fl.imu[:50]:
+        f.on_imu(s)
+    f.flush()
+    w, V = np.linalg.eigh(f.P)
+    f.P[:] = (V * np.r_[-1e-6, w[1:]]) @ V.T  # round-off gone wrong: one negative eigenvalue
+    f._check_spd()
+    assert f.counts["cov_repaired"] == 1
+    assert np.min(np.linalg.eigvalsh(f.P)) > 0
+    assert np.allclose(f.P, f.P.T)
+
+
+# ------------------------------------------------------------------ goals and the global chain
+def test_goal_reexpressed_at_each_new_node_matches_truth(short):
+    fl, vo, _ = short
+    f = make(fl)
+    g_world = np.array([3.0, -2.0, -1.0])
+    T_WN = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
+    f.set_goal(1, (se3_inv(T_WN[0]) @ np.r_[g_world, 1])[:3], yaw=0.3)
+    modelsim.run_filter(f, modelsim.merge_events(fl, vo), record=False)
+    assert f.node >= 5
+    g_true = (se3_inv(T_WN[f.node]) @ np.r_[g_world, 1])[:3]
+    # re-expressed through the filter's estimated edges: within the accumulated drift
+    assert np.linalg.norm(f.goals[1][0] - g_true) < 0.1
+    # one step by hand: g' = Rz(psi)^T (g - p)
+    g2, y2 = reexpress_goal(np.array([1.0, 0, 0]), 0.0, np.array([0.0, 1.0, 0]), np.pi / 2)
+    assert np.allclose(g2, [-1.0, -1.0, 0]) and abs(y2 + np.pi / 2) < 1e-12
+
+
+def test_global_chain_composes_edges_and_tracks_truth(short):
+    fl, vo, _ = short
+    f = make(fl)
+    edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo), record=False)
+    chain = GlobalChain(T_WN0=node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)[0])
+    for e in edges:
+        chain.add_edge(e)
+    T_WN = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
+    T = chain.T_WN[0]
+    for e in edges:
+        T = T @ se3(rot_z(e.yaw), e.translation)
+    assert np.allclose(T, chain.T_WN[len(edges)])
+    err = np.linalg.norm(chain.T_WN[len(edges)][:3, 3] - T_WN[len(edges)][:3, 3])
+    sig = np.sqrt(np.trace(chain.cov[len(edges)][:3, :3]))
+    assert err < 4 * sig + 0.01 and sig > 0
+    assert all(isinstance(e, Edge) and e.to_node == e.from_node + 1 for e in edges)
+
+
+# ------------------------------------------------------------------ consistency on the own model
+def nees_blocks(fl, vo, ts, nodes, xs, Ps, skip=2.0):
+    T_WN = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
+    T_NB = relative_truth(nodes, fl.T_WB(fl.imu_idx), T_WN)
+    sel = ts > skip
+    e = {
+        "position": xs[:, 0:3] - T_NB[:, :3, 3],  # filter's sign is irrelevant for NEES
+        "attitude": np.array([so3_log(quat_to_rot(x[3:7]).T @ T[:3, :3]) for x, T in zip(xs, T_NB)]),
+        "velocity": fl.v_B[fl.imu_idx] - xs[:, 7:10],
+        "gyro bias": fl.b_g[fl.imu_idx] - xs[:, 10:13],
+        "accel bias": fl.b_a[fl.imu_idx] - xs[:, 13:15],
+    }
+    sl = {"position": slice(0, 3), "attitude": slice(3, 6), "velocity": slice(6, 9),
+          "gyro bias": slice(9, 12), "accel bias": slice(12, 14)}
+    out = {}
+    for k, ek in e.items():
+        P = Ps[sel][:, sl[k], sl[k]]
+        out[k] = float(np.mean(np.einsum("ti,ti->t", ek[sel], np.linalg.solve(P, ek[sel][..., None])[..., 0])))
+    return out
+
+
+@pytest.fixture(scope="module")
+def weak_vo_runs():
+    """Translation-poor VO (10 cm) so the IMU, drag and attitude models carry the estimate."""
+    cfg = SyntheticVoConfig(std=[0.005, 0.005, 0.005, 0.1, 0.1, 0.1])
+    res = {}
+    for clone in (True, False):
+        vals = []
+        for seed in (11, 12, 13):
+            fl, vo, rng = scenario(seed, 15.0, cfg)
+            f = make(fl, rng, keyframe_clone=clone)
+            ts, nodes, xs, Ps, _ = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
+            vals.append(nees_blocks(fl, vo, ts, nodes, xs, Ps))
+        res[clone] = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
+    return res
+
+
+def test_consistent_on_its_own_model_with_keyframe_clone(weak_vo_runs):
+    dof = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 2}
+    for k, v in weak_vo_runs[True].items():
+        assert 0.4 * dof[k] < v < 1.8 * dof[k], (k, v, weak_vo_runs[True])
+
+
+def test_paper_model_without_clone_is_overconfident(weak_vo_runs):
+    """MODEL.md's VO model takes the keyframe roll/pitch as exact: velocity and attitude NEES blow up."""
+    assert weak_vo_runs[False]["velocity"] > 3 * 3, weak_vo_runs[False]
+    assert weak_vo_runs[False]["velocity"] > 5 * weak_vo_runs[True]["velocity"]
