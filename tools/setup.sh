@@ -46,10 +46,13 @@ stamp_want=$( (cat "$LOCK" pyproject.toml; "$PY" --version) | sha256sum | cut -c
 stamp_file=$VENV/.relnav-setup-stamp
 if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$stamp_file" 2>/dev/null)" != "$stamp_want" ]; then
   say "creating the virtual environment in $VENV (first time: about 1-2 minutes)"
+  log=$VENV.setup.log
+  : > "$log"
+  pipi() { "$VENV/bin/python" -m pip install --disable-pip-version-check "$@" >>"$log" 2>&1 \
+             || { tail -n 30 "$log" >&2; say "pip install $* failed (whole log: $log)"; exit 1; }; }
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip 2>&1 | grep -v '^WARNING: Location' || true
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r "$LOCK" 2>&1 | grep -v '^WARNING: Location' || true
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e "$ROOT" 2>&1 | grep -v '^WARNING: Location' || true
+  pipi -r "$LOCK"
+  pipi --no-deps -e "$ROOT"
   "$VENV/bin/python" -c 'import open3d, gtsam, cv2, viser, zenoh, msgspec, rosbags' \
     || { say "the virtual environment is incomplete (see the errors above)"; exit 1; }
   echo "$stamp_want" > "$stamp_file"
@@ -62,8 +65,6 @@ case "$what" in
     exec "$VENV/bin/python" -m tools.main_job "$@" ;;
   test)
     exec "$VENV/bin/python" -m pytest "$@" ;;
-  shell)
-    exec "${SHELL:-bash}" ;;
   *)
     say "unknown action '$what' (use: run | test)"; exit 2 ;;
 esac
