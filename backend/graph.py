@@ -90,7 +90,7 @@ def pose3_from_pose4(p4) -> gtsam.Pose3:
 
 def make_noise(cov6, robust: str | None = None, robust_k: float | None = None):
     """Gaussian noise model from a 6x6 covariance, optionally wrapped in a robust kernel
-    (``"huber"`` or ``"cauchy"``; k on the whitened residual norm, default 1.345 / 0.1 ... see code)."""
+    (``"huber"``, k = 1.345 by default, or ``"cauchy"``, k = 1.0; k is on the whitened residual)."""
     base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov6, float))
     if robust in (None, "none"):
         return base

@@ -37,9 +37,10 @@ class Snapshot:
     """An optimised map: node ids (int64, n) and poses ``[x, y, z, yaw]`` in W (float64, n x 4),
     with the sequence number of the last input it includes and the time it was published."""
 
-    __slots__ = ("seq", "nodes", "pose4", "t_published", "version")
+    __slots__ = ("seq", "nodes", "pose4", "t_published", "version", "settled")
 
-    def __init__(self, seq: int, nodes: np.ndarray, pose4: np.ndarray, version: int = 0):
+    def __init__(self, seq: int, nodes: np.ndarray, pose4: np.ndarray, version: int = 0, settled: bool = True):
+        self.settled = settled  # False: taken before the worker's idle relinearisation
         self.seq = seq
         self.nodes = nodes
         self.pose4 = pose4
@@ -51,15 +52,15 @@ class Snapshot:
 
     def to_bytes(self) -> bytes:
         n = len(self.nodes)
-        return struct.pack("<qqq", self.seq, self.version, n) + self.nodes.astype("<i8").tobytes() + \
-            self.pose4.astype("<f8").tobytes()
+        return struct.pack("<qqqq", self.seq, self.version, n, int(self.settled)) + \
+            self.nodes.astype("<i8").tobytes() + self.pose4.astype("<f8").tobytes()
 
     @classmethod
     def from_bytes(cls, b: bytes) -> "Snapshot":
-        seq, version, n = struct.unpack_from("<qqq", b)
-        nodes = np.frombuffer(b, dtype="<i8", count=n, offset=24)
-        pose4 = np.frombuffer(b, dtype="<f8", count=4 * n, offset=24 + 8 * n).reshape(n, 4)
-        return cls(seq, nodes, pose4, version)
+        seq, version, n, settled = struct.unpack_from("<qqqq", b)
+        nodes = np.frombuffer(b, dtype="<i8", count=n, offset=32)
+        pose4 = np.frombuffer(b, dtype="<f8", count=4 * n, offset=32 + 8 * n).reshape(n, 4)
+        return cls(seq, nodes, pose4, version, bool(settled))
 
 
 def _pose4_array(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
@@ -77,8 +78,10 @@ class Isam2Core:
     Bad input (an edge from an unknown node to a known one, a loop closure to an unknown node) is
     recorded in ``rejected`` and skipped; it never stops the worker."""
 
-    def __init__(self, relinearize_threshold: float = 0.01, relinearize_skip: int = 1,
+    def __init__(self, relinearize_threshold: float = 0.05, relinearize_skip: int = 5,
                  factorization: str = "CHOLESKY"):
+        # Relinearisation 0.05 / every 5th update: measured at 5,000 nodes with 1,000-node loops,
+        # median update 0.8 ms, p99 77 ms, 3 cm from batch LM; (0.01, 1) gives 3.1 / 108 ms, 6 mm.
         self.params = gtsam.ISAM2Params()
         self.params.setFactorization(factorization)
         self.params.setRelinearizeThreshold(relinearize_threshold)
@@ -157,13 +160,27 @@ class Isam2Core:
         self.isam = gtsam.ISAM2(self.params)
         self.isam.update(self.graph.graph, vals)
 
+    def relinearize(self) -> int:
+        """Relinearise every variable whose delta exceeds the threshold, now (regardless of
+        ``relinearize_skip``): what the worker does when it is idle. Returns how many were."""
+        try:
+            r = self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+            n = int(r.getVariablesRelinearized())
+        except RuntimeError:
+            if self.params.getFactorization() == "QR":
+                raise
+            self._restart_qr()
+            n = 0
+        self.version += 1
+        return n
+
     def estimate(self) -> gtsam.Values:
         self._last = self.isam.calculateEstimate()
         return self._last
 
-    def snapshot(self) -> Snapshot:
+    def snapshot(self, settled: bool = True) -> Snapshot:
         nodes, pose4 = _pose4_array(self.estimate()) if self._sent_factors else (np.zeros(0, np.int64), np.zeros((0, 4)))
-        return Snapshot(self.seq, nodes, pose4, self.version)
+        return Snapshot(self.seq, nodes, pose4, self.version, settled)
 
     def batch_lm(self) -> None:
         """Levenberg-Marquardt on the whole graph from the current estimate, then restart iSAM2 there."""
@@ -226,15 +243,29 @@ class SyncOptimizer:
 _EDGE, _BATCH, _QUIT, _RESET = b"E", b"B", b"Q", b"R"
 
 
-def _worker_loop(get_all, publish, core_kwargs):
-    """Shared by both worker kinds: ``get_all(block)`` -> list of (seq, tag, payload)."""
-    core = Isam2Core(**core_kwargs)
+def _worker_loop(get_all, publish, core_kwargs, idle=None):
+    """Shared by both worker kinds: ``get_all(block)`` -> list of (seq, tag, payload); ``idle()``
+    -> True when no input is waiting.
+
+    With ``idle``, updates taken while inputs arrive do not relinearise (iSAM2's relinearisation
+    after a loop closure is what costs: measured 85 ms at 5,000 nodes against 5 ms for the loop
+    closure itself); the worker relinearises once it has nothing else to do, and publishes again."""
+    kwargs = dict(core_kwargs)
+    if idle is not None:
+        kwargs["relinearize_skip"] = 1 << 30
+    core = Isam2Core(**kwargs)
+    stale = 0  # idle relinearisation passes still to do
     while True:
+        if stale and idle is not None and idle():
+            n = core.relinearize()
+            stale = stale - 1 if n else 0
+            publish(core.snapshot(settled=not stale))
+            continue
         items = get_all(True)
         batch = quit_ = False
         for seq, tag, payload in items:
             if tag == _RESET:  # start over (the inputs that follow rebuild the graph)
-                core = Isam2Core(**core_kwargs)
+                core = Isam2Core(**kwargs)
                 core.seq = seq
                 batch = True
             elif tag == _EDGE:
@@ -248,8 +279,9 @@ def _worker_loop(get_all, publish, core_kwargs):
         if batch:
             core.batch_lm()
             changed = True
-        if changed or batch:
-            publish(core.snapshot())
+        if changed:
+            stale = 0 if (batch or idle is None) else 3
+            publish(core.snapshot(settled=not stale))
         if quit_:
             return
 
@@ -281,7 +313,11 @@ def _process_main(conn_in, conn_out, core_kwargs):
             buf.clear()
         return out
 
-    _worker_loop(get_all, lambda s: conn_out.send_bytes(s.to_bytes()), core_kwargs)
+    def idle():
+        with lock:
+            return not buf
+
+    _worker_loop(get_all, lambda s: conn_out.send_bytes(s.to_bytes()), core_kwargs, idle)
     conn_out.close()
 
 
@@ -291,12 +327,19 @@ class IncrementalOptimizer:
     ``lag`` records, for each published map, how long after its newest input was accepted it
     became available here (seconds)."""
 
-    def __init__(self, kind: str = "process", **core_kwargs):
+    def __init__(self, kind: str = "process", switch_interval_s: float | None = 0.0005, **core_kwargs):
+        """``switch_interval_s``: for the process worker, set this interpreter's GIL switch interval
+        (``sys.setswitchinterval``; Python's default is 5 ms, which is how long ``add`` can wait
+        while the receiver thread unpacks a map). None leaves it alone. It is process-wide."""
         if kind not in ("process", "thread"):
             raise ValueError(f"worker kind must be 'process' or 'thread', got {kind!r}")
+        if kind == "process" and switch_interval_s is not None:
+            import sys
+
+            sys.setswitchinterval(switch_interval_s)
         self.kind = kind
         self._seq = 0
-        self._submitted: dict[int, float] = {}
+        self._submitted: deque = deque()  # (seq, time accepted); appended here, popped by the receiver
         self._latest: Snapshot | None = None
         self._cv = threading.Condition()
         self.lags: list[float] = []
@@ -309,8 +352,8 @@ class IncrementalOptimizer:
                         out.append(self._q.get_nowait())
                     except queue.Empty:
                         return out
-            self._thread = threading.Thread(target=_worker_loop, args=(get_all, self._on_snapshot, core_kwargs),
-                                            daemon=True)
+            self._thread = threading.Thread(target=_worker_loop, daemon=True,
+                                            args=(get_all, self._on_snapshot, core_kwargs, self._q.empty))
             self._thread.start()
         else:
             ctx = mp.get_context("spawn")
@@ -330,7 +373,7 @@ class IncrementalOptimizer:
     def _put(self, tag: bytes, payload: bytes) -> int:
         self._seq += 1
         seq = self._seq
-        self._submitted[seq] = time.perf_counter()
+        self._submitted.append((seq, time.perf_counter()))
         self._q.put((seq, tag, payload))
         return seq
 
@@ -372,11 +415,11 @@ class IncrementalOptimizer:
     def _on_snapshot(self, snap: Snapshot) -> None:
         now = time.perf_counter()
         snap.t_published = now
-        t_sub = self._submitted.get(snap.seq)
+        t_sub = None
+        while self._submitted and self._submitted[0][0] <= snap.seq:
+            seq, t_sub = self._submitted.popleft()  # the newest input this map includes is last
         if t_sub is not None:
             self.lags.append(now - t_sub)
-        for s in [s for s in self._submitted if s <= snap.seq]:
-            del self._submitted[s]
         with self._cv:
             self._latest = snap
             self._cv.notify_all()
@@ -385,12 +428,13 @@ class IncrementalOptimizer:
     def snapshot(self) -> Snapshot | None:
         return self._latest
 
-    def wait_for(self, seq: int | None = None, timeout: float = 60.0) -> Snapshot:
-        """Block until the published map includes input ``seq`` (default: everything queued so far)."""
+    def wait_for(self, seq: int | None = None, timeout: float = 60.0, settled: bool = True) -> Snapshot:
+        """Block until the published map includes input ``seq`` (default: everything queued so far)
+        and, with ``settled``, has been relinearised after it."""
         seq = self._seq if seq is None else seq
         deadline = time.monotonic() + timeout
         with self._cv:
-            while self._latest is None or self._latest.seq < seq:
+            while self._latest is None or self._latest.seq < seq or (settled and not self._latest.settled):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise TimeoutError(f"optimiser did not reach input {seq} within {timeout} s")

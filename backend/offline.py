@@ -4,10 +4,12 @@ Recipe (:func:`optimize_graph`):
 1. Gauge: a tight prior on the smallest vertex id at its initial pose.
 2. Initialisation. 3D: GTSAM's chordal relaxation (``gtsam.InitializePose3``: rotations from the
    chordal problem, then one Gauss-Newton step on full poses). When that linear system is
-   ill-conditioned (GTSAM throws, e.g. on cubicle whose information matrices are indefinite), it is
-   run on an *isotropic copy* of the graph (each edge's rotation and translation information
+   ill-conditioned — known ahead when some information matrices are indefinite (cubicle: GTSAM
+   throws IndeterminantLinearSystem there), or when GTSAM throws — it is run on an *isotropic copy*
+   of the graph (each edge's rotation and translation information
    replaced by ``3 / tr(Sigma)`` times identity, SE-Sync's approximation), which only affects the
-   starting point. 2D: GTSAM's LAGO (``gtsam.lago.initialize``), the planar analogue.
+   starting point. 2D: GTSAM's LAGO (``gtsam.lago.initialize``), the planar analogue, which needs
+   diagonal noise models: run on the isotropic copy when the file's are not.
 3. Levenberg-Marquardt on the real graph (optionally with a robust kernel, or GNC).
 
 The result reports GTSAM's objective (``0.5 sum ||r||^2``) at the file's guess, after the
@@ -124,16 +126,22 @@ def initialize(g: G2oGraph, graph: gtsam.NonlinearFactorGraph, guess: gtsam.Valu
     initialisation's linear system is ill-conditioned. Returns ``(values, method)``."""
     anchored = add_anchor(graph, guess, g.dim)
     if g.dim == 2:
+        # LAGO assumes diagonal noise models: use the isotropic copy at once when they are not.
+        infos = np.array([info for _, _, _, info in g.edges])
+        diagonal = not np.any(infos * (1.0 - np.eye(3)))
+        if diagonal:
+            try:
+                return gtsam.lago.initialize(anchored), "lago"
+            except (RuntimeError, ValueError):
+                pass
+        return gtsam.lago.initialize(add_anchor(isotropic_copy(g), guess, 2)), "lago-isotropic"
+    if not g.indefinite:  # indefinite information (cubicle) makes the chordal system indeterminate
         try:
-            return gtsam.lago.initialize(anchored), "lago"
-        except (RuntimeError, ValueError):  # LAGO needs diagonal noise models
-            return gtsam.lago.initialize(add_anchor(isotropic_copy(g), guess, 2)), "lago-isotropic"
-    try:
-        vals = gtsam.InitializePose3.initialize(anchored)
-        if _finite_values(vals, 3):
-            return vals, "chordal"
-    except RuntimeError:
-        pass
+            vals = gtsam.InitializePose3.initialize(anchored)
+            if _finite_values(vals, 3):
+                return vals, "chordal"
+        except RuntimeError:
+            pass
     vals = gtsam.InitializePose3.initialize(add_anchor(isotropic_copy(g), guess, 3))
     return vals, "chordal-isotropic"
 
@@ -238,6 +246,24 @@ def se_sync_objective(g: G2oGraph, values: gtsam.Values) -> float:
     return float(total)
 
 
+def se_sync_twin(g: G2oGraph) -> G2oGraph:
+    """The same graph with SE-Sync's isotropic weights written as GTSAM information: translation
+    ``tau I``, rotation ``2 kappa I`` (``||R_j - R_i R~||_F^2 ~ 2 theta^2``), so that GTSAM's objective
+    is half of SE-Sync's near the optimum; its LM optimum is where SE-Sync's f* is measured."""
+    out = G2oGraph(dim=g.dim, poses=dict(g.poses), fixed=list(g.fixed), source=g.source,
+                   guess_from_edges=g.guess_from_edges)
+    for i, j, meas, info in g.edges:
+        if g.dim == 3:
+            tau = 3.0 / np.trace(np.linalg.inv(info[3:, 3:]))
+            kappa = 3.0 / (2.0 * np.trace(np.linalg.inv(info[:3, :3])))
+            w = [2 * kappa] * 3 + [tau] * 3
+        else:
+            tau = 2.0 / np.trace(np.linalg.inv(info[:2, :2]))
+            w = [tau, tau, 2 * info[2, 2]]
+        out.edges.append((i, j, meas, np.diag(np.abs(w))))
+    return out
+
+
 def optimized_g2o(g: G2oGraph, result: OptimizeResult) -> G2oGraph:
     return from_gtsam_values(g, result.values)
 
@@ -248,4 +274,4 @@ def summary_json(result: OptimizeResult) -> str:
         "init_method", "notes")}, indent=2)
 
 
-__all__ += ["optimized_g2o", "summary_json"]
+__all__ += ["optimized_g2o", "summary_json", "se_sync_twin"]

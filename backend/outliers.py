@@ -111,6 +111,25 @@ class OdometryChain:
         mean = np.concatenate([M[:3, :3] @ (Pb[:3] - Pa[:3]), [Pb[3] - Pa[3]]])
         return mean, M @ C0 @ M.T
 
+    def relative_position_covs(self, a_nodes, b: int) -> np.ndarray:
+        """Position blocks (k, 3, 3) of the covariance of node b relative to each of ``a_nodes``
+        (all before b), expressed in the frame of node 0 of the chain (vectorised :meth:`relative`)."""
+        ia = np.asarray(a_nodes, int) - self.first
+        ib = b - self.first
+        if np.any(ia > ib):
+            raise ValueError("relative_position_covs needs a_nodes <= b")
+        S = self.S
+        W = S["W"][ib] - S["W"][ia]
+        u = S["u"][ib] - S["u"][ia]
+        uq = S["uq"][ib] - S["uq"][ia]
+        v = S["v"][ib] - S["v"][ia]
+        vq = S["vq"][ib] - S["vq"][ia]
+        vqq = S["vqq"][ib] - S["vqq"][ia]
+        qb = _K @ self.P[ib, :3]
+        return (W + np.einsum("ki,j->kij", u, qb) + np.einsum("i,kj->kij", qb, u) - uq - uq.transpose(0, 2, 1)
+                + v[:, None, None] * np.outer(qb, qb) - np.einsum("i,kj->kij", qb, vq) - np.einsum("ki,j->kij", vq, qb)
+                + vqq)
+
     @classmethod
     def from_graph(cls, pg: PoseGraph) -> "OdometryChain":
         recs = sorted((r for r in pg.records if r is not None and r.kind == "odometry"), key=lambda r: r.i)

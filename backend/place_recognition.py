@@ -33,8 +33,10 @@ __all__ = ["VOCAB_PATH", "COV_INFLATION", "Features", "Vocabulary", "train_vocab
            "PlaceDatabase", "verify_pair", "loop_closure_from_camera", "PlaceRecognizer", "hamming"]
 
 VOCAB_PATH = Path(__file__).with_name("data") / "orb_vocab.npz"
-#: Covariance inflation of the ICP information (calibrated in tests/test_backend_place_recognition.py).
-COV_INFLATION = 25.0
+#: Covariance inflation of the ICP information. Calibrated on simulated room flights (noisy depth):
+#: mean NEES 3.8 for 4 dof (1.0 median, 7% beyond the 99% chi-square bound: the errors are
+#: heavy-tailed), checked in tests/test_backend_place_recognition.py.
+COV_INFLATION = 40.0
 _POP = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
 
 
@@ -313,7 +315,20 @@ class PlaceRecognizer:
         self.kfs: dict[int, Keyframe] = {}
         self.feats: dict[int, Features] = {}
         self.min_gap, self.top_k, self.min_score = min_gap, top_k, min_score
-        self._next_id = 1
+
+    @staticmethod
+    def loop_closure_id(i: int, j: int) -> int:
+        """Deterministic id of the loop closure i -> j (kept apart from operator / robot ids, and the
+        same after a restart, so a re-found loop closure is recognised as a duplicate)."""
+        return (1 << 50) + (int(j) << 24) + int(i)
+
+    def index(self, kf: Keyframe) -> Features:
+        """Add a keyframe to the database without searching (rebuilding after a restart)."""
+        f = keyframe_features(kf, self.vocab)
+        self.db.add(kf.node, f.bow)
+        self.kfs[kf.node] = kf
+        self.feats[kf.node] = f
+        return f
 
     def add(self, kf: Keyframe, extra_candidates=()) -> list[LoopClosure]:
         f = keyframe_features(kf, self.vocab)
@@ -324,9 +339,8 @@ class PlaceRecognizer:
             v = verify_pair(self.kfs[n], self.feats[n], kf, f)
             if v is None:
                 continue
-            lc = loop_closure_from_camera(v, self.kfs[n], kf, self._next_id)
+            lc = loop_closure_from_camera(v, self.kfs[n], kf, self.loop_closure_id(n, kf.node))
             if lc is not None:
-                self._next_id += 1
                 out.append(lc)
         self.db.add(kf.node, f.bow)
         self.kfs[kf.node] = kf

@@ -19,10 +19,10 @@ import numpy as np
 from backend.goals import GoalError, GoalManager
 from backend.graph import GraphError, PoseGraph, compose4
 from backend.incremental import SyncOptimizer
-from backend.loop_closure import LoopClosureManager
+from backend.loop_closure import LoopClosureManager, candidates_from_estimate
 from backend.outliers import gnc_optimize
 from backend.store import ack_for
-from shared.messages import Edge, Goal, Keyframe, LoopClosure
+from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure
 
 __all__ = ["BackEnd"]
 
@@ -31,8 +31,12 @@ class BackEnd:
     """``journal``: a ``backend.store.Journal`` (or None: nothing is stored, acks are immediate);
     ``optimizer``: ``SyncOptimizer()`` (default) or ``IncrementalOptimizer()`` (worker process)."""
 
-    def __init__(self, journal=None, optimizer=None, pcm_probability: float = 0.99, gnc_probability: float = 0.99):
+    def __init__(self, journal=None, optimizer=None, pcm_probability: float = 0.99, gnc_probability: float = 0.99,
+                 place_recognizer=None):
+        """``place_recognizer``: a ``backend.place_recognition.PlaceRecognizer`` (or None): keyframes
+        with images are then searched for loop closures (about 0.2 s per 320x240 keyframe)."""
         self.journal = journal
+        self.place_recognizer = place_recognizer
         self.opt = optimizer if optimizer is not None else SyncOptimizer()
         self.odometry = PoseGraph()  # odometry only: PCM's chain and the dead-reckoned tail
         self.edges: list[Edge] = []
@@ -51,7 +55,7 @@ class BackEnd:
         if isinstance(msg, Edge):
             return self._edge(msg)
         if isinstance(msg, Keyframe):
-            return self._store(msg) + []
+            return self._keyframe(msg)
         if isinstance(msg, LoopClosure):
             return self._loop_closure(msg)
         if isinstance(msg, Goal):
@@ -79,6 +83,21 @@ class BackEnd:
         if self.current_node is None or e.to_node > self.current_node:
             self.current_node = e.to_node
         return out if replay else out + self._goals_out(force=True)
+
+    def _keyframe(self, kf: Keyframe) -> list:
+        out = self._store(kf)
+        if self.place_recognizer is None or not kf.color or not kf.depth:
+            return out
+        extra = []
+        if self.odometry.has_node(kf.node):
+            try:
+                extra = candidates_from_estimate(self.odometry, kf.node)
+            except ValueError:
+                extra = []
+        for lc in self.place_recognizer.add(kf, extra_candidates=extra):
+            # Found loop closures are journaled like any other, so a restart does not redo the search.
+            out += [m for m in self._loop_closure(lc) if not isinstance(m, Ack)]
+        return out
 
     def _loop_closure(self, lc: LoopClosure, replay: bool = False) -> list:
         out = [] if replay else self._store(lc)
@@ -167,6 +186,8 @@ class BackEnd:
                 self._loop_closure(m, replay=True)
             elif isinstance(m, Keyframe):
                 self.keyframes[m.node] = m
+                if self.place_recognizer is not None and m.color and m.depth:
+                    self.place_recognizer.index(m)
         accepted = []
         if self.loops.candidates:
             try:

@@ -32,7 +32,7 @@ class FilterConfig(_Section):
     # Extra continuous process noise on the kinematic blocks (tuning; 0 = the IMU model only).
     q_pos: NonNeg = 0.0  # m^2/s on dp
     q_att: NonNeg = 0.0  # rad^2/s on dth
-    q_vel: NonNeg = 1e-5  # (m/s)^2/s on dv (covers the unmodelled z-accelerometer bias)
+    q_vel: NonNeg = 1e-6  # (m/s)^2/s on dv (covers the unmodelled z-accelerometer bias)
     q_calib: NonNeg = 0.0  # on the camera extrinsic errors (rad^2/s, m^2/s)
     # Initial standard deviations of the error state.
     init_std_att: Pos = 0.02  # rad, roll/pitch/yaw error
@@ -49,12 +49,23 @@ class FilterConfig(_Section):
     use_extrinsics: bool = False
     # Carry the keyframe's roll/pitch error as 3 cloned error states (17/23 instead of 14/20):
     # MODEL.md treats R_NBr as exact, which makes VO updates overconfident in roll and pitch.
-    keyframe_clone: bool = True  # estimate q_BC, p_BC (20-element error state) or hold them fixed (14)
+    keyframe_clone: bool = True
+    # Carry, as 4 "consider" states that measurements never correct (Schmidt), the error of the
+    # current node's global pose [x, y, z, yaw] and its correlation with the relative state, so the
+    # chained global position gets an honest covariance (consecutive edges are correlated).
+    # Reporting only: the estimate is identical with or without it (costs ~40% speed, so it is off
+    # in flight; `relnav run` turns it on). Needs keyframe_clone.  # estimate q_BC, p_BC (20-element error state) or hold them fixed (14)
+    global_covariance: bool = False
     vo_mode: Literal["full", "split"] = "full"  # one 6-DoF VO update, or the paper's position + attitude
     use_accel_drag: bool = True  # x/y accelerometer updates through the rotor-drag model
     use_sonar: bool = True
     sonar_max_tilt_cos: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.7  # skip sonar if (R_NB)_zz below
     backend: Literal["numba", "numpy"] = "numba"  # compiled kernels or the numpy reference
+
+
+    def __post_init__(self) -> None:
+        if self.global_covariance and not self.keyframe_clone:
+            raise ValueError("filter.global_covariance needs filter.keyframe_clone = true")
 
 
 class SyntheticVoConfig(_Section):

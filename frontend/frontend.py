@@ -115,30 +115,32 @@ class FrontEnd:
             self._worker.start()
 
     # ------------------------------------------------------------------ VO
-    def _prior(self) -> np.ndarray | None:
+    def _prior(self) -> tuple[np.ndarray | None, int]:
+        """The filter's predicted ``T_CrC`` and the VO keyframe it is relative to (or None)."""
         kf = self.vo.keyframe
         if kf is None or not self.mekf.initialised or self._node_of_seq.get(kf.seq) != self.mekf.node:
-            return None  # the VO is on a keyframe the filter has not reached yet: no prior
+            return None, -1  # the VO is on a keyframe the filter has not reached yet: no prior
         x, _ = self.mekf.state()
-        return predicted_T_CrC(x[0:3], x[3:7], self.mekf.R_NBr, self.T_BC)
+        return predicted_T_CrC(x[0:3], x[3:7], self.mekf.R_NBr, self.T_BC), kf.seq
 
-    def _run_vo(self, frame: RgbdFrame, prior) -> _Pending:
+    def _run_vo(self, frame: RgbdFrame, prior, prior_seq: int) -> _Pending:
+        kf = self.vo.keyframe
+        if kf is None or kf.seq != prior_seq:
+            prior = None  # the VO moved to a new keyframe since the prior was made
         res = self.vo.process(frame, prior)
-        kf = self.vo.keyframe if res.new_keyframe else None
-        return _Pending(frame.t + self.vo_delay_s, res, kf)
+        return _Pending(frame.t + self.vo_delay_s, res, self.vo.keyframe if res.new_keyframe else None)
 
     def _work(self) -> None:
         while True:
             job = self._jobs.get()
             if job is None:
                 return
-            frame, prior = job
+            frame, prior, seq = job
             if self._reset_vo:
                 self._reset_vo = False
                 self.vo.reset()
-                prior = None
             try:
-                p = self._run_vo(frame, prior)
+                p = self._run_vo(frame, prior, seq)
             except Exception:  # a VO bug must not stop the thread: count and go on
                 log.exception("VO failed on the image at t=%.3f", frame.t)
                 with self._lock:
@@ -148,16 +150,16 @@ class FrontEnd:
                 self._pending.append(p)
 
     def _on_frame(self, frame: RgbdFrame) -> None:
-        prior = self._prior()
+        prior, seq = self._prior()
         if not self._threaded:
             try:
-                self._pending.append(self._run_vo(frame, prior))
+                self._pending.append(self._run_vo(frame, prior, seq))
             except ValueError as e:
                 self.counts["vo_bad_frame"] += 1
                 log.warning("image at t=%.3f rejected: %s", frame.t, e)
             return
         try:
-            self._jobs.put_nowait((frame, prior))
+            self._jobs.put_nowait((frame, prior, seq))
         except queue.Full:
             self.counts["vo_busy_dropped"] += 1  # the VO is still on the previous image
 

@@ -51,7 +51,7 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
     # --- PnP RANSAC (cv2.solvePnPRansac) ---
     ransac_reproj_px: Pos = 3.0
-    ransac_iterations: PosInt = 200
+    ransac_iterations: PosInt = 500  # at most; RANSAC stops early once confident
     ransac_confidence: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.999
     min_matches: PosInt = 20  # fewer matches than this: "few_matches"
     min_inliers: PosInt = 15  # fewer RANSAC/refinement inliers than this: "few_inliers"

@@ -180,3 +180,42 @@ def test_candidates_from_estimate_find_the_revisited_place():
     cands = candidates_from_estimate(pg, node, max_candidates=10)
     true_near = np.flatnonzero(np.linalg.norm(truth[:180, :3] - truth[node, :3], axis=1) < 0.5)
     assert cands and set(cands) & set(true_near.tolist())
+
+
+def test_incremental_screening_equals_one_shot_pcm():
+    """Screening after every new loop closure (cached consistencies, growing odometry) gives the
+    same set as PCM run once over everything at the end."""
+    from backend.outliers import pcm
+
+    truth, edges, good, bad = _flight(seed=2, n=240, laps=2)
+    lcs = sorted(good + bad, key=lambda lc: lc.to_node)
+    pg = PoseGraph()
+    mgr = LoopClosureManager()
+    k = 0
+    for e in edges:
+        pg.add_edge(e)
+        while k < len(lcs) and lcs[k].to_node <= e.to_node:
+            mgr.submit(lcs[k])
+            mgr.screen(pg)
+            k += 1
+    acc, _ = mgr.screen(pg)
+    chain = OdometryChain.from_graph(pg)
+    ref = pcm(chain, [(lc.from_node, lc.to_node, np.array([*lc.translation, lc.yaw]), lc.matrix()) for lc in lcs])
+    assert {lc.id for lc in acc} == {lcs[i].id for i in ref}
+
+
+def test_vectorised_relative_covariances_match_the_scalar_ones():
+    rng = np.random.default_rng(4)
+    t = rng.normal(size=(30, 3))
+    y = 0.4 * rng.normal(size=30)
+    covs = []
+    for _ in range(30):
+        A = 0.1 * rng.normal(size=(4, 4))
+        covs.append(A @ A.T + 1e-4 * np.eye(4))
+    ch = OdometryChain(t, y, covs)
+    a = np.array([0, 5, 17, 29])
+    C = ch.relative_position_covs(a, 30)
+    for k, ai in enumerate(a):
+        _, Cs = ch.relative(int(ai), 30)  # in ai's frame; rotate to chain frame 0
+        R = np.array([[np.cos(ch.P[ai, 3]), -np.sin(ch.P[ai, 3]), 0], [np.sin(ch.P[ai, 3]), np.cos(ch.P[ai, 3]), 0], [0, 0, 1]])
+        np.testing.assert_allclose(C[k], R @ Cs[:3, :3] @ R.T, atol=1e-10 * np.abs(C[k]).max())

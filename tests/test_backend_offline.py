@@ -56,6 +56,15 @@ def test_parking_garage_reaches_se_sync_certified_optimum():
     assert r.init_method == "chordal"
 
 
+@pytest.mark.parametrize("name,fstar", [("intel", 52.35), ("parking-garage", 1.263)])
+def test_se_sync_objective_reaches_certified_optimum_on_its_twin(name, fstar):
+    """Independent check of ``se_sync_objective``: LM on the graph re-weighted to SE-Sync's model
+    lands on SE-Sync's certified f* (Rosen et al. 2019, Tables 1-2; 4 significant digits)."""
+    g = read_g2o(DATA / f"{name}.g2o")
+    r = O.optimize_graph(O.se_sync_twin(g))
+    assert O.se_sync_objective(g, r.values) == pytest.approx(fstar, rel=6e-4)
+
+
 def test_cubicle_falls_back_to_isotropic_chordal():
     """cubicle: InitializePose3 throws on the real graph; relnav initialises on the isotropic copy
     and reaches the optimum that plain LM from the file's guess reaches (in 4x the time)."""
@@ -150,3 +159,26 @@ def test_gnc_rejects_injected_outliers():
     assert np.median(d_gnc) < 0.05  # measured 0.032 m (the dropped good edges move the grid a little)
     hub = gtsam.utilities.extractPose3(O.optimize_graph(g, robust="huber").values)[:, 9:]
     assert np.median(np.linalg.norm(hub - clean, axis=1)) < np.median(d_lm)
+
+
+def test_cli_on_a_saved_map_directory(tmp_path):
+    from backend import synthetic as S
+    from backend.graph import PoseGraph
+    from backend.store import save_map
+
+    rng = np.random.default_rng(0)
+    truth = S.loop_trajectory(120, laps=2)
+    pg = PoseGraph()
+    for e in S.noisy_edges(truth, rng):
+        pg.add_edge(e)
+    for lc in S.loop_closures(truth, S.revisit_pairs(truth, min_gap=30), rng):
+        pg.add_loop_closure(lc)
+    d = save_map(tmp_path / "map", pg)  # dead-reckoned estimate, not optimised
+    p = subprocess.run([sys.executable, "-m", "tools.cli", "optimize", str(d)], capture_output=True, text=True,
+                       cwd=Path(__file__).parents[1])
+    assert p.returncode == 0, p.stderr
+    out = read_g2o(d / "graph_optimized.g2o")
+    graph, values = to_gtsam(out)
+    ref = pg.optimize()
+    assert O.add_anchor(graph, values, 3).error(values) == pytest.approx(pg.graph.error(ref), rel=1e-3)
+    assert (d / "graph.g2o").exists()  # the map itself is untouched

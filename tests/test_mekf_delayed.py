@@ -46,7 +46,8 @@ def test_delayed_replay_equals_on_time_update(flight, backend, clone):
             if e[0] <= dur and (not isinstance(e[2], VoResult) or e[2].t_img in keep)]
     ev_b = [e for e in modelsim.merge_events(fl, vo)
             if e[0] <= dur and (not isinstance(e[2], VoResult) or e[2].t_img in keep)]
-    fa, fb = make(fl, backend=backend, keyframe_clone=clone), make(fl, backend=backend, keyframe_clone=clone)
+    fa, fb = (make(fl, backend=backend, keyframe_clone=clone, global_covariance=clone),
+              make(fl, backend=backend, keyframe_clone=clone, global_covariance=clone))
     ea = modelsim.run_filter(fa, ev_a, record=False)
     eb = modelsim.run_filter(fb, ev_b, record=False)
     assert fb.counts["vo_accepted"] == fa.counts["vo_accepted"] > 20

@@ -210,7 +210,7 @@ def weak_vo_runs():
         vals = []
         for seed in (11, 12, 13):
             fl, vo, rng = scenario(seed, 15.0, cfg)
-            f = make(fl, rng, keyframe_clone=clone)
+            f = make(fl, rng, keyframe_clone=clone, global_covariance=clone)
             ts, nodes, xs, Ps, _ = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
             vals.append(nees_blocks(fl, vo, ts, nodes, xs, Ps))
         res[clone] = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
@@ -227,3 +227,74 @@ def test_paper_model_without_clone_is_overconfident(weak_vo_runs):
     """MODEL.md's VO model takes the keyframe roll/pitch as exact: velocity and attitude NEES blow up."""
     assert weak_vo_runs[False]["velocity"] > 3 * 3, weak_vo_runs[False]
     assert weak_vo_runs[False]["velocity"] > 5 * weak_vo_runs[True]["velocity"]
+
+
+# ------------------------------------------------------------------ on the project's simulator (slow)
+@pytest.mark.slow
+def test_monte_carlo_consistency_on_simulated_flights(tmp_path):
+    """50 seeds of `relnav simulate` (manual, 10 s) with `--vo synthetic`: the 50-run mean NEES of
+    every block, averaged over time, lies inside the two-sided 95% chi-square interval, and the
+    per-time means stay inside it most of the time."""
+    from tools.consistency import BLOCKS, monte_carlo, plot
+
+    res = monte_carlo(range(1, 51), 10.0, workdir=tmp_path / "mc", progress=False)
+    plot(res, tmp_path / "nees.png")
+    assert (tmp_path / "nees.png").stat().st_size > 10_000
+    for b in BLOCKS:
+        lo, hi = res["bounds"][b]
+        assert lo <= res["mean"][b] <= hi, (b, res["mean"][b], (lo, hi))
+        assert res["inside"][b] > 0.6, (b, res["inside"][b])
+
+
+@pytest.mark.slow
+def test_accuracy_on_the_manual_scenario_beats_table_I(tmp_path):
+    """The 80 s `manual` flight (IMU 100 Hz, sonar 40 Hz, VO 15 Hz with 50-150 ms delay): RMS
+    errors of the relative position, roll/pitch and body velocity at or below the paper's Table I
+    (the chained global position is reported, not asserted: its down component drifts with the
+    unmodelled z-accelerometer bias, at about the paper's 0.061 m)."""
+    from frontend.config import FrontendConfig
+    from frontend.pipeline import run_recording
+    from tools.evaluate import PAPER_TABLE_I, metrics
+    from tools.sim.simulate import simulate
+
+    simulate("manual", tmp_path / "rec", width=32, height=24, progress=False)
+    out, truth, veh = run_recording(tmp_path / "rec", FrontendConfig(), seed=1, progress=False)
+    assert veh.imu.rate_hz == 100 and veh.sonar.rate_hz == 40 and veh.camera.rate_hz == 15
+    m = metrics(out, truth)
+    assert m["nodes"] > 80
+    for k in ("relative position f/r/d (m)", "body velocity u/v/w (m/s)"):
+        assert np.all(np.asarray(m["rms"][k]) <= np.asarray(PAPER_TABLE_I[k])), (k, m["rms"][k])
+    rp = m["rms"]["roll/pitch/yaw (rad)"][:2]
+    assert rp[0] <= 0.008 and rp[1] <= 0.010, rp
+
+
+def test_relnav_run_writes_documented_outputs(tmp_path):
+    """`relnav run REC --out DIR --vo synthetic` on a short simulated flight: every output file,
+    arrays of the documented shapes, one edges.csv row per new node, and metrics against the truth."""
+    import argparse
+    import json
+
+    from tools import run
+    from tools.sim.simulate import simulate
+
+    simulate("manual", tmp_path / "rec", duration_s=6.0, width=32, height=24, progress=False)
+    rc = run.main(argparse.Namespace(input=str(tmp_path / "rec"), out=str(tmp_path / "out"), vo="synthetic",
+                                     config=None, seed=3, quiet=True))
+    assert rc == 0
+    out = tmp_path / "out"
+    d = np.load(out / "states.npz")
+    T = d["t"].size
+    assert T == 601 and d["P"].shape == (T, 14, 14) and d["q_NB_xyzw"].shape == (T, 4) and d["b_a"].shape == (T, 2)
+    assert np.allclose(np.linalg.norm(d["q_NB_xyzw"], axis=1), 1.0)
+    assert d["node_id"][0] == 0 and np.all(np.diff(d["node_t"]) >= 0)  # node 1: the first image (t0)
+    rows = (out / "edges.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("from,to,t,x,y,z,yaw,c00") and len(rows) - 1 == d["node_id"].size - 1
+    tum = np.loadtxt(out / "global.tum")
+    assert tum.shape == (T, 8)
+    m = json.loads((out / "metrics.json").read_text())
+    assert max(m["rms"]["relative position f/r/d (m)"]) < 0.05
+    assert "global_covariance = true" in (out / "config.toml").read_text()
+    assert "Table I" in (out / "report.md").read_text()
+    # bad input: a directory that is not a recording -> exit code 2 with a message, no traceback
+    assert run.main(argparse.Namespace(input=str(tmp_path), out=str(tmp_path / "x"), vo="synthetic",
+                                       config=None, seed=0, quiet=True)) == 2

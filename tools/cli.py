@@ -14,7 +14,10 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("run", "tools.run", "run the front end (relative MEKF) over a recording; --vo synthetic draws VO from the truth"),
     ("consistency", "tools.consistency", "Monte Carlo NEES of the relative MEKF over simulated flights (plot with chi-square bounds)"),
     ("optimize", "tools.optimize", "optimise a saved map or a g2o pose graph offline (chordal init + LM)"),
+    ("frontend", "frontend.process", "run the front end (VO + relative MEKF) on a recording, talking to a back end"),
+    ("backend", "backend.process", "run the back end (GTSAM pose graph, journal, goals) for front ends to talk to"),
     ("euroc-drag", "tools.euroc_drag", "fit the rotor-drag coefficient mu/m on EuRoC IMU + motion-capture data"),
+    ("euroc-mekf", "tools.euroc_mekf", "run the relative MEKF on the EuRoC V1_01 IMU (sonar, VO synthesised from mocap), drag vs no drag"),
     ("view", "tools.viewer", "serve a map or run in the browser (viser) and send operator goals"),
 ]
 

@@ -1,7 +1,8 @@
 """Consistency Monte Carlo of the relative MEKF: ``relnav consistency --seeds 50 --out DIR``.
 
 For each seed: ``relnav simulate`` (scenario ``manual``, short flight, small images since the
-synthetic VO does not look at them) and ``relnav run --vo synthetic`` with that seed; the NEES of
+synthetic VO does not look at them) and ``relnav run --vo synthetic`` with that seed, the filter
+started from the truth perturbed by a draw from its initial covariance; the NEES of
 each block (relative position, attitude, velocity, gyro bias, accel bias, and the chained global
 position) at every filter output. Averaged over the N runs at each time, a consistent filter stays
 inside the two-sided 95% chi-square interval ``[chi2(0.025, N d) / N, chi2(0.975, N d) / N]``.
@@ -31,7 +32,7 @@ def run_seed(seed: int, duration_s: float, cfg, workdir: Path, scenario: str = "
     if d.exists():
         shutil.rmtree(d)
     simulate(scenario, d, duration_s=duration_s, seed=seed, width=32, height=24, progress=False)
-    out, truth, _ = run_recording(d, cfg, seed=seed, progress=False)
+    out, truth, _ = run_recording(d, cfg, seed=seed, progress=False, init="truth-sampled")
     shutil.rmtree(d)
     nees = nees_series(errors(out, truth), out.P)
     return out.t - out.t[0], nees

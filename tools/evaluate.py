@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
-from shared.geometry import euler_zyx_from_rot, quat_from_rot, quat_to_rot, rot_z, se3, se3_inv, so3_log
+from shared.geometry import euler_zyx_from_rot, quat_from_rot, quat_to_rot, rot_z, se3, so3_log
 from frontend.pipeline import RunOutput, interp_poses
 
 __all__ = ["PAPER_TABLE_I", "true_node_frames", "errors", "nees_series", "metrics", "report_md"]

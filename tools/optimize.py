@@ -18,6 +18,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--init", choices=["auto", "file"], default="auto",
                         help="auto: chordal (3D) / LAGO (2D) initialisation; file: the file's own vertices")
     parser.add_argument("--max-iterations", type=int, default=100)
+    parser.add_argument("--sesync-weights", action="store_true",
+                        help="optimise SE-Sync's objective instead (isotropic edge weights; the edges written keep theirs)")
 
 
 def default_output(inp: Path) -> Path:
@@ -42,7 +44,14 @@ def main(args) -> int:
         print(f"relnav optimize: error: refusing to overwrite the input {src}", file=sys.stderr)
         return 2
     print(f"{g.source}: {'3D' if g.dim == 3 else '2D'}, {len(g.poses)} poses, {len(g.edges)} edges")
-    r = optimize_graph(g, robust=args.robust, gnc=args.gnc, max_iterations=args.max_iterations, init=args.init)
+    if args.sesync_weights:
+        from backend.offline import se_sync_twin
+
+        r = optimize_graph(se_sync_twin(g), robust=args.robust, gnc=args.gnc, max_iterations=args.max_iterations,
+                           init=args.init)
+        print("note: optimising SE-Sync's objective (errors below are of the re-weighted graph)")
+    else:
+        r = optimize_graph(g, robust=args.robust, gnc=args.gnc, max_iterations=args.max_iterations, init=args.init)
     for n in r.notes:
         print(f"note: {n}")
     print(f"initial error (file's guess)  {r.error_file_guess:.10g}")

@@ -63,7 +63,7 @@ def main(args: argparse.Namespace) -> int:
     except (ConfigError, BagError, ValueError) as e:
         print(f"relnav run: error: {e}", file=sys.stderr)
         return 2
-    m = write_outputs(Path(args.out), out, cfg, truth)
+    m = write_outputs(Path(args.out), out, out.config or cfg, truth)
     print(f"{out.t[-1] - out.t[0]:.1f} s, {len(out.edges)} new nodes -> {args.out}")
     if m is not None:
         from tools.evaluate import report_md

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.geometry import quat_mul, quat_to_rot, skew
-from frontend.mekf.state import EBA, EBG, EP, ETH, ETHC, EV, XBG, XP, XQ, XV
+from frontend.mekf.state import EBG, EP, ETH, EV, XBG, XP, XQ, XV
 
 __all__ = ["Params", "state_derivative", "rk4_step", "jacobian_A", "jacobian_B", "process_noise",
            "transition", "covariance_step", "propagate_step", "propagate"]

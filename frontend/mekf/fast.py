@@ -7,7 +7,7 @@ checks that a whole run agrees with the reference to ~1e-10. Arrays are float64,
 ``x`` and ``P`` are updated in place.
 
 ``prm`` (float64 array): ``[mu_over_m, g, gamma, dt_max, sonar_var, accel_var, gate_chi2_1,
-gate_chi2_2, sonar_min_cos, use_sonar, use_accel]``.
+gate_chi2_2, sonar_min_cos, use_sonar, use_accel, n_consider]``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit
 
-MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC = range(11)
+MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC, NCONS = range(12)
 # sonar / accel status codes (also the indices of the counts arrays)
 PENDING, ACCEPTED, GATED, SKIPPED = 0, 1, 2, 3
 
@@ -36,20 +36,26 @@ def _rot(q):
 
 @njit(cache=True)
 def _deriv(x, u, mu, g, out):
-    R = _rot(x[3:7])
+    """Twin of dynamics.state_derivative (no allocation: R_NB's entries as scalars)."""
+    qx, qy, qz, qw = x[3], x[4], x[5], x[6]
+    nq = qx * qx + qy * qy + qz * qz + qw * qw
+    ix, iy, iz, iw = qx / math.sqrt(nq), qy / math.sqrt(nq), qz / math.sqrt(nq), qw / math.sqrt(nq)
+    r00 = 1 - 2 * (iy * iy + iz * iz); r01 = 2 * (ix * iy - iz * iw); r02 = 2 * (ix * iz + iy * iw)
+    r10 = 2 * (ix * iy + iz * iw); r11 = 1 - 2 * (ix * ix + iz * iz); r12 = 2 * (iy * iz - ix * iw)
+    r20 = 2 * (ix * iz - iy * iw); r21 = 2 * (iy * iz + ix * iw); r22 = 1 - 2 * (ix * ix + iy * iy)
     vx, vy, vz = x[7], x[8], x[9]
     wx, wy, wz = u[0] - x[10], u[1] - x[11], u[2] - x[12]
-    for i in range(3):
-        out[i] = R[i, 0] * vx + R[i, 1] * vy + R[i, 2] * vz
-    qx, qy, qz, qw = x[3], x[4], x[5], x[6]
+    out[0] = r00 * vx + r01 * vy + r02 * vz
+    out[1] = r10 * vx + r11 * vy + r12 * vz
+    out[2] = r20 * vx + r21 * vy + r22 * vz
     # 1/2 q (x) [w, 0]  (Hamilton, xyzw)
     out[3] = 0.5 * (qw * wx + qy * wz - qz * wy)
     out[4] = 0.5 * (qw * wy - qx * wz + qz * wx)
     out[5] = 0.5 * (qw * wz + qx * wy - qy * wx)
     out[6] = 0.5 * (-qx * wx - qy * wy - qz * wz)
-    out[7] = vy * wz - vz * wy + R[2, 0] * g - mu * vx
-    out[8] = vz * wx - vx * wz + R[2, 1] * g - mu * vy
-    out[9] = vx * wy - vy * wx + R[2, 2] * g + u[3]
+    out[7] = vy * wz - vz * wy + r20 * g - mu * vx
+    out[8] = vz * wx - vx * wz + r21 * g - mu * vy
+    out[9] = vx * wy - vy * wx + r22 * g + u[3]
     for i in range(10, x.size):
         out[i] = 0.0
 
@@ -57,12 +63,20 @@ def _deriv(x, u, mu, g, out):
 @njit(cache=True)
 def _rk4(x, u0, um, u1, dt, mu, g):
     nx = x.size
-    k1 = np.empty(nx); k2 = np.empty(nx); k3 = np.empty(nx); k4 = np.empty(nx)
+    k1 = np.empty(nx); k2 = np.empty(nx); k3 = np.empty(nx); k4 = np.empty(nx); y = np.empty(nx)
     _deriv(x, u0, mu, g, k1)
-    _deriv(x + 0.5 * dt * k1, um, mu, g, k2)
-    _deriv(x + 0.5 * dt * k2, um, mu, g, k3)
-    _deriv(x + dt * k3, u1, mu, g, k4)
-    xn = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    for i in range(nx):
+        y[i] = x[i] + 0.5 * dt * k1[i]
+    _deriv(y, um, mu, g, k2)
+    for i in range(nx):
+        y[i] = x[i] + 0.5 * dt * k2[i]
+    _deriv(y, um, mu, g, k3)
+    for i in range(nx):
+        y[i] = x[i] + dt * k3[i]
+    _deriv(y, u1, mu, g, k4)
+    xn = np.empty(nx)
+    for i in range(nx):
+        xn[i] = x[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     n = math.sqrt(xn[3] ** 2 + xn[4] ** 2 + xn[5] ** 2 + xn[6] ** 2)
     s = -1.0 / n if xn[6] < 0 else 1.0 / n
     for i in range(3, 7):
@@ -129,38 +143,37 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
     # P <- Phi P Phi^T + dt/2 (Phi Qc Phi^T + Qc), Phi M Phi^T = M + E M + (E M)^T + E M E^T,
     # accumulated for M = P + dt/2 Qc, plus dt/2 Qc once more.
     h = 0.5 * dt
-    M = P.copy()
+    # in place: P <- M = P + dt/2 Qc; then P <- M + E M + (E M)^T + E M E^T + dt/2 Qc
     for i in range(6):
         for j in range(6):
-            M[i + 3, j + 3] += h * Qb[i, j]
+            P[i + 3, j + 3] += h * Qb[i, j]
     for i in range(n):
-        M[i, i] += h * gam * Qd[i]
+        P[i, i] += h * gam * Qd[i]
     EM = np.zeros((9, n))  # E (9 x cols 3..11) times M rows 3..11
     for i in range(9):
         for k in range(9):
             a = E[i, k]
             if a != 0.0:
                 for j in range(n):
-                    EM[i, j] += a * M[k + 3, j]
-    Pn = M.copy()
+                    EM[i, j] += a * P[k + 3, j]
     for i in range(9):
         for j in range(n):
-            Pn[i, j] += EM[i, j]
-            Pn[j, i] += EM[i, j]
+            P[i, j] += EM[i, j]
+            P[j, i] += EM[i, j]
     for i in range(9):
         for j in range(9):
             s = 0.0
             for k in range(9):
                 s += EM[i, k + 3] * E[j, k]
-            Pn[i, j] += s
+            P[i, j] += s
     for i in range(6):
         for j in range(6):
-            Pn[i + 3, j + 3] += h * Qb[i, j]
+            P[i + 3, j + 3] += h * Qb[i, j]
     for i in range(n):
-        Pn[i, i] += h * gam * Qd[i]
+        P[i, i] += h * gam * Qd[i]
     for i in range(n):
-        for j in range(i, n):
-            v = 0.5 * (Pn[i, j] + Pn[j, i])
+        for j in range(i + 1, n):
+            v = 0.5 * (P[i, j] + P[j, i])
             P[i, j] = v
             P[j, i] = v
     xn = _rk4(x, u0, um, u1, dt, mu, g)
@@ -185,10 +198,24 @@ def propagate(x, P, t0, t1, ta, ua, tb, ub, prm, Qd, Gd):
     if m < 1:
         m = 1
     h = span / m
+    u0 = np.empty(4); um = np.empty(4); u1 = np.empty(4)
     for i in range(m):
         s0 = t0 + i * h
-        _step(x, P, _lerp(s0, ta, ua, tb, ub), _lerp(s0 + 0.5 * h, ta, ua, tb, ub),
-              _lerp(s0 + h, ta, ua, tb, ub), h, prm, Qd, Gd)
+        _lerp_into(u0, s0, ta, ua, tb, ub)
+        _lerp_into(um, s0 + 0.5 * h, ta, ua, tb, ub)
+        _lerp_into(u1, s0 + h, ta, ua, tb, ub)
+        _step(x, P, u0, um, u1, h, prm, Qd, Gd)
+
+
+@njit(cache=True)
+def _lerp_into(out, t, ta, ua, tb, ub):
+    if tb <= ta:
+        for j in range(4):
+            out[j] = ub[j]
+        return
+    s = (t - ta) / (tb - ta)
+    for j in range(4):
+        out[j] = ua[j] + s * (ub[j] - ua[j])
 
 
 @njit(cache=True)
@@ -231,8 +258,9 @@ def _qright(x, o, a, b, c):
 
 
 @njit(cache=True)
-def kalman_update(x, P, r, H, R, gate):
-    """Twin of update.kalman_update (in place) for m = 1 or 2 measurements. Returns (accepted, d2).
+def kalman_update(x, P, r, H, R, gate, nc):
+    """Twin of update.kalman_update (in place) for m = 1 or 2 measurements; the last ``nc`` states
+    are consider states (zero gain rows). Returns (accepted, d2).
 
     Joseph form in rank-m arithmetic: ``M = P - K (H P)``, ``P <- M - (M H^T) K^T + K R K^T``,
     which is exactly ``(I - K H) P (I - K H)^T + K R K^T``.
@@ -268,7 +296,7 @@ def kalman_update(x, P, r, H, R, gate):
     if not np.isfinite(d2) or d2 > gate:
         return False, d2
     K = np.zeros((n, m))  # P H^T S^-1
-    for i in range(n):
+    for i in range(n - int(nc)):
         for j in range(m):
             s = 0.0
             for k in range(m):
@@ -334,7 +362,7 @@ def sonar_update(x, P, z, prm):
     H[0, 4] = -k * R[2, 0]
     r = np.array([z - alt / c])
     Rm = np.array([[prm[SONVAR]]])
-    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE1])
+    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE1], prm[NCONS])
     return ACCEPTED if ok else GATED
 
 
@@ -348,7 +376,7 @@ def accel_update(x, P, ax, ay, prm):
     r = np.array([ax - (-mu * x[7] + x[13]), ay - (-mu * x[8] + x[14])])
     Rm = np.zeros((2, 2))
     Rm[0, 0] = prm[ACCVAR]; Rm[1, 1] = prm[ACCVAR]
-    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE2])
+    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE2], prm[NCONS])
     return ACCEPTED if ok else GATED
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import chi2
@@ -80,7 +80,7 @@ def build_params(cfg: FilterConfig, vehicle: VehicleConfig, n: int) -> tuple[Par
         Q[14:20] = cfg.q_calib
     p = Params(mu_over_m=vehicle.airframe.mu_over_m, g=vehicle.airframe.gravity, gamma=cfg.gamma,
                G_diag=G, Q_diag=Q, dt_max=cfg.max_step_s)
-    prm = np.zeros(11)
+    prm = np.zeros(12)
     prm[fast.MU], prm[fast.GRAV], prm[fast.GAMMA], prm[fast.DTMAX] = p.mu_over_m, p.g, p.gamma, p.dt_max
     prm[fast.SONVAR] = vehicle.sonar.noise_std ** 2
     prm[fast.ACCVAR] = imu.accel_noise_density ** 2 * imu.rate_hz  # discrete variance of one sample
@@ -89,6 +89,7 @@ def build_params(cfg: FilterConfig, vehicle: VehicleConfig, n: int) -> tuple[Par
     prm[fast.MINCOS] = cfg.sonar_max_tilt_cos
     prm[fast.USESON] = 1.0 if cfg.use_sonar else 0.0
     prm[fast.USEACC] = 1.0 if cfg.use_accel_drag else 0.0
+    prm[fast.NCONS] = 4.0 if cfg.global_covariance else 0.0
     return p, prm
 
 
@@ -103,7 +104,7 @@ class _NumpyOps:
         x[:], P[:] = xn, Pn
 
     def _apply(self, x, P, r, H, R, gate):
-        xn, Pn, ok, _ = update.kalman_update(x, P, r, H, R, gate)
+        xn, Pn, ok, _ = update.kalman_update(x, P, r, H, R, gate, int(self.prm[fast.NCONS]))
         x[:], P[:] = xn, Pn
         return fast.ACCEPTED if ok else fast.GATED
 
@@ -143,7 +144,9 @@ class RelativeMekf:
     def __init__(self, cfg: FilterConfig, vehicle: VehicleConfig, x0: np.ndarray | None = None,
                  P0: np.ndarray | None = None, d_node0: float | None = None):
         self.cfg, self.vehicle = cfg, vehicle
-        self.nx, self.n = sizes(cfg.use_extrinsics, cfg.keyframe_clone)
+        self.nx, self.n = sizes(cfg.use_extrinsics, cfg.keyframe_clone, cfg.global_covariance)
+        self.n_consider = 4 if cfg.global_covariance else 0
+        self.psi_WN = 0.0  # global yaw of the current node (only for the global consider states)
         self.n_model = NE_EXT if cfg.use_extrinsics else 14
         self.p, self.prm = build_params(cfg, vehicle, self.n)
         self.ops = _FastOps(self.p, self.prm) if cfg.backend == "numba" else _NumpyOps(self.p, self.prm)
@@ -170,6 +173,8 @@ class RelativeMekf:
         self._last_vo_t = -math.inf
         self._since_check = 0
         self._done = -1
+        self._t_last = -math.inf
+        self._max_gap = cfg.max_imu_gap_s
         self.record: list | None = None  # set to [] to record (t, node, x, P) at every IMU sample
         self.last_vo_d2 = math.nan
 
@@ -210,7 +215,7 @@ class RelativeMekf:
         P = np.diag(np.square(d))
         if self.n > len(d):  # clone of the initial attitude error: node 0's R_NBr is the initial estimate
             m = len(d)
-            P = np.pad(P, (0, 4))
+            P = np.pad(P, (0, self.n - m))  # (global consider states: node 0's pose is known)
             Pi = np.diag([1.0, 1.0, 0.0])  # the roll/pitch part of the attitude error (near level)
             P[3:6, m:m + 3] = P[3:6, 3:6] @ Pi
             P[m:m + 3, 3:6] = Pi @ P[3:6, 3:6]
@@ -240,6 +245,19 @@ class RelativeMekf:
     def pop_edges(self) -> list[Edge]:
         e, self._edges = self._edges, []
         return e
+
+    def global_position_cov(self, P: np.ndarray, node_yaw: float, p_NB) -> np.ndarray | None:
+        """3x3 covariance of the chained global position ``p_WN + Rz(psi_N) p_NB`` from a full
+        covariance ``P`` (with the global consider states), or None without them."""
+        if not self.n_consider:
+            return None
+        c, s = np.cos(node_yaw), np.sin(node_yaw)
+        p = np.asarray(p_NB, float)
+        A = np.zeros((3, self.n))
+        A[:, self.n - 4:self.n - 1] = np.eye(3)
+        A[:, self.n - 1] = [-s * p[0] - c * p[1], c * p[0] - s * p[1], 0.0]
+        A[:, 0:3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+        return A @ P @ A.T
 
     def set_goal(self, goal_id: int, position_N, yaw: float = 0.0) -> None:
         """Hold a goal in current-node coordinates (re-expressed at every new node)."""
@@ -281,25 +299,28 @@ class RelativeMekf:
         if h.k < 0:
             self._initialise(s)
             return
-        t_prev = h.t_of(h.k)
-        if not s.t > t_prev:
+        t = s.t
+        t_prev = self._t_last
+        if not t > t_prev:
             self._warn("imu_time_not_increasing",
-                       f"IMU time {s.t:.6f} not after the previous {t_prev:.6f}; sample dropped")
+                       f"IMU time {t:.6f} not after the previous {t_prev:.6f}; sample dropped")
             return
-        if s.t - t_prev > self.cfg.max_imu_gap_s:
-            self._warn("imu_gap_bridged", f"IMU gap of {s.t - t_prev:.3f} s at t={s.t:.3f} bridged")
+        if t - t_prev > self._max_gap:
+            self._warn("imu_gap_bridged", f"IMU gap of {t - t_prev:.3f} s at t={t:.3f} bridged")
         k = h.k + 1
-        b = h.slot(k)
-        h.imu_t[b] = s.t
-        h.imu_u[b, 0:3] = g
-        h.imu_u[b, 3:6] = a
-        h.acc_status[b] = fast.PENDING
+        b = k % h.cap
+        h.imu_t[b] = t
+        h.imu_u[b] = (g[0], g[1], g[2], a[0], a[1], a[2])
+        h.acc_status[b] = 0  # fast.PENDING
         first = self._pending_son
         cnt = 0
-        while first + cnt < h.son_n and h.son_t[(first + cnt) % h.son_cap] <= s.t:
-            cnt += 1
-        h.son_first[b], h.son_count[b] = first, cnt
+        if first < h.son_n:
+            while first + cnt < h.son_n and h.son_t[(first + cnt) % h.son_cap] <= t:
+                cnt += 1
+        h.son_first[b] = first
+        h.son_count[b] = cnt
         self._pending_son = first + cnt
+        self._t_last = t
         h.k = k
         if self._pending_vo and self._pending_vo[0].t_img <= s.t:
             self.flush(k - 1)
@@ -354,6 +375,7 @@ class RelativeMekf:
         self.x[-1] = self._d0
         h.k = 0
         self._done = 0
+        self._t_last = s.t
         h.imu_t[0] = s.t
         h.imu_u[0, 0:3] = s.gyro
         h.imu_u[0, 3:6] = s.accel
@@ -566,7 +588,7 @@ class RelativeMekf:
                 if i > 0:  # split form: the attitude model at the state after the position update
                     parts = measurements.vo_split(x, *args[1:])
                 r, H, R = parts[i]
-                xn, Pn, ok, d2 = update.kalman_update(x, P, r, H, R, gate)
+                xn, Pn, ok, d2 = update.kalman_update(x, P, r, H, R, gate, self.n_consider)
                 self.last_vo_d2 = d2
                 if ok:
                     x[:], P[:] = xn, Pn
@@ -581,8 +603,9 @@ class RelativeMekf:
         trans, yaw, C = reset.edge_from_state(x, P)
         self._edges.append(Edge(from_node=self.node, to_node=self.node + 1, t=float(t_img),
                                 translation=trans.tolist(), yaw=yaw, covariance=C.ravel().tolist()))
-        xn, Pn = reset.reset(x, P)
+        xn, Pn = reset.reset(x, P, self.psi_WN if self.n_consider else None)
         x[:], P[:] = xn, Pn
+        self.psi_WN += yaw
         for gid, (g, gy) in list(self.goals.items()):
             self.goals[gid] = reexpress_goal(g, gy, trans, yaw)
         self.node += 1

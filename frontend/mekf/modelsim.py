@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import VehicleConfig
-from shared.geometry import quat_from_rot, quat_mul, quat_to_rot, rot_z, se3, skew, so3_exp, so3_log
+from shared.geometry import quat_from_rot, quat_mul, quat_to_rot, rot_z, so3_exp, so3_log
 from shared.messages import ImuSample, SonarSample
 
 __all__ = ["Flight", "simulate_flight", "merge_events"]
@@ -157,7 +157,6 @@ def initial_state(flight: Flight, P0: np.ndarray, rng: np.random.Generator | Non
 
 
 __all__ += ["initial_state"]
-del se3, skew
 
 
 def run_filter(filt, events, record: bool = True):

@@ -7,7 +7,7 @@ import numpy as np
 from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx
 from frontend.mekf.state import EP, ETH, XD, XP, XQ, XQR, model_dim
 
-__all__ = ["edge_jacobian", "edge_from_state", "reset_jacobian", "reset_jacobian_model", "reset_state", "reset"]
+__all__ = ["edge_jacobian", "edge_from_state", "reset_jacobian", "reset_jacobian_model", "reset_state", "reset", "global_rows"]
 
 
 def edge_jacobian(x, n: int) -> np.ndarray:
@@ -32,6 +32,8 @@ def reset_jacobian(x, n: int) -> np.ndarray:
     nm = model_dim(x)
     N = np.zeros((n, n))
     N[:nm, :nm] = reset_jacobian_model(x, nm)
+    if n >= nm + 8:
+        N[nm + 4:, nm + 4:] = np.eye(n - nm - 4)  # global consider states (see global_rows)
     if n > nm:
         N[nm:nm + 3, :nm] = N[ETH, :nm]  # new R_NBr error = the reset attitude error
         N[nm + 3, nm + 3] = 1.0  # new node down = old node down + p_z
@@ -62,8 +64,29 @@ def reset_state(x) -> np.ndarray:
     return xn
 
 
-def reset(x, P):
-    """Reset at a new keyframe: returns ``(x+, P+ = N P N^T)``; x+ holds the new R_NBr."""
-    N = reset_jacobian(x, P.shape[0])
+def global_rows(x, n: int, psi_WN: float) -> np.ndarray:
+    """Rows (4 x n) of the reset map for the global consider states ``g = [dx, dy, dz, dyaw]`` of
+    the current node in W: ``g+ = F g + G J dx`` (chaining ``T_WN(j+1) = T_WN(j) T_N(j)N(j+1)``),
+    ``F = [[I3, dRz(psi)/dpsi t], [0, 1]]``, ``G = blkdiag(Rz(psi), 1)``, J the edge Jacobian."""
+    c, s = np.cos(psi_WN), np.sin(psi_WN)
+    t = np.asarray(x[XP], float)
+    rows = np.zeros((4, n))
+    G = np.eye(4)
+    G[0:3, 0:3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    rows[:, : n - 4] = (G @ edge_jacobian(x, n))[:, : n - 4]
+    F = np.eye(4)
+    F[0:3, 3] = [-s * t[0] - c * t[1], c * t[0] - s * t[1], 0.0]
+    rows[:, n - 4:] = F
+    return rows
+
+
+def reset(x, P, psi_WN: float | None = None):
+    """Reset at a new keyframe: returns ``(x+, P+ = N P N^T)``; x+ holds the new R_NBr and d_node.
+    With ``psi_WN`` (the current node's global yaw) the last 4 error states are the global consider
+    states and get the rows of :func:`global_rows`."""
+    n = P.shape[0]
+    N = reset_jacobian(x, n)
+    if psi_WN is not None:
+        N[n - 4:, :] = global_rows(x, n, psi_WN)
     Pn = N @ P @ N.T
     return reset_state(x), 0.5 * (Pn + Pn.T)

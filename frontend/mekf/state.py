@@ -35,10 +35,11 @@ NX_BASE, NX_EXT = 15, 22
 NE_BASE, NE_EXT = 14, 20
 
 
-def sizes(use_extrinsics: bool, keyframe_clone: bool = False) -> tuple[int, int]:
-    """(true-state length incl. q_NBr, error-state length incl. the optional clone)."""
+def sizes(use_extrinsics: bool, keyframe_clone: bool = False, global_covariance: bool = False) -> tuple[int, int]:
+    """(true-state length incl. q_NBr and d_node, error-state length incl. the optional clones and
+    the 4 global consider states ``[dx, dy, dz, dyaw]`` of the current node in W, which come last)."""
     nx = (NX_EXT if use_extrinsics else NX_BASE) + 5
-    n = (NE_EXT if use_extrinsics else NE_BASE) + (4 if keyframe_clone else 0)
+    n = (NE_EXT if use_extrinsics else NE_BASE) + (4 if keyframe_clone else 0) + (4 if global_covariance else 0)
     return nx, n
 
 

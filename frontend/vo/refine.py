@@ -23,6 +23,17 @@ the depth noise held at the sensor model): ``k`` is chosen so the residual varia
 instead would also shrink the depth-noise part whenever the tracker is more precise than
 assumed, and the covariance would be overconfident. If ``k`` hits its bounds, the covariance is
 still multiplied by ``max(1, s^2)`` (never shrunk).
+
+Calibration (``VoConfig.cov_inflation``, default 2): on data drawn from this noise model the
+covariance is exact (NEES 6.0-6.2, ``tests/test_vo.py``), but on rendered images the mean NEES
+without inflation is about 12 at every gap size. Residuals only reveal errors that are
+independent from feature to feature; part of the tracking error is shared between features
+(Lucas-Kanade's translation-only window under the perspective change between the two views:
+it halves with the window from 21 to 9 px, and features on a repeated texture such as bricks
+err alike). Such a common error does not shrink with the number of features, so the model
+treats the features as worth half their number: the covariance is doubled. The factor was
+fitted on one set of rendered pairs and checked on others (``python -m tools.bench.vo``: mean
+NEES 5.7-7.1 per gap size, 6.4 overall, and about 6 on a rendered sequence).
 """
 
 from __future__ import annotations

@@ -11,7 +11,8 @@ a node to the same place on the previous lap; "room" rows join it to the place's
 (many laps of one small room: every closure reaches back to the start of the graph).
 Part 2 runs the process worker (backend.incremental.IncrementalOptimizer): 5,000 nodes with long
 loops are loaded, then edges (with their loop closures) arrive at 5 Hz; it reports the time
-``add()`` takes and how long after acceptance each edge is in a published map.
+``add()`` takes and how long after acceptance each edge is in a published map. The worker updates
+without relinearising while inputs arrive and relinearises when idle (``settled`` maps).
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ def per_update(sizes, window, lap, with_lc, rng, lc_window=-1):
 def worker_run(n_load: int, n_live: int, rate_hz: float, lap: int, rng):
     edges, lcs = flight(n_load + n_live + 1, lap, rng)
     accept = []
+    baseline = []  # the same timing around a no-op: this machine's own scheduling jitter
     with IncrementalOptimizer("process") as opt:
         for e in edges[:n_load]:
             opt.add(e)
@@ -85,14 +87,21 @@ def worker_run(n_load: int, n_live: int, rate_hz: float, lap: int, rng):
                 time.sleep(0.0005)
             t_next += period
             t0 = time.perf_counter()
+            baseline.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
             last = opt.add(e)
             accept.append(time.perf_counter() - t0)
             if e.to_node in lcs:
                 t0 = time.perf_counter()
                 last = opt.add(lcs[e.to_node])
                 accept.append(time.perf_counter() - t0)
-        opt.wait_for(last, timeout=600)
+        t_last = time.perf_counter()
+        first = opt.wait_for(last, timeout=600, settled=False)
+        t_first = time.perf_counter() - t_last
+        settled = opt.wait_for(last, timeout=600, settled=True)
+        t_settle = time.perf_counter() - t_last
         lags = np.array(opt.lags[n_lags:])
+        moved = float(np.abs(first.pose4[:, :3] - settled.pose4[:, :3]).max()) if first is not settled else 0.0
         # Burst: 1,000 edges as fast as possible (accept latency only; the worker falls behind).
         burst = []
         more, _ = flight(2000, lap, rng)
@@ -102,7 +111,7 @@ def worker_run(n_load: int, n_live: int, rate_hz: float, lap: int, rng):
             t0 = time.perf_counter()
             opt.add(e2)
             burst.append(time.perf_counter() - t0)
-    return np.array(accept), lags, np.array(burst)
+    return np.array(accept), lags, np.array(burst), np.array(baseline), (t_first, t_settle, moved)
 
 
 def ms(x, q):
@@ -125,11 +134,14 @@ def main(argv=None) -> int:
             print(f"{name:6s} {'yes' if with_lc else 'no':4s} " +
                   " ".join(f"{ms(res[s], 50):10.2f} {ms(res[s], 99):10.2f}" for s in sizes), flush=True)
     print("\nPart 2: process worker at 5,000 nodes, long loops, loop closures, edges at 5 Hz")
-    accept, lags, burst = worker_run(5000, args.live, 5.0, 1000, rng)
+    accept, lags, burst, base, (t_first, t_settle, moved) = worker_run(5000, args.live, 5.0, 1000, rng)
     print(f"accept (add) at 5 Hz : median {ms(accept, 50):.3f} ms, p99 {ms(accept, 99):.3f} ms, max {1e3 * accept.max():.3f} ms")
+    print(f"  (no-op timed alike : median {ms(base, 50):.4f} ms, p99 {ms(base, 99):.4f} ms, max {1e3 * base.max():.3f} ms)")
     print(f"accept, 1000-edge burst: median {ms(burst, 50):.3f} ms, p99 {ms(burst, 99):.3f} ms, max {1e3 * burst.max():.3f} ms")
     print(f"map lag (accepted -> in published map): median {ms(lags, 50):.1f} ms, p99 {ms(lags, 99):.1f} ms, "
           f"max {1e3 * lags.max():.1f} ms over {len(lags)} maps")
+    print(f"after the last edge: in a map after {1e3 * t_first:.1f} ms, relinearised (settled) after "
+          f"{1e3 * t_settle:.1f} ms; settling moved nodes by at most {100 * moved:.1f} cm")
     return 0
 
 

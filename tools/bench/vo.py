@@ -22,6 +22,10 @@ Then the NEES table of relnav's covariance: mean and median of ``e^T cov^-1 e`` 
 ``e = Log(T_true^-1 T_est)`` (6-DoF, and its rotation and translation 3-DoF parts), and the share
 inside the chi-square 95% bound. An honest covariance gives a mean near 6 (3 for the parts).
 
+Last, a rendered 15 Hz sequence (a circle flown forward at 0.5 m/s, :func:`circle_trajectory`)
+through one KeyframeVO, keyframes switching as they would in flight: estimates, failures,
+keyframes, median errors, NEES and mean CPU time per frame, without and with the prior.
+
 The pair generator (:func:`sample_pairs`) is also used by the tests.
 """
 
@@ -33,9 +37,13 @@ import sys
 import time
 from dataclasses import dataclass
 
-import numpy as np
+if __name__ == "__main__":  # one core: before numpy / OpenCV / Open3D load their thread pools
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
-from shared.config import CameraConfig
+import numpy as np  # noqa: E402
+
+from shared.config import CameraConfig  # noqa: E402
 from shared.geometry import R_B_OPTICAL_FORWARD, rot_from_euler_zyx, se3, se3_exp, se3_inv, se3_log
 
 __all__ = ["Pair", "sample_pairs", "pose_error", "nees", "run_relnav", "run_open3d", "main"]
@@ -198,6 +206,59 @@ def run_open3d(pairs: list[Pair], camera: CameraConfig, method: str) -> list[dic
     return rows
 
 
+def circle_trajectory(n: int, rate_hz: float, speed: float = 0.5, radius: float = 1.0,
+                      centre=(-0.5, -0.5), height: float = 1.2) -> list[np.ndarray]:
+    """n camera poses T_WC at rate_hz on a horizontal circle (NED) flown forward at ``speed``
+    (m/s), camera looking along the motion, with a gentle height, roll and pitch oscillation."""
+    out = []
+    for k in range(n):
+        t = k / rate_hz
+        a = speed * t / radius
+        p = np.array([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a),
+                      -(height + 0.15 * np.sin(0.7 * t))])
+        R_WB = rot_from_euler_zyx(0.05 * np.sin(1.3 * t), 0.04 * np.sin(0.9 * t), a + np.pi / 2)
+        out.append(se3(R_WB @ R_B_OPTICAL_FORWARD, p))
+    return out
+
+
+def run_sequence(renderer, n: int, rng: np.random.Generator, with_prior: bool) -> dict:
+    """KeyframeVO through a rendered 15 Hz sequence (noise, holes, motion blur): every estimate
+    against the truth relative to its keyframe, NEES, keyframes, failures and CPU time per frame."""
+    from frontend.vo import KeyframeVO
+
+    cam = renderer.camera
+    poses = circle_trajectory(n + 1, cam.rate_hz)
+    vo = KeyframeVO(cam)
+    T_WCr = None
+    errs, nees6, cpu = [], [], []
+    n_fail = 0
+    for k in range(n):
+        T_end = poses[k] @ se3_exp(cam.exposure_s * cam.rate_hz * se3_log(se3_inv(poses[k]) @ poses[k + 1]))
+        rgb, depth = renderer.render_sensor(poses[k], rng, T_end)
+        T_mid = poses[k] @ se3_exp(0.5 * se3_log(se3_inv(poses[k]) @ T_end))
+        prior = None
+        if with_prior and T_WCr is not None:
+            prior = noisy_prior(se3_inv(T_WCr) @ T_mid, rng)
+        c0 = time.process_time()
+        res = vo.process_arrays(k / cam.rate_hz, rgb, depth, T_CrC_prior=prior)
+        cpu.append(1e3 * (time.process_time() - c0))
+        if res.ok:
+            e = pose_error(se3_inv(T_WCr) @ T_mid, res.T_CrC)
+            errs.append(e)
+            nees6.append(nees(e, res.cov)[0])
+        elif k > 0:
+            n_fail += 1
+        if res.new_keyframe:
+            T_WCr = T_mid
+    errs = np.array(errs)
+    return {"frames": n, "estimates": len(errs), "failures": n_fail, "keyframes": vo.counts["keyframe"],
+            "t_med": float(np.median(np.linalg.norm(errs[:, 3:], axis=1)) * 100),
+            "r_med": float(np.degrees(np.median(np.linalg.norm(errs[:, :3], axis=1)))),
+            "nees_mean": float(np.mean(nees6)), "nees_median": float(np.median(nees6)),
+            "in95": float(np.mean(np.array(nees6) < 12.592)), "cpu_ms": float(np.mean(cpu)),
+            "fps": 1e3 / float(np.mean(cpu))}
+
+
 def summarize(rows: list[dict]) -> dict:
     """Failure and gross-error rates, median / p95 errors (cm, deg) and median ms per frame."""
     n = len(rows)
@@ -247,7 +308,6 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
 
     cv2.setNumThreads(1)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     renderer = make_renderer(args.seed)
     camera = renderer.camera
     rng = np.random.default_rng(args.seed)
@@ -279,7 +339,8 @@ def main(argv: list[str] | None = None) -> int:
           " sizes drawn in [0.5, 1] x that)")
 
     print("\nrelnav VO covariance NEES (ideal: mean 6 for 6-DoF, 3 for rotation / translation; 95% inside)")
-    print(f"{'gap (m / deg)':>14s} {'n':>4s} {'mean':>6s} {'median':>7s} {'rot':>6s} {'trans':>6s} {'in95':>6s} {'rot in95':>9s}")
+    print(f"{'gap (m / deg)':>14s} {'n':>4s} {'mean':>6s} {'median':>7s} {'rot':>6s} {'trans':>6s} "
+          f"{'in95':>6s} {'rot in95':>9s}")
     for lv in levels + ("all",):
         rows = results["relnav"][lv] if lv != "all" else [r for v in results["relnav"].values() for r in v]
         t = nees_table(rows)
@@ -288,6 +349,18 @@ def main(argv: list[str] | None = None) -> int:
         gap = f"{MAX_TRANS * lv:.2f} / {np.degrees(MAX_ROT) * lv:4.1f}" if lv != "all" else "all"
         print(f"{gap:>14s} {t['n']:4d} {t['mean']:6.2f} {t['median']:7.2f} {t['rot_mean']:6.2f} "
               f"{t['trans_mean']:6.2f} {t['in95']:6.1%} {t['rot_in95']:9.1%}")
+
+    n_seq = max(30, 3 * args.pairs)
+    print(f"\nrelnav on a rendered {camera.rate_hz:g} Hz sequence ({n_seq} frames, circle at 0.5 m/s, noise + blur;"
+          " errors against the truth relative to each estimate's keyframe; cpu ms = mean over all frames,"
+          " keyframes included)")
+    print(f"{'method':18s} {'estimates':>9s} {'fail':>5s} {'keyframes':>9s} {'t med cm':>9s} {'r med deg':>10s} "
+          f"{'NEES mean':>9s} {'median':>7s} {'in95':>6s} {'cpu ms':>7s} {'fps':>6s}")
+    for name, with_prior in (("relnav", False), ("relnav + prior", True)):
+        q = run_sequence(renderer, n_seq, np.random.default_rng(args.seed + 2), with_prior)
+        print(f"{name:18s} {q['estimates']:9d} {q['failures']:5d} {q['keyframes']:9d} {q['t_med']:9.3f} "
+              f"{q['r_med']:10.3f} {q['nees_mean']:9.2f} {q['nees_median']:7.2f} {q['in95']:6.1%} "
+              f"{q['cpu_ms']:7.1f} {q['fps']:6.1f}")
     return 0
 
 

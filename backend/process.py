@@ -1,0 +1,173 @@
+"""The back-end process: ``relnav backend --map DIR``.
+
+Wires a :class:`backend.service.BackEnd` to the transport (:mod:`shared.transport`) and to a
+journal in ``DIR/journal.bin``; it only moves messages:
+
+- in: ``frontend/edge``, ``frontend/keyframe`` (from the front end), ``operator/goal``,
+  ``operator/loop_closure`` (from the viewer, an operator or another robot);
+- out: ``backend/ack`` (after the journal is flushed), ``backend/goal`` (goals in the current
+  node's coordinates, again after every new node and every map update).
+
+On start it rebuilds the graph from the journal, so a crash or restart loses nothing that was
+acknowledged; the front end re-sends what was not. On SIGINT / SIGTERM it saves the map as
+``DIR/map`` (g2o graph, keyframes, metadata) and exits. Malformed messages are dropped and counted
+by the transport; messages the back end cannot use are logged and counted, never fatal.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure
+from shared.transport import Bus, TransportConfig
+
+__all__ = ["BackendProcess", "add_arguments", "main"]
+
+log = logging.getLogger("relnav.backend")
+
+
+class BackendProcess:
+    """The back end behind a bus. ``run()`` loops until :meth:`stop` (or a signal)."""
+
+    def __init__(self, map_dir: Path, transport: TransportConfig, place_recognition: bool = False,
+                 poll_s: float = 0.1):
+        from backend.service import BackEnd
+        from backend.store import Journal
+
+        self.map_dir = Path(map_dir)
+        self.map_dir.mkdir(parents=True, exist_ok=True)
+        self.journal = Journal(self.map_dir / "journal.bin")
+        recognizer = None
+        if place_recognition:
+            from backend.place_recognition import PlaceRecognizer
+
+            recognizer = PlaceRecognizer()
+        self.backend = BackEnd(journal=self.journal, place_recognizer=recognizer)
+        restored = self.journal.messages
+        if restored:
+            self.backend.restore(restored)
+        self.restored = len(restored)
+        self.poll_s = poll_s
+        self.inbox: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self.handled = 0
+        self.errors = 0
+        self.held: dict[int, Edge] = {}
+        self.bus = Bus(transport, name="backend")
+        for topic, kind in (("frontend/edge", Edge), ("frontend/keyframe", Keyframe),
+                            ("operator/goal", Goal), ("operator/loop_closure", LoopClosure)):
+            self.bus.subscribe(topic, self.inbox.put, kind=kind)
+
+    def _send(self, out: list) -> None:
+        for m in out:
+            if isinstance(m, Ack):
+                self.bus.publish("backend/ack", m)
+            elif isinstance(m, Goal):
+                self.bus.publish("backend/goal", m)
+
+    def _handle(self, msg) -> None:
+        try:
+            self._send(self.backend.handle(msg))
+        except Exception:  # a bug on one message must not take the map down: log, count, go on
+            self.errors += 1
+            log.exception("failed to handle %s", type(msg).__name__)
+
+    def _admit(self, msg) -> None:
+        """Edges whose start node is not in the graph yet (re-sent edges overtaken by newer ones
+        after a restart) wait here, unacknowledged, until the gap before them is filled."""
+        b = self.backend
+        if isinstance(msg, Edge) and b.edges and not b.odometry.has_node(msg.from_node):
+            self.held[msg.to_node] = msg
+            return
+        self._handle(msg)
+        while self.held:
+            ready = [e for e in self.held.values() if b.odometry.has_node(e.from_node)]
+            if not ready:
+                break
+            for e in sorted(ready, key=lambda e: e.to_node):
+                del self.held[e.to_node]
+                self._handle(e)
+
+    def step(self, timeout: float) -> int:
+        """Handle what has arrived (waiting up to ``timeout`` for the first); returns the count."""
+        n = 0
+        try:
+            msg = self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return 0
+        while True:
+            self._admit(msg)
+            n += 1
+            try:
+                msg = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+        self.handled += n
+        return n
+
+    def run(self) -> None:
+        next_poll = time.monotonic()
+        while not self._stop.is_set():
+            self.step(self.poll_s)
+            if time.monotonic() >= next_poll:
+                try:
+                    self._send(self.backend.poll())
+                except Exception:
+                    self.errors += 1
+                    log.exception("map update failed")
+                next_poll = time.monotonic() + self.poll_s
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self, save: bool = True) -> Path | None:
+        from backend.store import save_map
+
+        path = None
+        if save and self.backend.edges:
+            pg = self.backend.odometry
+            path = save_map(self.map_dir / "map", pg, self.backend.keyframes,
+                            extra={"loop_closures": len(self.backend.in_graph)})
+        self.journal.close()
+        self.bus.close()
+        return path
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--map", required=True, type=Path, help="map folder (journal.bin inside; created if missing)")
+    p.add_argument("--listen", action="append", default=None,
+                   help="zenoh endpoint to listen on (default tcp/127.0.0.1:7447); repeatable")
+    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to; repeatable")
+    p.add_argument("--place-recognition", action="store_true",
+                   help="search every keyframe with images for loop closures")
+
+
+def main(args) -> int:
+    logging.basicConfig(level=logging.INFO, format="relnav backend: %(message)s")
+    try:
+        cfg = TransportConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], connect=args.connect)
+        proc = BackendProcess(args.map, cfg, place_recognition=args.place_recognition)
+    except (ValueError, OSError, RuntimeError) as e:
+        print(f"relnav backend: {e}", file=sys.stderr)
+        return 2
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: proc.stop())
+    print(f"relnav backend: listening on {', '.join(cfg.listen)}; map {args.map.resolve()} "
+          f"({proc.restored} records restored from the journal)", flush=True)
+    try:
+        proc.run()
+    finally:
+        path = proc.close()
+        b = proc.backend
+        print(f"relnav backend: handled {proc.handled} messages, {len(b.edges)} edges, "
+              f"{len(b.keyframes)} keyframes, {len(b.in_graph)} loop closures; dropped "
+              f"{sum(v for k, v in proc.bus.stats.items() if k.startswith('dropped'))} malformed, "
+              f"{proc.errors} failed"
+              + (f"; map saved to {path}" if path else ""), flush=True)
+    return 0

@@ -1,0 +1,131 @@
+"""Two real processes over a real zenoh session: `relnav backend` and `relnav frontend`.
+
+The back end is killed (SIGKILL) in the middle of the flight and restarted on the same map folder:
+the front end keeps flying, re-sends what was not acknowledged, and at the end the journal holds
+every edge exactly once. An operator goal given in global coordinates reaches the front end only
+in current-node coordinates, and lands where the operator asked.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend.store import read_journal
+from shared.geometry import rot_z, se3
+from shared.messages import Ack, Edge, Goal, Keyframe
+from shared.transport import Bus, TransportConfig
+from tools.sim.simulate import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    def __init__(self, *args: str):
+        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+        self.p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
+        self.lines: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip())
+
+    def wait_for(self, text: str, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any(text in line for line in self.lines):
+                return True
+            if self.p.poll() is not None:
+                time.sleep(0.2)
+                return any(text in line for line in self.lines)
+            time.sleep(0.05)
+        return False
+
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    out = tmp_path_factory.mktemp("proc") / "flight"
+    simulate("manual", out, duration_s=10.0, seed=11, width=320, height=240, progress=False)
+    return out
+
+
+def test_backend_killed_and_restarted_mid_flight(flight, tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    map_dir = tmp_path / "map"
+    backend = Proc("backend", "--map", str(map_dir), "--listen", endpoint)
+    assert backend.wait_for("listening", 60), backend.output()
+
+    acked: list[Ack] = []
+    goals_out: list[Goal] = []
+    with Bus(TransportConfig(listen=[], connect=[endpoint]), name="operator") as op:
+        # (a peer does not forward between two other peers: the operator hears the back end's acks)
+        op.subscribe("backend/ack", acked.append, kind=Ack)
+        op.subscribe("backend/goal", goals_out.append, kind=Goal)
+        time.sleep(0.5)
+        frontend = Proc("frontend", str(flight), "--connect", endpoint, "--rate", "2", "--linger", "20")
+        try:
+            end = time.monotonic() + 90
+            edges_acked = lambda: {a.key for a in acked if a.kind == "edge"}  # noqa: E731
+            while len(edges_acked()) < 4 and time.monotonic() < end:
+                time.sleep(0.05)
+            assert len(edges_acked()) >= 4, frontend.output()
+            # the operator sets a goal in the map (global) frame
+            goal_W = np.array([1.5, -0.5, -1.2])
+            op.publish("operator/goal", Goal(goal_id=7, frame="global", position=goal_W.tolist()))
+            # a malformed message must not hurt the back end
+            op.publish_raw("frontend/edge", b"\x81\xa4type\xa4Edge")
+            end = time.monotonic() + 30
+            while not goals_out and time.monotonic() < end:
+                time.sleep(0.05)
+            assert goals_out and all(g.frame == "node" for g in goals_out)
+            # kill the back end for real, mid-flight, and bring it back on the same map
+            backend.p.send_signal(signal.SIGKILL)
+            backend.p.wait(10)
+            n_at_kill = len(edges_acked())
+            time.sleep(1.0)
+            backend = Proc("backend", "--map", str(map_dir), "--listen", endpoint)
+            assert backend.wait_for("listening", 60), backend.output()
+            assert frontend.p.wait(180) == 0, frontend.output() + "\n--- back end:\n" + backend.output()
+        finally:
+            if frontend.p.poll() is None:
+                frontend.p.kill()
+        summary = json.loads(next(line for line in frontend.lines if line.startswith("{")))
+        assert "back end gone" in frontend.output() and frontend.output().count("back end connected") >= 2
+    backend.p.send_signal(signal.SIGTERM)
+    assert backend.p.wait(60) == 0, backend.output()
+    assert "map saved" in backend.output()
+
+    # every edge the front end made is in the journal exactly once, also those made while it was down
+    records = read_journal(map_dir / "journal.bin")
+    edges = [r for r in records if isinstance(r, Edge)]
+    n = summary["edges"]
+    assert n > n_at_kill >= 4 and summary["unacknowledged"] == 0
+    assert sorted(e.to_node for e in edges) == list(range(1, n + 1))
+    assert sorted(r.node for r in records if isinstance(r, Keyframe)) == list(range(1, n + 1))
+
+    # the goal the front end holds, in its final node's frame, is where the operator put it in the map
+    T = np.eye(4)
+    for e in sorted(edges, key=lambda e: e.to_node):
+        T = T @ se3(rot_z(e.yaw), e.translation)
+    p_node = np.array(summary["goals_held"]["7"][0])
+    assert summary["final_node"] == n
+    assert np.allclose((T @ np.r_[p_node, 1.0])[:3], goal_W, atol=1e-3)
