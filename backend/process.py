@@ -43,16 +43,26 @@ class BackendProcess:
         self.map_dir = Path(map_dir)
         self.map_dir.mkdir(parents=True, exist_ok=True)
         self.journal = Journal(self.map_dir / "journal.bin")
-        recognizer = None
-        if place_recognition:
-            from backend.place_recognition import PlaceRecognizer
-
-            recognizer = PlaceRecognizer()
-        self.backend = BackEnd(journal=self.journal, place_recognizer=recognizer)
+        self.backend = BackEnd(journal=self.journal)
         restored = self.journal.messages
         if restored:
             self.backend.restore(restored)
         self.restored = len(restored)
+        # Place recognition runs in its own thread (about 0.2 s per keyframe): storing and
+        # acknowledging a keyframe never waits for it. Its loop closures come back through the
+        # inbox and are journaled, screened and optimised like any other.
+        self.recognizer = None
+        self._kf_jobs: queue.Queue = queue.Queue()
+        if place_recognition:
+            from backend.place_recognition import PlaceRecognizer
+
+            self.recognizer = PlaceRecognizer()
+            for m in restored:
+                if isinstance(m, Keyframe) and m.color and m.depth:
+                    self.recognizer.index(m)
+            self._pr_thread = threading.Thread(target=self._recognise, name="relnav-place-recognition",
+                                               daemon=True)
+            self._pr_thread.start()
         self.poll_s = poll_s
         self.inbox: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -71,7 +81,31 @@ class BackendProcess:
             elif isinstance(m, Goal):
                 self.bus.publish("backend/goal", m)
 
+    def _recognise(self) -> None:
+        while True:
+            job = self._kf_jobs.get()
+            if job is None:
+                return
+            kf, extra = job
+            try:
+                for lc in self.recognizer.add(kf, extra_candidates=extra):
+                    self.inbox.put(lc)
+            except Exception:
+                self.errors += 1
+                log.exception("place recognition failed on node %d", kf.node)
+
     def _handle(self, msg) -> None:
+        if (self.recognizer is not None and isinstance(msg, Keyframe) and msg.color and msg.depth
+                and msg.node not in self.backend.keyframes):
+            from backend.loop_closure import candidates_from_estimate
+
+            extra = []
+            if self.backend.odometry.has_node(msg.node):
+                try:
+                    extra = candidates_from_estimate(self.backend.odometry, msg.node)
+                except ValueError:
+                    extra = []
+            self._kf_jobs.put((msg, extra))
         try:
             self._send(self.backend.handle(msg))
         except Exception:  # a bug on one message must not take the map down: log, count, go on
@@ -130,8 +164,20 @@ class BackendProcess:
         from backend.store import save_map
 
         path = None
+        if self.recognizer is not None:
+            self._kf_jobs.put(None)
+            self._pr_thread.join(timeout=30)
+            while not self.inbox.empty():  # loop closures found after the last poll
+                self._handle(self.inbox.get_nowait())
         if save and self.backend.edges:
-            pg = self.backend.odometry
+            from backend.graph import PoseGraph
+
+            pg = PoseGraph()  # odometry and the accepted loop closures, optimised in batch
+            for e in self.backend.edges:
+                pg.add_edge(e)
+            for lc in self.backend.in_graph.values():
+                pg.add_loop_closure(lc)
+            pg.optimize()
             path = save_map(self.map_dir / "map", pg, self.backend.keyframes,
                             extra={"loop_closures": len(self.backend.in_graph)})
         self.journal.close()

@@ -129,3 +129,49 @@ def test_backend_killed_and_restarted_mid_flight(flight, tmp_path):
     p_node = np.array(summary["goals_held"]["7"][0])
     assert summary["final_node"] == n
     assert np.allclose((T @ np.r_[p_node, 1.0])[:3], goal_W, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_live_place_recognition_on_a_loop_flight(tmp_path):
+    """`loop` flight through both processes with --place-recognition: the back end finds loop
+    closures on its own, each one a true revisit (checked against the simulator's truth)."""
+    from backend.store import load_map
+    from frontend.pipeline import interp_poses
+    from shared.bag import read_truth
+    from shared.geometry import se3_inv, yaw_of
+    from shared.messages import LoopClosure
+
+    flight = tmp_path / "loop"
+    simulate("loop", flight, seed=2, width=320, height=240, progress=False)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    backend = Proc("backend", "--map", str(tmp_path / "map"), "--listen", endpoint, "--place-recognition")
+    assert backend.wait_for("listening", 60), backend.output()
+    frontend = Proc("frontend", str(flight), "--connect", endpoint, "--rate", "3", "--linger", "30")
+    assert frontend.p.wait(300) == 0, frontend.output()
+    backend.p.send_signal(signal.SIGINT)
+    assert backend.p.wait(120) == 0, backend.output()
+
+    records = read_journal(tmp_path / "map" / "journal.bin")
+    edges = sorted((r for r in records if isinstance(r, Edge)), key=lambda e: e.to_node)
+    loops = [r for r in records if isinstance(r, LoopClosure)]
+    assert len(loops) >= 5, backend.output()
+    truth = read_truth(flight)
+    t_nodes = np.array([truth["t"][0]] + [e.t for e in edges])
+    T = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], t_nodes)
+    T0 = se3(rot_z(yaw_of(T[0][:3, :3])), T[0][:3, 3])
+    # true node frames: gravity-aligned, yaw of the body at the keyframe
+    N = [se3_inv(T0) @ se3(rot_z(yaw_of(Ti[:3, :3])), Ti[:3, 3]) for Ti in T]
+    from scipy.stats import chi2
+
+    inside = 0
+    for lc in loops:
+        rel = se3_inv(N[lc.from_node]) @ N[lc.to_node]
+        d = np.r_[rel[:3, 3] - lc.translation, (yaw_of(rel[:3, :3]) - lc.yaw + np.pi) % (2 * np.pi) - np.pi]
+        # a true revisit, not a look-alike place elsewhere in the room
+        assert np.linalg.norm(d[:3]) < 0.15 and abs(d[3]) < np.radians(3), (lc, d)
+        inside += d @ np.linalg.solve(lc.matrix(), d) < chi2.ppf(0.99, 4)
+    assert inside >= 0.8 * len(loops)  # and mostly inside their own 99% covariance bound
+    pg, _, meta = load_map(tmp_path / "map" / "map")
+    assert meta["loop_closures"] >= 1
+    err = np.array([np.linalg.norm(pg.T_WN(n)[:3, 3] - N[n][:3, 3]) for n in range(len(edges) + 1)])
+    assert np.sqrt(np.mean(err ** 2)) < 0.03
