@@ -81,3 +81,33 @@ def test_browser_shows_map_and_sends_goal(tmp_path):
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[:2] == (700, 1000)
     assert img.reshape(-1, 3).std(axis=0).max() > 10
+
+
+def test_saved_map_and_g2o_views(tmp_path):
+    from backend.graph import PoseGraph
+    from backend.store import save_map
+    from shared.config import CameraConfig
+    from shared.messages import Edge, Keyframe, LoopClosure
+
+    cov = np.diag([1e-4, 1e-4, 1e-4, 1e-5]).ravel().tolist()
+    pg = PoseGraph()
+    for k in range(1, 5):
+        pg.add_edge(Edge(from_node=k - 1, to_node=k, t=float(k), translation=[1.0, 0.0, 0.0], yaw=np.pi / 2,
+                         covariance=cov))
+    pg.add_loop_closure(LoopClosure(from_node=4, to_node=0, translation=[0.0, 0.0, 0.0], yaw=0.0, covariance=cov, id=1))
+    pg.optimize()
+    cam = CameraConfig(width=32, height=24, fx=20.0, fy=20.0, cx=15.5, cy=11.5, p_BC=[0.0, 0.0, 0.0])
+    depth = np.full((24, 32), 2000, "<u2")  # a wall 2 m in front of the camera
+    kf = Keyframe(node=0, t=0.0, roll=0.0, pitch=0.0, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=32,
+                  height=24, T_BC=cam.T_BC.ravel().tolist(), color=bytes(32 * 24 * 3), depth=depth.tobytes())
+    save_map(tmp_path / "map", pg, {0: kf})
+    v = load_map_view(tmp_path)  # the folder the back end was given: finds map/ inside
+    assert len(v.node_p_W) == 5 and len(v.edges) == 4 and v.loops.tolist() == [[4, 0]]
+    # a square of 1 m sides: node 2 is one metre north and one east of node 0
+    assert np.allclose(v.node_p_W[2], [1.0, 1.0, 0.0], atol=1e-6)
+    # node 0 looks north (forward camera): its wall is the plane x = 2 m
+    assert len(v.points_W) == 32 * 24 and np.allclose(v.points_W[:, 0], 2.0, atol=1e-9)
+    from backend.g2o import read_g2o
+
+    g = load_map_view(tmp_path / "map" / "graph.g2o")
+    assert len(g.node_p_W) == 5 and len(g.edges) + len(g.loops) == len(read_g2o(tmp_path / "map" / "graph.g2o").edges)

@@ -5,7 +5,8 @@ map: the keyframe nodes, odometry edges and loop closures of a pose graph, the v
 trajectory (and truth when known), optional point clouds. PATH is
 
 - a run folder written by ``relnav run`` (``global.tum``, ``edges.csv``, optional ``truth.tum``), or
-- a saved map folder or ``.g2o`` file (read through :mod:`backend.g2o` when it is present).
+- a saved map folder (``relnav backend`` writes ``MAP/map``; nodes, odometry edges, loop closures
+  and a point cloud from the keyframes), or any ``.g2o`` file.
 
 The scene is drawn z-up in ENU (viser's convention); numbers shown to the operator are in W
 (north, east, down), like everything else in relnav. The "Send goal" button turns the entered
@@ -85,18 +86,84 @@ def _run_folder_view(folder: Path) -> MapView:
                    trajectory_p_W=traj, truth_p_W=truth, title=f"relnav run {folder.name}")
 
 
+def _map_folder_view(folder: Path, max_points: int = 200_000) -> MapView:
+    """A saved map (``backend.store.save_map``): optimised nodes, odometry and loop-closure edges,
+    and a coloured point cloud from the keyframes' depth images."""
+    from backend.store import load_map
+
+    pg, keyframes, meta = load_map(folder)
+    nodes = sorted(pg.nodes())
+    index = {n: k for k, n in enumerate(nodes)}
+    T = {n: pg.T_WN(n) for n in nodes}
+    odo, loops = [], []
+    for r in pg.records:
+        if r is not None:
+            (odo if r.kind == "odometry" else loops).append((index[r.i], index[r.j]))
+    pts, cols = [], []
+    per_kf = max(200, max_points // max(1, len(keyframes)))
+    for n, kf in sorted(keyframes.items()):
+        if not kf.depth or not kf.color or n not in T:
+            continue
+        P_W, C = _keyframe_points(kf, T[n], per_kf)
+        pts.append(P_W)
+        cols.append(C)
+    return MapView(np.array([T[n][:3, 3] for n in nodes]), np.array([np.arctan2(T[n][1, 0], T[n][0, 0]) for n in nodes]),
+                   np.array(odo, int).reshape(-1, 2), loops=np.array(loops, int).reshape(-1, 2),
+                   trajectory_p_W=np.array([T[n][:3, 3] for n in nodes]),
+                   points_W=np.concatenate(pts) if pts else np.zeros((0, 3)),
+                   point_colors=np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8),
+                   title=f"relnav map {folder.name}")
+
+
+def _keyframe_points(kf, T_WN: np.ndarray, n_max: int) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project a keyframe's depth image into W (node frame N with the keyframe's roll/pitch)."""
+    from shared.geometry import rot_from_euler_zyx
+
+    d = np.frombuffer(kf.depth, dtype="<u2").reshape(kf.height, kf.width).astype(float) * 1e-3
+    rgb = np.frombuffer(kf.color, dtype=np.uint8).reshape(kf.height, kf.width, 3)
+    v, u = np.nonzero(d > 0)
+    if len(u) > n_max:
+        keep = np.linspace(0, len(u) - 1, n_max).astype(int)
+        u, v = u[keep], v[keep]
+    z = d[v, u]
+    P_C = np.stack([(u - kf.cx) / kf.fx * z, (v - kf.cy) / kf.fy * z, z], axis=1)
+    T_NB = se3(rot_from_euler_zyx(kf.roll, kf.pitch, 0.0), np.zeros(3))
+    T_WC = T_WN @ T_NB @ np.asarray(kf.T_BC, float).reshape(4, 4)
+    return P_C @ T_WC[:3, :3].T + T_WC[:3, 3], rgb[v, u]
+
+
+def _g2o_view(path: Path) -> MapView:
+    from backend.g2o import read_g2o
+
+    g = read_g2o(path)
+    nodes = sorted(g.poses)
+    index = {n: k for k, n in enumerate(nodes)}
+    if g.dim == 3:
+        P = np.array([g.poses[n][:3, 3] for n in nodes])
+        yaw = np.array([np.arctan2(g.poses[n][1, 0], g.poses[n][0, 0]) for n in nodes])
+    else:  # 2-D sets: x, y, theta in the horizontal plane
+        P = np.array([[g.poses[n][0], g.poses[n][1], 0.0] for n in nodes])
+        yaw = np.array([g.poses[n][2] for n in nodes])
+    odo, loops = [], []
+    for i, j, _, _ in g.edges:
+        (odo if abs(i - j) == 1 else loops).append((index[i], index[j]))
+    return MapView(P, yaw, np.array(odo, int).reshape(-1, 2), loops=np.array(loops, int).reshape(-1, 2),
+                   title=f"g2o {path.name}")
+
+
 def load_map_view(path: str | Path) -> MapView:
+    """A run folder, a saved map folder (``metadata.json``) or a ``.g2o`` file."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file or folder")
     if path.is_dir() and ((path / "edges.csv").exists() or (path / "global.tum").exists()):
         return _run_folder_view(path)
-    try:
-        from backend import g2o  # noqa: F401  (the back end's reader knows every g2o form)
-    except ImportError:
-        g2o = None
-    if g2o is not None and hasattr(g2o, "map_view"):
-        return g2o.map_view(path)
+    if path.is_dir() and (path / "metadata.json").exists():
+        return _map_folder_view(path)
+    if path.is_dir() and (path / "map" / "metadata.json").exists():
+        return _map_folder_view(path / "map")
+    if path.is_file() and path.suffix == ".g2o":
+        return _g2o_view(path)
     raise ValueError(f"{path}: not a relnav run folder, saved map or g2o file")
 
 
@@ -122,6 +189,10 @@ class Viewer:
         self._send = gui.add_button("Send goal")
         self._status = gui.add_markdown("")
         self._send.on_click(lambda _event: self._send_goal())
+        # Ceilings hide the map from above: points higher than this (m above the floor) are hidden.
+        self._max_h = gui.add_slider("Hide points above (m)", min=0.5, max=5.0, step=0.1, initial_value=2.3)
+        self._max_h.on_update(lambda _event: self._show_points())
+        self._points = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
         self.server.scene.add_grid("/grid", width=20.0, height=20.0, cell_size=1.0)
 
     def _send_goal(self) -> Goal:
@@ -151,10 +222,23 @@ class Viewer:
                 T = _enu(traj[:: max(1, len(traj) // 5000)])
                 seg = np.stack([T[:-1], T[1:]], axis=1)
                 scene.add_line_segments(f"/trajectory/{name}", seg, colors=color, thickness=0.01)
-        if len(view.points_W):
-            scene.add_point_cloud("/map/points", _enu(view.points_W), colors=view.point_colors, point_size=0.02)
+        self._points = (_enu(view.points_W), np.asarray(view.point_colors, np.uint8).reshape(-1, 3))
+        self._show_points()
+        if len(P):  # look at the map from above and to the south-west, outside it
+            lo, hi = P.min(axis=0), P.max(axis=0)
+            c = 0.5 * (lo + hi)
+            r = max(3.0, float(np.linalg.norm(hi - lo)))
+            self.server.initial_camera.look_at = tuple(float(v) for v in c)
+            self.server.initial_camera.position = (float(c[0] - 0.6 * r), float(c[1] - 0.6 * r), float(c[2] + 0.9 * r))
         self._info.content = (f"**{view.title}** — {len(view.node_p_W)} nodes, {len(view.edges)} edges, "
                               f"{len(view.loops)} loop closures")
+
+    def _show_points(self) -> None:
+        P, C = self._points
+        if not len(P):
+            return
+        keep = P[:, 2] <= float(self._max_h.value)  # ENU z is up: height above the floor
+        self.server.scene.add_point_cloud("/map/points", P[keep], colors=C[keep], point_size=0.012)
 
     def close(self) -> None:
         self.server.stop()
