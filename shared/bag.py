@@ -40,6 +40,7 @@ from typing import Literal
 import msgspec
 import numpy as np
 
+from shared import datasets
 from shared.config import ConfigError, VehicleConfig, load
 from shared.geometry import (
     R_FLU_FRD,
@@ -811,21 +812,17 @@ def read_truth(directory: str | Path) -> dict[str, np.ndarray]:
 
 
 def write_tum(path: str | Path, t, p, q_xyzw) -> Path:
-    """TUM trajectory file ``t x y z qx qy qz qw`` (relnav frames: W NED, B FRD)."""
-    M = np.hstack([np.asarray(t, float).reshape(-1, 1), np.asarray(p, float), np.asarray(q_xyzw, float)])
-    np.savetxt(path, M, fmt=["%.9f"] + ["%.12g"] * 7, header="t x y z qx qy qz qw  (W NED, B FRD)")
-    return Path(path)
+    """TUM trajectory file ``t x y z qx qy qz qw`` in relnav frames (W NED, B FRD)."""
+    return datasets.write_tum(path, t, p, q_xyzw, header="t x y z qx qy qz qw  (W NED, B FRD)")
 
 
 def read_tum(path: str | Path) -> dict[str, np.ndarray]:
+    """TUM file -> ``{"t", "p_W", "q_WB_xyzw"}`` (see :func:`shared.datasets.read_tum`)."""
     try:
-        M = np.loadtxt(path, ndmin=2, comments="#")
+        t, p, q = datasets.read_tum(path)
     except (OSError, ValueError) as e:
         raise BagError(f"{path}: not a TUM trajectory file: {e}") from None
-    if M.size and M.shape[1] != 8:
-        raise BagError(f"{path}: TUM rows need 8 values (t x y z qx qy qz qw), got {M.shape[1]}")
-    M = M.reshape(-1, 8)
-    return {"t": M[:, 0], "p_W": M[:, 1:4], "q_WB_xyzw": M[:, 4:8]}
+    return {"t": t, "p_W": p, "q_WB_xyzw": q}
 
 
 def read_mocap(path: str | Path, *, topics: TopicMap | None = None) -> dict[str, np.ndarray]:

@@ -7,7 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from tools.viewer import MapView, Viewer, load_map_view, read_tum
+from shared.datasets import read_tum
+from tools.viewer import MapView, Viewer, load_map_view
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",

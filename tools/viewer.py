@@ -30,7 +30,7 @@ from shared.datasets import read_tum
 from shared.geometry import R_ENU_NED, rot_z, se3
 from shared.messages import Goal
 
-__all__ = ["MapView", "load_map_view", "Viewer", "read_tum"]
+__all__ = ["MapView", "load_map_view", "Viewer"]
 
 
 @dataclass
