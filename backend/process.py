@@ -6,7 +6,8 @@ journal in ``DIR/journal.bin``; it only moves messages:
 - in: ``frontend/edge``, ``frontend/keyframe`` (from the front end), ``operator/goal``,
   ``operator/loop_closure`` (from the viewer, an operator or another robot);
 - out: ``backend/ack`` (after the journal is flushed), ``backend/goal`` (goals in the current
-  node's coordinates, again after every new node and every map update).
+  node's coordinates, again after every new node and every map update), ``backend/map``
+  (:class:`shared.messages.MapUpdate` for live viewers, at most twice a second, when it changed).
 
 On start it rebuilds the graph from the journal, so a crash or restart loses nothing that was
 acknowledged; the front end re-sends what was not. On SIGINT / SIGTERM it saves the map as
@@ -24,7 +25,9 @@ import threading
 import time
 from pathlib import Path
 
-from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure
+import numpy as np
+
+from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure, MapUpdate
 from shared.transport import Bus, TransportConfig
 
 __all__ = ["BackendProcess", "add_arguments", "main"]
@@ -64,6 +67,7 @@ class BackendProcess:
                                                daemon=True)
             self._pr_thread.start()
         self.poll_s = poll_s
+        self.map_period_s = 0.5  # viewers get the map at most this often
         self.inbox: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self.handled = 0
@@ -145,17 +149,44 @@ class BackendProcess:
         self.handled += n
         return n
 
+    def map_update(self) -> MapUpdate:
+        """The current map for viewers (``backend/map``)."""
+        b = self.backend
+        poses = b.poses()
+        nodes = sorted(poses)
+        snap = b.opt.snapshot()
+        odo = [n for e in b.edges if e.from_node in poses and e.to_node in poses for n in (e.from_node, e.to_node)]
+        loops = [n for lc in b.in_graph.values() if lc.from_node in poses and lc.to_node in poses
+                 for n in (lc.from_node, lc.to_node)]
+        return MapUpdate(version=-1 if snap is None else int(snap.version), nodes=nodes,
+                         poses=np.concatenate([poses[n] for n in nodes]).tolist() if nodes else [],
+                         odometry=odo, loops=loops)
+
     def run(self) -> None:
         next_poll = time.monotonic()
+        next_map = time.monotonic()
+        published = None
         while not self._stop.is_set():
             self.step(self.poll_s)
-            if time.monotonic() >= next_poll:
+            now = time.monotonic()
+            if now >= next_poll:
                 try:
                     self._send(self.backend.poll())
                 except Exception:
                     self.errors += 1
                     log.exception("map update failed")
-                next_poll = time.monotonic() + self.poll_s
+                next_poll = now + self.poll_s
+            if now >= next_map and self.backend.edges:
+                key = (len(self.backend.edges), len(self.backend.in_graph), self.backend.opt.snapshot() is not None
+                       and self.backend.opt.snapshot().version)
+                if key != published:  # only when the map changed (new nodes or a new optimisation)
+                    try:
+                        self.bus.publish("backend/map", self.map_update())
+                        published = key
+                    except Exception:
+                        self.errors += 1
+                        log.exception("publishing the map failed")
+                next_map = now + self.map_period_s
 
     def stop(self) -> None:
         self._stop.set()

@@ -15,6 +15,7 @@ No file I/O here except reading the recording; :mod:`tools.run` writes the outpu
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -24,7 +25,7 @@ import numpy as np
 import msgspec
 
 from shared.config import VehicleConfig
-from shared.geometry import quat_exp, quat_log, quat_mul, quat_conj, quat_to_rot, rot_z, se3
+from shared.geometry import quat_exp, quat_log, quat_mul, quat_conj, quat_to_rot, se3
 from shared.messages import Edge, ImuSample, Keyframe, RgbdFrame, SonarSample
 from frontend.config import FrontendConfig
 from frontend.mekf.filter import RelativeMekf
@@ -282,8 +283,8 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     is a :class:`RunConfig`); ``backend=True`` also runs the back end (synchronous optimiser;
     ``place_recognition=True`` searches keyframes for loop closures), available as
     ``output.backend``. ``vo="synthetic"``: VO drawn from the truth with ``seed``.
-    ``edit_messages(list) -> list``: applied to the recording's messages before the run (tests
-    inject bad frames with it).
+    ``edit_messages(iterable) -> iterable``: applied to the recording's message stream before the
+    run (tests inject bad frames with it).
 
     ``global_covariance`` turns on the filter's global consider states (when the configuration has
     the keyframe clones) so that the chained global position has a covariance; the estimate is
@@ -311,23 +312,30 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
 
         raise BagError(f"{input_dir / 'truth.csv'}: missing or empty; --vo synthetic and init='truth-sampled' "
                        "need the truth (use --vo real)")
-    all_msgs = list(read_bag(input_dir, vehicle, order="record"))
+    # Streamed (a full flight's images do not fit in memory twice): read up to the first IMU sample
+    # to know the start time, then hand the rest on as it is read.
+    stream = iter(read_bag(input_dir, vehicle, order="record"))
     if edit_messages is not None:
-        all_msgs = list(edit_messages(all_msgs))
-    imu = [m for m in all_msgs if isinstance(m, ImuSample)]
-    if not imu:
+        stream = iter(edit_messages(stream))
+    head = []
+    for m in stream:
+        head.append(m)
+        if isinstance(m, ImuSample):
+            break
+    if not head or not isinstance(head[-1], ImuSample):
         from shared.bag import BagError
 
         raise BagError(f"{input_dir}: the recording has no IMU messages")
-    t0 = imu[0].t
+    all_msgs = itertools.chain(head, stream)
+    t0 = head[-1].t
     T_WN0 = start_pose(truth, t0) if truth is not None else None
     bar = None
     cb = None
     if progress:
         from tqdm import tqdm
 
-        t_end = imu[-1].t
-        bar = tqdm(total=round(t_end - t0, 1), unit="s", desc="relnav run", leave=False)
+        t_end = truth["t"][-1] if truth is not None else None
+        bar = tqdm(total=None if t_end is None else round(t_end - t0, 1), unit="s", desc="relnav run", leave=False)
         state = {"last": t0}
 
         def cb(t):

@@ -22,7 +22,7 @@ import numpy as np
 
 __all__ = [
     "MessageError", "ImuSample", "SonarSample", "RgbdFrame", "FilterState", "Edge", "Keyframe",
-    "LoopClosure", "Goal", "Ack", "Message", "encode", "decode", "decode_as",
+    "LoopClosure", "Goal", "Ack", "MapUpdate", "Message", "encode", "decode", "decode_as",
 ]
 
 F3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
@@ -248,7 +248,29 @@ class Ack(_Msg):
     key: int  # edge: to_node; keyframe: node; loop closure / goal: its id
 
 
-Message = Union[ImuSample, SonarSample, RgbdFrame, FilterState, Edge, Keyframe, LoopClosure, Goal, Ack]
+class MapUpdate(_Msg):
+    """The back end's current map for viewers: node poses ``[x, y, z, yaw]`` in W (4 per node,
+    flattened), the edges ``(from, to)`` that are odometry and those that are accepted loop
+    closures (pairs, flattened). ``version`` grows with every optimisation."""
+
+    version: int
+    nodes: list[int]
+    poses: list[float]
+    odometry: list[int] = msgspec.field(default_factory=list)
+    loops: list[int] = msgspec.field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if len(self.poses) != 4 * len(self.nodes):
+            raise ValueError(f"poses must have 4 numbers per node ({len(self.nodes)} nodes, {len(self.poses)} numbers)")
+        _finite("poses", self.poses)
+        if len(self.odometry) % 2 or len(self.loops) % 2:
+            raise ValueError("odometry and loops are (from, to) pairs")
+        known = set(self.nodes)
+        if any(n not in known for n in (*self.odometry, *self.loops)):
+            raise ValueError("an edge refers to a node that is not in the map")
+
+
+Message = Union[ImuSample, SonarSample, RgbdFrame, FilterState, Edge, Keyframe, LoopClosure, Goal, Ack, MapUpdate]
 
 def _enc_hook(obj):
     # Structs built from numpy values (``list(arr)``, ``float(np.float64)`` forgotten) still encode.

@@ -35,6 +35,8 @@ def all_examples():
                       covariance=np.eye(4).ravel().tolist(), source="operator", id=7),
         m.Goal(goal_id=1, frame="global", position=[2.0, 1.0, -1.0], yaw=0.5),
         m.Ack(kind="edge", key=1),
+        m.MapUpdate(version=3, nodes=[0, 1, 2], poses=[0, 0, 0, 0, 1, 0, 0, 0.1, 2, 0, 0, 0.2],
+                    odometry=[0, 1, 1, 2], loops=[2, 0]),
     ]
 
 
@@ -111,3 +113,10 @@ def test_random_bytes_never_half_decode():
         assert isinstance(msg, m.Message.__args__)
         if isinstance(msg, m.Edge):
             assert len(msg.translation) == 3 and len(msg.covariance) == 16
+
+
+def test_map_update_validation():
+    with pytest.raises(ValueError, match="4 numbers per node"):
+        m.MapUpdate(version=0, nodes=[0, 1], poses=[0.0] * 4)
+    with pytest.raises(ValueError, match="not in the map"):
+        m.MapUpdate(version=0, nodes=[0], poses=[0.0] * 4, odometry=[0, 1])

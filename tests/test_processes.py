@@ -21,7 +21,7 @@ import pytest
 
 from backend.store import read_journal
 from shared.geometry import rot_z, se3
-from shared.messages import Ack, Edge, Goal, Keyframe
+from shared.messages import Ack, Edge, Goal, Keyframe, MapUpdate
 from shared.transport import Bus, TransportConfig
 from tools.sim.simulate import simulate
 
@@ -32,6 +32,11 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def summary_edges(proc) -> int:
+    line = next((x for x in proc.lines if x.startswith("{")), None)
+    return json.loads(line)["edges"] if line else -1
 
 
 class Proc:
@@ -76,10 +81,12 @@ def test_backend_killed_and_restarted_mid_flight(flight, tmp_path):
 
     acked: list[Ack] = []
     goals_out: list[Goal] = []
+    maps: list[MapUpdate] = []
     with Bus(TransportConfig(listen=[], connect=[endpoint]), name="operator") as op:
         # (a peer does not forward between two other peers: the operator hears the back end's acks)
         op.subscribe("backend/ack", acked.append, kind=Ack)
         op.subscribe("backend/goal", goals_out.append, kind=Goal)
+        op.subscribe("backend/map", maps.append, kind=MapUpdate)
         time.sleep(0.5)
         frontend = Proc("frontend", str(flight), "--connect", endpoint, "--rate", "2", "--linger", "20")
         try:
@@ -105,6 +112,9 @@ def test_backend_killed_and_restarted_mid_flight(flight, tmp_path):
             backend = Proc("backend", "--map", str(map_dir), "--listen", endpoint)
             assert backend.wait_for("listening", 60), backend.output()
             assert frontend.p.wait(180) == 0, frontend.output() + "\n--- back end:\n" + backend.output()
+            end = time.monotonic() + 10  # the restarted back end's map reaches the viewer side too
+            while not (maps and len(maps[-1].nodes) == summary_edges(frontend) + 1) and time.monotonic() < end:
+                time.sleep(0.05)
         finally:
             if frontend.p.poll() is None:
                 frontend.p.kill()
@@ -121,6 +131,14 @@ def test_backend_killed_and_restarted_mid_flight(flight, tmp_path):
     assert n > n_at_kill >= 4 and summary["unacknowledged"] == 0
     assert sorted(e.to_node for e in edges) == list(range(1, n + 1))
     assert sorted(r.node for r in records if isinstance(r, Keyframe)) == list(range(1, n + 1))
+
+    # the live map (what a viewer draws) is the chain of the journal's edges (no loop closures here)
+    last = maps[-1]
+    assert last.nodes == list(range(n + 1)) and len(last.odometry) == 2 * n and not last.loops
+    T = np.eye(4)
+    for e in sorted(edges, key=lambda e: e.to_node):
+        T = T @ se3(rot_z(e.yaw), e.translation)
+    assert np.allclose(np.asarray(last.poses).reshape(-1, 4)[-1, :3], T[:3, 3], atol=1e-3)
 
     # the goal the front end holds, in its final node's frame, is where the operator put it in the map
     T = np.eye(4)

@@ -112,3 +112,14 @@ def test_saved_map_and_g2o_views(tmp_path):
 
     g = load_map_view(tmp_path / "map" / "graph.g2o")
     assert len(g.node_p_W) == 5 and len(g.edges) + len(g.loops) == len(read_g2o(tmp_path / "map" / "graph.g2o").edges)
+
+
+def test_live_map_update_to_view():
+    from shared.messages import MapUpdate
+    from tools.viewer import map_view_from_update
+
+    u = MapUpdate(version=2, nodes=[5, 6, 7], poses=[0, 0, 0, 0, 1, 0, -1, 0.5, 1, 1, -1, 1.0],
+                  odometry=[5, 6, 6, 7], loops=[7, 5])
+    v = map_view_from_update(u)
+    assert np.allclose(v.node_p_W[1], [1, 0, -1]) and np.allclose(v.node_yaw, [0, 0.5, 1.0])
+    assert v.edges.tolist() == [[0, 1], [1, 2]] and v.loops.tolist() == [[2, 0]]

@@ -6,17 +6,27 @@ component differences of q_NB), roll/pitch/yaw, body velocity u/v/w, chained glo
 north/east/down (W NED; node 0 placed at the true start pose). NEES per block (position,
 attitude, velocity, gyro bias, accel bias x/y, global position) with the 95% two-sided
 chi-square bounds for the number of samples averaged at one time.
+
+The true node frames are those of :func:`frontend.synthetic_vo.node_frames`: node 0 at the
+filter start (``out.T_WN0``), node j the true body pose at its keyframe's image time with roll
+and pitch removed. ATE / RPE of the dead-reckoned global trajectory and of the optimised node
+poses are computed with evo (no alignment: the start pose is known). :func:`plots` draws the
+paper's Figs 5-8 (matplotlib, Agg).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from scipy.stats import chi2
 
-from shared.geometry import euler_zyx_from_rot, quat_from_rot, quat_to_rot, rot_z, se3, so3_log
+from shared.geometry import euler_zyx_from_rot, quat_from_rot, quat_to_rot, so3_log
 from frontend.pipeline import RunOutput, interp_poses
+from frontend.synthetic_vo import node_frames, relative_truth
 
-__all__ = ["PAPER_TABLE_I", "true_node_frames", "errors", "nees_series", "metrics", "report_md"]
+__all__ = ["PAPER_TABLE_I", "TABLE_I_ROWS", "true_node_frames", "truth_at_outputs", "errors", "nees_series",
+           "trajectory_errors", "metrics", "report_md", "plots"]
 
 #: Leishman & McLain, Table I (manual flight, RMS).
 PAPER_TABLE_I = {
@@ -29,44 +39,52 @@ DOF = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias"
 
 
 def true_node_frames(out: RunOutput, truth: dict) -> np.ndarray:
-    """True ``T_WN`` of each node: node 0 = ``out.T_WN0``; node j = the true body pose at its image
-    time with roll and pitch removed."""
-    T = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.node_t)
-    frames = [out.T_WN0]
-    for Tj in T[1:]:
-        frames.append(se3(rot_z(np.arctan2(Tj[1, 0], Tj[0, 0])), Tj[:3, 3]))
-    return np.asarray(frames)
+    """True ``T_WN`` (K, 4, 4) of the run's nodes (:func:`frontend.synthetic_vo.node_frames` with
+    node 0 at ``out.T_WN0``, nodes 1.. at the true body poses of their image times)."""
+    T = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.node_t[1:])
+    return node_frames(out.T_WN0, T)
+
+
+def truth_at_outputs(out: RunOutput, truth: dict) -> dict[str, np.ndarray]:
+    """The truth at the filter's outputs: ``T_WB`` (T, 4, 4), ``T_NB`` (T, 4, 4) in the node each
+    output is in, ``q_NB_xyzw`` (T, 4) sign-aligned with the estimate, ``v_B``/``b_g`` (T, 3),
+    ``b_a`` (T, 2)."""
+    T_WB = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.t)
+    idx = {int(j): i for i, j in enumerate(out.node_id)}
+    T_NB = relative_truth([idx[int(j)] for j in out.node], T_WB, true_node_frames(out, truth))
+    q = np.array([quat_from_rot(T[:3, :3]) for T in T_NB])
+    q *= np.sign(np.sum(out.x[:, 3:7] * q, axis=1, keepdims=True))
+
+    def tr(key, cols):
+        return np.array([np.interp(out.t, truth["t"], truth[key][:, c]) for c in cols]).T
+
+    return {"T_WB": T_WB, "T_NB": T_NB, "q_NB_xyzw": q, "v_B": tr("v_B", [0, 1, 2]),
+            "b_g": tr("b_g", [0, 1, 2]), "b_a": tr("b_a", [0, 1])}
 
 
 def errors(out: RunOutput, truth: dict) -> dict[str, np.ndarray]:
     """Per-output errors (truth - estimate, attitude as the right-perturbation vector)."""
-    T_WB = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.t)
-    T_WN = true_node_frames(out, truth)
-    idx = {int(j): i for i, j in enumerate(out.node_id)}
-    T_NB = np.einsum("nij,njk->nik", np.linalg.inv(T_WN[[idx[int(j)] for j in out.node]]), T_WB)
+    tru = truth_at_outputs(out, truth)
+    T_NB = tru["T_NB"]
     xs = out.x
-    q_true = np.array([quat_from_rot(T[:3, :3]) for T in T_NB])
-    q_est = xs[:, 3:7] * np.sign(np.sum(xs[:, 3:7] * q_true, axis=1, keepdims=True))
+    q_true = tru["q_NB_xyzw"]
+    q_est = xs[:, 3:7]
     R_est = np.array([quat_to_rot(q) for q in xs[:, 3:7]])
     dth = np.array([so3_log(Re.T @ T[:3, :3]) for Re, T in zip(R_est, T_NB)])
     eul_t = np.array([euler_zyx_from_rot(T[:3, :3]) for T in T_NB])
     eul_e = np.array([euler_zyx_from_rot(R) for R in R_est])
     de = eul_t - eul_e
     de = np.arctan2(np.sin(de), np.cos(de))
-
-    def tr(key, cols):
-        return np.array([np.interp(out.t, truth["t"], truth[key][:, c]) for c in cols]).T
-
     T_glob, C_glob, _ = out.global_poses()
     return {
         "position": T_NB[:, :3, 3] - xs[:, 0:3],
         "quaternion": q_true - q_est,
         "attitude": dth,
         "euler": de,
-        "velocity": tr("v_B", [0, 1, 2]) - xs[:, 7:10],
-        "gyro bias": tr("b_g", [0, 1, 2]) - xs[:, 10:13],
-        "accel bias": tr("b_a", [0, 1]) - xs[:, 13:15],
-        "global position": T_WB[:, :3, 3] - T_glob[:, :3, 3],
+        "velocity": tru["v_B"] - xs[:, 7:10],
+        "gyro bias": tru["b_g"] - xs[:, 10:13],
+        "accel bias": tru["b_a"] - xs[:, 13:15],
+        "global position": tru["T_WB"][:, :3, 3] - T_glob[:, :3, 3],
         "_global_cov": C_glob,
     }
 
@@ -92,7 +110,75 @@ def chi2_bounds(dof: int, n_runs: int, p: float = 0.95) -> tuple[float, float]:
     return chi2.ppf(a, dof * n_runs) / n_runs, chi2.ppf(1 - a, dof * n_runs) / n_runs
 
 
-def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0) -> dict:
+#: The rows of the paper's Table I (state, key in ``metrics()["rms"]``, component, unit), plus
+#: roll / pitch / yaw (not in the paper's table; its text: "almost always sub-degree in pitch and roll").
+TABLE_I_ROWS = [
+    ("front relative position (f)", "relative position f/r/d (m)", 0, "m"),
+    ("right relative position (r)", "relative position f/r/d (m)", 1, "m"),
+    ("down relative position (d)", "relative position f/r/d (m)", 2, "m"),
+    ("x quaternion (qx)", "quaternion x/y/z/w", 0, "rad"),
+    ("y quaternion (qy)", "quaternion x/y/z/w", 1, "rad"),
+    ("z quaternion (qz)", "quaternion x/y/z/w", 2, "rad"),
+    ("w quaternion (qw)", "quaternion x/y/z/w", 3, "rad"),
+    ("forward body-fixed velocity (u)", "body velocity u/v/w (m/s)", 0, "m/s"),
+    ("side body-fixed velocity (v)", "body velocity u/v/w (m/s)", 1, "m/s"),
+    ("down body-fixed velocity (w)", "body velocity u/v/w (m/s)", 2, "m/s"),
+    ("global north position (n)", "global position n/e/d (m)", 0, "m"),
+    ("global east position (e)", "global position n/e/d (m)", 1, "m"),
+    ("global down position (d)", "global position n/e/d (m)", 2, "m"),
+    ("roll", "roll/pitch/yaw (rad)", 0, "rad"),
+    ("pitch", "roll/pitch/yaw (rad)", 1, "rad"),
+    ("yaw (relative to the node)", "roll/pitch/yaw (rad)", 2, "rad"),
+]
+#: Paper values for roll and pitch: the bounds the issue asks for (qx, qy of Table I at small angles).
+PAPER_ROLL_PITCH = [0.008, 0.010]
+
+
+def _evo_traj(t, T):
+    from evo.core.trajectory import PoseTrajectory3D
+
+    return PoseTrajectory3D(poses_se3=list(np.asarray(T, float)), timestamps=np.asarray(t, float))
+
+
+def trajectory_errors(t: np.ndarray, T_est: np.ndarray, T_ref: np.ndarray, rpe_delta_m: float = 1.0) -> dict:
+    """ATE and RPE with evo of estimated poses ``T_est`` (N, 4, 4) against reference poses
+    ``T_ref`` (N, 4, 4) at times ``t`` (N,), both in W; no alignment (the start is known).
+    Of poses with equal stamps (node 0 and node 1 when the first image comes with the first IMU
+    sample) only the last is used. ATE: translation error (m); rotation angle (deg). RPE: over
+    pose pairs ``rpe_delta_m`` apart along the path (shortened to half the path on short runs),
+    translation (m) and rotation (deg)."""
+    from evo.core import metrics as em
+    from evo.core.sync import associate_trajectories
+    from evo.core.units import Unit
+
+    keep = np.r_[np.diff(t) > 0, True]  # evo needs strictly increasing stamps: of equal ones the last
+    ref, est = associate_trajectories(_evo_traj(t[keep], T_ref[keep]), _evo_traj(t[keep], T_est[keep]),
+                                      max_diff=1e-6)
+    out = {"poses": int(est.num_poses), "path_length_m": float(ref.path_length)}
+    for name, rel in (("ate_m", em.PoseRelation.translation_part),
+                      ("ate_rot_deg", em.PoseRelation.rotation_angle_deg)):
+        ape = em.APE(rel)
+        ape.process_data((ref, est))
+        st = ape.get_all_statistics()
+        out[name] = {k: float(st[k]) for k in ("rmse", "mean", "median", "max")}
+    delta = min(rpe_delta_m, 0.5 * ref.path_length)
+    out["rpe_delta_m"] = float(delta)
+    for name, rel in (("rpe_m", em.PoseRelation.translation_part),
+                      ("rpe_rot_deg", em.PoseRelation.rotation_angle_deg)):
+        try:
+            rpe = em.RPE(rel, delta=delta, delta_unit=Unit.meters, all_pairs=False)
+            rpe.process_data((ref, est))
+            st = rpe.get_all_statistics()
+            out[name] = {k: float(st[k]) for k in ("rmse", "mean", "median", "max")}
+        except Exception as e:  # evo raises when no pair is delta apart (a run that hardly moved)
+            out[name] = None
+            out.setdefault("notes", []).append(f"{name}: {e}")
+    return out
+
+
+def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple | None = None) -> dict:
+    """Everything ``metrics.json`` holds. ``optimized``: ``(nodes (K,), T_WN (K, 4, 4))`` from the
+    back end (``frontend.pipeline.node_poses``), compared with the true node frames."""
     err = errors(out, truth)
     sel = out.t >= out.t[0] + skip_s
 
@@ -100,9 +186,27 @@ def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0) -> dict:
         return np.sqrt(np.mean(err[k][sel] ** 2, axis=0)).tolist()
 
     nees = nees_series(err, out.P)
+    T_glob, _, _ = out.global_poses()
+    T_WB = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.t)
+    traj = {"global.tum": trajectory_errors(out.t, T_glob, T_WB)}
+    T_WN_true = true_node_frames(out, truth)
+    idx = {int(j): i for i, j in enumerate(out.node_id)}
+    chained = out.global_poses()[2]
+    nodes = [int(j) for j in out.node_id if int(j) in chained.T_WN]
+    if len(nodes) >= 2:
+        t_n = out.node_t[[idx[j] for j in nodes]]
+        traj["nodes (edges chained)"] = trajectory_errors(
+            t_n, np.array([chained.T_WN[j] for j in nodes]), T_WN_true[[idx[j] for j in nodes]])
+    if optimized is not None:
+        nodes_o, T_o = optimized
+        k = [i for i, j in enumerate(nodes_o) if int(j) in idx]
+        if len(k) >= 2:
+            t_n = out.node_t[[idx[int(nodes_o[i])] for i in k]]
+            traj["optimized.tum"] = trajectory_errors(t_n, T_o[k], T_WN_true[[idx[int(nodes_o[i])] for i in k]])
     return {
         "duration_s": float(out.t[-1] - out.t[0]),
         "nodes": int(out.node_id.size - 1),
+        "vo": out.vo,
         "vo_results": int(out.n_vo),
         "rms": {
             "relative position f/r/d (m)": rms("position"),
@@ -116,22 +220,137 @@ def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0) -> dict:
         "paper_table_I": PAPER_TABLE_I,
         "nees_mean": {k: float(np.mean(v[sel])) for k, v in nees.items()},
         "nees_dof": DOF,
+        "trajectory": traj,
+        "vo_stats": out.vo_stats,
         "counts": out.counts,
     }
 
 
-def report_md(m: dict) -> str:
-    lines = ["# relnav run: accuracy against the truth", "",
-             f"{m['duration_s']:.1f} s, {m['nodes']} new nodes, {m['vo_results']} VO results.", "",
-             "## RMS errors (layout of the paper's Table I)", "",
-             "| quantity | this run | paper (Table I, real flight) |", "|---|---|---|"]
-    for k, v in m["rms"].items():
-        paper = m["paper_table_I"].get(k)
-        lines.append(f"| {k} | {' / '.join(f'{a:.3f}' for a in v)} | "
-                     f"{' / '.join(f'{a:.3f}' for a in paper) if paper else '-'} |")
-    lines += ["", "## NEES (time average; expected value = degrees of freedom)", "",
+def table_i_md(m: dict) -> list[str]:
+    """The RMS table in the layout of the paper's Table I, beside the paper's numbers."""
+    lines = ["| state | RMS error, this run | paper (Table I, manual flight) | unit |", "|---|---|---|---|"]
+    for name, key, c, unit in TABLE_I_ROWS:
+        v = m["rms"][key][c]
+        paper = m["paper_table_I"].get(key)
+        if key.startswith("roll/pitch") and c < 2:
+            pv = f"{PAPER_ROLL_PITCH[c]:.3f} (qx/qy)"
+        else:
+            pv = f"{paper[c]:.3f}" if paper else "-"
+        lines.append(f"| {name} | {v:.4f} | {pv} | {unit} |")
+    for key, unit in (("gyro bias (rad/s)", "rad/s"), ("accel bias x/y (m/s^2)", "m/s^2")):
+        lines.append(f"| {key.split(' (')[0]} | {' / '.join(f'{a:.4f}' for a in m['rms'][key])} | - | {unit} |")
+    return lines
+
+
+def vo_md(vs: dict | None) -> list[str]:
+    if not vs:
+        return []
+    fails = ", ".join(f"{k}={v}" for k, v in vs["failures"].items()) or "none"
+    return ["## Visual odometry", "",
+            f"{vs['frames']} frames, {vs['estimates']} estimates, {vs['accepted']} applied by the filter "
+            f"({vs['gated']} gated, {vs['too_old']} too old), {vs['keyframes']} keyframes declared, "
+            f"{vs['nodes']} nodes created.", "", f"No estimate (reason = count): {fails}.", ""]
+
+
+def report_md(m: dict, figures: list[tuple[str, str]] | None = None, title: str = "relnav run") -> str:
+    """``report.md``: Table I layout, NEES, ATE/RPE, VO statistics, counts and the figures
+    (``[(file name, caption)]``, written beside it)."""
+    lines = [f"# {title}: accuracy against the truth", "",
+             f"{m['duration_s']:.1f} s, VO: {m.get('vo', 'synthetic')}, {m['nodes']} new nodes, "
+             f"{m['vo_results']} VO results.", "",
+             "## RMS errors (layout of the paper's Table I)", ""]
+    lines += table_i_md(m)
+    lines += ["", "The paper's numbers are from a real flight with motion capture; this run's truth is the "
+              "simulator's. Roll and pitch are compared with the paper's qx / qy (about half the angle "
+              "at small angles, so the comparison is conservative by 2x).", "",
+              "## NEES (time average; expected value = degrees of freedom)", "",
               "| block | mean NEES | dof |", "|---|---|---|"]
     for k, v in m["nees_mean"].items():
         lines.append(f"| {k} | {v:.2f} | {m['nees_dof'][k]} |")
-    lines += ["", "Counts: " + ", ".join(f"{k}={v}" for k, v in m["counts"].items()), ""]
+    if m.get("trajectory"):
+        lines += ["", "## Trajectory errors (evo, no alignment)", "",
+                  "| trajectory | poses | ATE RMSE (m) | ATE max (m) | ATE rot RMSE (deg) | RPE delta (m) "
+                  "| RPE RMSE (m) | RPE rot RMSE (deg) |", "|---|---|---|---|---|---|---|---|"]
+        for name, tr in m["trajectory"].items():
+            def f(x, key="rmse"):
+                return "-" if x is None else f"{x[key]:.4f}"
+
+            lines.append(f"| {name} | {tr['poses']} | {f(tr['ate_m'])} | {f(tr['ate_m'], 'max')} | "
+                         f"{f(tr['ate_rot_deg'])} | {tr['rpe_delta_m']:.2f} | {f(tr['rpe_m'])} | "
+                         f"{f(tr['rpe_rot_deg'])} |")
+        lines += ["", "Node trajectories compare the node frames with the true ones (gravity-aligned at "
+                  "each keyframe's image time).", ""]
+    lines += vo_md(m.get("vo_stats"))
+    lines += ["Counts: " + ", ".join(f"{k}={v}" for k, v in m["counts"].items()), ""]
+    if figures:
+        lines += ["## Figures", ""]
+        for name, caption in figures:
+            lines += [f"![{caption}]({name})", "", f"*{caption}*", ""]
     return "\n".join(lines)
+
+
+def summary_md(out: RunOutput, title: str = "relnav run") -> str:
+    """``report.md`` of a run without truth: what ran, no accuracy numbers."""
+    lines = [f"# {title}", "", f"{out.t[-1] - out.t[0]:.1f} s, VO: {out.vo}, {out.node_id.size - 1} new nodes.", "",
+             "No truth.csv beside the recording: no accuracy against the truth.", ""]
+    lines += vo_md(out.vo_stats)
+    lines += ["Counts: " + ", ".join(f"{k}={v}" for k, v in out.counts.items()), ""]
+    return "\n".join(lines)
+
+
+def plots(out: RunOutput, truth: dict, out_dir, optimized: tuple | None = None) -> list[tuple[str, str]]:
+    """PNG figures like the paper's Figs 5-8 in ``out_dir``; returns ``[(file name, caption)]``.
+    Fig 5: relative position f/r/d with its node jumps; Fig 6: body velocity u/v/w; Fig 7: the x
+    component of q_NB; Fig 8: global position n/e/d (dead-reckoned, and optimised node poses)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    tru = truth_at_outputs(out, truth)
+    T_glob, _, _ = out.global_poses()
+    t = out.t - out.t[0]
+    figs = []
+
+    def three(name, caption, est, ref, labels, unit, extra=None):
+        fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+        for i, ax in enumerate(axes):
+            ax.plot(t, ref[:, i], "k-", lw=1.0, label="truth")
+            ax.plot(t, est[:, i], "r--", lw=1.0, label="estimate")
+            if extra is not None:
+                ax.plot(extra[0], extra[1][:, i], "b.", ms=4, label="optimised nodes")
+            ax.set_ylabel(f"{labels[i]} ({unit})")
+            ax.grid(alpha=0.3)
+        axes[0].legend(loc="best", fontsize=8)
+        axes[-1].set_xlabel("time (s)")
+        axes[0].set_title(caption, fontsize=10)
+        fig.tight_layout()
+        fig.savefig(out_dir / name, dpi=90)
+        plt.close(fig)
+        figs.append((name, caption))
+
+    three("fig5_relative_position.png", "Relative position p_NB: truth vs estimate (jumps at new nodes)",
+          out.x[:, 0:3], tru["T_NB"][:, :3, 3], ["front f", "right r", "down d"], "m")
+    three("fig6_body_velocity.png", "Body-fixed velocity v_B: truth vs estimate",
+          out.x[:, 7:10], tru["v_B"], ["u", "v", "w"], "m/s")
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    ax.plot(t, tru["q_NB_xyzw"][:, 0], "k-", lw=1.0, label="truth")
+    ax.plot(t, out.x[:, 3], "r--", lw=1.0, label="estimate")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("qx")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title("x component of the quaternion q_NB: truth vs estimate", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out_dir / "fig7_quaternion_qx.png", dpi=90)
+    plt.close(fig)
+    figs.append(("fig7_quaternion_qx.png", "x component of the quaternion q_NB: truth vs estimate"))
+    extra = None
+    if optimized is not None and len(optimized[0]):
+        idx = {int(j): i for i, j in enumerate(out.node_id)}
+        k = [i for i, j in enumerate(optimized[0]) if int(j) in idx]
+        extra = (out.node_t[[idx[int(optimized[0][i])] for i in k]] - out.t[0], optimized[1][k, :3, 3])
+    three("fig8_global_position.png", "Global position (W NED): truth vs edges chained with the current state",
+          T_glob[:, :3, 3], tru["T_WB"][:, :3, 3], ["north n", "east e", "down d"], "m", extra)
+    return figs

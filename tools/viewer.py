@@ -30,7 +30,7 @@ from shared.datasets import read_tum
 from shared.geometry import R_ENU_NED, rot_z, se3
 from shared.messages import Goal
 
-__all__ = ["MapView", "load_map_view", "Viewer"]
+__all__ = ["MapView", "load_map_view", "map_view_from_update", "Viewer"]
 
 
 @dataclass
@@ -151,6 +151,15 @@ def _g2o_view(path: Path) -> MapView:
                    title=f"g2o {path.name}")
 
 
+def map_view_from_update(u) -> MapView:
+    """A :class:`shared.messages.MapUpdate` (the back end's live map) as a :class:`MapView`."""
+    P4 = np.asarray(u.poses, float).reshape(-1, 4)
+    index = {n: k for k, n in enumerate(u.nodes)}
+    pairs = lambda flat: np.array([index[n] for n in flat], int).reshape(-1, 2)  # noqa: E731
+    return MapView(P4[:, :3], P4[:, 3], pairs(u.odometry), loops=pairs(u.loops), trajectory_p_W=P4[:, :3],
+                   title=f"live map (version {u.version})")
+
+
 def load_map_view(path: str | Path) -> MapView:
     """A run folder, a saved map folder (``metadata.json``) or a ``.g2o`` file."""
     path = Path(path)
@@ -208,6 +217,10 @@ class Viewer:
         return goal
 
     def show(self, view: MapView) -> None:
+        with self._lock:
+            self._show(view)
+
+    def _show(self, view: MapView) -> None:
         scene = self.server.scene
         P = _enu(view.node_p_W)
         if len(P):
@@ -246,21 +259,27 @@ class Viewer:
 
 # ---------------------------------------------------------------------------------------- CLI
 def add_arguments(p) -> None:
-    p.add_argument("path", help="run folder, saved map folder or g2o file")
+    p.add_argument("path", nargs="?", default=None,
+                   help="run folder, saved map folder or g2o file (optional with --connect: live map only)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--connect", default=None,
-                   help="zenoh endpoint of the back end (e.g. tcp/127.0.0.1:7447) to send goals to")
+                   help="zenoh endpoint of the back end (e.g. tcp/127.0.0.1:7447): live map and operator goals")
 
 
 def main(args) -> int:
     import time
 
-    try:
-        view = load_map_view(args.path)
-    except (OSError, ValueError) as e:
-        print(f"relnav view: {e}", file=sys.stderr)
+    if args.path is None and not args.connect:
+        print("relnav view: give a PATH to show, or --connect ENDPOINT for the live map", file=sys.stderr)
         return 2
+    view = None
+    if args.path is not None:
+        try:
+            view = load_map_view(args.path)
+        except (OSError, ValueError) as e:
+            print(f"relnav view: {e}", file=sys.stderr)
+            return 2
     bus = None
     on_goal = None
     if args.connect:
@@ -269,7 +288,12 @@ def main(args) -> int:
         bus = Bus(TransportConfig(listen=[], connect=[args.connect]), name="viewer")
         on_goal = lambda g: bus.publish("operator/goal", g)  # noqa: E731
     viewer = Viewer(args.host, args.port, on_goal=on_goal)
-    viewer.show(view)
+    if view is not None:
+        viewer.show(view)
+    if bus is not None:
+        from shared.messages import MapUpdate
+
+        bus.subscribe("backend/map", lambda u: viewer.show(map_view_from_update(u)), kind=MapUpdate)
     print(f"relnav view: http://{args.host}:{viewer.port}  (Ctrl-C to stop)", flush=True)
     try:
         while True:

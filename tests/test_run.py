@@ -1,0 +1,218 @@
+"""`relnav run` with the real keyframe VO and the back end, end to end on a short simulated flight
+(8 s of the `manual` scenario at 320x240), checked against the simulator's truth."""
+
+import argparse
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from shared.bag import read_bag, read_truth, read_vehicle
+from shared.geometry import quat_to_rot, rot_z, se3, yaw_of
+from shared.messages import ImuSample, RgbdFrame
+from tools import run
+from tools.sim.simulate import simulate
+
+DUR, W, H = 8.0, 320, 240
+
+# The paper's Table I (manual flight, RMS): the bounds the issue sets for the relative states.
+REL_POS = [0.044, 0.048, 0.029]
+VEL = [0.086, 0.147, 0.057]
+GLOBAL = [0.548, 0.325, 0.061]
+ROLL_PITCH = [0.008, 0.010]
+
+
+def args(inp, out, **kw):
+    a = dict(input=str(inp), out=str(out), vo="real", config=None, seed=0, quiet=True, no_backend=False,
+             place_recognition=False)
+    a.update(kw)
+    return argparse.Namespace(**a)
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run") / "rec"
+    simulate("manual", d, duration_s=DUR, seed=5, width=W, height=H, progress=False)
+    return d
+
+
+@pytest.fixture(scope="module")
+def result(rec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    assert run.main(args(rec, out)) == 0
+    return out
+
+
+def test_outputs_exist_and_parse(rec, result):
+    msgs = list(read_bag(rec))
+    n_imu = sum(isinstance(m, ImuSample) for m in msgs)
+    d = np.load(result / "states.npz")
+    T = d["t"].size
+    assert T == n_imu  # one state per IMU sample
+    assert d["node"].shape == (T,) and d["p_NB"].shape == (T, 3) and d["q_NB_xyzw"].shape == (T, 4)
+    assert d["v_B"].shape == (T, 3) and d["b_g"].shape == (T, 3) and d["b_a"].shape == (T, 2)
+    assert d["P"].shape == (T, 14, 14) and np.all(np.diagonal(d["P"], axis1=1, axis2=2) > 0)
+    assert np.allclose(np.linalg.norm(d["q_NB_xyzw"], axis=1), 1.0)
+    K = d["node_id"].size
+    assert np.array_equal(d["node_id"], np.arange(K)) and K >= 5
+    assert np.all(np.diff(d["node_t"]) >= 0) and np.all(np.diff(d["node"]) >= 0) and d["node"][-1] <= K - 1
+    # edges.csv: one row per new node, 7 + 16 columns, consecutive nodes, times = the node times
+    lines = (result / "edges.csv").read_text().strip().splitlines()
+    assert lines[0].split(",")[:7] == ["from", "to", "t", "x", "y", "z", "yaw"] and len(lines[0].split(",")) == 23
+    E = np.array([[float(v) for v in r.split(",")] for r in lines[1:]])
+    assert E.shape == (K - 1, 23)
+    assert np.array_equal(E[:, 0], np.arange(K - 1)) and np.array_equal(E[:, 1], np.arange(1, K))
+    assert np.allclose(E[:, 2], d["node_t"][1:])
+    C = E[:, 7:].reshape(-1, 4, 4)
+    assert np.allclose(C, C.transpose(0, 2, 1)) and np.all(np.linalg.eigvalsh(C) > 0)
+    # global.tum: the states' times, unit quaternions, and close to the truth at the end
+    G = np.loadtxt(result / "global.tum")
+    assert G.shape == (T, 8) and np.allclose(G[:, 0], d["t"])
+    assert np.allclose(np.linalg.norm(G[:, 4:8], axis=1), 1.0)
+    truth = read_truth(rec)
+    p_end = np.array([np.interp(G[-1, 0], truth["t"], truth["p_W"][:, i]) for i in range(3)])
+    assert np.linalg.norm(G[-1, 1:4] - p_end) < 0.05
+    # back end: the map and the optimised node poses, one per node
+    from backend.store import load_map
+
+    pg, kfs, meta = load_map(result / "map")
+    assert pg.nodes() == list(range(K)) and sorted(kfs) == list(range(1, K))
+    O = np.loadtxt(result / "optimized.tum", ndmin=2)
+    assert O.shape == (K, 8) and np.allclose(O[:, 0], d["node_t"])
+
+
+def test_metrics_within_table_I_and_agree_with_a_second_computation(rec, result):
+    m = json.loads((result / "metrics.json").read_text())
+    r = m["rms"]
+    assert np.all(np.asarray(r["relative position f/r/d (m)"]) < REL_POS), r
+    assert np.all(np.asarray(r["roll/pitch/yaw (rad)"][:2]) < ROLL_PITCH), r
+    assert np.all(np.asarray(r["body velocity u/v/w (m/s)"]) < VEL), r
+    assert np.all(np.asarray(r["global position n/e/d (m)"]) < GLOBAL), r
+    # the global RMS and the evo ATE, recomputed from global.tum and truth.csv directly
+    truth = read_truth(rec)
+    G = np.loadtxt(result / "global.tum")
+    p_true = np.array([np.interp(G[:, 0], truth["t"], truth["p_W"][:, i]) for i in range(3)]).T
+    e = p_true - G[:, 1:4]
+    assert np.allclose(np.sqrt(np.mean(e ** 2, axis=0)), r["global position n/e/d (m)"], rtol=1e-6, atol=1e-9)
+    ate = m["trajectory"]["global.tum"]["ate_m"]
+    assert abs(ate["rmse"] - np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) < 1e-9
+    assert abs(ate["max"] - np.max(np.linalg.norm(e, axis=1))) < 1e-9
+    # optimised node poses against the true node frames: node 0 at the true start, node j at the
+    # true body pose of its image time, gravity-aligned
+    O = np.loadtxt(result / "optimized.tum", ndmin=2)
+    O = O[np.r_[np.diff(O[:, 0]) > 0, True]]  # of equal stamps the last (evo needs distinct ones)
+    P_true = np.array([np.interp(O[:, 0], truth["t"], truth["p_W"][:, i]) for i in range(3)]).T
+    en = P_true - O[:, 1:4]
+    assert abs(m["trajectory"]["optimized.tum"]["ate_m"]["rmse"] - np.sqrt(np.mean(np.sum(en ** 2, axis=1)))) < 1e-6
+    assert m["trajectory"]["optimized.tum"]["ate_m"]["rmse"] < 0.05
+    for tr in m["trajectory"].values():
+        assert tr["rpe_m"] is not None and tr["rpe_m"]["rmse"] < 0.05
+    # NEES reported per block, finite; VO statistics add up
+    assert set(m["nees_mean"]) >= {"position", "attitude", "velocity", "global position"}
+    assert all(np.isfinite(v) and v > 0 for v in m["nees_mean"].values())
+    vs = m["vo_stats"]
+    frames = sum(isinstance(x, RgbdFrame) for x in read_bag(rec))
+    assert vs["frames"] == frames and vs["estimates"] + sum(vs["failures"].values()) >= frames - 1
+    assert vs["accepted"] >= 0.8 * frames and vs["nodes"] == m["nodes"]
+
+
+def test_report_has_the_table_and_figures(result):
+    import matplotlib.image as mpimg
+
+    text = (result / "report.md").read_text()
+    assert "Table I" in text and "| front relative position (f) |" in text and "| 0.044 |" in text
+    assert "| global down position (d) |" in text and "ATE RMSE" in text and "Visual odometry" in text
+    figs = ["fig5_relative_position.png", "fig6_body_velocity.png", "fig7_quaternion_qx.png",
+            "fig8_global_position.png"]
+    for f in figs:
+        assert f"]({f})" in text
+        p = result / f
+        assert p.stat().st_size > 10_000
+        img = mpimg.imread(p)
+        assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 400
+        assert img[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_cli_prints_the_table_and_is_deterministic(rec, result, tmp_path, capsys):
+    assert run.main(args(rec, tmp_path / "again")) == 0
+    printed = capsys.readouterr().out
+    assert "VO: " in printed and "| front relative position (f) |" in printed and "report.md" in printed
+    assert (tmp_path / "again" / "edges.csv").read_bytes() == (result / "edges.csv").read_bytes()
+    a, b = np.load(result / "states.npz"), np.load(tmp_path / "again" / "states.npz")
+    for k in a.files:
+        assert np.array_equal(a[k], b[k]), k
+
+
+def test_recording_without_truth(rec, result, tmp_path):
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for f in rec.iterdir():
+        if f.name != "truth.csv":
+            shutil.copy(f, bare / f.name)
+    out = tmp_path / "out"
+    assert run.main(args(bare, out)) == 0
+    assert not (out / "metrics.json").exists()
+    assert "no accuracy" in (out / "report.md").read_text()
+    d = np.load(out / "states.npz")
+    G = np.loadtxt(out / "global.tum")
+    assert G.shape == (d["t"].size, 8) and (out / "optimized.tum").exists() and (out / "map").is_dir()
+    # the filter never sees the truth: the same edges as with truth.csv beside the bag
+    E0 = np.loadtxt(result / "edges.csv", delimiter=",", skiprows=1)
+    E1 = np.loadtxt(out / "edges.csv", delimiter=",", skiprows=1)
+    assert np.allclose(E0, E1, rtol=0, atol=1e-9)
+    # node 0 at the W origin with yaw 0: the global track is the truth's moved to start there
+    truth = read_truth(rec)
+    T0 = se3(quat_to_rot(truth["q_WB_xyzw"][0]), truth["p_W"][0])
+    T_WN0 = se3(rot_z(yaw_of(T0[:3, :3])), [T0[0, 3], T0[1, 3], 0.0])
+    p_end = np.array([np.interp(G[-1, 0], truth["t"], truth["p_W"][:, i]) for i in range(3)])
+    p_end_local = (np.linalg.inv(T_WN0) @ np.r_[p_end, 1.0])[:3]
+    assert np.linalg.norm(G[-1, 1:3] - p_end_local[:2]) < 0.05 and np.allclose(G[0, 1:3], 0.0)
+
+
+def test_bad_images_are_counted_and_the_run_completes(rec, tmp_path):
+    from frontend.pipeline import RunConfig, run_recording
+
+    def inject(stream):
+        msgs = list(stream)
+        frames = [i for i, m in enumerate(msgs) if isinstance(m, RgbdFrame)]
+        bad = list(msgs)
+        f = bad[frames[20]]
+        bad[frames[20]] = RgbdFrame.from_arrays(f.t, np.zeros((H, W, 3), np.uint8), f.depth_m())
+        f = bad[frames[40]]
+        bad[frames[40]] = RgbdFrame.from_arrays(f.t, np.full((H, W, 3), 255, np.uint8), f.depth_m())
+        f = bad[frames[60]]
+        bad[frames[60]] = RgbdFrame.from_arrays(f.t, f.color_array(), np.full((H, W), np.nan, np.float32))
+        bad.insert(frames[80] + 1, msgs[frames[70]])  # an old image again, later in the stream
+        return bad
+
+    out, truth, veh = run_recording(rec, RunConfig(), vo="real", progress=False, backend=True, edit_messages=inject)
+    m = run.write_outputs(tmp_path / "bad", out, out.config, truth)
+    saved = json.loads((tmp_path / "bad" / "metrics.json").read_text())
+    assert saved["vo_stats"] == m["vo_stats"]
+    fails = saved["vo_stats"]["failures"]
+    assert fails.get("dark") == 1 and fails.get("overexposed") == 1
+    assert fails.get("missing_depth") == 1 and fails.get("out_of_order") == 1, fails
+    assert saved["vo_stats"]["frames"] == sum(isinstance(x, RgbdFrame) for x in read_bag(rec)) + 1
+    assert "dark=1" in (tmp_path / "bad" / "report.md").read_text()
+    # the IMU, sonar and accelerometer carried the filter over the gaps
+    assert np.all(np.asarray(saved["rms"]["global position n/e/d (m)"]) < GLOBAL)
+    assert np.all(np.asarray(saved["rms"]["relative position f/r/d (m)"]) < REL_POS)
+
+
+def test_bad_input_is_a_clear_error(rec, tmp_path, capsys):
+    assert run.main(args(tmp_path, tmp_path / "x")) == 2
+    assert "vehicle.toml" in capsys.readouterr().err
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[vo]\nn_featurez = 10\n")
+    assert run.main(args(rec, tmp_path / "y", config=str(cfg))) == 2
+    assert "n_featurez" in capsys.readouterr().err
+    # --vo synthetic needs the truth
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for f in rec.iterdir():
+        if f.name != "truth.csv":
+            shutil.copy(f, bare / f.name)
+    assert run.main(args(bare, tmp_path / "z", vo="synthetic")) == 2
+    assert "truth.csv" in capsys.readouterr().err
+    assert read_vehicle(rec).camera.width == W
