@@ -46,7 +46,10 @@ class BackendProcess:
         self.map_dir = Path(map_dir)
         self.map_dir.mkdir(parents=True, exist_ok=True)
         self.journal = Journal(self.map_dir / "journal.bin")
-        self.backend = BackEnd(journal=self.journal)
+        from backend.incremental import IncrementalOptimizer
+
+        # iSAM2 in a worker process: storing and acknowledging an edge never waits for an update.
+        self.backend = BackEnd(journal=self.journal, optimizer=IncrementalOptimizer(kind="process"))
         restored = self.journal.messages
         if restored:
             self.backend.restore(restored)
@@ -211,6 +214,7 @@ class BackendProcess:
             pg.optimize()
             path = save_map(self.map_dir / "map", pg, self.backend.keyframes,
                             extra={"loop_closures": len(self.backend.in_graph)})
+        self.backend.opt.close()
         self.journal.close()
         self.bus.close()
         return path

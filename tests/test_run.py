@@ -137,7 +137,8 @@ def test_report_has_the_table_and_figures(result):
 def test_cli_prints_the_table_and_is_deterministic(rec, result, tmp_path, capsys):
     assert run.main(args(rec, tmp_path / "again")) == 0
     printed = capsys.readouterr().out
-    assert "VO: " in printed and "| front relative position (f) |" in printed and "report.md" in printed
+    assert "VO: " in printed and "| front relative position (f) |" in printed
+    assert printed.strip().splitlines()[-1] == f"report: {(tmp_path / 'again' / 'report.md').resolve()}"
     assert (tmp_path / "again" / "edges.csv").read_bytes() == (result / "edges.csv").read_bytes()
     a, b = np.load(result / "states.npz"), np.load(tmp_path / "again" / "states.npz")
     for k in a.files:
@@ -151,7 +152,7 @@ def test_recording_without_truth(rec, result, tmp_path):
         if f.name != "truth.csv":
             shutil.copy(f, bare / f.name)
     out = tmp_path / "out"
-    assert run.main(args(bare, out)) == 0
+    assert run.main(args(bare, out, place_recognition=True)) == 0
     assert not (out / "metrics.json").exists()
     assert "no accuracy" in (out / "report.md").read_text()
     d = np.load(out / "states.npz")

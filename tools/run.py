@@ -135,5 +135,5 @@ def main(args: argparse.Namespace) -> int:
                 f", RPE RMSE {tr['rpe_m']['rmse']:.3f} m per {tr['rpe_delta_m']:.2f} m" if tr["rpe_m"] else ""))
     else:
         print("no truth.csv: no accuracy numbers")
-    print(f"report: {Path(args.out) / 'report.md'}")
+    print(f"report: {(Path(args.out) / 'report.md').resolve()}")
     return 0

@@ -38,14 +38,14 @@ GOALS = {
 def table(m: dict) -> list[str]:
     from tools.evaluate import PAPER_ROLL_PITCH, TABLE_I_ROWS
 
-    rows = [f"{'state':34s} {'this run':>10s} {'paper':>8s}  goal met", "-" * 66]
+    rows = [f"{'state':38s} {'this run':>10s} {'paper':>8s}  goal met", "-" * 70]
     for name, key, c, unit in TABLE_I_ROWS:
         v = m["rms"][key][c]
         paper = m["paper_table_I"].get(key)
         pv = PAPER_ROLL_PITCH[c] if key.startswith("roll/pitch") and c < 2 else (paper[c] if paper else None)
         goal = GOALS.get(key, [None] * 4)[c] if c < len(GOALS.get(key, [])) else None
         mark = "" if goal is None else ("yes" if v <= goal else "NO")
-        rows.append(f"{name + ' (' + unit + ')':34s} {v:10.4f} {'-' if pv is None else f'{pv:.3f}':>8s}  {mark}")
+        rows.append(f"{name + ' (' + unit + ')':38s} {v:10.4f} {'-' if pv is None else f'{pv:.3f}':>8s}  {mark}")
     return rows
 
 
