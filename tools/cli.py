@@ -11,7 +11,7 @@ import sys
 # (command, module, one-line help). Add a command by adding a line here.
 COMMANDS: list[tuple[str, str, str]] = [
     ("simulate", "tools.sim.command", "simulate an indoor flight and write it as a ROS 2 bag with truth"),
-    ("run", "tools.run", "run the front end (relative MEKF) over a recording; --vo synthetic draws VO from the truth"),
+    ("run", "tools.run", "run the front end (real VO + relative MEKF) and the back end over a recording, deterministically; --vo synthetic draws VO from the truth"),
     ("consistency", "tools.consistency", "Monte Carlo NEES of the relative MEKF over simulated flights (plot with chi-square bounds)"),
     ("optimize", "tools.optimize", "optimise a saved map or a g2o pose graph offline (chordal init + LM)"),
     ("frontend", "frontend.process", "run the front end (VO + relative MEKF) on a recording, talking to a back end"),

@@ -1,8 +1,10 @@
-"""The README's main job: simulate the default flight (the `manual` scenario) and say where it is.
+"""The README's main job: simulate the default flight (the `manual` scenario), run the front end
+(real VO + relative MEKF) and the back end over it, and say where the report is.
 
-    bash tools/setup.sh run [--out DIR] [--seed N]
+    bash tools/setup.sh run [--out DIR] [--seed N] [--scenario NAME]
 
-Re-running reuses a finished simulation in the same folder instead of overwriting it.
+Re-running reuses a finished simulation and a finished run in the same folder instead of
+overwriting them.
 """
 
 from __future__ import annotations
@@ -30,7 +32,12 @@ def main(argv: list[str] | None = None) -> int:
         if rc:
             return rc
     print(f"simulated flight (ROS 2 bag + truth.csv + vehicle.toml): {sim_dir.resolve()}")
-    return 0
+    run_dir = args.out / f"run-{args.scenario}-seed{args.seed}"
+    if (run_dir / "report.md").exists():
+        print(f"relnav: reusing the finished run in {run_dir}", file=sys.stderr)
+        print(f"report: {(run_dir / 'report.md').resolve()}")
+        return 0
+    return relnav(["run", str(sim_dir), "--out", str(run_dir), "--seed", str(args.seed)])
 
 
 if __name__ == "__main__":
