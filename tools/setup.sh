@@ -11,7 +11,8 @@ say() { printf 'relnav setup: %s\n' "$*" >&2; }
 
 # --- system packages --------------------------------------------------------------------------
 need_pkgs=()
-ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || need_pkgs+=(libusb-1.0-0)   # open3d needs it at import
+libs=$(ldconfig -p 2>/dev/null || /sbin/ldconfig -p 2>/dev/null || true)   # (not piped: grep -q + pipefail = SIGPIPE)
+grep -q 'libusb-1.0.so.0' <<<"$libs" || need_pkgs+=(libusb-1.0-0)   # open3d needs it at import
 if [ "$what" = test ] && ! command -v chromium >/dev/null 2>&1; then
   need_pkgs+=(chromium)   # headless browser for the viewer tests
 fi
