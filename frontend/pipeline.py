@@ -25,7 +25,7 @@ import numpy as np
 import msgspec
 
 from shared.config import VehicleConfig
-from shared.geometry import quat_exp, quat_log, quat_mul, quat_conj, quat_to_rot, se3
+from shared.geometry import quat_slerp, quat_to_rot, quat_to_rot_batch, se3
 from shared.messages import Edge, ImuSample, Keyframe, RgbdFrame, SonarSample
 from frontend.config import FrontendConfig
 from frontend.mekf.filter import RelativeMekf
@@ -87,11 +87,8 @@ def interp_poses(t_truth, p_W, q_WB_xyzw, t) -> np.ndarray:
     i = np.clip(np.searchsorted(t_truth, t, side="right") - 1, 0, len(t_truth) - 2)
     a = np.clip((t - t_truth[i]) / (t_truth[i + 1] - t_truth[i]), 0.0, 1.0)
     out = np.tile(np.eye(4), (t.size, 1, 1))
-    for k in range(t.size):
-        q0, q1 = q_WB_xyzw[i[k]], q_WB_xyzw[i[k] + 1]
-        q = quat_mul(q0, quat_exp(a[k] * quat_log(quat_mul(quat_conj(q0), q1))))
-        out[k, :3, :3] = quat_to_rot(q)
-        out[k, :3, 3] = (1 - a[k]) * p_W[i[k]] + a[k] * p_W[i[k] + 1]
+    out[:, :3, :3] = quat_to_rot_batch(quat_slerp(q_WB_xyzw[i], q_WB_xyzw[i + 1], a))
+    out[:, :3, 3] = (1 - a)[:, None] * p_W[i] + a[:, None] * p_W[i + 1]
     return out
 
 

@@ -25,7 +25,7 @@ __all__ = [
     "skew", "vee", "so3_exp", "so3_log", "so3_right_jacobian", "so3_right_jacobian_inv",
     "rot_x", "rot_y", "rot_z", "rot_from_euler_zyx", "euler_zyx_from_rot", "yaw_of",
     "quat_mul", "quat_conj", "quat_normalize", "quat_to_rot", "quat_from_rot",
-    "quat_exp", "quat_log", "quat_from_euler_zyx", "euler_zyx_from_quat",
+    "quat_exp", "quat_log", "quat_from_euler_zyx", "euler_zyx_from_quat", "quat_to_rot_batch", "quat_slerp",
     "se3", "se3_inv", "se3_exp", "se3_log", "se3_adjoint", "pose_from_quat",
     "R_ENU_NED", "R_FLU_FRD", "R_B_OPTICAL_FORWARD",
     "pose_enu_flu_from_ned_frd", "pose_ned_frd_from_enu_flu", "vec_enu_from_ned", "vec_ned_from_enu",
@@ -219,6 +219,44 @@ def quat_from_euler_zyx(roll: float, pitch: float, yaw: float) -> np.ndarray:
 
 def euler_zyx_from_quat(q) -> np.ndarray:
     return euler_zyx_from_rot(quat_to_rot(q))
+
+
+# Batched (K, 4) forms, for trajectories
+def quat_to_rot_batch(q_xyzw) -> np.ndarray:
+    """(K, 4) xyzw quaternions -> (K, 3, 3) rotation matrices (normalised first)."""
+    q = np.asarray(q_xyzw, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def quat_slerp(q0, q1, s) -> np.ndarray:
+    """Spherical linear interpolation of (K, 4) xyzw quaternions at fractions ``s`` (K,) in [0, 1].
+    Takes the short way (flips ``q1`` when ``q0 . q1 < 0``); returns unit quaternions."""
+    q0 = np.asarray(q0, float)
+    q1 = np.asarray(q1, float).copy()
+    s = np.asarray(s, float)[:, None]
+    d = np.sum(q0 * q1, axis=1)
+    q1[d < 0] *= -1.0
+    d = np.abs(d)[:, None]
+    theta = np.arccos(np.clip(d, -1.0, 1.0))
+    sin_t = np.sin(theta)
+    small = sin_t[:, 0] < 1e-9
+    w0 = np.where(small[:, None], 1.0 - s, np.sin((1.0 - s) * theta) / np.where(small[:, None], 1.0, sin_t))
+    w1 = np.where(small[:, None], s, np.sin(s * theta) / np.where(small[:, None], 1.0, sin_t))
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
 
 
 # --------------------------------------------------------------------------------------------

@@ -242,3 +242,18 @@ def test_viser_boundary_known_90_degrees():
     assert np.allclose(pos, [2, 1, -3])
     assert np.allclose(g.wxyz_from_xyzw([1, 2, 3, 4]), [4, 1, 2, 3])
     assert np.allclose(g.xyzw_from_wxyz(g.wxyz_from_xyzw([1, 2, 3, 4])), [1, 2, 3, 4])
+
+
+def test_batched_slerp_matches_the_exp_log_form():
+    rng = np.random.default_rng(10)
+    q0 = np.array([g.quat_from_rot(random_rot(rng)) for _ in range(200)])
+    q1 = np.array([g.quat_from_rot(random_rot(rng)) for _ in range(200)])
+    q1[::3] *= -1.0  # the sign must not matter: the short way is taken
+    s = rng.uniform(0, 1, 200)
+    R = g.quat_to_rot_batch(g.quat_slerp(q0, q1, s))
+    for k in range(200):
+        ref = g.quat_mul(q0[k], g.quat_exp(s[k] * g.quat_log(g.quat_mul(g.quat_conj(q0[k]), q1[k]))))
+        assert np.allclose(R[k], g.quat_to_rot(ref), atol=1e-12)
+    # end points and near-identical quaternions
+    assert np.allclose(g.quat_slerp(q0, q0, s), q0, atol=1e-12)
+    assert np.allclose(g.quat_to_rot_batch(g.quat_slerp(q0, q1, np.ones(200))), g.quat_to_rot_batch(q1), atol=1e-12)

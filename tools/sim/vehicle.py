@@ -31,6 +31,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numba import njit
 
+from shared.geometry import quat_slerp as slerp_batch, quat_to_rot_batch  # re-exported
+
 __all__ = [
     "DynamicsParams", "Trajectory", "state_from", "specific_force_B", "quat_to_rot_batch",
     "slerp_batch", "hold_trajectory", "derivative", "integrate", "fly_plan", "time_grid",
@@ -160,45 +162,6 @@ def integrate(x0, u, params: DynamicsParams, dt: float, n_steps: int) -> np.ndar
     out = np.empty((int(n_steps), 14))
     _rk4_block(np.asarray(x0, float), np.asarray(u, float), params.as_array(), float(dt), int(n_steps), out)
     return out
-
-
-# --------------------------------------------------------------------------------------------
-# Batched rotation helpers
-# --------------------------------------------------------------------------------------------
-def quat_to_rot_batch(q_xyzw) -> np.ndarray:
-    """(K, 4) xyzw quaternions -> (K, 3, 3) rotation matrices (normalised first)."""
-    q = np.asarray(q_xyzw, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - z * w)
-    R[..., 0, 2] = 2 * (x * z + y * w)
-    R[..., 1, 0] = 2 * (x * y + z * w)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - x * w)
-    R[..., 2, 0] = 2 * (x * z - y * w)
-    R[..., 2, 1] = 2 * (y * z + x * w)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-def slerp_batch(q0, q1, s) -> np.ndarray:
-    """Spherical linear interpolation of (K, 4) xyzw quaternions at fractions ``s`` (K,) in [0, 1].
-    Takes the short way (flips ``q1`` when ``q0 . q1 < 0``); returns unit quaternions."""
-    q0 = np.asarray(q0, float)
-    q1 = np.asarray(q1, float).copy()
-    s = np.asarray(s, float)[:, None]
-    d = np.sum(q0 * q1, axis=1)
-    q1[d < 0] *= -1.0
-    d = np.abs(d)[:, None]
-    theta = np.arccos(np.clip(d, -1.0, 1.0))
-    sin_t = np.sin(theta)
-    small = sin_t[:, 0] < 1e-9
-    w0 = np.where(small[:, None], 1.0 - s, np.sin((1.0 - s) * theta) / np.where(small[:, None], 1.0, sin_t))
-    w1 = np.where(small[:, None], s, np.sin(s * theta) / np.where(small[:, None], 1.0, sin_t))
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 def specific_force_B(v_B, thrust, mu_over_m: float) -> np.ndarray:
