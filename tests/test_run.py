@@ -217,3 +217,22 @@ def test_bad_input_is_a_clear_error(rec, tmp_path, capsys):
     assert run.main(args(bare, tmp_path / "z", vo="synthetic")) == 2
     assert "truth.csv" in capsys.readouterr().err
     assert read_vehicle(rec).camera.width == W
+
+
+def test_camera_extrinsics_states_are_written(rec, tmp_path):
+    cfg = tmp_path / "ext.toml"
+    cfg.write_text("[filter]\nuse_extrinsics = true\n")
+    out = tmp_path / "out"
+    assert run.main(args(rec, out, config=str(cfg), no_backend=True)) == 0
+    d = np.load(out / "states.npz")
+    n = d["t"].size
+    assert d["P"].shape == (n, 20, 20)
+    assert d["q_BC_xyzw"].shape == (n, 4) and d["p_BC"].shape == (n, 3)
+    assert np.allclose(np.linalg.norm(d["q_BC_xyzw"], axis=1), 1.0, atol=1e-9)
+    # the simulator's camera is mounted exactly as vehicle.toml says: the estimate stays there
+    from shared.bag import read_vehicle
+    from shared.geometry import quat_log, quat_mul, quat_conj
+
+    cam = read_vehicle(rec).camera
+    assert np.linalg.norm(d["p_BC"][-1] - cam.p_BC) < 0.01
+    assert np.linalg.norm(quat_log(quat_mul(quat_conj(cam.q_BC_xyzw), d["q_BC_xyzw"][-1]))) < np.radians(0.5)

@@ -61,9 +61,12 @@ def write_outputs(out_dir: Path, out, cfg, truth, title: str = "relnav run") -> 
     from frontend.pipeline import node_poses, optimized_graph
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    extrinsics = {}
+    if cfg.filter.use_extrinsics:  # the camera-extrinsics states, when the filter estimates them
+        extrinsics = dict(q_BC_xyzw=out.x[:, 15:19], p_BC=out.x[:, 19:22])
     np.savez_compressed(out_dir / "states.npz", t=out.t, node=out.node, p_NB=out.x[:, 0:3],
                         q_NB_xyzw=out.x[:, 3:7], v_B=out.x[:, 7:10], b_g=out.x[:, 10:13],
-                        b_a=out.x[:, 13:15], P=out.P, node_id=out.node_id, node_t=out.node_t)
+                        b_a=out.x[:, 13:15], P=out.P, node_id=out.node_id, node_t=out.node_t, **extrinsics)
     with open(out_dir / "edges.csv", "w") as f:
         f.write("from,to,t,x,y,z,yaw," + ",".join(f"c{i}{j}" for i in range(4) for j in range(4)) + "\n")
         for e in out.edges:

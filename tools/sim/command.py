@@ -10,7 +10,7 @@ import sys
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="manual",
-                        help="built-in scenario name (hover, manual, waypoints, loop) or a .toml file "
+                        help="built-in scenario name (hover, manual, manual-hard, waypoints, loop) or a .toml file "
                              "(default: manual)")
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output directory: must not exist, or be empty")

@@ -5,7 +5,9 @@ A scenario says where the vehicle goes; :func:`fly` turns it into a reference pl
 dynamics (:mod:`tools.sim.vehicle`) and returns the true :class:`~tools.sim.vehicle.Trajectory`.
 
 Built-in scenarios live in ``tools/sim/scenarios/NAME.toml``: ``hover``, ``manual``, ``waypoints``,
-``loop``. Kinds:
+``loop``, and ``manual-hard`` (the manual flight with the optional ``[realism]`` section on: camera
+time offset, a camera mounting 1 deg / 1 cm off the declared one, auto-exposure gain; see
+:class:`Realism`, applied by :mod:`tools.sim.simulate`). Kinds:
 
 - ``hover``: take off and hold ``altitude_m`` above the take-off point.
 - ``waypoints``: stop-and-go minimum-jerk moves through ``waypoints``, holding ``hold_s`` at each.
@@ -41,7 +43,7 @@ from tools.sim.layouts import Layout, get_layout
 from tools.sim.vehicle import DynamicsParams, Trajectory, fly_plan, state_from
 
 __all__ = [
-    "Scenario", "Wander", "load_scenario", "builtin_names", "SCENARIO_DIR", "build_plan",
+    "Scenario", "Wander", "Realism", "load_scenario", "builtin_names", "SCENARIO_DIR", "build_plan",
     "effective_vehicle", "fly", "reference_clear", "ALT_MIN_M", "ALT_MAX_M",
 ]
 
@@ -80,6 +82,48 @@ class Wander(_Strict):
             raise ValueError("wander.altitude_max_m must be >= wander.altitude_min_m")
 
 
+Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+
+
+class Realism(_Strict):
+    """Optional sensor imperfections (all off by default: an ideal, exactly calibrated camera).
+
+    - ``camera_time_offset_s``: camera-IMU time-sync error. The camera's header stamps are
+      ``t_exposure + offset`` where ``t_exposure`` is the true exposure time on the IMU clock
+      (the reference). A negative offset drops the frames whose stamp would be negative.
+    - ``extrinsic_rot_error_deg`` (rotation vector, deg) and ``extrinsic_pos_error_m`` (m): the
+      TRUE camera mounting used for rendering is ``T_BC_true = T_BC_declared @ se3(Exp(rot), pos)``
+      (the perturbation is expressed in the declared camera frame C). ``vehicle.toml`` and the
+      bag's ``/tf_static`` keep the declared (nominal, now slightly wrong) ``T_BC``; the truth goes
+      to ``calibration_truth.toml``.
+    - ``gain_std`` / ``gain_tau_s``: auto-exposure. The colour image is multiplied by
+      ``exp(x_k)`` (clipped to 0..255), ``x`` a stationary first-order Gauss-Markov process with
+      standard deviation ``gain_std`` (log gain) and time constant ``gain_tau_s``.
+    """
+
+    camera_time_offset_s: Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)] = 0.0
+    extrinsic_rot_error_deg: Vec3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    extrinsic_pos_error_m: Vec3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    gain_std: Annotated[float, msgspec.Meta(ge=0.0, le=2.0)] = 0.0
+    gain_tau_s: NonNeg = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("extrinsic_rot_error_deg", "extrinsic_pos_error_m"):
+            if not all(math.isfinite(v) for v in getattr(self, name)):
+                raise ValueError(f"realism.{name} must be finite")
+        if math.sqrt(sum(v * v for v in self.extrinsic_rot_error_deg)) > 30.0:
+            raise ValueError("realism.extrinsic_rot_error_deg: a mounting error above 30 deg is not a calibration error")
+        if math.sqrt(sum(v * v for v in self.extrinsic_pos_error_m)) > 0.5:
+            raise ValueError("realism.extrinsic_pos_error_m: a mounting error above 0.5 m is not a calibration error")
+        if self.gain_std > 0 and not self.gain_tau_s > 0:
+            raise ValueError("realism.gain_tau_s must be > 0 when realism.gain_std > 0")
+
+    @property
+    def enabled(self) -> bool:
+        """True when any knob is not at its default (off)."""
+        return self != Realism()
+
+
 class Scenario(_Strict):
     """One flight. Units: metres, seconds, degrees (``*_deg``); positions in W NED except altitudes."""
 
@@ -107,6 +151,7 @@ class Scenario(_Strict):
     wall_margin_m: NonNeg = 0.9
     obstacle_margin_m: NonNeg = 0.7
     vehicle_overrides: dict[str, OverrideValue] = msgspec.field(default_factory=dict)
+    realism: Realism = msgspec.field(default_factory=Realism)  # optional sensor imperfections, off
 
     def __post_init__(self) -> None:
         if self.kind in ("waypoints", "loop") and not self.waypoints:

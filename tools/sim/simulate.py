@@ -11,6 +11,12 @@ stays bounded by one frame whatever the flight's length. The directory it writes
 - ``scenario.toml``: the effective scenario (duration, seed and command-line overrides applied);
   ``relnav simulate --scenario DIR/scenario.toml`` reproduces the flight byte for byte
 - ``mocap.tum``: the motion-capture measurements, ``t x y z qx qy qz qw`` in W NED / B FRD
+- ``calibration_truth.toml`` (only when the scenario's ``[realism]`` is on): the TRUE camera
+  extrinsics and camera-IMU time offset, and the declared ones (:func:`calibration_truth`)
+
+Optional realism (``Scenario.realism``, :class:`tools.sim.scenarios.Realism`, off by default):
+a camera time-stamp offset, a camera mounting that differs from the declared ``T_BC`` and a
+slowly varying image gain. With it off, nothing changes: the same files, byte for byte.
 
 The output is written into a hidden sibling directory and moved into place at the end, so an
 interrupted run never leaves a half-written recording under the requested name, and an existing
@@ -18,6 +24,8 @@ non-empty directory is never touched. Same inputs and seed give byte-identical f
 
 Random streams: one ``numpy.random.SeedSequence(seed)`` spawns independent generators for the IMU,
 sonar, motion capture and camera, so changing one sensor's rate does not change another's noise.
+The image gain (only when ``realism.gain_std > 0``) draws from a child of the camera's seed
+sequence, so turning it on leaves the camera's pixel and depth noise as they were.
 The room itself (geometry, textures) is built with a fixed seed: every flight in a layout flies
 through the same room.
 """
@@ -38,7 +46,8 @@ import numpy as np
 from shared.bag import BagWriter, stamp_ns, write_truth, write_tum
 from shared.config import VehicleConfig, dump
 
-__all__ = ["SimulationError", "SimulationResult", "simulate", "check_out_dir", "prepare", "WORLD_SEED"]
+__all__ = ["SimulationError", "SimulationResult", "simulate", "check_out_dir", "prepare", "WORLD_SEED",
+           "true_T_BC", "gain_step", "apply_gain", "calibration_truth", "scenario_toml"]
 
 WORLD_SEED = 0  # the room's textures; fixed so that every flight sees the same room
 MAX_IMU_RATE_HZ = 1000.0  # the rate the vehicle dynamics are integrated at
@@ -119,6 +128,77 @@ def prepare(scenario, *, duration_s: float | None = None, seed: int | None = Non
     return sc, vehicle
 
 
+# --------------------------------------------------------------------------------------------
+# Realism (pure helpers)
+# --------------------------------------------------------------------------------------------
+def true_T_BC(T_BC_declared, realism) -> np.ndarray:
+    """The true camera mounting (4, 4): ``T_BC_declared @ se3(Exp(rot), pos)`` with ``rot`` =
+    ``realism.extrinsic_rot_error_deg`` (rotation vector, deg, in the declared C frame) and ``pos``
+    = ``realism.extrinsic_pos_error_m`` (m, in the declared C frame)."""
+    from shared.geometry import se3, so3_exp
+
+    rot = np.radians(np.asarray(realism.extrinsic_rot_error_deg, float))
+    return np.asarray(T_BC_declared, float) @ se3(so3_exp(rot), np.asarray(realism.extrinsic_pos_error_m, float))
+
+
+def gain_step(x_prev: float | None, dt: float, std: float, tau: float, z: float) -> float:
+    """One step of the log-gain, a stationary first-order Gauss-Markov process:
+    ``x_0 = std z_0``; ``x_k = a x_{k-1} + std sqrt(1 - a^2) z_k`` with ``a = exp(-dt / tau)``
+    (``dt`` s between frames, ``tau`` s, ``z`` a standard normal draw). ``var(x_k) = std^2``."""
+    if x_prev is None:
+        return float(std * z)
+    a = float(np.exp(-dt / tau))
+    return float(a * x_prev + std * np.sqrt(max(0.0, 1.0 - a * a)) * z)
+
+
+def apply_gain(rgb: np.ndarray, log_gain: float) -> np.ndarray:
+    """``rgb`` (H, W, 3) uint8 times ``exp(log_gain)``, rounded and clipped to 0..255 (uint8)."""
+    g = np.float32(np.exp(log_gain))
+    return np.clip(np.rint(rgb.astype(np.float32) * g), 0, 255).astype(np.uint8)
+
+
+def _log_gains(realism, n: int, dt: float, ss_cam: np.random.SeedSequence) -> np.ndarray | None:
+    """The log-gain of each of ``n`` frames ``dt`` s apart (:func:`gain_step`), or None when the gain
+    is off. Drawn from a child of the camera's seed sequence (``ss_cam.spawn(1)``): the camera's own
+    stream, hence its pixel and depth noise, is the same as with the gain off."""
+    if not realism.gain_std > 0:
+        return None
+    z = np.random.default_rng(ss_cam.spawn(1)[0]).standard_normal(n)
+    x = np.empty(n)
+    prev = None
+    for k in range(n):
+        prev = x[k] = gain_step(prev, dt, realism.gain_std, realism.gain_tau_s, float(z[k]))
+    return x
+
+
+def calibration_truth(vehicle: VehicleConfig, realism) -> dict:
+    """The true camera calibration of a flight (what ``calibration_truth.toml`` holds):
+    ``camera`` = the true ``p_BC`` (m, B FRD), ``q_BC_xyzw`` and ``time_offset_s`` (camera stamp
+    minus true exposure time, s); ``declared`` = the ``vehicle.toml`` values; ``realism`` = the knobs."""
+    from shared.geometry import quat_from_rot
+
+    c = vehicle.camera
+    T = true_T_BC(c.T_BC, realism)
+    q = quat_from_rot(T[:3, :3])
+    q = q if q[3] >= 0 else -q
+    return {
+        "camera": {"p_BC": [float(v) for v in T[:3, 3]], "q_BC_xyzw": [float(v) for v in q],
+                   "time_offset_s": float(realism.camera_time_offset_s)},
+        "declared": {"p_BC": [float(v) for v in c.p_BC], "q_BC_xyzw": [float(v) for v in c.q_BC_xyzw],
+                     "time_offset_s": 0.0},
+        "realism": msgspec.to_builtins(realism),
+    }
+
+
+def scenario_toml(sc) -> bytes:
+    """``scenario.toml`` bytes of a Scenario. A default (off) ``realism`` section is left out, so
+    scenarios without realism write exactly what they did before the section existed."""
+    d = msgspec.to_builtins(sc)
+    if not sc.realism.enabled:
+        d.pop("realism", None)
+    return msgspec.toml.encode(d)
+
+
 def _stream(kind: str, prio: int, t: np.ndarray, latency_s: float):
     """(record ns, priority, index, kind) for each sample, in record order (constant latency)."""
     for k, tk in enumerate(t):
@@ -161,7 +241,11 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
     imu = simulate_imu(traj, vehicle.imu, np.random.default_rng(ss_imu))
     sonar = simulate_sonar(traj, vehicle.sonar, np.random.default_rng(ss_sonar), raycast=world.raycast)
     mocap = simulate_mocap(traj, vehicle.mocap, np.random.default_rng(ss_mocap))
+    real = sc.realism
     t_cam = sample_times(vehicle.camera.rate_hz, sc.duration_s)
+    if real.camera_time_offset_s < 0:  # no frame stamped before the recording starts
+        t_cam = t_cam[t_cam + real.camera_time_offset_s >= 0]
+    stamp_cam = t_cam + real.camera_time_offset_s if real.camera_time_offset_s != 0 else t_cam
     cam = traj.sample(t_cam)
     exposure = vehicle.camera.exposure_s
     cam_end = traj.sample(np.minimum(t_cam + exposure, traj.t[-1])) if exposure > 0 else None
@@ -170,7 +254,8 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
 
     renderer = Renderer(world, vehicle.camera, nthreads=nthreads)
     rng_cam = np.random.default_rng(ss_cam)
-    T_BC = vehicle.camera.T_BC
+    T_BC = true_T_BC(vehicle.camera.T_BC, real) if real.enabled else vehicle.camera.T_BC
+    log_gain = _log_gains(real, len(t_cam), 1.0 / vehicle.camera.rate_hz, ss_cam)
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
@@ -182,7 +267,7 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
             _stream("imu", 0, imu.t, vehicle.imu.latency_s),
             _stream("sonar", 1, sonar.t, vehicle.sonar.latency_s),
             _stream("mocap", 2, mocap.t, vehicle.mocap.latency_s),
-            _stream("camera", 3, t_cam, vehicle.camera.latency_s),
+            _stream("camera", 3, stamp_cam, vehicle.camera.latency_s),
         ]
         from tqdm import tqdm
 
@@ -195,8 +280,10 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
                     T_WC = cam.pose(k) @ T_BC
                     T_WC_end = cam_end.pose(k) @ T_BC if cam_end is not None else None
                     rgb, depth = renderer.render_sensor(T_WC, rng_cam, T_WC_end=T_WC_end)
+                    if log_gain is not None:
+                        rgb = apply_gain(rgb, float(log_gain[k]))
                     tb = time.perf_counter()
-                    w.write_rgbd(float(t_cam[k]), rgb, depth)
+                    w.write_rgbd(float(stamp_cam[k]), rgb, depth)
                     t_render += tb - ta
                     t_write += time.perf_counter() - tb
                     bar.update(1)
@@ -214,7 +301,9 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
         write_truth(bag_dir / "truth.csv", truth.t, truth.p_W, truth.q_WB_xyzw, truth.v_B, imu.b_g, imu.b_a)
         write_tum(bag_dir / "mocap.tum", mocap.t, mocap.p_W, mocap.q_WB_xyzw)
         dump(vehicle, bag_dir / "vehicle.toml")
-        (bag_dir / "scenario.toml").write_bytes(msgspec.toml.encode(sc))
+        (bag_dir / "scenario.toml").write_bytes(scenario_toml(sc))
+        if real.enabled:
+            (bag_dir / "calibration_truth.toml").write_bytes(msgspec.toml.encode(calibration_truth(vehicle, real)))
         t_write += time.perf_counter() - ta
         if out_dir.exists():
             out_dir.rmdir()  # checked empty above; rmdir refuses if anything appeared since
