@@ -179,16 +179,13 @@ def test_live_place_recognition_on_a_loop_flight(tmp_path):
     T0 = se3(rot_z(yaw_of(T[0][:3, :3])), T[0][:3, 3])
     # true node frames: gravity-aligned, yaw of the body at the keyframe
     N = [se3_inv(T0) @ se3(rot_z(yaw_of(Ti[:3, :3])), Ti[:3, 3]) for Ti in T]
-    from scipy.stats import chi2
-
-    inside = 0
+    # (whether their covariances are honest is tested deterministically in
+    # test_backend_place_recognition.py; live, the set of keyframes varies from run to run)
     for lc in loops:
         rel = se3_inv(N[lc.from_node]) @ N[lc.to_node]
         d = np.r_[rel[:3, 3] - lc.translation, (yaw_of(rel[:3, :3]) - lc.yaw + np.pi) % (2 * np.pi) - np.pi]
         # a true revisit, not a look-alike place elsewhere in the room
         assert np.linalg.norm(d[:3]) < 0.15 and abs(d[3]) < np.radians(3), (lc, d)
-        inside += d @ np.linalg.solve(lc.matrix(), d) < chi2.ppf(0.99, 4)
-    assert inside >= 0.8 * len(loops)  # and mostly inside their own 99% covariance bound
     pg, _, meta = load_map(tmp_path / "map" / "map")
     assert meta["loop_closures"] >= 1
     err = np.array([np.linalg.norm(pg.T_WN(n)[:3, 3] - N[n][:3, 3]) for n in range(len(edges) + 1)])
