@@ -9,6 +9,8 @@ journal in ``DIR/journal.bin``; it only moves messages:
   node's coordinates, again after every new node and every map update), ``backend/map``
   (:class:`shared.messages.MapUpdate` for live viewers, at most twice a second, when it changed).
 
+Loop closures are screened (PCM) as they arrive; GNC over the whole graph runs when new ones have
+come and the inbox is idle (at most every ``robust_period_s``) and before the map is saved.
 On start it rebuilds the graph from the journal, so a crash or restart loses nothing that was
 acknowledged; the front end re-sends what was not. On SIGINT / SIGTERM it saves the map as
 ``DIR/map`` (g2o graph, keyframes, metadata) and exits. Malformed messages are dropped and counted
@@ -71,6 +73,10 @@ class BackendProcess:
             self._pr_thread.start()
         self.poll_s = poll_s
         self.map_period_s = 0.5  # viewers get the map at most this often
+        # PCM screens every loop closure as it comes; GNC over the whole graph (robust_batch) runs
+        # when loop closures have arrived and the inbox is idle, at most this often, and at close.
+        self.robust_period_s = 10.0
+        self._new_loops = 0
         self.inbox: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self.handled = 0
@@ -113,6 +119,8 @@ class BackendProcess:
                 except ValueError:
                     extra = []
             self._kf_jobs.put((msg, extra))
+        if isinstance(msg, LoopClosure):
+            self._new_loops += 1
         try:
             self._send(self.backend.handle(msg))
         except Exception:  # a bug on one message must not take the map down: log, count, go on
@@ -165,9 +173,18 @@ class BackendProcess:
                          poses=np.concatenate([poses[n] for n in nodes]).tolist() if nodes else [],
                          odometry=odo, loops=loops)
 
+    def _robust(self) -> None:
+        self._new_loops = 0
+        try:
+            self._send(self.backend.robust_batch())
+        except Exception:
+            self.errors += 1
+            log.exception("robust (GNC) optimisation failed")
+
     def run(self) -> None:
         next_poll = time.monotonic()
         next_map = time.monotonic()
+        next_robust = time.monotonic() + self.robust_period_s
         published = None
         while not self._stop.is_set():
             self.step(self.poll_s)
@@ -179,6 +196,9 @@ class BackendProcess:
                     self.errors += 1
                     log.exception("map update failed")
                 next_poll = now + self.poll_s
+            if self._new_loops and now >= next_robust and self.inbox.empty():
+                self._robust()
+                next_robust = time.monotonic() + self.robust_period_s
             if now >= next_map and self.backend.edges:
                 key = (len(self.backend.edges), len(self.backend.in_graph), self.backend.opt.snapshot() is not None
                        and self.backend.opt.snapshot().version)
@@ -203,6 +223,8 @@ class BackendProcess:
             self._pr_thread.join(timeout=30)
             while not self.inbox.empty():  # loop closures found after the last poll
                 self._handle(self.inbox.get_nowait())
+        if save and self.backend.in_graph:
+            self._robust()  # the saved map holds only the loop closures GNC keeps
         if save and self.backend.edges:
             from backend.graph import PoseGraph
 
