@@ -39,11 +39,25 @@ def summary_edges(proc) -> int:
     return json.loads(line)["edges"] if line else -1
 
 
+_RUNNING: list = []  # every process a test started, killed at teardown even when the test fails
+
+
+@pytest.fixture(autouse=True)
+def _kill_leftovers():
+    yield
+    while _RUNNING:
+        p = _RUNNING.pop()
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
+
+
 class Proc:
     def __init__(self, *args: str):
         env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
         self.p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=subprocess.PIPE,
                                   stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
+        _RUNNING.append(self.p)
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
 
