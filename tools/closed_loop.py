@@ -386,13 +386,11 @@ def metrics(res: ClosedLoopResult, settle_s: float = 1.0) -> dict:
     true node frames, chained global position) from ``settle_s`` on, the paper's Table II, and the
     hover hold error of the true position from the true goal (RMS, max, m)."""
     from frontend.pipeline import vo_statistics
-    from tools.evaluate import errors
+    from tools.evaluate import errors, rms_table
 
     err = errors(res.run, res.truth)
     sel = res.run.t >= res.run.t[0] + settle_s
-
-    def rms(k):
-        return np.sqrt(np.mean(err[k][sel] ** 2, axis=0)).tolist()
+    table = rms_table(err, sel)
 
     d = res.hold_distance()
     hs = res.t >= res.t[0] + settle_s
@@ -401,13 +399,8 @@ def metrics(res: ClosedLoopResult, settle_s: float = 1.0) -> dict:
         "takeoff": res.takeoff,
         "camera": [res.vehicle.camera.width, res.vehicle.camera.height], "frames": int(res.frames),
         "nodes": int(res.run.node_id.size - 1), "vo_results": int(res.run.n_vo),
-        "rms": {
-            "relative position f/r/d (m)": rms("position"),
-            "quaternion x/y/z/w": rms("quaternion"),
-            "roll/pitch/yaw (rad)": rms("euler"),
-            "body velocity u/v/w (m/s)": rms("velocity"),
-            "global position n/e/d (m)": rms("global position"),
-        },
+        "rms": {k: table[k] for k in ("relative position f/r/d (m)", "quaternion x/y/z/w", "roll/pitch/yaw (rad)",
+                                      "body velocity u/v/w (m/s)", "global position n/e/d (m)")},
         "paper_table_II": PAPER_TABLE_II,
         "hold": {"rms_m": float(np.sqrt(np.mean(d[hs] ** 2))), "max_m": float(d[hs].max()),
                  "rms_n/e/d_m": np.sqrt(np.mean((res.p_W[hs] - res.goal_W) ** 2, axis=0)).tolist(),

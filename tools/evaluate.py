@@ -176,15 +176,27 @@ def trajectory_errors(t: np.ndarray, T_est: np.ndarray, T_ref: np.ndarray, rpe_d
     return out
 
 
+RMS_ROWS = {  # metrics.json name -> key of :func:`errors`
+    "relative position f/r/d (m)": "position",
+    "quaternion x/y/z/w": "quaternion",
+    "roll/pitch/yaw (rad)": "euler",
+    "body velocity u/v/w (m/s)": "velocity",
+    "global position n/e/d (m)": "global position",
+    "gyro bias (rad/s)": "gyro bias",
+    "accel bias x/y (m/s^2)": "accel bias",
+}
+
+
+def rms_table(err: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, list[float]]:
+    """Per-axis RMS of every :data:`RMS_ROWS` error over the samples ``sel``."""
+    return {name: np.sqrt(np.mean(err[k][sel] ** 2, axis=0)).tolist() for name, k in RMS_ROWS.items()}
+
+
 def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple | None = None) -> dict:
     """Everything ``metrics.json`` holds. ``optimized``: ``(nodes (K,), T_WN (K, 4, 4))`` from the
     back end (``frontend.pipeline.node_poses``), compared with the true node frames."""
     err = errors(out, truth)
     sel = out.t >= out.t[0] + skip_s
-
-    def rms(k):
-        return np.sqrt(np.mean(err[k][sel] ** 2, axis=0)).tolist()
-
     nees = nees_series(err, out.P)
     T_glob, _, _ = out.global_poses()
     T_WB = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.t)
@@ -208,15 +220,7 @@ def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple |
         "nodes": int(out.node_id.size - 1),
         "vo": out.vo,
         "vo_results": int(out.n_vo),
-        "rms": {
-            "relative position f/r/d (m)": rms("position"),
-            "quaternion x/y/z/w": rms("quaternion"),
-            "roll/pitch/yaw (rad)": rms("euler"),
-            "body velocity u/v/w (m/s)": rms("velocity"),
-            "global position n/e/d (m)": rms("global position"),
-            "gyro bias (rad/s)": rms("gyro bias"),
-            "accel bias x/y (m/s^2)": rms("accel bias"),
-        },
+        "rms": rms_table(err, sel),
         "paper_table_I": PAPER_TABLE_I,
         "nees_mean": {k: float(np.mean(v[sel])) for k, v in nees.items()},
         "nees_dof": DOF,
