@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.geometry import rot_from_euler_zyx, se3, se3_exp, se3_inv, skew, yaw_of
+from shared.geometry import rot_from_euler_zyx, se3, se3_exp, se3_inv, yaw_of
 from shared.messages import Keyframe, LoopClosure
 
 __all__ = ["VOCAB_PATH", "COV_INFLATION", "Features", "Vocabulary", "train_vocabulary", "keyframe_features",

@@ -39,7 +39,7 @@ import numpy as np
 
 from shared.config import VehicleConfig
 from shared.geometry import quat_to_rot, se3, se3_inv
-from shared.messages import Edge, FilterState, Goal, ImuSample, Keyframe, RgbdFrame, SonarSample
+from shared.messages import Edge, Goal, ImuSample, Keyframe, RgbdFrame, SonarSample
 from frontend.config import FrontendConfig
 from frontend.mekf.filter import RelativeMekf, VoResult as MekfVo
 from frontend.mekf.global_chain import reexpress_goal

@@ -1,8 +1,7 @@
 """Property tests of shared.geometry, and a known 90-degree rotation at every library boundary."""
 
 import numpy as np
-import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -167,7 +166,6 @@ def test_se3_exp_matches_gtsam_expmap():
 
 
 def test_se3_adjoint_matches_gtsam():
-    import gtsam
 
     rng = np.random.default_rng(8)
     for _ in range(20):

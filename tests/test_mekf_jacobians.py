@@ -6,7 +6,7 @@ shared.geometry only, independently of frontend.mekf."""
 import numpy as np
 import pytest
 
-from shared.geometry import (euler_zyx_from_rot, quat_exp, quat_from_rot, quat_mul, quat_normalize,
+from shared.geometry import (euler_zyx_from_rot, quat_from_rot, quat_mul, quat_normalize,
                              quat_to_rot, rot_from_euler_zyx, se3, se3_inv, se3_log, so3_exp, so3_log,
                              so3_right_jacobian_inv)
 from frontend.mekf import dynamics, measurements, reset
@@ -129,7 +129,6 @@ def test_rk4_matches_tight_ode_solution():
 
     def f(t, y):
         u = u0 + (u1 - u0) * t / dt
-        R = quat_to_rot(y[3:7])
         w = u[:3] - y[10:13]
         dq = 0.5 * quat_mul(y[3:7], np.array([*w, 0.0]))
         pdot, _, vdot = true_rates(y, u, np.zeros(4))
