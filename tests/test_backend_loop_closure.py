@@ -56,18 +56,23 @@ def _solve(edges, lcs):
     return P, acc, rej, w
 
 
+def _random_chain(rng, n: int, yaw_std: float):
+    """n random 4-DoF steps (translation, yaw) with random positive-definite covariances."""
+    t = rng.normal(size=(n, 3))
+    y = yaw_std * rng.normal(size=n)
+    covs = []
+    for _ in range(n):
+        A = 0.1 * rng.normal(size=(4, 4))
+        covs.append(A @ A.T + 1e-4 * np.eye(4))
+    return t, y, covs
+
+
 def _rms(P, truth):
     return float(np.sqrt(np.mean(np.sum((P[:, :3] - truth[:, :3]) ** 2, axis=1))))
 
 
 def test_chain_relative_covariance_matches_sequential_composition():
-    rng = np.random.default_rng(0)
-    t = rng.normal(size=(40, 3))
-    y = 0.5 * rng.normal(size=40)
-    covs = []
-    for _ in range(40):
-        A = 0.1 * rng.normal(size=(4, 4))
-        covs.append(A @ A.T + 1e-4 * np.eye(4))
+    t, y, covs = _random_chain(np.random.default_rng(0), 40, 0.5)
     ch = OdometryChain(t, y, covs)
     for a, b in [(0, 40), (3, 17), (25, 6)]:
         m, C = np.zeros(4), np.zeros((4, 4))
@@ -205,13 +210,7 @@ def test_incremental_screening_equals_one_shot_pcm():
 
 
 def test_vectorised_relative_covariances_match_the_scalar_ones():
-    rng = np.random.default_rng(4)
-    t = rng.normal(size=(30, 3))
-    y = 0.4 * rng.normal(size=30)
-    covs = []
-    for _ in range(30):
-        A = 0.1 * rng.normal(size=(4, 4))
-        covs.append(A @ A.T + 1e-4 * np.eye(4))
+    t, y, covs = _random_chain(np.random.default_rng(4), 30, 0.4)
     ch = OdometryChain(t, y, covs)
     a = np.array([0, 5, 17, 29])
     C = ch.relative_position_covs(a, 30)
