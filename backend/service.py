@@ -69,6 +69,7 @@ class BackEnd:
         return [self.journal.append(msg) if self.journal is not None else ack_for(msg)]
 
     def _edge(self, e: Edge, replay: bool = False) -> list:
+        waiting = list(self.odometry.pending)
         try:
             added = self.odometry.add_edge(e)
         except GraphError as err:
@@ -76,12 +77,19 @@ class BackEnd:
             return [] if replay else [ack_for(e)]  # acknowledged so the front end stops resending it
         out = [] if replay else self._store(e)
         if not added:
-            return out  # a resend (already stored before a restart): acknowledge again, nothing else
-        self.edges.append(e)
-        if not replay:
-            self.opt.add(e)
-        if self.current_node is None or e.to_node > self.current_node:
-            self.current_node = e.to_node
+            # a resend (already stored before a restart), or an edge waiting in the graph for the
+            # gap before it: stored and acknowledged, it joins the map when the gap is filled
+            return out
+        # this edge and those that were waiting for it, in the order the graph took them (each one
+        # after the edge that made its start node known: poses() chains them in this order)
+        by_key = {(x.from_node, x.to_node): x for x in [e, *waiting]}
+        joined = [by_key[(r.i, r.j)] for r in self.odometry.records[-len(added):]]
+        for j in joined:
+            self.edges.append(j)
+            if not replay:
+                self.opt.add(j)
+            if self.current_node is None or j.to_node > self.current_node:
+                self.current_node = j.to_node
         return out if replay else out + self._goals_out(force=True)
 
     def _keyframe(self, kf: Keyframe) -> list:

@@ -90,3 +90,38 @@ def test_back_end_with_worker_process_accepts_fast_and_polls_goals():
         assert np.sqrt(np.mean(np.sum((est[:, :3] - truth[:, :3]) ** 2, axis=1))) < 0.5
     finally:
         opt.close()
+
+
+def test_out_of_order_edges_all_reach_the_map(tmp_path):
+    """Re-sent edges overtaken by newer ones (a back-end restart): every edge is stored and
+    acknowledged at once, and each joins the map as soon as the gap before it is filled."""
+    truth, edges, _, _ = _flight(seed=3, n=30)
+    order = list(range(10)) + [14, 12, 13, 10, 11] + list(range(15, len(edges)))
+    be = BackEnd(journal=Journal(tmp_path / "j.bin"))
+    be.handle(Goal(goal_id=1, frame="global", position=[0.5, 0.5, -1.0]))
+    for i in order:
+        out = be.handle(edges[i])
+        assert out[0] == Ack(kind="edge", key=edges[i].to_node)
+        goals = [m for m in out if isinstance(m, Goal)]
+        # goals only ever in the frame of a node that is in the map
+        assert all(g.node in be.poses() for g in goals)
+    assert sorted(e.to_node for e in be.edges) == sorted(e.to_node for e in edges)
+    # kept in an order where each edge's start node comes before it (the dead-reckoned tail relies on it)
+    known = {edges[0].from_node}
+    for e in be.edges:
+        assert e.from_node in known
+        known.add(e.to_node)
+    assert be.current_node == edges[-1].to_node
+    # the optimised map equals the in-order one (odometry only: the chain of the edges)
+    ref = BackEnd()
+    for e in edges:
+        ref.handle(e)
+    p, q = be.poses(), ref.poses()
+    assert set(p) == set(q) and all(np.allclose(p[n], q[n], atol=1e-6) for n in q)
+    # and a restart from the journal (arrival order) rebuilds the same map
+    be.journal.close()
+    j = Journal(tmp_path / "j.bin")
+    be2 = BackEnd(journal=j)
+    be2.restore(j.messages)
+    r = be2.poses()
+    assert set(r) == set(q) and all(np.allclose(r[n], q[n], atol=1e-6) for n in q)
