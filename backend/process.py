@@ -81,7 +81,6 @@ class BackendProcess:
         self._stop = threading.Event()
         self.handled = 0
         self.errors = 0
-        self.held: dict[int, Edge] = {}
         self.bus = Bus(transport, name="backend")
         for topic, kind in (("frontend/edge", Edge), ("frontend/keyframe", Keyframe),
                             ("operator/goal", Goal), ("operator/loop_closure", LoopClosure)):
@@ -127,22 +126,6 @@ class BackendProcess:
             self.errors += 1
             log.exception("failed to handle %s", type(msg).__name__)
 
-    def _admit(self, msg) -> None:
-        """Edges whose start node is not in the graph yet (re-sent edges overtaken by newer ones
-        after a restart) wait here, unacknowledged, until the gap before them is filled."""
-        b = self.backend
-        if isinstance(msg, Edge) and b.edges and not b.odometry.has_node(msg.from_node):
-            self.held[msg.to_node] = msg
-            return
-        self._handle(msg)
-        while self.held:
-            ready = [e for e in self.held.values() if b.odometry.has_node(e.from_node)]
-            if not ready:
-                break
-            for e in sorted(ready, key=lambda e: e.to_node):
-                del self.held[e.to_node]
-                self._handle(e)
-
     def step(self, timeout: float) -> int:
         """Handle what has arrived (waiting up to ``timeout`` for the first); returns the count."""
         n = 0
@@ -151,7 +134,7 @@ class BackendProcess:
         except queue.Empty:
             return 0
         while True:
-            self._admit(msg)
+            self._handle(msg)
             n += 1
             try:
                 msg = self.inbox.get_nowait()
