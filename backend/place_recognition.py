@@ -29,7 +29,7 @@ import numpy as np
 from shared.geometry import rot_from_euler_zyx, se3, se3_exp, se3_inv, yaw_of
 from shared.messages import Keyframe, LoopClosure
 
-__all__ = ["VOCAB_PATH", "COV_INFLATION", "Features", "Vocabulary", "train_vocabulary", "keyframe_features",
+__all__ = ["VOCAB_PATH", "COV_INFLATION", "PlaceFeatures", "Vocabulary", "train_vocabulary", "keyframe_features",
            "PlaceDatabase", "verify_pair", "loop_closure_from_camera", "PlaceRecognizer", "hamming"]
 
 VOCAB_PATH = Path(__file__).with_name("data") / "orb_vocab.npz"
@@ -50,7 +50,7 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class Features:
+class PlaceFeatures:
     """ORB keypoints ``uv`` (n, 2) px, descriptors (n, 32) uint8, z-depth at each keypoint (m, NaN if none)."""
 
     uv: np.ndarray
@@ -77,12 +77,12 @@ def keyframe_images(kf: Keyframe) -> tuple[np.ndarray, np.ndarray]:
     return rgb, d
 
 
-def keyframe_features(kf: Keyframe, vocab: "Vocabulary | None" = None) -> Features:
+def keyframe_features(kf: Keyframe, vocab: "Vocabulary | None" = None) -> PlaceFeatures:
     rgb, depth = keyframe_images(kf)
     uv, desc = orb(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
     r = np.clip(np.round(uv[:, 1]).astype(int), 0, kf.height - 1)
     c = np.clip(np.round(uv[:, 0]).astype(int), 0, kf.width - 1)
-    f = Features(uv, desc, depth[r, c] if len(uv) else np.zeros(0, np.float32))
+    f = PlaceFeatures(uv, desc, depth[r, c] if len(uv) else np.zeros(0, np.float32))
     if vocab is not None:
         f.bow = vocab.bow(desc)
     return f
@@ -216,7 +216,7 @@ class Verification:
     notes: list[str] = field(default_factory=list)
 
 
-def verify_pair(kf_i: Keyframe, f_i: Features, kf_j: Keyframe, f_j: Features, min_inliers: int = 25,
+def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFeatures, min_inliers: int = 25,
                 ratio: float = 0.8, icp_max_dist: float = 0.08) -> Verification | None:
     """Geometric check of candidate keyframe i against current keyframe j. None when it fails."""
     import open3d as o3d
@@ -313,7 +313,7 @@ class PlaceRecognizer:
         self.vocab = vocab if vocab is not None else Vocabulary.load()
         self.db = PlaceDatabase()
         self.kfs: dict[int, Keyframe] = {}
-        self.feats: dict[int, Features] = {}
+        self.feats: dict[int, PlaceFeatures] = {}
         self.min_gap, self.top_k, self.min_score = min_gap, top_k, min_score
 
     @staticmethod
@@ -322,7 +322,7 @@ class PlaceRecognizer:
         same after a restart, so a re-found loop closure is recognised as a duplicate)."""
         return (1 << 50) + (int(j) << 24) + int(i)
 
-    def index(self, kf: Keyframe) -> Features:
+    def index(self, kf: Keyframe) -> PlaceFeatures:
         """Add a keyframe to the database without searching (rebuilding after a restart)."""
         f = keyframe_features(kf, self.vocab)
         self.db.add(kf.node, f.bow)

@@ -60,7 +60,7 @@ class FilterConfig(_Section):
     use_accel_drag: bool = True  # x/y accelerometer updates through the rotor-drag model
     use_sonar: bool = True
     sonar_max_tilt_cos: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.7  # skip sonar if (R_NB)_zz below
-    backend: Literal["numba", "numpy"] = "numba"  # compiled kernels or the numpy reference
+    kernels: Literal["numba", "numpy"] = "numba"  # compiled kernels or the numpy reference
 
 
     def __post_init__(self) -> None:

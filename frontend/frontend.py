@@ -41,7 +41,7 @@ from shared.config import VehicleConfig
 from shared.geometry import quat_to_rot, se3, se3_inv
 from shared.messages import Edge, Goal, ImuSample, Keyframe, RgbdFrame, SonarSample
 from frontend.config import FrontendConfig
-from frontend.mekf.filter import RelativeMekf, VoResult as MekfVo
+from frontend.mekf.filter import RelativeMekf, VoMeasurement
 from frontend.mekf.global_chain import reexpress_goal
 from frontend.vo.odometry import KeyframeVO, VoResult
 from frontend.vo_config import VoConfig
@@ -186,7 +186,7 @@ class FrontEnd:
             else:
                 node = self.mekf.node  # a keyframe declared without a measurement (first image, loss)
             before = self.mekf.node
-            self.mekf.on_vo(MekfVo(t_img=r.t_img, node=node, T_CrC=r.T_CrC, cov=r.cov,
+            self.mekf.on_vo(VoMeasurement(t_img=r.t_img, node=node, T_CrC=r.T_CrC, cov=r.cov,
                                    new_keyframe=r.new_keyframe))
             if not r.new_keyframe:
                 continue

@@ -231,7 +231,7 @@ def node_poses(pg, T_WN0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def run_messages(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_events, T_WN0=None,
                  progress=None, x0=None) -> RunOutput:
     """Run the filter over time-ordered sensor ``messages`` merged with ``vo_events``
-    (``(arrival_time, VoResult)``, sorted). ``progress(t)`` is called with the IMU time. ``x0``:
+    (``(arrival_time, VoMeasurement)``, sorted). ``progress(t)`` is called with the IMU time. ``x0``:
     initial state (default: level from the first accelerometer sample, at rest, zero biases)."""
     f = RelativeMekf(cfg.filter, vehicle, x0=x0)
     if T_WN0 is not None:

@@ -19,7 +19,7 @@ import numpy as np
 
 from shared.geometry import euler_zyx_from_rot, rot_z, se3, se3_exp, se3_inv, so3_log
 from frontend.config import SyntheticVoConfig
-from frontend.mekf.filter import VoResult
+from frontend.mekf.filter import VoMeasurement
 
 __all__ = ["SyntheticVo", "draw_vo", "node_frames", "relative_truth"]
 
@@ -27,7 +27,7 @@ __all__ = ["SyntheticVo", "draw_vo", "node_frames", "relative_truth"]
 @dataclass
 class SyntheticVo:
     arrivals: np.ndarray  # (M,) arrival times, non-decreasing
-    results: list[VoResult]  # (M,) in image order
+    results: list[VoMeasurement]  # (M,) in image order
     keyframe_t: np.ndarray  # image times of the keyframes (node 1, 2, ...)
     keyframe_T_WB: np.ndarray  # (K, 4, 4) true body poses at those images
 
@@ -47,13 +47,13 @@ def draw_vo(t_img: np.ndarray, T_WB: np.ndarray, T_BC: np.ndarray, cfg: Syntheti
         delay = rng.uniform(cfg.delay_min_s, cfg.delay_max_s)
         arrival = max(t + delay, last_arrival)
         if T_WCr is None:
-            res = VoResult(t_img=float(t), node=node, T_CrC=None, cov=None, new_keyframe=True)
+            res = VoMeasurement(t_img=float(t), node=node, T_CrC=None, cov=None, new_keyframe=True)
         else:
             T_true = se3_inv(T_WCr) @ T_WC
             moved = (np.linalg.norm(T_true[:3, 3]) > cfg.keyframe_dist_m
                      or np.linalg.norm(so3_log(T_true[:3, :3])) > cfg.keyframe_angle_rad)
             T_meas = T_true @ se3_exp(rng.normal(size=6) * std)
-            res = VoResult(t_img=float(t), node=node, T_CrC=T_meas, cov=cov, new_keyframe=bool(moved))
+            res = VoMeasurement(t_img=float(t), node=node, T_CrC=T_meas, cov=cov, new_keyframe=bool(moved))
         if res.new_keyframe:
             T_WCr = T_WC
             node += 1

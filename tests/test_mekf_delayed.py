@@ -8,7 +8,7 @@ import pytest
 from shared.config import VehicleConfig
 from frontend.config import FilterConfig, SyntheticVoConfig
 from frontend.mekf import modelsim
-from frontend.mekf.filter import RelativeMekf, VoResult
+from frontend.mekf.filter import RelativeMekf, VoMeasurement
 from frontend.synthetic_vo import draw_vo
 
 VEH = VehicleConfig()
@@ -32,22 +32,22 @@ def with_arrivals(vo, arrivals):
     return type(vo)(np.asarray(arrivals, float), vo.results, vo.keyframe_t, vo.keyframe_T_WB)
 
 
-@pytest.mark.parametrize("backend,clone", [("numba", True), ("numba", False), ("numpy", True)])
-def test_delayed_replay_equals_on_time_update(flight, backend, clone):
+@pytest.mark.parametrize("kernels,clone", [("numba", True), ("numba", False), ("numpy", True)])
+def test_delayed_replay_equals_on_time_update(flight, kernels, clone):
     fl, vo = flight
     n_kf = sum(r.new_keyframe for r in vo.results)
     assert n_kf >= 8  # keyframes are declared inside replays below
     # on time: each result is there before the first IMU sample at or after its image
     on_time = with_arrivals(vo, [r.t_img - 1e-9 for r in vo.results])
-    dur = 4.0 if backend == "numpy" else 8.0
+    dur = 4.0 if kernels == "numpy" else 8.0
     # results that would arrive after the end are left out of both runs
     keep = {r.t_img for a, r in zip(vo.arrivals, vo.results) if a <= dur - 0.01}
     ev_a = [e for e in modelsim.merge_events(fl, on_time)
-            if e[0] <= dur and (not isinstance(e[2], VoResult) or e[2].t_img in keep)]
+            if e[0] <= dur and (not isinstance(e[2], VoMeasurement) or e[2].t_img in keep)]
     ev_b = [e for e in modelsim.merge_events(fl, vo)
-            if e[0] <= dur and (not isinstance(e[2], VoResult) or e[2].t_img in keep)]
-    fa, fb = (make(fl, backend=backend, keyframe_clone=clone, global_covariance=clone),
-              make(fl, backend=backend, keyframe_clone=clone, global_covariance=clone))
+            if e[0] <= dur and (not isinstance(e[2], VoMeasurement) or e[2].t_img in keep)]
+    fa, fb = (make(fl, kernels=kernels, keyframe_clone=clone, global_covariance=clone),
+              make(fl, kernels=kernels, keyframe_clone=clone, global_covariance=clone))
     ea = modelsim.run_filter(fa, ev_a, record=False)
     eb = modelsim.run_filter(fb, ev_b, record=False)
     assert fb.counts["vo_accepted"] == fa.counts["vo_accepted"] > 20
@@ -72,7 +72,7 @@ def test_delayed_replay_equals_on_time_update(flight, backend, clone):
 def test_result_older_than_history_is_rejected_and_counted(flight):
     fl, vo = flight
     fa, fb = make(fl, history_s=0.3), make(fl, history_s=0.3)
-    ev = [e for e in modelsim.merge_events(fl, vo) if not isinstance(e[2], VoResult)]
+    ev = [e for e in modelsim.merge_events(fl, vo) if not isinstance(e[2], VoMeasurement)]
     ev = [e for e in ev if e[0] <= 3.0]
     modelsim.run_filter(fa, ev, record=False)
     modelsim.run_filter(fb, ev, record=False)
@@ -90,9 +90,9 @@ def test_out_of_order_and_wrong_node_are_counted(flight):
     f = make(fl)
     ev = [e for e in modelsim.merge_events(fl, vo) if e[0] <= 2.0]
     modelsim.run_filter(f, ev, record=False)
-    applied = [e[2] for e in ev if isinstance(e[2], VoResult)]
+    applied = [e[2] for e in ev if isinstance(e[2], VoMeasurement)]
     last = applied[-1]
-    f.on_vo(VoResult(t_img=last.t_img - 0.01, node=f.node, T_CrC=np.eye(4), cov=np.eye(6) * 1e-4))
+    f.on_vo(VoMeasurement(t_img=last.t_img - 0.01, node=f.node, T_CrC=np.eye(4), cov=np.eye(6) * 1e-4))
     assert f.counts["vo_out_of_order"] == 1
-    f.on_vo(VoResult(t_img=last.t_img + 0.001, node=f.node + 3, T_CrC=np.eye(4), cov=np.eye(6) * 1e-4))
+    f.on_vo(VoMeasurement(t_img=last.t_img + 0.001, node=f.node + 3, T_CrC=np.eye(4), cov=np.eye(6) * 1e-4))
     assert f.counts["vo_wrong_node"] == 1

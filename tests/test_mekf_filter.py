@@ -11,7 +11,7 @@ from shared.geometry import quat_to_rot, rot_z, se3, se3_inv, so3_log
 from shared.messages import Edge, ImuSample, SonarSample
 from frontend.config import FilterConfig, SyntheticVoConfig
 from frontend.mekf import modelsim
-from frontend.mekf.filter import RelativeMekf, VoResult
+from frontend.mekf.filter import RelativeMekf, VoMeasurement
 from frontend.mekf.global_chain import GlobalChain, reexpress_goal
 from frontend.synthetic_vo import draw_vo, node_frames, relative_truth
 
@@ -42,8 +42,8 @@ def test_numba_kernels_equal_numpy_reference(short, ext):
     fl, vo, _ = short
     ev = [e for e in modelsim.merge_events(fl, vo) if e[0] <= 3.0]
     outs = []
-    for backend in ("numba", "numpy"):
-        f = make(fl, backend=backend, use_extrinsics=ext)
+    for kernels in ("numba", "numpy"):
+        f = make(fl, kernels=kernels, use_extrinsics=ext)
         ts, nodes, xs, Ps, edges = modelsim.run_filter(f, ev)
         outs.append((xs, Ps, nodes, f))
     (xa, Pa, na, fa), (xb, Pb, nb, fb) = outs
@@ -104,12 +104,12 @@ def test_bad_sonar_and_vo_are_rejected_and_counted(short):
     assert f.counts["sonar_nonfinite"] == 1 and f.counts["sonar_out_of_range"] == 1
     assert f.counts["sonar_late"] == 1
     bad_cov = np.diag([1e-4] * 5 + [-1e-4])
-    f.on_vo(VoResult(t_img=0.45, node=0, T_CrC=np.eye(4), cov=bad_cov))
-    f.on_vo(VoResult(t_img=0.46, node=0, T_CrC=np.full((4, 4), np.nan), cov=np.eye(6)))
+    f.on_vo(VoMeasurement(t_img=0.45, node=0, T_CrC=np.eye(4), cov=bad_cov))
+    f.on_vo(VoMeasurement(t_img=0.46, node=0, T_CrC=np.full((4, 4), np.nan), cov=np.eye(6)))
     assert f.counts["vo_bad_covariance"] == 1 and f.counts["vo_nonfinite"] == 1
     # a gross VO outlier fails the Mahalanobis gate and leaves the state alone
     x0, P0 = f.state()
-    f.on_vo(VoResult(t_img=0.47, node=0, T_CrC=se3(np.eye(3), [5.0, 0, 0]), cov=np.eye(6) * 1e-4))
+    f.on_vo(VoMeasurement(t_img=0.47, node=0, T_CrC=se3(np.eye(3), [5.0, 0, 0]), cov=np.eye(6) * 1e-4))
     assert f.counts["vo_gated"] == 1
     x1, P1 = f.state()  # (the replay after restoring repeats the same steps: round-off only)
     assert np.max(np.abs(x0 - x1)) < 1e-12 and np.max(np.abs(P0 - P1)) < 1e-12

@@ -41,13 +41,13 @@ from frontend.mekf.global_chain import reexpress_goal
 from frontend.mekf.history import History
 from frontend.mekf.state import NE_EXT, make_state, sizes
 
-__all__ = ["VoResult", "RelativeMekf", "build_params"]
+__all__ = ["VoMeasurement", "RelativeMekf", "build_params"]
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class VoResult:
+class VoMeasurement:
     """A VO result: ``T_CrC`` (4x4, camera at ``t_img`` in keyframe ``node``'s camera frame) with
     its 6x6 covariance in tangent order ``[omega, v]`` (right perturbation, ``T_meas = T_true Exp(n)``).
     ``new_keyframe``: this image becomes keyframe ``node + 1``. ``T_CrC`` may be None for a keyframe
@@ -149,7 +149,7 @@ class RelativeMekf:
         self.psi_WN = 0.0  # global yaw of the current node (only for the global consider states)
         self.n_model = NE_EXT if cfg.use_extrinsics else 14
         self.p, self.prm = build_params(cfg, vehicle, self.n)
-        self.ops = _FastOps(self.p, self.prm) if cfg.backend == "numba" else _NumpyOps(self.p, self.prm)
+        self.ops = _FastOps(self.p, self.prm) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm)
         self.T_BC = vehicle.camera.T_BC
         self._x0 = None if x0 is None else self._complete_x0(x0)
         self.P = self._default_P0() if P0 is None else np.array(P0, dtype=float)
@@ -167,7 +167,7 @@ class RelativeMekf:
         self.accel_counts = np.zeros(4, dtype=np.int64)
         self.goals: dict[int, tuple[np.ndarray, float]] = {}
         self._edges: list[Edge] = []
-        self._pending_vo: list[VoResult] = []
+        self._pending_vo: list[VoMeasurement] = []
         self._pending_son = 0  # global index of the first sonar sample not yet given an interval
         self._last_son_t = -math.inf
         self._last_vo_t = -math.inf
@@ -448,7 +448,7 @@ class RelativeMekf:
             return 0
         return int(h.son_first[h.slot(max(h.oldest_restorable() - 1, 0))])
 
-    def on_vo(self, vo: VoResult) -> None:
+    def on_vo(self, vo: VoMeasurement) -> None:
         if not math.isfinite(vo.t_img):
             self._warn("vo_nonfinite", "VO result with a non-finite time; dropped")
             return
@@ -523,14 +523,14 @@ class RelativeMekf:
             for k in range(k0, k1 + 1):
                 self._process_interval_py(k, None)
 
-    def _process_vo_interval(self, k: int, vo: VoResult) -> None:
+    def _process_vo_interval(self, k: int, vo: VoMeasurement) -> None:
         self.hist.vo_interval[k] = vo
         self._process_interval_py(k, vo)
         self._check_spd()
         h = self.hist
         h.snap_P[h.slot(k)] = self.P
 
-    def _process_interval_py(self, k: int, vo: VoResult | None) -> None:
+    def _process_interval_py(self, k: int, vo: VoMeasurement | None) -> None:
         """Python twin of fast.process_intervals for one interval, with an optional VO result."""
         h, x, P, ops = self.hist, self.x, self.P, self.ops
         a, b = h.slot(k - 1), h.slot(k)
@@ -573,7 +573,7 @@ class RelativeMekf:
                 self._apply_vo(vo)
         h.snap_x[b], h.snap_P[b] = x, P
 
-    def _apply_vo(self, vo: VoResult) -> None:
+    def _apply_vo(self, vo: VoMeasurement) -> None:
         x, P = self.x, self.P
         if vo.T_CrC is not None:
             mode = self.cfg.vo_mode

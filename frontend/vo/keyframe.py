@@ -14,13 +14,13 @@ import numpy as np
 from frontend.vo.features import Features
 from frontend.vo_config import VoConfig
 
-__all__ = ["Keyframe", "depth_sigma", "sample_depth", "back_project", "make_keyframe"]
+__all__ = ["VoKeyframe", "depth_sigma", "sample_depth", "back_project", "make_keyframe"]
 
 _NEIGHBOURS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
 
 
 @dataclass(frozen=True)
-class Keyframe:
+class VoKeyframe:
     """A keyframe image's features with depth (N of them), all in the keyframe camera Cr.
 
     t: image time (s). feats: the features (uv, desc, scale), only those with good depth.
@@ -117,7 +117,7 @@ def back_project(uv: np.ndarray, z: np.ndarray, sigma_uv: np.ndarray, sigma_z: n
 
 
 def make_keyframe(t: float, seq: int, feats: Features, rgb: np.ndarray, depth_m: np.ndarray,
-                  gray: np.ndarray, K: np.ndarray, cfg: VoConfig) -> Keyframe | None:
+                  gray: np.ndarray, K: np.ndarray, cfg: VoConfig) -> VoKeyframe | None:
     """The keyframe made of the features with valid depth, or None if fewer than
     ``kf_min_features`` have it."""
     z, vf = sample_depth(depth_m, feats.uv, cfg)
@@ -128,5 +128,5 @@ def make_keyframe(t: float, seq: int, feats: Features, rgb: np.ndarray, depth_m:
     sz = depth_sigma(z[ok], cfg) * np.sqrt(vf[ok])
     P, S = back_project(f.uv, z[ok], cfg.pixel_sigma * f.scale, sz, K)
     _, S_depth = back_project(f.uv, z[ok], np.zeros(len(f)), sz, K)
-    return Keyframe(t=float(t), seq=seq, feats=f, P_Cr=P, Sigma_P=S, Sigma_P_depth=S_depth,
+    return VoKeyframe(t=float(t), seq=seq, feats=f, P_Cr=P, Sigma_P=S, Sigma_P_depth=S_depth,
                     rgb=rgb, depth_m=depth_m, gray=gray)

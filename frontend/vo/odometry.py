@@ -35,7 +35,7 @@ from shared.geometry import se3_inv, so3_log
 from shared.messages import RgbdFrame
 from frontend.vo import quality
 from frontend.vo.features import Features, detect, make_detector, match, track_klt
-from frontend.vo.keyframe import Keyframe, depth_sigma, make_keyframe, sample_depth
+from frontend.vo.keyframe import VoKeyframe, depth_sigma, make_keyframe, sample_depth
 from frontend.vo.pnp import pnp_ransac
 from frontend.vo.refine import refine_pose
 from frontend.vo_config import VoConfig
@@ -84,7 +84,7 @@ class KeyframeVO:
         self.K = camera.K
         self._orb = make_detector(self.cfg)
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-        self.keyframe: Keyframe | None = None
+        self.keyframe: VoKeyframe | None = None
         self._n_keyframes = 0
         self._t_last: float | None = None
         self.counts: Counter = Counter()
@@ -155,7 +155,7 @@ class KeyframeVO:
                         failure=None, keyframe_seq=kf.seq, info=info)
 
     # ------------------------------------------------------------------------------------
-    def _estimate(self, kf: Keyframe, feats: Features, gray: np.ndarray, depth_m: np.ndarray, T_prior):
+    def _estimate(self, kf: VoKeyframe, feats: Features, gray: np.ndarray, depth_m: np.ndarray, T_prior):
         """(T_CrC, cov, n_inliers, overlap) or None, with a failure reason and diagnostics."""
         cfg = self.cfg
         uv_pred = None
@@ -181,7 +181,7 @@ class KeyframeVO:
             return None, quality.DEGENERATE, info
         return self._check_estimate(kf, res, info)
 
-    def _check_estimate(self, kf: Keyframe, res, info):
+    def _check_estimate(self, kf: VoKeyframe, res, info):
         """Sanity checks of a refined pose: enough inliers, a usable covariance, a plausible jump."""
         cfg = self.cfg
         n_inl = int(res.inliers.sum())
@@ -196,7 +196,7 @@ class KeyframeVO:
         overlap = n_inl / max(len(kf), 1)
         return (res.T_CrC, res.cov, n_inl, overlap), None, info
 
-    def _estimate_from_prior(self, kf: Keyframe, gray, depth_m, T_prior):
+    def _estimate_from_prior(self, kf: VoKeyframe, gray, depth_m, T_prior):
         """Like :meth:`_estimate`, without ORB: pyramidal LK of every keyframe feature from the
         pixel the prior pose predicts (up to ``prior_gate_px`` away), RANSAC PnP on the tracks,
         then the same refinement and checks."""
@@ -208,7 +208,7 @@ class KeyframeVO:
             return None, quality.FEW_INLIERS, info
         return self._check_estimate(kf, res, info)
 
-    def _track_klt(self, T0, kf: Keyframe, gray, depth_m, info, levels: int | None = None,
+    def _track_klt(self, T0, kf: VoKeyframe, gray, depth_m, info, levels: int | None = None,
                    max_shift: float | None = None, ransac: bool = False):
         """Every keyframe feature tracked (LK) from its keyframe patch to the pixel that the pose
         T0 predicts, then the pose refined on these tracks; None if too few tracks."""
@@ -234,7 +234,7 @@ class KeyframeVO:
             return None
         return res
 
-    def _refine(self, T0, kf: Keyframe, i_kf: np.ndarray, uv: np.ndarray, sig_uv: np.ndarray, depth_m,
+    def _refine(self, T0, kf: VoKeyframe, i_kf: np.ndarray, uv: np.ndarray, sig_uv: np.ndarray, depth_m,
                 patch_track: bool = False):
         """Gauss-Newton on keyframe features ``i_kf`` observed at ``uv`` (with current depth);
         ``patch_track``: uv tracks the keyframe patch itself (no keyframe pixel noise)."""

@@ -22,8 +22,8 @@ from frontend.mekf.filter import RelativeMekf
 from frontend.synthetic_vo import draw_vo
 
 
-def run_once(fl, events, veh, backend: str) -> tuple[float, RelativeMekf]:
-    f = RelativeMekf(FilterConfig(backend=backend), veh, d_node0=float(fl.p_W[0, 2]))
+def run_once(fl, events, veh, kernels: str) -> tuple[float, RelativeMekf]:
+    f = RelativeMekf(FilterConfig(kernels=kernels), veh, d_node0=float(fl.p_W[0, 2]))
     f.set_initial_state(modelsim.initial_state(fl, f.P, None))
     t0 = time.perf_counter()
     modelsim.run_filter(f, events, record=False)
@@ -44,16 +44,16 @@ def main(argv=None) -> int:
         vo = draw_vo(fl.t[fl.img_idx], fl.T_WB(fl.img_idx), veh.camera.T_BC,
                      SyntheticVoConfig(delay_min_s=0.1, delay_max_s=0.1), rng)
         events = modelsim.merge_events(fl, vo)
-        for backend, secs in (("numba", a.seconds), ("numpy", min(a.numpy_seconds, a.seconds))):
+        for kernels, secs in (("numba", a.seconds), ("numpy", min(a.numpy_seconds, a.seconds))):
             ev = [e for e in events if e[0] <= secs]
-            run_once(fl, ev[:200], veh, backend)  # warm-up (JIT compile / caches)
+            run_once(fl, ev[:200], veh, kernels)  # warm-up (JIT compile / caches)
             walls = []
-            for _ in range(a.repeat if backend == "numba" else 1):
-                w, f = run_once(fl, ev, veh, backend)
+            for _ in range(a.repeat if kernels == "numba" else 1):
+                w, f = run_once(fl, ev, veh, kernels)
                 walls.append(w)
             wall = float(np.median(walls))
-            rows.append((rate, backend, secs, wall, secs / wall, f.counts["vo_replayed"], f.node))
-    print(f"{'IMU Hz':>7} {'backend':>8} {'sim s':>6} {'wall s':>8} {'x real time':>12} {'replays':>8} {'nodes':>6}")
+            rows.append((rate, kernels, secs, wall, secs / wall, f.counts["vo_replayed"], f.node))
+    print(f"{'IMU Hz':>7} {'kernels':>8} {'sim s':>6} {'wall s':>8} {'x real time':>12} {'replays':>8} {'nodes':>6}")
     for rate, be, secs, wall, rtf, rep, nodes in rows:
         print(f"{rate:7.0f} {be:>8} {secs:6.1f} {wall:8.3f} {rtf:12.1f} {rep:8d} {nodes:6d}")
     nb = {r[0]: r[4] for r in rows if r[1] == "numba"}
