@@ -55,7 +55,7 @@ from shared.messages import ImuSample, RgbdFrame, SonarSample
 
 __all__ = [
     "BagError", "TopicMap", "FrameIds", "BagWriter", "ReadStats", "BagReader", "read_bag",
-    "read_vehicle", "vehicle_from_bag", "read_truth", "write_truth", "read_mocap", "write_tum", "read_tum",
+    "read_vehicle", "vehicle_from_bag", "read_truth", "write_truth", "read_mocap", "write_tum",
     "TRUTH_COLUMNS", "R_BASE_SONAR", "stamp_ns", "depth_mm_from_m",
 ]
 
@@ -816,15 +816,6 @@ def write_tum(path: str | Path, t, p, q_xyzw) -> Path:
     return datasets.write_tum(path, t, p, q_xyzw, header="t x y z qx qy qz qw  (W NED, B FRD)")
 
 
-def read_tum(path: str | Path) -> dict[str, np.ndarray]:
-    """TUM file -> ``{"t", "p_W", "q_WB_xyzw"}`` (see :func:`shared.datasets.read_tum`)."""
-    try:
-        t, p, q = datasets.read_tum(path)
-    except (OSError, ValueError) as e:
-        raise BagError(f"{path}: not a TUM trajectory file: {e}") from None
-    return {"t": t, "p_W": p, "q_WB_xyzw": q}
-
-
 def read_mocap(path: str | Path, *, topics: TopicMap | None = None) -> dict[str, np.ndarray]:
     """Motion-capture poses -> ``{"t", "p_W" (N,3) NED, "q_WB_xyzw" (N,4) B FRD}``, by header stamp.
 
@@ -832,7 +823,11 @@ def read_mocap(path: str | Path, *, topics: TopicMap | None = None) -> dict[str,
     (``topics.mocap``) holds base_link (FLU) in an ENU world, as ROS drivers publish it."""
     path = Path(path)
     if path.suffix == ".tum":
-        return read_tum(path)
+        try:
+            t, p, q = datasets.read_tum(path)
+        except (OSError, ValueError) as e:
+            raise BagError(f"{path}: not a TUM trajectory file: {e}") from None
+        return {"t": t, "p_W": p, "q_WB_xyzw": q}
     topic = (topics or TopicMap()).mocap
     br = BagReader(path)
     reader = br._open()
