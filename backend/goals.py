@@ -4,7 +4,7 @@ An operator sets a goal in global coordinates (W, the map as currently optimised
 frame. A global goal is tied to the map at the moment it is set: it is stored in the frame of the
 nearest node (its *anchor*), so later corrections of the map carry the goal with the place it was
 set on. Each time the map is re-optimised or a new node starts, every goal is re-expressed in the
-current node's frame (4-DoF: gravity-aligned frames, MODEL.md "Global pose, goals"):
+current node's frame (4-DoF: gravity-aligned frames, shared/MODEL.md "Global pose, goals"):
 ``g_C = T_WC^-1 T_WA g_A``, i.e. ``p_C = Rz(psi_C)^T (p_WA + Rz(psi_A) p_A - p_WC)``,
 ``yaw_C = psi_A + yaw_A - psi_C``. The front end never sees W.
 """
@@ -15,8 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from backend.graph import compose4
-from backend.synthetic import relative4, wrap
+from shared import pose4
 from shared.messages import Goal
 
 __all__ = ["AnchoredGoal", "GoalManager", "GoalError"]
@@ -51,7 +50,7 @@ class GoalManager:
             ids = np.fromiter(poses.keys(), dtype=np.int64)
             P = np.array([poses[int(k)][:3] for k in ids])
             anchor = int(ids[np.argmin(np.linalg.norm(P - g[:3], axis=1))])
-            a = AnchoredGoal(goal.goal_id, anchor, relative4(poses[anchor], g))
+            a = AnchoredGoal(goal.goal_id, anchor, pose4.relative(poses[anchor], g))
         self.goals[goal.goal_id] = a
         return a
 
@@ -61,13 +60,13 @@ class GoalManager:
     def in_node(self, goal_id: int, node: int, poses: dict[int, np.ndarray]) -> Goal:
         """The goal expressed in ``node``'s frame (a ``Goal(frame="node")`` message)."""
         a = self.goals[goal_id]
-        g_W = compose4(poses[a.anchor], a.pose4_A)
-        g_C = relative4(poses[node], g_W)
-        return Goal(goal_id=goal_id, frame="node", node=int(node), position=g_C[:3].tolist(), yaw=float(wrap(g_C[3])))
+        g_W = pose4.compose(poses[a.anchor], a.pose4_A)
+        g_C = pose4.relative(poses[node], g_W)
+        return Goal(goal_id=goal_id, frame="node", node=int(node), position=g_C[:3].tolist(), yaw=float(g_C[3]))
 
     def global_pose(self, goal_id: int, poses: dict[int, np.ndarray]) -> np.ndarray:
         a = self.goals[goal_id]
-        return compose4(poses[a.anchor], a.pose4_A)
+        return pose4.compose(poses[a.anchor], a.pose4_A)
 
     def outgoing(self, node: int, poses: dict[int, np.ndarray]) -> list[Goal]:
         """Every goal in the current node's frame (call after each optimisation and each new node)."""

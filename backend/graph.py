@@ -1,10 +1,10 @@
 """The pose graph of gravity-aligned keyframe nodes, represented in GTSAM.
 
 Nodes are keyframe frames ``N_j`` with pose ``T_WN_j`` in the world W (NED). Node frames are
-gravity-aligned (``../shared/reference/MODEL.md``, "Global pose, goals"), so an edge between two
+gravity-aligned (``shared/MODEL.md``, "Global pose, goals"), so an edge between two
 nodes is 4-DoF: a translation ``t`` (of node j's origin, in node i's frame) and a yaw ``psi``, with a
 4x4 covariance over ``[x, y, z, yaw]``. The front end's noise is additive in those four numbers:
-``t_meas = t + n_t`` (in N_i), ``psi_meas = psi + n_psi`` (MODEL.md, new keyframe step 1).
+``t_meas = t + n_t`` (in N_i), ``psi_meas = psi + n_psi`` (shared/MODEL.md, new keyframe step 1).
 
 GTSAM representation: a ``BetweenFactorPose3`` with measurement ``T_ij = (Rz(psi), t)`` whose 6x6
 covariance lives in GTSAM's Pose3 tangent ``xi = [rx, ry, rz, tx, ty, tz]`` at the measurement,
@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from shared.geometry import rot_z, se3, yaw_of
+from shared import pose4
+from shared.geometry import rot_z
 from shared.messages import Edge, LoopClosure
 
 __all__ = [
@@ -79,8 +80,7 @@ def edge_cov_from_pose3_cov(cov6, yaw: float) -> np.ndarray:
 
 def pose4_of(pose: gtsam.Pose3) -> np.ndarray:
     """``gtsam.Pose3`` -> ``[x, y, z, yaw]`` (yaw ZYX)."""
-    m = pose.matrix()
-    return np.array([m[0, 3], m[1, 3], m[2, 3], yaw_of(m[:3, :3])])
+    return pose4.from_matrix(pose.matrix())
 
 
 def pose3_from_pose4(p4) -> gtsam.Pose3:
@@ -249,18 +249,3 @@ class PoseGraph:
     def marginal_covariance(self, node: int) -> np.ndarray:
         """6x6 marginal of node ``node`` in GTSAM's tangent (``[omega, v]``, right-perturbed)."""
         return gtsam.Marginals(self.graph, self.estimate).marginalCovariance(int(node))
-
-
-def compose4(a, b) -> np.ndarray:
-    """4-DoF composition ``a (+) b`` of ``[x, y, z, yaw]`` poses (gravity-aligned frames)."""
-    a = np.asarray(a, float)
-    b = np.asarray(b, float)
-    return np.concatenate([a[:3] + rot_z(a[3]) @ b[:3], [a[3] + b[3]]])
-
-
-def T_from_pose4(p4) -> np.ndarray:
-    p4 = np.asarray(p4, float)
-    return se3(rot_z(p4[3]), p4[:3])
-
-
-__all__ += ["compose4", "T_from_pose4"]

@@ -23,38 +23,10 @@ from scipy.stats import chi2
 
 from backend.graph import PoseGraph
 from shared.geometry import rot_z
+from shared.pose4 import K_Z as _K, compose_cov, inverse_cov, wrap
 
-__all__ = ["OdometryChain", "compose4_cov", "inverse4_cov", "pairwise_consistency", "max_clique", "pcm",
+__all__ = ["OdometryChain", "pairwise_consistency", "max_clique", "pcm",
            "gnc_optimize", "cycle_distance2"]
-
-_K = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # z-hat cross: d(Rz(psi) p)/dpsi = K Rz p
-
-
-def _wrap(a):
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
-def compose4_cov(a, Ca, b, Cb):
-    """``a (+) b`` for independent 4-DoF poses with covariances (first order). Returns (mean, cov)."""
-    Ra = rot_z(a[3])
-    mean = np.concatenate([a[:3] + Ra @ b[:3], [a[3] + b[3]]])
-    Ja = np.eye(4)
-    Ja[:3, 3] = _K @ Ra @ b[:3]
-    Jb = np.eye(4)
-    Jb[:3, :3] = Ra
-    return mean, Ja @ Ca @ Ja.T + Jb @ Cb @ Jb.T
-
-
-def inverse4_cov(a, Ca):
-    """``a^-1`` with covariance (first order)."""
-    R = rot_z(a[3])
-    mean = np.concatenate([-R.T @ a[:3], [-a[3]]])
-    J = np.zeros((4, 4))
-    J[:3, :3] = -R.T
-    J[:3, 3] = R.T @ _K @ a[:3]
-    J[3, 3] = -1.0
-    return mean, J @ Ca @ J.T
-
 
 class OdometryChain:
     """Dead-reckoned chain of odometry edges ``j -> j+1`` (nodes ``0..n``, from ``first``) with O(1)
@@ -97,7 +69,7 @@ class OdometryChain:
         ia, ib = a - self.first, b - self.first
         if ia > ib:
             mean, C = self.relative(b, a)
-            return inverse4_cov(mean, C)
+            return inverse_cov(mean, C)
         Pa, Pb = self.P[ia], self.P[ib]
         sl = {k: x[ib] - x[ia] for k, x in self.S.items()}
         qb = _K @ Pb[:3]
@@ -151,14 +123,14 @@ def cycle_distance2(chain: OdometryChain, a, b) -> float:
     and covariances ``C`` as (i, j, z, C) tuples)."""
     i, j, za, Ca = a
     k, l, zb, Cb = b
-    m, C = inverse4_cov(za, Ca)  # j -> i
+    m, C = inverse_cov(za, Ca)  # j -> i
     o1, Co1 = chain.relative(i, k)
-    m, C = compose4_cov(m, C, o1, Co1)  # j -> k
-    m, C = compose4_cov(m, C, zb, Cb)  # j -> l
+    m, C = compose_cov(m, C, o1, Co1)  # j -> k
+    m, C = compose_cov(m, C, zb, Cb)  # j -> l
     o2, Co2 = chain.relative(l, j)
-    m, C = compose4_cov(m, C, o2, Co2)  # j -> j
+    m, C = compose_cov(m, C, o2, Co2)  # j -> j
     e = m.copy()
-    e[3] = _wrap(e[3])
+    e[3] = wrap(e[3])
     try:
         return float(e @ np.linalg.solve(C, e))
     except np.linalg.LinAlgError:

@@ -15,7 +15,7 @@
    test), then mapped to the 4-DoF node frames.
 
 Frames: camera C (OpenCV optical), body B, gravity-aligned node N with ``T_NB = (R(roll, pitch, 0), 0)``
-(MODEL.md). The loop closure is ``T_{N_i N_j} = T_{N_i B_i} T_BC T_{C_i C_j} T_CB T_{B_j N_j}``.
+(shared/MODEL.md). The loop closure is ``T_{N_i N_j} = T_{N_i B_i} T_BC T_{C_i C_j} T_CB T_{B_j N_j}``.
 """
 
 from __future__ import annotations

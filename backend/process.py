@@ -10,7 +10,8 @@ journal in ``DIR/journal.bin``; it only moves messages:
   (:class:`shared.messages.MapUpdate` for live viewers, at most twice a second, when it changed).
 
 Loop closures are screened (PCM) as they arrive; GNC over the whole graph runs when new ones have
-come and the inbox is idle (at most every ``robust_period_s``) and before the map is saved.
+come and the inbox is idle (at most every ``robust_period_s`` of :class:`backend.config.BackendConfig`,
+``--config FILE``) and before the map is saved.
 On start it rebuilds the graph from the journal, so a crash or restart loses nothing that was
 acknowledged; the front end re-sends what was not. On SIGINT / SIGTERM it saves the map as
 ``DIR/map`` (g2o graph, keyframes, metadata) and exits. Malformed messages are dropped and counted
@@ -27,8 +28,7 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
+from backend.config import BackendConfig
 from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure, MapUpdate
 from shared.transport import Bus, TransportConfig
 
@@ -41,7 +41,7 @@ class BackendProcess:
     """The back end behind a bus. ``run()`` loops until :meth:`stop` (or a signal)."""
 
     def __init__(self, map_dir: Path, transport: TransportConfig, place_recognition: bool = False,
-                 poll_s: float = 0.1):
+                 cfg: BackendConfig | None = None):
         from backend.service import BackEnd
         from backend.store import Journal
 
@@ -51,7 +51,8 @@ class BackendProcess:
         from backend.incremental import IncrementalOptimizer
 
         # iSAM2 in a worker process: storing and acknowledging an edge never waits for an update.
-        self.backend = BackEnd(journal=self.journal, optimizer=IncrementalOptimizer(kind="process"))
+        self.cfg = cfg or BackendConfig()
+        self.backend = BackEnd(journal=self.journal, optimizer=IncrementalOptimizer(kind="process"), cfg=self.cfg)
         restored = self.journal.messages
         if restored:
             self.backend.restore(restored)
@@ -71,11 +72,9 @@ class BackendProcess:
             self._pr_thread = threading.Thread(target=self._recognise, name="relnav-place-recognition",
                                                daemon=True)
             self._pr_thread.start()
-        self.poll_s = poll_s
-        self.map_period_s = 0.5  # viewers get the map at most this often
         # PCM screens every loop closure as it comes; GNC over the whole graph (robust_batch) runs
-        # when loop closures have arrived and the inbox is idle, at most this often, and at close.
-        self.robust_period_s = 10.0
+        # when loop closures have arrived and the inbox is idle, at most every cfg.robust_period_s,
+        # and at close.
         self._new_loops = 0
         self.inbox: queue.Queue = queue.Queue()
         self._stop = threading.Event()
@@ -109,15 +108,7 @@ class BackendProcess:
     def _handle(self, msg) -> None:
         if (self.recognizer is not None and isinstance(msg, Keyframe) and msg.color and msg.depth
                 and msg.node not in self.backend.keyframes):
-            from backend.loop_closure import candidates_from_estimate
-
-            extra = []
-            if self.backend.odometry.has_node(msg.node):
-                try:
-                    extra = candidates_from_estimate(self.backend.odometry, msg.node)
-                except ValueError:
-                    extra = []
-            self._kf_jobs.put((msg, extra))
+            self._kf_jobs.put((msg, self.backend.keyframe_candidates(msg.node)))
         if isinstance(msg, LoopClosure):
             self._new_loops += 1
         try:
@@ -145,16 +136,7 @@ class BackendProcess:
 
     def map_update(self) -> MapUpdate:
         """The current map for viewers (``backend/map``)."""
-        b = self.backend
-        poses = b.poses()
-        nodes = sorted(poses)
-        snap = b.opt.snapshot()
-        odo = [n for e in b.edges if e.from_node in poses and e.to_node in poses for n in (e.from_node, e.to_node)]
-        loops = [n for lc in b.in_graph.values() if lc.from_node in poses and lc.to_node in poses
-                 for n in (lc.from_node, lc.to_node)]
-        return MapUpdate(version=-1 if snap is None else int(snap.version), nodes=nodes,
-                         poses=np.concatenate([poses[n] for n in nodes]).tolist() if nodes else [],
-                         odometry=odo, loops=loops)
+        return self.backend.map_update()
 
     def _robust(self) -> None:
         self._new_loops = 0
@@ -167,10 +149,11 @@ class BackendProcess:
     def run(self) -> None:
         next_poll = time.monotonic()
         next_map = time.monotonic()
-        next_robust = time.monotonic() + self.robust_period_s
+        c = self.cfg
+        next_robust = time.monotonic() + c.robust_period_s
         published = None
         while not self._stop.is_set():
-            self.step(self.poll_s)
+            self.step(c.poll_s)
             now = time.monotonic()
             if now >= next_poll:
                 try:
@@ -178,13 +161,12 @@ class BackendProcess:
                 except Exception:
                     self.errors += 1
                     log.exception("map update failed")
-                next_poll = now + self.poll_s
+                next_poll = now + c.poll_s
             if self._new_loops and now >= next_robust and self.inbox.empty():
                 self._robust()
-                next_robust = time.monotonic() + self.robust_period_s
+                next_robust = time.monotonic() + c.robust_period_s
             if now >= next_map and self.backend.edges:
-                key = (len(self.backend.edges), len(self.backend.in_graph), self.backend.opt.snapshot() is not None
-                       and self.backend.opt.snapshot().version)
+                key = self.backend.map_key()
                 if key != published:  # only when the map changed (new nodes or a new optimisation)
                     try:
                         self.bus.publish("backend/map", self.map_update())
@@ -192,14 +174,12 @@ class BackendProcess:
                     except Exception:
                         self.errors += 1
                         log.exception("publishing the map failed")
-                next_map = now + self.map_period_s
+                next_map = now + c.map_period_s
 
     def stop(self) -> None:
         self._stop.set()
 
     def close(self, save: bool = True) -> Path | None:
-        from backend.store import save_map
-
         path = None
         if self.recognizer is not None:
             self._kf_jobs.put(None)
@@ -208,17 +188,8 @@ class BackendProcess:
                 self._handle(self.inbox.get_nowait())
         if save and self.backend.in_graph:
             self._robust()  # the saved map holds only the loop closures GNC keeps
-        if save and self.backend.edges:
-            from backend.graph import PoseGraph
-
-            pg = PoseGraph()  # odometry and the accepted loop closures, optimised in batch
-            for e in self.backend.edges:
-                pg.add_edge(e)
-            for lc in self.backend.in_graph.values():
-                pg.add_loop_closure(lc)
-            pg.optimize()
-            path = save_map(self.map_dir / "map", pg, self.backend.keyframes,
-                            extra={"loop_closures": len(self.backend.in_graph)})
+        if save:
+            path = self.backend.save_map(self.map_dir / "map")  # odometry + accepted loop closures, batch
         self.backend.opt.close()
         self.journal.close()
         self.bus.close()
@@ -232,13 +203,18 @@ def add_arguments(p) -> None:
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to; repeatable")
     p.add_argument("--place-recognition", action="store_true",
                    help="search every keyframe with images for loop closures")
+    p.add_argument("--config", type=Path, default=None,
+                   help="back-end TOML (backend.config.BackendConfig: probabilities, periods)")
 
 
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="relnav backend: %(message)s")
     try:
+        from shared.config import load
+
+        bcfg = load(args.config, BackendConfig) if args.config else BackendConfig()
         cfg = TransportConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], connect=args.connect)
-        proc = BackendProcess(args.map, cfg, place_recognition=args.place_recognition)
+        proc = BackendProcess(args.map, cfg, place_recognition=args.place_recognition, cfg=bcfg)
     except (ValueError, OSError, RuntimeError) as e:
         print(f"relnav backend: {e}", file=sys.stderr)
         return 2

@@ -10,41 +10,49 @@ Loop closures from any source are screened (PCM against the odometry, ``backend/
 before they reach the optimiser; when a new loop closure changes which set is consistent, the
 optimiser is rebuilt from the odometry and the new consistent set. ``robust_batch()`` runs GNC over
 the whole graph and drops what GNC rejects.
+
+What callers (the back-end process, the offline runner, the viewer) read goes through narrow
+methods: :meth:`BackEnd.batch_graph` (odometry + accepted loop closures, optimised in batch: what
+a saved map holds), :meth:`BackEnd.keyframe_candidates` (where place recognition should look
+first), :meth:`BackEnd.map_update` (the live map for viewers) and :meth:`BackEnd.save_map`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from backend.config import BackendConfig
 from backend.goals import GoalError, GoalManager
-from backend.graph import GraphError, PoseGraph, compose4
+from backend.graph import GraphError, PoseGraph
 from backend.incremental import SyncOptimizer
 from backend.loop_closure import LoopClosureManager, candidates_from_estimate
 from backend.outliers import gnc_optimize
 from backend.store import ack_for
-from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure
+from shared import pose4
+from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure, MapUpdate
 
 __all__ = ["BackEnd"]
 
 
 class BackEnd:
     """``journal``: a ``backend.store.Journal`` (or None: nothing is stored, acks are immediate);
-    ``optimizer``: ``SyncOptimizer()`` (default) or ``IncrementalOptimizer()`` (worker process)."""
+    ``optimizer``: ``SyncOptimizer()`` (default) or ``IncrementalOptimizer()`` (worker process);
+    ``cfg``: :class:`backend.config.BackendConfig` (probabilities of the screening and the
+    candidate search)."""
 
-    def __init__(self, journal=None, optimizer=None, pcm_probability: float = 0.99, gnc_probability: float = 0.99,
-                 place_recognizer=None):
+    def __init__(self, journal=None, optimizer=None, cfg: BackendConfig | None = None, place_recognizer=None):
         """``place_recognizer``: a ``backend.place_recognition.PlaceRecognizer`` (or None): keyframes
         with images are then searched for loop closures (about 0.2 s per 320x240 keyframe)."""
+        self.cfg = cfg or BackendConfig()
         self.journal = journal
         self.place_recognizer = place_recognizer
         self.opt = optimizer if optimizer is not None else SyncOptimizer()
         self.odometry = PoseGraph()  # odometry only: PCM's chain and the dead-reckoned tail
         self.edges: list[Edge] = []
         self.keyframes: dict[int, Keyframe] = {}
-        self.loops = LoopClosureManager(pcm_probability)
+        self.loops = LoopClosureManager(self.cfg.pcm_probability)
         self.in_graph: dict[int, LoopClosure] = {}  # loop closures given to the optimiser
         self.goals = GoalManager()
-        self.gnc_probability = gnc_probability
         self.current_node: int | None = None
         self._goal_version = -1
         self.errors: list[str] = []
@@ -96,13 +104,7 @@ class BackEnd:
         out = self._store(kf)
         if self.place_recognizer is None or not kf.color or not kf.depth:
             return out
-        extra = []
-        if self.odometry.has_node(kf.node):
-            try:
-                extra = candidates_from_estimate(self.odometry, kf.node)
-            except ValueError:
-                extra = []
-        for lc in self.place_recognizer.add(kf, extra_candidates=extra):
+        for lc in self.place_recognizer.add(kf, extra_candidates=self.keyframe_candidates(kf.node)):
             # Found loop closures are journaled like any other, so a restart does not redo the search.
             out += [m for m in self._loop_closure(lc) if not isinstance(m, Ack)]
         return out
@@ -142,18 +144,22 @@ class BackEnd:
                 self.in_graph[k] = lc
                 self.opt.add(lc)
 
-    def robust_batch(self) -> list:
-        """GNC over odometry + screened loop closures; loop closures GNC rejects leave the graph.
-        Returns the goals in the current node's frame."""
+    def _graph(self) -> PoseGraph:
+        """Odometry plus the loop closures given to the optimiser, as one batch graph (unsolved)."""
         pg = PoseGraph()
         for e in self.edges:
             pg.add_edge(e)
-        ids = []
-        for k, lc in self.in_graph.items():
+        for lc in self.in_graph.values():
             pg.add_loop_closure(lc)
-            ids.append(k)
+        return pg
+
+    def robust_batch(self) -> list:
+        """GNC over odometry + screened loop closures; loop closures GNC rejects leave the graph.
+        Returns the goals in the current node's frame."""
+        pg = self._graph()
+        ids = list(self.in_graph)
         if ids:
-            _, w = gnc_optimize(pg, self.gnc_probability)
+            _, w = gnc_optimize(pg, self.cfg.gnc_probability)
             w_lc = w[pg.loop_closure_factor_indices()]
             self.in_graph = {k: self.in_graph[k] for k, wk in zip(ids, w_lc) if wk > 0.5}
         self.opt.rebuild([*self.edges, *self.in_graph.values()])
@@ -164,6 +170,54 @@ class BackEnd:
         return self._goals_out(force=False)
 
     # ------------------------------------------------------------------ map and goals
+    def batch_graph(self) -> PoseGraph | None:
+        """The map as one :class:`backend.graph.PoseGraph`: odometry plus the accepted loop
+        closures, optimised in batch (first node at the identity). None before the first edge."""
+        if not self.edges:
+            return None
+        pg = self._graph()
+        pg.optimize()
+        return pg
+
+    def keyframe_candidates(self, node: int) -> list[int]:
+        """Earlier nodes that the odometry cannot tell apart from ``node``'s position
+        (:func:`backend.loop_closure.candidates_from_estimate`): where place recognition should look
+        first. Empty when ``node`` is not in the graph yet or the graph is not one chain."""
+        if not self.odometry.has_node(node):
+            return []
+        c = self.cfg
+        try:
+            return candidates_from_estimate(self.odometry, node, c.candidate_probability, c.candidate_min_gap,
+                                            c.candidate_max)
+        except ValueError:
+            return []
+
+    def map_key(self) -> tuple:
+        """Changes whenever :meth:`map_update` would: new nodes, loop closures or optimisation."""
+        snap = self.opt.snapshot()
+        return len(self.edges), len(self.in_graph), -1 if snap is None else snap.version
+
+    def map_update(self) -> MapUpdate:
+        """The current map for viewers (``backend/map``): node poses in W, odometry and loop-closure pairs."""
+        poses = self.poses()
+        nodes = sorted(poses)
+        snap = self.opt.snapshot()
+        odo = [n for e in self.edges if e.from_node in poses and e.to_node in poses for n in (e.from_node, e.to_node)]
+        loops = [n for lc in self.in_graph.values() if lc.from_node in poses and lc.to_node in poses
+                 for n in (lc.from_node, lc.to_node)]
+        return MapUpdate(version=-1 if snap is None else int(snap.version), nodes=nodes,
+                         poses=np.concatenate([poses[n] for n in nodes]).tolist() if nodes else [],
+                         odometry=odo, loops=loops)
+
+    def save_map(self, path, extra: dict | None = None):
+        """Save :meth:`batch_graph` with the keyframes (``backend.store.save_map``); None without edges."""
+        from backend.store import save_map
+
+        pg = self.batch_graph()
+        if pg is None:
+            return None
+        return save_map(path, pg, self.keyframes, extra={"loop_closures": len(self.in_graph), **(extra or {})})
+
     def poses(self) -> dict[int, np.ndarray]:
         """Node poses ``[x, y, z, yaw]`` in W: the optimised map, plus nodes the optimiser has not
         published yet, dead-reckoned from their newest optimised ancestor."""
@@ -173,7 +227,7 @@ class BackEnd:
             poses[self.odometry.first_node] = np.zeros(4)
         for e in self.edges:
             if e.to_node not in poses and e.from_node in poses:
-                poses[e.to_node] = compose4(poses[e.from_node], [*e.translation, e.yaw])
+                poses[e.to_node] = pose4.compose(poses[e.from_node], [*e.translation, e.yaw])
         return poses
 
     def _goals_out(self, force: bool) -> list:

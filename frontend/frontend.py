@@ -22,7 +22,7 @@ Recipe:
    keyframe declaration (older than its history), the VO is told to start a new keyframe, so the
    two never disagree on which node a result refers to.
 4. A goal from the back end is in the frame of the node the back end knew; if the front end has
-   created nodes since, it re-expresses the goal through its own edges (MODEL.md "Goals").
+   created nodes since, it re-expresses the goal through its own edges (shared/MODEL.md "Goals").
 
 Bad input is counted in :attr:`counts` (with the filter's and the VO's counts) and never raises.
 """
@@ -37,25 +37,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared import pose4
 from shared.config import VehicleConfig
-from shared.geometry import quat_to_rot, se3, se3_inv
-from shared.messages import Edge, Goal, ImuSample, Keyframe, RgbdFrame, SonarSample
+from shared.geometry import yaw_of
+from shared.messages import Edge, FilterState, Goal, ImuSample, Keyframe, RgbdFrame, SonarSample
 from frontend.config import FrontendConfig
 from frontend.mekf.filter import RelativeMekf, VoMeasurement
-from frontend.mekf.global_chain import reexpress_goal
+from frontend.mekf.measurements import vo_predict
+from frontend.mekf.recorder import FilterRecorder, NodeInfo
 from frontend.vo.odometry import KeyframeVO, VoResult
-from frontend.vo_config import VoConfig
 
-__all__ = ["FrontEnd", "predicted_T_CrC", "keyframe_message"]
+__all__ = ["FrontEnd", "keyframe_message"]
 
 log = logging.getLogger(__name__)
-
-
-def predicted_T_CrC(p_NB, q_NB_xyzw, R_NBr, T_BC) -> np.ndarray:
-    """The VO model of MODEL.md: ``T_CrC = (T_NBr T_BC)^-1 (T_NB T_BC)`` with ``T_NBr = (R_NBr, 0)``."""
-    T_NB = se3(quat_to_rot(q_NB_xyzw), p_NB)
-    T_NCr = se3(R_NBr, np.zeros(3)) @ T_BC
-    return se3_inv(T_NCr) @ T_NB @ T_BC
 
 
 def keyframe_message(node: int, kf, roll: float, pitch: float, vehicle: VehicleConfig,
@@ -86,17 +80,24 @@ class _Pending:
 
 
 class FrontEnd:
-    """Sensor messages in, messages out (see the module docstring)."""
+    """Sensor messages in, messages out (see the module docstring).
 
-    def __init__(self, vehicle: VehicleConfig, cfg: FrontendConfig | None = None, vo_cfg: VoConfig | None = None,
-                 *, threaded: bool = False, vo_delay_s: float = 0.1, state_every: int = 1,
-                 keyframe_images: bool = True):
+    ``cfg``: the front end's configuration tree (``[filter]``, ``[vo]``, ``vo_delay_s``).
+    ``T_WN0`` (4x4): node 0's pose in W where it is known (its yaw seeds the filter's global
+    consider states; default: yaw 0). ``x0``: the filter's initial state (default: level from the
+    first accelerometer sample, at rest). ``recorder``: a
+    :class:`frontend.mekf.recorder.FilterRecorder` for the filter's outputs (offline runs)."""
+
+    def __init__(self, vehicle: VehicleConfig, cfg: FrontendConfig | None = None, *, threaded: bool = False,
+                 state_every: int = 1, keyframe_images: bool = True, T_WN0: np.ndarray | None = None,
+                 x0: np.ndarray | None = None, recorder: FilterRecorder | None = None):
         self.vehicle = vehicle
         self.cfg = cfg or FrontendConfig()
-        self.mekf = RelativeMekf(self.cfg.filter, vehicle)
-        self.vo = KeyframeVO(vehicle.camera, vo_cfg)
+        yaw0 = 0.0 if T_WN0 is None else yaw_of(np.asarray(T_WN0, float)[:3, :3])
+        self.mekf = RelativeMekf(self.cfg.filter, vehicle, x0=x0, yaw_WN0=yaw0, recorder=recorder)
+        self.vo = KeyframeVO(vehicle.camera, self.cfg.vo)
         self.T_BC = vehicle.camera.T_BC
-        self.vo_delay_s = float(vo_delay_s)
+        self.vo_delay_s = float(self.cfg.vo_delay_s)
         self.state_every = max(1, int(state_every))
         self.keyframe_images = keyframe_images
         self.counts: Counter = Counter()
@@ -121,7 +122,7 @@ class FrontEnd:
         if kf is None or not self.mekf.initialised or self._node_of_seq.get(kf.seq) != self.mekf.node:
             return None, -1  # the VO is on a keyframe the filter has not reached yet: no prior
         x, _ = self.mekf.state()
-        return predicted_T_CrC(x[0:3], x[3:7], self.mekf.R_NBr, self.T_BC), kf.seq
+        return vo_predict(x, self.T_BC)[0], kf.seq  # with the estimated extrinsics when the filter has them
 
     def _run_vo(self, frame: RgbdFrame, prior, prior_seq: int) -> _Pending:
         kf = self.vo.keyframe
@@ -222,12 +223,31 @@ class FrontEnd:
             if e is None:
                 self.counts["goal_node_unknown"] += 1
                 return
-            p, yaw = reexpress_goal(p, yaw, np.asarray(e.translation), e.yaw)
+            p, yaw = pose4.reexpress(p, yaw, e.translation, e.yaw)
         self.mekf.set_goal(g.goal_id, p, yaw)
 
     def goals(self) -> dict[int, tuple[np.ndarray, float]]:
         """Goals held in current-node coordinates: ``{goal_id: (position_N, yaw)}``."""
         return dict(self.mekf.goals)
+
+    @property
+    def initialised(self) -> bool:
+        """True once the filter has its first IMU sample (from then on it emits states)."""
+        return self.mekf.initialised
+
+    @property
+    def node(self) -> int:
+        """The current node id."""
+        return self.mekf.node
+
+    @property
+    def nodes(self) -> list[NodeInfo]:
+        """Every node the filter created (node 0 first)."""
+        return list(self.mekf.nodes)
+
+    def state(self) -> FilterState:
+        """The filter's current state message (flushes pending IMU intervals)."""
+        return self.mekf.filter_state()
 
     # ------------------------------------------------------------------ main entry
     def handle(self, msg) -> list:
@@ -262,18 +282,25 @@ class FrontEnd:
         return out
 
     def finish(self) -> list:
-        """End of input: wait for the VO, apply every result still pending, return the last messages."""
+        """End of input: wait for the VO, apply every result still pending, process every stored
+        IMU interval, and return the last messages (edges and keyframes of the last nodes, the
+        final state)."""
         if self._threaded:
             self._jobs.put(None)
             self._worker.join()
         self._deliver(None)
-        out = self._new_nodes()
+        out: list = []
         if self.mekf.initialised:
+            self.mekf.flush()
+            out += self._new_nodes()
             out.append(self.mekf.filter_state())
         return out
 
-    def all_counts(self) -> dict[str, int]:
+    def all_counts(self) -> dict:
+        """Every counter: the front end's own, ``filter.*`` and ``vo.*`` (ints), and the sonar and
+        accelerometer update outcomes ``sonar`` / ``accel`` (lists indexed by
+        ``frontend.mekf.fast.ACCEPTED``, ``GATED``, ``SKIPPED``)."""
         c = Counter(self.counts)
         c.update({f"filter.{k}": v for k, v in self.mekf.counts.items()})
         c.update({f"vo.{k}": v for k, v in self.vo.counts.items()})
-        return dict(c)
+        return {**c, "sonar": self.mekf.sonar_counts.tolist(), "accel": self.mekf.accel_counts.tolist()}

@@ -25,12 +25,12 @@ from pathlib import Path
 from shared.messages import Ack, Edge, FilterState, Goal, Keyframe
 from shared.transport import Bus, ReliableSender, TransportConfig
 
-__all__ = ["run_frontend", "add_arguments", "main"]
+__all__ = ["play_recording", "add_arguments", "main"]
 
 log = logging.getLogger("relnav.frontend")
 
 
-def run_frontend(input_dir: Path, transport: TransportConfig, *, rate: float = 1.0, state_every: int = 10,
+def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float = 1.0, state_every: int = 10,
                  linger_s: float = 10.0, config_path: Path | None = None, echo=print) -> dict:
     """Play ``input_dir`` through the front end on the bus; returns a summary dict."""
     from shared.bag import read_bag, read_vehicle
@@ -102,7 +102,7 @@ def run_frontend(input_dir: Path, transport: TransportConfig, *, rate: float = 1
         summary["resent"] = sender.resent
         summary["counts"] = fe.all_counts()
         summary["goals_held"] = {k: (p.tolist(), y) for k, (p, y) in fe.goals().items()}
-        summary["final_node"] = fe.mekf.node
+        summary["final_node"] = fe.node
         summary["reader"] = reader.stats.summary() if hasattr(reader, "stats") else ""
     return summary
 
@@ -115,7 +115,8 @@ def add_arguments(p) -> None:
     p.add_argument("--rate", type=float, default=1.0, help="playback speed: 1 real time, 0 as fast as possible")
     p.add_argument("--state-every", type=int, default=10, help="publish every N-th filter state (default 10)")
     p.add_argument("--linger", type=float, default=10.0, help="seconds to wait for the last acknowledgements")
-    p.add_argument("--config", type=Path, default=None, help="front-end TOML ([filter] ...)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="front-end TOML ([filter], [vo], vo_delay_s: frontend.config.FrontendConfig)")
 
 
 def main(args) -> int:
@@ -124,7 +125,7 @@ def main(args) -> int:
     logging.basicConfig(level=logging.WARNING, format="relnav frontend: %(message)s")
     try:
         cfg = TransportConfig(listen=args.listen, connect=args.connect or ["tcp/127.0.0.1:7447"])
-        s = run_frontend(args.input, cfg, rate=args.rate, state_every=max(1, args.state_every),
+        s = play_recording(args.input, cfg, rate=args.rate, state_every=max(1, args.state_every),
                          linger_s=args.linger, config_path=args.config,
                          echo=lambda m: print(m, file=sys.stderr, flush=True))
     except (ValueError, OSError, RuntimeError) as e:

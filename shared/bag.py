@@ -14,7 +14,7 @@ A recording directory written by ``relnav simulate`` is a rosbag2 bag (``metadat
 | ``/mocap/pose`` | geometry_msgs/msg/PoseStamped | ``base_link`` (FLU) in ``map`` (ENU) |
 | ``/tf_static`` | tf2_msgs/msg/TFMessage | base_link -> imu_link, camera, sonar |
 
-relnav itself works in W = NED, B = FRD (``reference/MODEL.md``); conversions happen only here, with
+relnav itself works in W = NED, B = FRD (``shared/MODEL.md``); conversions happen only here, with
 ``shared.geometry.R_ENU_NED`` / ``R_FLU_FRD``. Header stamps are the sensor's sample times; the
 bag's record (log) time is the stamp plus that sensor's ``latency_s``, so reading in record order
 shows late arrivals as a real recording would.

@@ -1,4 +1,4 @@
-"""Rotations and rigid transforms in relnav's conventions (``../shared/reference/MODEL.md``).
+"""Rotations and rigid transforms in relnav's conventions (``shared/MODEL.md``).
 
 Conventions, once:
 - Names say which frame maps to which: ``R_NB`` maps B coordinates to N coordinates

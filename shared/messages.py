@@ -6,7 +6,7 @@ Every message is a frozen-by-convention ``msgspec.Struct`` tagged with its type 
 fixed array lengths, finite numbers, symmetric covariances, image buffers of the stated size.
 Nothing half-decoded ever reaches the caller.
 
-Frames and units (``../shared/reference/MODEL.md``): times in seconds (float, sensor clock);
+Frames and units (``shared/MODEL.md``): times in seconds (float, sensor clock);
 body B is FRD; positions in metres; node frames N are gravity-aligned; quaternions Hamilton
 ``xyzw``. Covariance matrices are flattened row-major; :meth:`matrix` gives them back as arrays.
 Edge and loop-closure covariances are 4x4 over ``[x, y, z, yaw]``.
@@ -123,7 +123,7 @@ class RgbdFrame(_Msg):
 
 
 class FilterState(_Msg):
-    """The relative MEKF's state at time ``t`` with its error-state covariance (order of MODEL.md)."""
+    """The relative MEKF's state at time ``t`` with its error-state covariance (order of shared/MODEL.md)."""
 
     t: float
     node: NodeId

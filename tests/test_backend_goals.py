@@ -4,9 +4,11 @@ current node's truth, land within the map's error of the goal."""
 import numpy as np
 import pytest
 
-from backend import synthetic as S
+from shared import pose4
+from tools.synthetic import graph as S
 from backend.goals import GoalError, GoalManager
-from backend.graph import PoseGraph, compose4, pose4_of
+from backend.graph import PoseGraph, pose4_of
+from shared.pose4 import compose as compose4
 from shared.messages import Goal
 
 
@@ -17,7 +19,7 @@ def _poses(pg):
 def test_goal_round_trip_through_optimisation_and_new_nodes():
     rng = np.random.default_rng(4)
     truth = S.loop_trajectory(360, laps=3)
-    truth = np.array([S.relative4(truth[0], t) for t in truth])
+    truth = np.array([pose4.relative(truth[0], t) for t in truth])
     edges = S.noisy_edges(truth, rng)
     lcs = S.loop_closures(truth, S.revisit_pairs(truth), rng)
     pg = PoseGraph()
@@ -44,15 +46,15 @@ def test_goal_round_trip_through_optimisation_and_new_nodes():
     # The map's error at the current node and at the goal's anchor, carried to the goal.
     a = gm.goals[1].anchor
     d_cur = np.linalg.norm(goal_W[:3] - truth[cur, :3])
-    map_err = (np.linalg.norm(poses[cur][:3] - truth[cur, :3]) + abs(S.wrap(poses[cur][3] - truth[cur, 3])) * d_cur
-               + np.linalg.norm(poses[a][:3] - truth[a, :3]) + abs(S.wrap(poses[a][3] - truth[a, 3])) * np.linalg.norm(gm.goals[1].pose4_A[:3]))
+    map_err = (np.linalg.norm(poses[cur][:3] - truth[cur, :3]) + abs(pose4.wrap(poses[cur][3] - truth[cur, 3])) * d_cur
+               + np.linalg.norm(poses[a][:3] - truth[a, :3]) + abs(pose4.wrap(poses[a][3] - truth[a, 3])) * np.linalg.norm(gm.goals[1].pose4_A[:3]))
     assert err <= map_err + 0.05, (err, map_err)
     assert err < 0.3
-    yaw_err_map = abs(S.wrap(poses[cur][3] - truth[cur, 3])) + abs(S.wrap(poses[a][3] - truth[a, 3]))
-    assert abs(S.wrap(landed[3] - goal_W[3])) <= yaw_err_map + np.radians(3)
+    yaw_err_map = abs(pose4.wrap(poses[cur][3] - truth[cur, 3])) + abs(pose4.wrap(poses[a][3] - truth[a, 3]))
+    assert abs(pose4.wrap(landed[3] - goal_W[3])) <= yaw_err_map + np.radians(3)
     # The dead-reckoned chain would have put it much further off.
     dr = S.dead_reckon(edges)
-    g_dr = S.relative4(dr[cur], goal_W)
+    g_dr = pose4.relative(dr[cur], goal_W)
     assert np.linalg.norm(compose4(truth[cur], g_dr)[:3] - goal_W[:3]) > 2 * err
     assert sent and sent[0].node == cur  # re-sent at each new node
 

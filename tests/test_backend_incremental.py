@@ -6,7 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from backend import synthetic as S
+from shared import pose4
+from tools.synthetic import graph as S
 from backend.graph import PoseGraph
 from backend.incremental import Isam2Core, IncrementalOptimizer, Snapshot
 
@@ -14,7 +15,7 @@ from backend.incremental import Isam2Core, IncrementalOptimizer, Snapshot
 def _flight(n=240, seed=0):
     rng = np.random.default_rng(seed)
     truth = S.loop_trajectory(n)
-    truth = np.array([S.relative4(truth[0], t) for t in truth])
+    truth = np.array([pose4.relative(truth[0], t) for t in truth])
     edges = S.noisy_edges(truth, rng)
     lcs = S.loop_closures(truth, S.revisit_pairs(truth), rng)
     return truth, edges, lcs

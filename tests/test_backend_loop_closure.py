@@ -4,11 +4,13 @@ loop closures (PCM + GNC), with the PCM cycle covariance checked against direct 
 import numpy as np
 import pytest
 
-from backend import synthetic as S
+from shared import pose4
+from tools.synthetic import graph as S
 from backend.graph import PoseGraph, pose4_of
 from backend.loop_closure import LoopClosureManager, candidates_from_estimate
 from shared.messages import LoopClosure
-from backend.outliers import OdometryChain, compose4_cov, gnc_optimize, inverse4_cov, max_clique
+from backend.outliers import OdometryChain, gnc_optimize, max_clique
+from shared.pose4 import compose_cov as compose4_cov, inverse_cov as inverse4_cov
 
 
 def _aliased(truth, pairs, good, rng, n_bad):
@@ -16,7 +18,7 @@ def _aliased(truth, pairs, good, rng, n_bad):
     out = []
     for k, s in enumerate(rng.choice(len(pairs), n_bad, replace=False)):
         i, j = pairs[s]
-        rel = S.relative4(truth[i], truth[j])
+        rel = pose4.relative(truth[i], truth[j])
         d = rng.normal(size=2)
         rel[:2] += rng.uniform(0.4, 1.0) * d / np.linalg.norm(d)
         rel[3] += np.radians(rng.uniform(5, 20)) * rng.choice([-1, 1])
@@ -28,7 +30,7 @@ def _aliased(truth, pairs, good, rng, n_bad):
 def _flight(seed=0, n=360, laps=3, kind="gross"):
     rng = np.random.default_rng(seed)
     truth = S.loop_trajectory(n, laps=laps)
-    truth = np.array([S.relative4(truth[0], t) for t in truth])
+    truth = np.array([pose4.relative(truth[0], t) for t in truth])
     edges = S.noisy_edges(truth, rng)
     pairs = S.revisit_pairs(truth, every=6, max_dist=0.5, min_gap=30)
     good = S.loop_closures(truth, pairs, rng)

@@ -162,7 +162,7 @@ def test_gnc_rejects_injected_outliers():
 
 
 def test_cli_on_a_saved_map_directory(tmp_path):
-    from backend import synthetic as S
+    from tools.synthetic import graph as S
     from backend.graph import PoseGraph
     from backend.store import save_map
 

@@ -9,7 +9,8 @@ import pytest
 
 from backend import place_recognition as PR
 from backend.service import BackEnd
-from backend.synthetic import dead_reckon, relative4, wrap
+from tools.synthetic.graph import dead_reckon
+from shared.pose4 import relative as relative4, wrap
 from shared.geometry import pose_from_quat, rot_from_euler_zyx, se3
 from shared.messages import Edge, Keyframe, RgbdFrame
 from tools.sim.render import Renderer

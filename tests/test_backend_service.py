@@ -2,8 +2,9 @@
 
 import numpy as np
 
-from backend import synthetic as S
-from backend.graph import compose4
+from shared import pose4
+from tools.synthetic import graph as S
+from shared.pose4 import compose as compose4
 from backend.incremental import IncrementalOptimizer
 from backend.service import BackEnd
 from backend.store import Journal
@@ -13,7 +14,7 @@ from shared.messages import Ack, Goal
 def _flight(seed=0, n=240):
     rng = np.random.default_rng(seed)
     truth = S.loop_trajectory(n, laps=2)
-    truth = np.array([S.relative4(truth[0], t) for t in truth])
+    truth = np.array([pose4.relative(truth[0], t) for t in truth])
     edges = S.noisy_edges(truth, rng)
     pairs = S.revisit_pairs(truth, every=8, max_dist=0.5, min_gap=30)
     good = S.loop_closures(truth, pairs, rng)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backend import synthetic as S
+from tools.synthetic import graph as S
 from backend.graph import PoseGraph
 from backend.store import Journal, StoreError, load_map, read_journal, save_map
 from shared.messages import Ack, Keyframe
@@ -80,7 +80,7 @@ def test_corruption_in_the_middle_is_an_error_naming_the_file(tmp_path):
 CHILD = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from backend import synthetic as S
+    from tools.synthetic import graph as S
     from backend.store import Journal
 
     class SlowJournal(Journal):

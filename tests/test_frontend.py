@@ -8,7 +8,7 @@ import pytest
 from shared.bag import read_bag, read_truth, read_vehicle
 from shared.geometry import euler_zyx_from_rot, quat_to_rot, rot_z, se3, se3_inv, yaw_of
 from shared.messages import Edge, FilterState, Goal, Keyframe, RgbdFrame, decode, encode
-from frontend.frontend import FrontEnd, predicted_T_CrC
+from frontend.frontend import FrontEnd
 from tools.sim.simulate import simulate
 
 DUR, W, H = 8.0, 320, 240
@@ -127,7 +127,7 @@ def test_goals_only_in_node_coordinates_and_reexpressed(flight):
     half = len(msgs) // 2
     for m in msgs[:half]:
         edges += [o for o in fe.handle(m) if isinstance(o, Edge)]
-    k = fe.mekf.node
+    k = fe.node
     assert k >= 3
     # a goal in global coordinates is refused: the front end never sees the map
     fe.handle(Goal(goal_id=1, frame="global", position=[1.0, 2.0, -1.0]))
@@ -144,21 +144,35 @@ def test_goals_only_in_node_coordinates_and_reexpressed(flight):
     for m in msgs[half:]:
         edges += [o for o in fe.handle(m) if isinstance(o, Edge)]
     Ts = chain(truth, edges)
-    m_node = fe.mekf.node
+    m_node = fe.node
     assert m_node > k
     expect = (se3_inv(Ts[m_node]) @ Ts[k - 2] @ np.r_[g_old, 1.0])[:3]
     assert np.allclose(fe.goals()[2][0], expect, atol=1e-9)
 
 
-def test_predicted_T_CrC_matches_composition():
-    rng = np.random.default_rng(0)
-    from shared.geometry import quat_from_rot, so3_exp
+def test_vo_prediction_maps_points_as_the_geometry_says_with_estimated_extrinsics():
+    """The one VO prediction (frontend.mekf.measurements.vo_predict, also the front end's prior):
+    with the extrinsics in the state it must use the state's T_BC, not the vehicle file's. Checked
+    on points: a point seen in the current camera must land where the keyframe camera sees it,
+    each written out in its own frame with scipy's rotations (independent of shared.geometry)."""
+    from scipy.spatial.transform import Rotation
 
-    T_BC = se3(so3_exp(rng.normal(size=3)), rng.normal(size=3))
-    R_NB = so3_exp(rng.normal(size=3))
-    p = rng.normal(size=3)
-    R_NBr = so3_exp([0.05, -0.03, 0.0])
-    T = predicted_T_CrC(p, quat_from_rot(R_NB), R_NBr, T_BC)
-    # camera at keyframe: T_NCr = (R_NBr, 0) T_BC; current: T_NC = T_NB T_BC; T_CrC = T_NCr^-1 T_NC
-    T_NCr = se3(R_NBr, np.zeros(3)) @ T_BC
-    assert np.allclose(T_NCr @ T, se3(R_NB, p) @ T_BC, atol=1e-12)
+    from frontend.mekf.measurements import vo_predict
+    from frontend.mekf.state import make_state
+
+    rng = np.random.default_rng(0)
+    R_BC = Rotation.from_euler("ZYX", [1.6, -0.05, 1.5]).as_matrix()  # roughly forward-looking
+    p_BC = np.array([0.12, -0.01, 0.04])
+    R_NBr = Rotation.from_euler("ZYX", [0.0, -0.04, 0.07]).as_matrix()  # keyframe: roll/pitch only
+    R_NB = Rotation.from_euler("ZYX", [0.3, 0.1, -0.05]).as_matrix()
+    p_NB = np.array([0.4, -0.2, 0.05])
+    x = make_state(p_NB=p_NB, q_NB_xyzw=Rotation.from_matrix(R_NB).as_quat(),
+                   q_BC_xyzw=Rotation.from_matrix(R_BC).as_quat(), p_BC=p_BC,
+                   q_NBr_xyzw=Rotation.from_matrix(R_NBr).as_quat())
+    T_BC_file = se3(np.eye(3), np.zeros(3))  # a wrong mounting, as in a stale vehicle.toml
+    T_CrC, T_BC_used = vo_predict(x, T_BC_file)
+    assert np.allclose(T_BC_used[:3, :3], R_BC) and np.allclose(T_BC_used[:3, 3], p_BC)
+    for X_N in rng.normal(size=(5, 3)) * 2.0:
+        X_Cr = R_BC.T @ (R_NBr.T @ X_N - p_BC)  # keyframe body at the node origin
+        X_C = R_BC.T @ (R_NB.T @ (X_N - p_NB) - p_BC)
+        assert np.allclose(T_CrC[:3, :3] @ X_C + T_CrC[:3, 3], X_Cr, atol=1e-12)

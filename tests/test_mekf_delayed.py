@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from shared.config import VehicleConfig
-from frontend.config import FilterConfig, SyntheticVoConfig
-from frontend.mekf import modelsim
+from frontend.config import FilterConfig
+from tools.synthetic import modelsim
 from frontend.mekf.filter import RelativeMekf, VoMeasurement
-from frontend.synthetic_vo import draw_vo
+from tools.synthetic.vo import SyntheticVoConfig, draw_vo
 
 VEH = VehicleConfig()
 
@@ -48,8 +48,8 @@ def test_delayed_replay_equals_on_time_update(flight, kernels, clone):
             if e[0] <= dur and (not isinstance(e[2], VoMeasurement) or e[2].t_img in keep)]
     fa, fb = (make(fl, kernels=kernels, keyframe_clone=clone, global_covariance=clone),
               make(fl, kernels=kernels, keyframe_clone=clone, global_covariance=clone))
-    ea = modelsim.run_filter(fa, ev_a, record=False)
-    eb = modelsim.run_filter(fb, ev_b, record=False)
+    ea = modelsim.run_filter(fa, ev_a)
+    eb = modelsim.run_filter(fb, ev_b)
     assert fb.counts["vo_accepted"] == fa.counts["vo_accepted"] > 20
     assert fa.counts["vo_replayed"] == 0 and fb.counts["vo_replayed"] == len(keep)
     xa, Pa = fa.state()
@@ -74,8 +74,8 @@ def test_result_older_than_history_is_rejected_and_counted(flight):
     fa, fb = make(fl, history_s=0.3), make(fl, history_s=0.3)
     ev = [e for e in modelsim.merge_events(fl, vo) if not isinstance(e[2], VoMeasurement)]
     ev = [e for e in ev if e[0] <= 3.0]
-    modelsim.run_filter(fa, ev, record=False)
-    modelsim.run_filter(fb, ev, record=False)
+    modelsim.run_filter(fa, ev)
+    modelsim.run_filter(fb, ev)
     first = next(r for r in vo.results)  # the keyframe declaration at the first image, t ~ 0.007 s
     fb.on_vo(first)
     assert fb.counts["vo_too_old"] == 1
@@ -89,7 +89,7 @@ def test_out_of_order_and_wrong_node_are_counted(flight):
     fl, vo = flight
     f = make(fl)
     ev = [e for e in modelsim.merge_events(fl, vo) if e[0] <= 2.0]
-    modelsim.run_filter(f, ev, record=False)
+    modelsim.run_filter(f, ev)
     applied = [e[2] for e in ev if isinstance(e[2], VoMeasurement)]
     last = applied[-1]
     f.on_vo(VoMeasurement(t_img=last.t_img - 0.01, node=f.node, T_CrC=np.eye(4), cov=np.eye(6) * 1e-4))

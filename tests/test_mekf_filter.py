@@ -9,11 +9,13 @@ import pytest
 from shared.config import VehicleConfig
 from shared.geometry import quat_to_rot, rot_z, se3, se3_inv, so3_log
 from shared.messages import Edge, ImuSample, SonarSample
-from frontend.config import FilterConfig, SyntheticVoConfig
-from frontend.mekf import modelsim
+from frontend.config import FilterConfig
+from tools.synthetic import modelsim
 from frontend.mekf.filter import RelativeMekf, VoMeasurement
-from frontend.mekf.global_chain import GlobalChain, reexpress_goal
-from frontend.synthetic_vo import draw_vo, node_frames, relative_truth
+from frontend.mekf.global_chain import GlobalChain
+from frontend.mekf.recorder import FilterRecorder
+from shared.pose4 import reexpress
+from tools.synthetic.vo import SyntheticVoConfig, draw_vo, node_frames, relative_truth
 
 VEH = VehicleConfig()
 
@@ -25,8 +27,8 @@ def scenario(seed, duration, vo_cfg=None, **fly):
     return fl, vo, rng
 
 
-def make(fl, rng=None, **kw):
-    f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]))
+def make(fl, rng=None, recorder=None, **kw):
+    f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]), recorder=recorder)
     f.set_initial_state(modelsim.initial_state(fl, f.P, rng, VEH.camera if f.cfg.use_extrinsics else None))
     return f
 
@@ -43,9 +45,11 @@ def test_numba_kernels_equal_numpy_reference(short, ext):
     ev = [e for e in modelsim.merge_events(fl, vo) if e[0] <= 3.0]
     outs = []
     for kernels in ("numba", "numpy"):
-        f = make(fl, kernels=kernels, use_extrinsics=ext)
-        ts, nodes, xs, Ps, edges = modelsim.run_filter(f, ev)
-        outs.append((xs, Ps, nodes, f))
+        rec = FilterRecorder()
+        f = make(fl, kernels=kernels, use_extrinsics=ext, recorder=rec)
+        modelsim.run_filter(f, ev)
+        r = rec.arrays()
+        outs.append((r.x, r.P, r.node, f))
     (xa, Pa, na, fa), (xb, Pb, nb, fb) = outs
     assert fa.node >= 3 and fa.counts["vo_accepted"] > 20
     assert np.array_equal(na, nb)
@@ -152,20 +156,20 @@ def test_goal_reexpressed_at_each_new_node_matches_truth(short):
     g_world = np.array([3.0, -2.0, -1.0])
     T_WN = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
     f.set_goal(1, (se3_inv(T_WN[0]) @ np.r_[g_world, 1])[:3], yaw=0.3)
-    modelsim.run_filter(f, modelsim.merge_events(fl, vo), record=False)
+    modelsim.run_filter(f, modelsim.merge_events(fl, vo))
     assert f.node >= 5
     g_true = (se3_inv(T_WN[f.node]) @ np.r_[g_world, 1])[:3]
     # re-expressed through the filter's estimated edges: within the accumulated drift
     assert np.linalg.norm(f.goals[1][0] - g_true) < 0.1
     # one step by hand: g' = Rz(psi)^T (g - p)
-    g2, y2 = reexpress_goal(np.array([1.0, 0, 0]), 0.0, np.array([0.0, 1.0, 0]), np.pi / 2)
+    g2, y2 = reexpress(np.array([1.0, 0, 0]), 0.0, np.array([0.0, 1.0, 0]), np.pi / 2)
     assert np.allclose(g2, [-1.0, -1.0, 0]) and abs(y2 + np.pi / 2) < 1e-12
 
 
 def test_global_chain_composes_edges_and_tracks_truth(short):
     fl, vo, _ = short
     f = make(fl)
-    edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo), record=False)
+    edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
     chain = GlobalChain(T_WN0=node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)[0])
     for e in edges:
         chain.add_edge(e)
@@ -210,9 +214,11 @@ def weak_vo_runs():
         vals = []
         for seed in (11, 12, 13):
             fl, vo, rng = scenario(seed, 15.0, cfg)
-            f = make(fl, rng, keyframe_clone=clone, global_covariance=clone)
-            ts, nodes, xs, Ps, _ = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
-            vals.append(nees_blocks(fl, vo, ts, nodes, xs, Ps))
+            rec = FilterRecorder()
+            f = make(fl, rng, recorder=rec, keyframe_clone=clone, global_covariance=clone)
+            modelsim.run_filter(f, modelsim.merge_events(fl, vo))
+            r = rec.arrays()
+            vals.append(nees_blocks(fl, vo, r.t, r.node, r.x, r.P))
         res[clone] = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
     return res
 
@@ -224,7 +230,7 @@ def test_consistent_on_its_own_model_with_keyframe_clone(weak_vo_runs):
 
 
 def test_paper_model_without_clone_is_overconfident(weak_vo_runs):
-    """MODEL.md's VO model takes the keyframe roll/pitch as exact: velocity and attitude NEES blow up."""
+    """shared/MODEL.md's VO model takes the keyframe roll/pitch as exact: velocity and attitude NEES blow up."""
     assert weak_vo_runs[False]["velocity"] > 3 * 3, weak_vo_runs[False]
     assert weak_vo_runs[False]["velocity"] > 5 * weak_vo_runs[True]["velocity"]
 
@@ -253,7 +259,7 @@ def test_accuracy_on_the_manual_scenario_beats_table_I(tmp_path):
     (the chained global position is reported, not asserted: its down component drifts with the
     unmodelled z-accelerometer bias, at about the paper's 0.061 m)."""
     from frontend.config import FrontendConfig
-    from frontend.pipeline import run_recording
+    from tools.replay import run_recording
     from tools.evaluate import PAPER_TABLE_I, metrics
     from tools.sim.simulate import simulate
 

@@ -1,5 +1,5 @@
 """Every analytic Jacobian of the relative MEKF against central finite differences of the TRUE
-nonlinear functions, perturbed through the error-state definitions of MODEL.md (additive blocks,
+nonlinear functions, perturbed through the error-state definitions of shared/MODEL.md (additive blocks,
 right perturbations R = R^ Exp(dth) for rotations). The nonlinear functions are written here from
 shared.geometry only, independently of frontend.mekf."""
 

@@ -9,7 +9,6 @@ in current-node coordinates, and lands where the operator asked.
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -26,12 +25,6 @@ from shared.transport import Bus, TransportConfig
 from tools.sim.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def summary_edges(proc) -> int:
@@ -87,8 +80,7 @@ def flight(tmp_path_factory):
     return out
 
 
-def test_backend_killed_and_restarted_mid_flight(flight, tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+def test_backend_killed_and_restarted_mid_flight(flight, tmp_path, endpoint):
     map_dir = tmp_path / "map"
     backend = Proc("backend", "--map", str(map_dir), "--listen", endpoint)
     assert backend.wait_for("listening", 60), backend.output()
@@ -164,18 +156,17 @@ def test_backend_killed_and_restarted_mid_flight(flight, tmp_path):
 
 
 @pytest.mark.slow
-def test_live_place_recognition_on_a_loop_flight(tmp_path):
+def test_live_place_recognition_on_a_loop_flight(tmp_path, endpoint):
     """`loop` flight through both processes with --place-recognition: the back end finds loop
     closures on its own, each one a true revisit (checked against the simulator's truth)."""
     from backend.store import load_map
-    from frontend.pipeline import interp_poses
+    from tools.replay import interp_poses
     from shared.bag import read_truth
     from shared.geometry import se3_inv, yaw_of
     from shared.messages import LoopClosure
 
     flight = tmp_path / "loop"
     simulate("loop", flight, seed=2, width=320, height=240, progress=False)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     backend = Proc("backend", "--map", str(tmp_path / "map"), "--listen", endpoint, "--place-recognition")
     assert backend.wait_for("listening", 60), backend.output()
     frontend = Proc("frontend", str(flight), "--connect", endpoint, "--rate", "3", "--linger", "30")

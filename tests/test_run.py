@@ -12,6 +12,7 @@ from shared.bag import read_bag, read_truth, read_vehicle
 from shared.geometry import quat_to_rot, rot_z, se3, yaw_of
 from shared.messages import ImuSample, RgbdFrame
 from tools import run
+from tools.outputs import write_outputs
 from tools.sim.simulate import simulate
 
 DUR, W, H = 8.0, 320, 240
@@ -172,7 +173,7 @@ def test_recording_without_truth(rec, result, tmp_path):
 
 
 def test_bad_images_are_counted_and_the_run_completes(rec, tmp_path):
-    from frontend.pipeline import RunConfig, run_recording
+    from tools.replay import RunConfig, run_recording
 
     def inject(stream):
         msgs = list(stream)
@@ -188,7 +189,7 @@ def test_bad_images_are_counted_and_the_run_completes(rec, tmp_path):
         return bad
 
     out, truth, veh = run_recording(rec, RunConfig(), vo="real", progress=False, backend=True, edit_messages=inject)
-    m = run.write_outputs(tmp_path / "bad", out, out.config, truth)
+    m = write_outputs(tmp_path / "bad", out, out.config, truth)
     saved = json.loads((tmp_path / "bad" / "metrics.json").read_text())
     assert saved["vo_stats"] == m["vo_stats"]
     fails = saved["vo_stats"]["failures"]

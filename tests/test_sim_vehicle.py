@@ -1,4 +1,4 @@
-"""Vehicle dynamics, controller, scenarios and fly(): checked against MODEL.md's dynamics by finite
+"""Vehicle dynamics, controller, scenarios and fly(): checked against shared/MODEL.md's dynamics by finite
 differences, against closed-form steady states, and against the room geometry."""
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def _yaw(traj: Trajectory) -> np.ndarray:
 # Dynamics kernel
 # --------------------------------------------------------------------------------------------
 def test_derivative_matches_model_md():
-    """The numba derivative equals MODEL.md's v_B' = v_B x w + R^T g - D v_B + [0,0,a_z], p' = R v,
+    """The numba derivative equals shared/MODEL.md's v_B' = v_B x w + R^T g - D v_B + [0,0,a_z], p' = R v,
     q' = 1/2 q (x) [w; 0], written independently with numpy/shared.geometry."""
     rng = np.random.default_rng(0)
     prm = DynamicsParams()

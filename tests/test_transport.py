@@ -2,7 +2,6 @@
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -16,13 +15,6 @@ from shared.messages import Ack, Edge
 from shared.transport import Bus, ReliableSender, TransportConfig
 
 PEER = Path(__file__).with_name("_peer_ack.py")
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def edge(k: int) -> Edge:
@@ -32,7 +24,7 @@ def edge(k: int) -> Edge:
 
 class Peer:
     def __init__(self, endpoint: str, *extra: str):
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
         self.proc = subprocess.Popen([sys.executable, str(PEER), endpoint, *extra], stdout=subprocess.PIPE,
                                      text=True, env=env)
         self.lines: list[str] = []
@@ -64,11 +56,6 @@ def wait_until(pred, timeout: float) -> bool:
             return True
         time.sleep(0.02)
     return pred()
-
-
-@pytest.fixture
-def endpoint():
-    return f"tcp/127.0.0.1:{free_port()}"
 
 
 def test_config_validation():

@@ -1,7 +1,6 @@
 """The viser map viewer, driven in a real headless Chromium."""
 
 import shutil
-import socket
 import time
 
 import numpy as np
@@ -13,12 +12,6 @@ from tools.viewer import MapView, Viewer, load_map_view
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader", "--disable-quic"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def square_map() -> MapView:
@@ -47,7 +40,7 @@ def test_run_folder_loading(tmp_path):
         load_map_view(tmp_path / "nope")
 
 
-def test_browser_shows_map_and_sends_goal(tmp_path):
+def test_browser_shows_map_and_sends_goal(tmp_path, free_port):
     from playwright import sync_api as playwright
 
     goals = []

@@ -34,12 +34,17 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 import msgspec
 import numpy as np
 
 from shared.config import VehicleConfig
+from shared.messages import Edge, FilterState, Goal, ImuSample, RgbdFrame, SonarSample
+
+if TYPE_CHECKING:
+    from tools.replay import RunOutput
 
 __all__ = ["PAPER_TABLE_II", "TABLE_II_ROWS", "ClosedLoopResult", "fly_closed_loop", "metrics", "table_md",
            "plot_hold", "add_arguments", "main"]
@@ -90,7 +95,7 @@ class ClosedLoopResult:
     goal_N: np.ndarray  # (K, 3) the front end's goal in the current node, m
     goal_yaw: np.ndarray  # (K,) rad, relative to the current node
     goal_W: np.ndarray  # (3,) the true goal point in W
-    run: object  # frontend.pipeline.RunOutput of the FilterStates the front end emitted (tools.evaluate)
+    run: "RunOutput"  # the FilterStates the front end emitted (tools.evaluate)
     truth: dict  # truth table at 1 kHz: t, p_W, q_WB_xyzw, v_B, b_g, b_a (tools.evaluate's layout)
     vehicle: VehicleConfig
     feed: str = "estimate"
@@ -121,31 +126,12 @@ def _predrawn_imu(vehicle: VehicleConfig, duration_s: float, rng: np.random.Gene
 
 
 def _predrawn_sonar(vehicle: VehicleConfig, duration_s: float, rng: np.random.Generator) -> dict:
-    """The random draws of :func:`tools.sim.sensors.simulate_sonar` for every sample, in its order:
-    noise, outlier flags, outlier values, dropout flags."""
-    from tools.sim.sensors import sample_times
+    """The random draws of :func:`tools.sim.sensors.simulate_sonar` for every sample, in its order
+    (:func:`tools.sim.sensors.draw_sonar_errors`), with the sample times ``t``."""
+    from tools.sim.sensors import draw_sonar_errors, sample_times
 
-    cfg = vehicle.sonar
-    t = sample_times(cfg.rate_hz, duration_s)
-    K = t.size
-    return {"t": t, "noise": rng.standard_normal(K) * cfg.noise_std, "outlier": rng.random(K) < cfg.outlier_prob,
-            "outlier_value": rng.uniform(cfg.min_range, cfg.max_range, K), "dropout": rng.random(K) < cfg.dropout_prob}
-
-
-def _sonar_range(true_range: float, k: int, draws: dict, vehicle: VehicleConfig) -> float:
-    """Sample ``k``'s measured range (m, +inf for no return) from the true range, as
-    :func:`tools.sim.sensors.simulate_sonar` does."""
-    cfg = vehicle.sonar
-    if not (math.isfinite(true_range) and true_range >= 0):
-        true_range = math.inf
-    r = true_range + float(draws["noise"][k])
-    if not (cfg.min_range <= r <= cfg.max_range):
-        r = math.inf
-    if draws["outlier"][k]:
-        r = float(draws["outlier_value"][k])
-    if draws["dropout"][k]:
-        r = math.inf
-    return r
+    t = sample_times(vehicle.sonar.rate_hz, duration_s)
+    return {"t": t, **draw_sonar_errors(t.size, vehicle.sonar, rng)}
 
 
 def _truth_at(X: np.ndarray, t: float, params):
@@ -185,6 +171,196 @@ def _setup(duration_s, seed, hover_altitude, width, height, vehicle, takeoff):
     return sc, veh, x0
 
 
+class _Flight:
+    """One closed-loop flight, step by step: :meth:`deliver` hands the front end every sensor
+    message that has arrived by a time, :meth:`control` computes and integrates one control period,
+    :meth:`result` collects the records. See :func:`fly_closed_loop`."""
+
+    def __init__(self, duration_s, seed, hover_altitude, width, height, vehicle, feed, position_bias_N,
+                 vo_delay_s, frontend_cfg, takeoff):
+        from frontend.config import FrontendConfig
+        from frontend.frontend import FrontEnd
+        from shared.geometry import se3_inv
+        from tools.replay import start_pose
+        from tools.sim.controller import Controller
+        from tools.sim.render import Renderer
+        from tools.sim.sensors import sample_times
+        from tools.sim.simulate import WORLD_SEED
+        from tools.sim.vehicle import DynamicsParams
+        from tools.sim.world import build_world
+
+        if feed not in ("estimate", "truth"):
+            raise ValueError(f"feed must be 'estimate' or 'truth', got {feed!r}")
+        self.feed = feed
+        self.bias = np.asarray(position_bias_N, float).reshape(3)
+        self.t_start = time.perf_counter()
+        self.sc, veh, x0 = _setup(duration_s, seed, hover_altitude, width, height, vehicle, takeoff)
+        self.veh = veh
+        self.takeoff = bool(takeoff)
+        self.params = DynamicsParams.from_airframe(veh.airframe)
+        x0[13] = self.params.gravity
+        self.controller = Controller(mu_over_m=veh.airframe.mu_over_m, gravity=veh.airframe.gravity)
+        self.world = build_world(self.sc.layout, seed=WORLD_SEED)
+        self.renderer = Renderer(self.world, veh.camera, nthreads=1)
+        ss_imu, ss_sonar, _ss_mocap, ss_cam = np.random.SeedSequence(int(seed)).spawn(4)
+        self.imu = _predrawn_imu(veh, duration_s, np.random.default_rng(ss_imu))
+        self.son = _predrawn_sonar(veh, duration_s, np.random.default_rng(ss_sonar))
+        self.rng_cam = np.random.default_rng(ss_cam)
+        t_cam = sample_times(veh.camera.rate_hz, duration_s)
+        self.n_sub = int(round(PHYSICS_HZ / CONTROL_HZ))
+        self.K_phys = int(math.floor(duration_s * PHYSICS_HZ + 1e-9))
+        self.X = np.empty((self.K_phys + 1, 14))
+        self.X[0] = x0
+        self.dt = 1.0 / PHYSICS_HZ
+
+        # the true start (node 0) and the true goal, hover_altitude above the take-off point
+        p0 = self.X[0, 0:3]
+        self.goal_W = np.array([p0[0], p0[1], -float(hover_altitude)])
+        truth0 = {"t": np.array([0.0, self.dt]), "p_W": self.X[[0, 0], 0:3], "q_WB_xyzw": self.X[[0, 0], 3:7]}
+        self.T_WN0 = start_pose(truth0, 0.0)
+        self.goal_N0 = (se3_inv(self.T_WN0) @ np.r_[self.goal_W, 1.0])[:3]
+        self.yaw_W0 = math.atan2(self.T_WN0[1, 0], self.T_WN0[0, 0])
+
+        cfg = msgspec.structs.replace(frontend_cfg or FrontendConfig(), vo_delay_s=float(vo_delay_s))
+        self.fe = FrontEnd(veh, cfg, threaded=False, keyframe_images=False, T_WN0=self.T_WN0)
+        self.edges: list = []
+        self.states: list = []  # the FilterState emitted at every IMU sample: what the controller flew on
+        self.rec: dict[str, list] = {k: [] for k in ("t", "p", "q", "v", "pe", "qe", "ve", "node", "gN", "gy")}
+        self.est: dict = {"p": None}
+        self.goal_sent = False
+        lat = (veh.imu.latency_s, veh.sonar.latency_s, max(veh.camera.latency_s, veh.camera.exposure_s))
+        # per stream (IMU, sonar, camera): the sample times and the arrival latency
+        self.streams = [(self.imu.t, lat[0]), (self.son["t"], lat[1]), (t_cam, lat[2])]
+        self.next = [0, 0, 0]  # next sample of each stream
+        self.timings = {"render": 0.0, "frontend": 0.0, "control+physics": 0.0}
+        self.frames = 0
+        self.u = np.empty(4)
+
+    # ------------------------------------------------------------------ sensors
+    def _take(self, out) -> None:
+        for o in out:
+            if isinstance(o, Edge):
+                self.edges.append(o)
+            elif isinstance(o, FilterState):
+                self.est.update(p=np.asarray(o.p_NB), q=np.asarray(o.q_NB_xyzw), v=np.asarray(o.v_B), msg=o)
+
+    def _handle(self, msg) -> None:
+        ta = time.perf_counter()
+        self._take(self.fe.handle(msg))
+        self.timings["frontend"] += time.perf_counter() - ta
+
+    def _next_arrival(self, now: float) -> int | None:
+        """The stream whose next sample arrived first by ``now`` (IMU first on ties), or None."""
+        best = None
+        for s, (times, lat) in enumerate(self.streams):
+            i = self.next[s]
+            if i < times.size:
+                ta = times[i] + lat
+                if ta <= now + 1e-9 and (best is None or ta < best[0] - 1e-12):
+                    best = (ta, s)
+        return None if best is None else best[1]
+
+    def deliver(self, now: float) -> None:
+        """Every sensor message that has arrived by ``now`` (s), in arrival order."""
+        while (s := self._next_arrival(now)) is not None:
+            i = self.next[s]
+            self.next[s] += 1
+            t = float(self.streams[s][0][i])
+            (self._imu_sample, self._sonar_sample, self._camera_frame)[s](i, t)
+
+    def _imu_sample(self, i: int, t: float) -> None:
+        tr = _truth_at(self.X, t, self.params)
+        gyro, accel = tr.omega_B[0] + self.imu.gyro[i], tr.a_B[0] + self.imu.accel[i]
+        self._handle(ImuSample(t=t, gyro=gyro.tolist(), accel=accel.tolist()))
+        if not self.goal_sent and self.fe.initialised:  # once, in node-0 coordinates
+            self._handle(Goal(goal_id=GOAL_ID, frame="node", node=0, position=self.goal_N0.tolist()))
+            self.goal_sent = True
+        g = self.fe.goals().get(GOAL_ID)
+        for key, val in (("t", t), ("p", tr.p_W[0]), ("q", tr.q_WB_xyzw[0]), ("v", tr.v_B[0]),
+                         ("pe", self.est["p"]), ("qe", self.est["q"]), ("ve", self.est["v"]),
+                         ("node", self.est["msg"].node), ("gN", g[0] if g is not None else np.full(3, np.nan)),
+                         ("gy", g[1] if g is not None else np.nan)):
+            self.rec[key].append(val)
+        self.states.append(self.est["msg"])
+
+    def _sonar_sample(self, i: int, t: float) -> None:
+        from tools.sim.sensors import sonar_ranges
+
+        tr = _truth_at(self.X, t, self.params)
+        hit = self.world.raycast(tr.p_W.copy(), tr.R_WB[0][:, 2][None].copy())
+        r = float(sonar_ranges(np.asarray(hit[0]).reshape(-1)[:1], self.son, self.veh.sonar, slice(i, i + 1))[0])
+        if math.isfinite(r):  # drivers do not send out-of-range readings
+            self._handle(SonarSample(t=t, range=r))
+
+    def _camera_frame(self, i: int, t: float) -> None:
+        ta = time.perf_counter()
+        T_BC, exposure = self.veh.camera.T_BC, self.veh.camera.exposure_s
+        T_WC = _truth_at(self.X, t, self.params).pose(0) @ T_BC
+        T_WC_end = None
+        if exposure > 0:
+            T_WC_end = _truth_at(self.X, min(t + exposure, self.K_phys * self.dt), self.params).pose(0) @ T_BC
+        rgb, depth = self.renderer.render_sensor(T_WC, self.rng_cam, T_WC_end=T_WC_end)
+        self.timings["render"] += time.perf_counter() - ta
+        self._handle(RgbdFrame.from_arrays(t, rgb, depth, seq=i))
+        self.frames += 1
+
+    # ------------------------------------------------------------------ control
+    def control(self, k0: int) -> None:
+        """One control period from physics row ``k0``: the command on the estimate (or the truth),
+        held while the physics integrates ``n_sub`` rows."""
+        from tools.sim.controller import Reference
+        from tools.sim.vehicle import integrate
+
+        ta = time.perf_counter()
+        tc, x, u, est = k0 * self.dt, self.X[k0], self.u, self.est
+        if est["p"] is None:  # no estimate yet (IMU latency): hover thrust, level
+            cmd = None
+            u[0:3], u[3] = 0.0, self.params.gravity
+        elif self.feed == "truth":
+            cmd = self.controller.command(tc, x[0:3], x[3:7], x[7:10], Reference.hold(self.goal_W, self.yaw_W0))
+        else:
+            g = self.fe.goals().get(GOAL_ID)
+            target = Reference.hold(g[0], g[1]) if g is not None else Reference.hold(est["p"])
+            cmd = self.controller.command(tc, est["p"] + self.bias, est["q"], est["v"], target)
+        if cmd is not None:
+            u[0:3] = cmd.omega_B
+            u[3] = cmd.thrust
+        n = min(self.n_sub, self.K_phys - k0)
+        self.X[k0 + 1:k0 + 1 + n] = integrate(x, u, self.params, self.dt, n)
+        self.timings["control+physics"] += time.perf_counter() - ta
+        if not np.all(np.isfinite(self.X[k0 + n])):
+            raise FloatingPointError(f"the closed-loop flight diverged at t = {tc:.3f} s")
+
+    def finish(self) -> None:
+        """The sensor messages of the last instant, then the front end's last outputs."""
+        self.deliver(self.K_phys * self.dt)
+        self._take(self.fe.finish())
+
+    # ------------------------------------------------------------------ records
+    def result(self) -> ClosedLoopResult:
+        from frontend.mekf.recorder import FilterRecord
+        from tools.replay import collect_output
+
+        fe, states, imu = self.fe, self.states, self.imu
+        counts = fe.all_counts()
+        record = FilterRecord(t=np.array([o.t for o in states]), node=np.array([o.node for o in states], np.int64),
+                              x=np.array([[*o.p_NB, *o.q_NB_xyzw, *o.v_B, *o.b_g, *o.b_a] for o in states]),
+                              P=np.array([o.matrix() for o in states]), nodes=tuple(fe.nodes))
+        run = collect_output(record, fe.mekf, self.edges, self.T_WN0, counts, fe.cfg, "real",
+                             int(counts.get("vo.ok", 0)))
+        t_phys = np.arange(self.K_phys + 1) / PHYSICS_HZ
+        X = self.X
+        truth = {"t": t_phys, "p_W": X[:, 0:3].copy(), "q_WB_xyzw": X[:, 3:7].copy(), "v_B": X[:, 7:10].copy(),
+                 "b_g": np.column_stack([np.interp(t_phys, imu.t, imu.b_g[:, c]) for c in range(3)]),
+                 "b_a": np.column_stack([np.interp(t_phys, imu.t, imu.b_a[:, c]) for c in range(3)])}
+        A = {k: np.asarray(v, float) for k, v in self.rec.items()}
+        return ClosedLoopResult(
+            t=A["t"], p_W=A["p"], q_WB_xyzw=A["q"], v_B=A["v"], p_NB_est=A["pe"], q_NB_est=A["qe"], v_B_est=A["ve"],
+            node=A["node"].astype(np.int64), goal_N=A["gN"], goal_yaw=A["gy"], goal_W=self.goal_W, run=run,
+            truth=truth, vehicle=self.veh, feed=self.feed, takeoff=self.takeoff, frames=self.frames, counts=counts,
+            timings_s={**self.timings, "total": time.perf_counter() - self.t_start})
+
+
 def fly_closed_loop(duration_s: float = 30.0, seed: int = 0, hover_altitude: float = 1.0, width: int = 640,
                     height: int = 480, vehicle: VehicleConfig | None = None, progress: bool = True, *,
                     feed: str = "estimate", position_bias_N=(0.0, 0.0, 0.0), vo_delay_s: float = 0.1,
@@ -199,183 +375,30 @@ def fly_closed_loop(duration_s: float = 30.0, seed: int = 0, hover_altitude: flo
     (a deliberately biased estimate: the vehicle then holds ``goal - bias``). Seeds: IMU, sonar and
     camera streams spawned from ``numpy.random.SeedSequence(seed)`` as in ``relnav simulate``.
     ``takeoff=True``: start at rest on the landing gear (0.15 m above the floor) instead of
-    hovering at the goal; the goal is the same point, so the loop climbs to it on the estimates."""
-    from frontend.frontend import FrontEnd
-    from frontend.pipeline import RunOutput, start_pose
-    from shared.geometry import se3_inv
-    from shared.messages import Edge, FilterState, Goal, ImuSample, RgbdFrame, SonarSample
-    from tools.sim.controller import Controller, Reference
-    from tools.sim.render import Renderer
-    from tools.sim.sensors import sample_times
-    from tools.sim.simulate import WORLD_SEED
-    from tools.sim.vehicle import DynamicsParams, integrate
-    from tools.sim.world import build_world
+    hovering at the goal; the goal is the same point, so the loop climbs to it on the estimates.
 
-    if feed not in ("estimate", "truth"):
-        raise ValueError(f"feed must be 'estimate' or 'truth', got {feed!r}")
-    bias = np.asarray(position_bias_N, float).reshape(3)
-    t_start = time.perf_counter()
-    sc, veh, x0 = _setup(duration_s, seed, hover_altitude, width, height, vehicle, takeoff)
-    params = DynamicsParams.from_airframe(veh.airframe)
-    x0[13] = params.gravity
-    controller = Controller(mu_over_m=veh.airframe.mu_over_m, gravity=veh.airframe.gravity)
-    world = build_world(sc.layout, seed=WORLD_SEED)
-    renderer = Renderer(world, veh.camera, nthreads=1)
-    T_BC = veh.camera.T_BC
-    ss_imu, ss_sonar, _ss_mocap, ss_cam = np.random.SeedSequence(int(seed)).spawn(4)
-    imu = _predrawn_imu(veh, duration_s, np.random.default_rng(ss_imu))
-    son = _predrawn_sonar(veh, duration_s, np.random.default_rng(ss_sonar))
-    rng_cam = np.random.default_rng(ss_cam)
-    t_cam = sample_times(veh.camera.rate_hz, duration_s)
-    exposure = veh.camera.exposure_s
-
-    n_sub = int(round(PHYSICS_HZ / CONTROL_HZ))
-    K_phys = int(math.floor(duration_s * PHYSICS_HZ + 1e-9))
-    X = np.empty((K_phys + 1, 14))
-    X[0] = x0
-    dt = 1.0 / PHYSICS_HZ
-
-    # the true start (node 0) and the true goal, 1 m above the take-off point
-    p0 = X[0, 0:3]
-    goal_W = np.array([p0[0], p0[1], -float(hover_altitude)])
-    truth0 = {"t": np.array([0.0, dt]), "p_W": X[[0, 0], 0:3], "q_WB_xyzw": X[[0, 0], 3:7]}
-    T_WN0 = start_pose(truth0, 0.0)
-    goal_N0 = (se3_inv(T_WN0) @ np.r_[goal_W, 1.0])[:3]
-    yaw_W0 = math.atan2(T_WN0[1, 0], T_WN0[0, 0])
-
-    fe = FrontEnd(veh, frontend_cfg, threaded=False, vo_delay_s=vo_delay_s, keyframe_images=False)
-    fe.mekf.psi_WN = yaw_W0
-    edges: list = []
-    states: list = []  # the FilterState emitted at every IMU sample: what the controller flew on
-    rec: dict[str, list] = {k: [] for k in ("t", "p", "q", "v", "pe", "qe", "ve", "node", "gN", "gy")}
-    est = {"p": None}
-    goal_sent = False
-    lat = (veh.imu.latency_s, veh.sonar.latency_s, max(veh.camera.latency_s, exposure))
-    nxt = [0, 0, 0]  # next IMU, sonar, camera sample
-    times = (imu.t, son["t"], t_cam)
-    t_render = t_frontend = 0.0
-    frames = 0
-
-    def take(out):
-        for o in out:
-            if isinstance(o, Edge):
-                edges.append(o)
-            elif isinstance(o, FilterState):
-                est["p"], est["q"], est["v"] = np.asarray(o.p_NB), np.asarray(o.q_NB_xyzw), np.asarray(o.v_B)
-                est["msg"] = o
-
-    def deliver(now: float):
-        """Every sensor message that has arrived by ``now`` (s), in arrival order (IMU first on ties)."""
-        nonlocal goal_sent, t_render, t_frontend, frames
-        while True:
-            best = None
-            for s in range(3):
-                i = nxt[s]
-                if i < times[s].size:
-                    ta = times[s][i] + lat[s]
-                    if ta <= now + 1e-9 and (best is None or ta < best[0] - 1e-12):
-                        best = (ta, s)
-            if best is None:
-                return
-            s = best[1]
-            i = nxt[s]
-            nxt[s] += 1
-            t = float(times[s][i])
-            if s == 0:
-                tr = _truth_at(X, t, params)
-                gyro, accel = tr.omega_B[0] + imu.gyro[i], tr.a_B[0] + imu.accel[i]
-                ta = time.perf_counter()
-                take(fe.handle(ImuSample(t=t, gyro=gyro.tolist(), accel=accel.tolist())))
-                if not goal_sent and fe.mekf.initialised:  # once, in node-0 coordinates
-                    take(fe.handle(Goal(goal_id=GOAL_ID, frame="node", node=0, position=goal_N0.tolist())))
-                    goal_sent = True
-                t_frontend += time.perf_counter() - ta
-                g = fe.goals().get(GOAL_ID)
-                for key, val in (("t", t), ("p", tr.p_W[0]), ("q", tr.q_WB_xyzw[0]), ("v", tr.v_B[0]),
-                                 ("pe", est["p"]), ("qe", est["q"]), ("ve", est["v"]), ("node", est["msg"].node),
-                                 ("gN", g[0] if g is not None else np.full(3, np.nan)),
-                                 ("gy", g[1] if g is not None else np.nan)):
-                    rec[key].append(val)
-                states.append(est["msg"])
-            elif s == 1:
-                tr = _truth_at(X, t, params)
-                R = tr.R_WB[0]
-                hit = world.raycast(tr.p_W.copy(), R[:, 2][None].copy())
-                r = _sonar_range(float(np.asarray(hit[0]).reshape(-1)[0]), i, son, veh)
-                if math.isfinite(r):  # drivers do not send out-of-range readings
-                    ta = time.perf_counter()
-                    take(fe.handle(SonarSample(t=t, range=r)))
-                    t_frontend += time.perf_counter() - ta
-            else:
-                ta = time.perf_counter()
-                tr = _truth_at(X, t, params)
-                T_WC = tr.pose(0) @ T_BC
-                T_WC_end = _truth_at(X, min(t + exposure, K_phys * dt), params).pose(0) @ T_BC if exposure > 0 else None
-                rgb, depth = renderer.render_sensor(T_WC, rng_cam, T_WC_end=T_WC_end)
-                tb = time.perf_counter()
-                t_render += tb - ta
-                take(fe.handle(RgbdFrame.from_arrays(t, rgb, depth, seq=i)))
-                t_frontend += time.perf_counter() - tb
-                frames += 1
-
+    Recipe: every control period (200 Hz), (1) hand the front end every sensor message that has
+    arrived, (2) command on its estimate and integrate the physics (1 kHz); at the end (3) the last
+    messages and (4) the records."""
+    fl = _Flight(duration_s, seed, hover_altitude, width, height, vehicle, feed, position_bias_N, vo_delay_s,
+                 frontend_cfg, takeoff)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=round(duration_s, 1), unit="s", desc="relnav fly", leave=False, file=sys.stderr)
-    u = np.empty(4)
-    t_ctrl = 0.0
     last_bar = 0.0
-    for k0 in range(0, K_phys, n_sub):
-        tc = k0 * dt
-        deliver(tc)
-        ta = time.perf_counter()
-        x = X[k0]
-        if est["p"] is None:  # no estimate yet (IMU latency): hover thrust, level
-            cmd = None
-            u[0:3], u[3] = 0.0, params.gravity
-        elif feed == "truth":
-            cmd = controller.command(tc, x[0:3], x[3:7], x[7:10], Reference.hold(goal_W, yaw_W0))
-        else:
-            g = fe.goals().get(GOAL_ID)
-            target = Reference.hold(g[0], g[1]) if g is not None else Reference.hold(est["p"])
-            cmd = controller.command(tc, est["p"] + bias, est["q"], est["v"], target)
-        if cmd is not None:
-            u[0:3] = cmd.omega_B
-            u[3] = cmd.thrust
-        n = min(n_sub, K_phys - k0)
-        X[k0 + 1:k0 + 1 + n] = integrate(X[k0], u, params, dt, n)
-        t_ctrl += time.perf_counter() - ta
-        if not np.all(np.isfinite(X[k0 + n])):
-            raise FloatingPointError(f"the closed-loop flight diverged at t = {tc:.3f} s")
+    for k0 in range(0, fl.K_phys, fl.n_sub):
+        tc = k0 * fl.dt
+        fl.deliver(tc)
+        fl.control(k0)
         if bar is not None and tc - last_bar >= 0.5:
             bar.update(round(tc - last_bar, 1))
             last_bar = tc
-    deliver(K_phys * dt)
-    take(fe.finish())
+    fl.finish()
     if bar is not None:
         bar.close()
-
-    f = fe.mekf
-    nm = f.n_model
-    counts = {**fe.all_counts(), "sonar": f.sonar_counts.tolist(), "accel": f.accel_counts.tolist()}
-    node_t = np.array([nd.t for nd in f.nodes])
-    run = RunOutput(t=np.array([o.t for o in states]), node=np.array([o.node for o in states], dtype=np.int64),
-                    x=np.array([[*o.p_NB, *o.q_NB_xyzw, *o.v_B, *o.b_g, *o.b_a] for o in states]),
-                    P=np.array([o.P for o in states]).reshape(-1, nm, nm),
-                    node_id=np.array([nd.node for nd in f.nodes], dtype=np.int64), node_t=node_t, edges=edges,
-                    T_WN0=T_WN0, counts=counts, n_vo=int(counts.get("vo.ok", 0)), vo="real", keyframe_t=node_t[1:])
-    t_phys = np.arange(K_phys + 1) / PHYSICS_HZ
-    truth = {"t": t_phys, "p_W": X[:, 0:3].copy(), "q_WB_xyzw": X[:, 3:7].copy(), "v_B": X[:, 7:10].copy(),
-             "b_g": np.column_stack([np.interp(t_phys, imu.t, imu.b_g[:, c]) for c in range(3)]),
-             "b_a": np.column_stack([np.interp(t_phys, imu.t, imu.b_a[:, c]) for c in range(3)])}
-    A = {k: np.asarray(v, float) for k, v in rec.items()}
-    return ClosedLoopResult(
-        t=A["t"], p_W=A["p"], q_WB_xyzw=A["q"], v_B=A["v"], p_NB_est=A["pe"], q_NB_est=A["qe"], v_B_est=A["ve"],
-        node=A["node"].astype(np.int64), goal_N=A["gN"], goal_yaw=A["gy"], goal_W=goal_W, run=run, truth=truth,
-        vehicle=veh, feed=feed, takeoff=bool(takeoff), frames=frames, counts=counts,
-        timings_s={"render": t_render, "frontend": t_frontend, "control+physics": t_ctrl,
-                   "total": time.perf_counter() - t_start})
+    return fl.result()
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,7 +408,7 @@ def metrics(res: ClosedLoopResult, settle_s: float = 1.0) -> dict:
     """RMS estimate errors (:func:`tools.evaluate.errors`: truth - estimate at every IMU sample,
     true node frames, chained global position) from ``settle_s`` on, the paper's Table II, and the
     hover hold error of the true position from the true goal (RMS, max, m)."""
-    from frontend.pipeline import vo_statistics
+    from tools.replay import vo_statistics
     from tools.evaluate import errors, rms_table
 
     err = errors(res.run, res.truth)

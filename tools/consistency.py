@@ -24,7 +24,7 @@ BLOCKS = ["position", "attitude", "velocity", "gyro bias", "accel bias", "global
 
 
 def run_seed(seed: int, duration_s: float, cfg, workdir: Path, scenario: str = "manual") -> tuple[np.ndarray, dict]:
-    from frontend.pipeline import run_recording
+    from tools.replay import run_recording
     from tools.evaluate import errors, nees_series
     from tools.sim.simulate import simulate
 
@@ -41,10 +41,10 @@ def run_seed(seed: int, duration_s: float, cfg, workdir: Path, scenario: str = "
 def monte_carlo(seeds, duration_s: float, cfg=None, workdir: str | Path | None = None, progress: bool = True) -> dict:
     """Run the seeds; returns ``{"t": (T,), "nees": {block: (N, T)}, "bounds": {block: (lo, hi)},
     "mean": {block: time average of the N-run mean}, "inside": {block: fraction of times inside}}``."""
-    from frontend.config import FrontendConfig
     from tools.evaluate import DOF, chi2_bounds
+    from tools.replay import RunConfig
 
-    cfg = cfg or FrontendConfig()
+    cfg = cfg or RunConfig()
     seeds = list(seeds)
     tmp = tempfile.mkdtemp(prefix="relnav-mc-") if workdir is None else str(workdir)
     Path(tmp).mkdir(parents=True, exist_ok=True)
@@ -107,16 +107,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR")
     parser.add_argument("--seeds", type=int, default=50, metavar="N", help="number of runs (seeds 1..N)")
     parser.add_argument("--duration", type=float, default=10.0, metavar="S", help="flight length per run")
-    parser.add_argument("--config", metavar="FILE", help="front-end TOML ([filter], [synthetic_vo])")
+    parser.add_argument("--config", metavar="FILE", help="run TOML ([filter], [synthetic_vo], ...; see relnav run)")
     parser.add_argument("--quiet", action="store_true")
 
 
 def main(args: argparse.Namespace) -> int:
     from shared.config import ConfigError, load
-    from frontend.config import FrontendConfig
+    from tools.replay import RunConfig
 
     try:
-        cfg = load(args.config, FrontendConfig) if args.config else FrontendConfig()
+        cfg = load(args.config, RunConfig) if args.config else RunConfig()
     except ConfigError as e:
         print(f"relnav consistency: error: {e}", file=sys.stderr)
         return 2

@@ -1,6 +1,6 @@
 """The rotor-drag model on real data: fit mu/m on EuRoC V1_01 (AscTec Firefly hexacopter).
 
-Model (MODEL.md, paper eq. 12-13): the accelerometer's lateral channels read
+Model (shared/MODEL.md, paper eq. 12-13): the accelerometer's lateral channels read
 ``a_lat = -(mu/m) v_lat + b``, where "lateral" is the plane perpendicular to the thrust axis and
 ``v_lat`` is the body velocity in that plane. EuRoC's IMU frame S is not FRD (x points up, and
 the sensor is tilted about 20 degrees from the thrust axis), so the thrust axis is estimated as

@@ -82,8 +82,8 @@ def euroc_vehicle(acc_B: np.ndarray, rate_hz: float, mu_over_m: float, gyro_dens
 
 def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | None = None) -> dict:
     from frontend.config import FilterConfig, FrontendConfig
-    from frontend.pipeline import interp_poses, run_messages
-    from frontend.synthetic_vo import draw_vo
+    from tools.replay import interp_poses, replay_filter
+    from tools.synthetic.vo import SyntheticVoConfig, draw_vo
     from shared.geometry import rot_z, se3
     from tools.euroc_drag import euroc_drag_table
     from tools.evaluate import errors
@@ -103,8 +103,7 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     msgs = sorted(imu + sonar, key=lambda m: (m.t, isinstance(m, SonarSample)))
     t_img = np.arange(t_imu[0] + 0.01, t_imu[-1], 1.0 / 15.0)
     T_img = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], t_img)
-    fcfg = FrontendConfig()
-    svo = draw_vo(t_img, T_img, veh.camera.T_BC, fcfg.synthetic_vo, rng)
+    svo = draw_vo(t_img, T_img, veh.camera.T_BC, SyntheticVoConfig(), rng)
     vo_events = sorted(zip(svo.arrivals.tolist(), svo.results), key=lambda e: e[0])
     T0 = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], [t_imu[0]])[0]
     T_WN0 = se3(rot_z(np.arctan2(T0[1, 0], T0[0, 0])), T0[:3, 3])
@@ -119,7 +118,7 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
                                ("sonar + drag (no VO)", False, True), ("sonar only (no VO, no drag)", False, False)):
         cfg = FrontendConfig(filter=FilterConfig(use_accel_drag=drag, init_std_gyro_bias=0.1,
                                                  init_std_accel_bias=0.3, init_std_vel=0.1))
-        out = run_messages(msgs, veh, cfg, vo_events if use_vo else [], T_WN0=T_WN0, x0=x0)
+        out = replay_filter(msgs, veh, cfg, vo_events if use_vo else [], T_WN0=T_WN0, x0=x0)
         err = errors(out, truth)
         res[name] = {
             "velocity u/v/w (m/s)": np.sqrt(np.mean(err["velocity"] ** 2, axis=0)).tolist(),

@@ -7,7 +7,7 @@ north/east/down (W NED; node 0 placed at the true start pose). NEES per block (p
 attitude, velocity, gyro bias, accel bias x/y, global position) with the 95% two-sided
 chi-square bounds for the number of samples averaged at one time.
 
-The true node frames are those of :func:`frontend.synthetic_vo.node_frames`: node 0 at the
+The true node frames are those of :func:`tools.synthetic.vo.node_frames`: node 0 at the
 filter start (``out.T_WN0``), node j the true body pose at its keyframe's image time with roll
 and pitch removed. ATE / RPE of the dead-reckoned global trajectory and of the optimised node
 poses are computed with evo (no alignment: the start pose is known). :func:`plots` draws the
@@ -22,8 +22,10 @@ import numpy as np
 from scipy.stats import chi2
 
 from shared.geometry import euler_zyx_from_rot, quat_from_rot, quat_to_rot, so3_log
-from frontend.pipeline import RunOutput, interp_poses
-from frontend.synthetic_vo import node_frames, relative_truth
+from shared.pose4 import wrap
+from frontend.mekf.state import EBA, EBG, EP, ETH, EV, XBA, XBG, XP, XQ, XV
+from tools.replay import RunOutput, interp_poses
+from tools.synthetic.vo import node_frames, relative_truth
 
 __all__ = ["PAPER_TABLE_I", "TABLE_I_ROWS", "true_node_frames", "truth_at_outputs", "errors", "nees_series",
            "trajectory_errors", "metrics", "report_md", "plots"]
@@ -39,7 +41,7 @@ DOF = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias"
 
 
 def true_node_frames(out: RunOutput, truth: dict) -> np.ndarray:
-    """True ``T_WN`` (K, 4, 4) of the run's nodes (:func:`frontend.synthetic_vo.node_frames` with
+    """True ``T_WN`` (K, 4, 4) of the run's nodes (:func:`tools.synthetic.vo.node_frames` with
     node 0 at ``out.T_WN0``, nodes 1.. at the true body poses of their image times)."""
     T = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.node_t[1:])
     return node_frames(out.T_WN0, T)
@@ -53,7 +55,7 @@ def truth_at_outputs(out: RunOutput, truth: dict) -> dict[str, np.ndarray]:
     idx = {int(j): i for i, j in enumerate(out.node_id)}
     T_NB = relative_truth([idx[int(j)] for j in out.node], T_WB, true_node_frames(out, truth))
     q = np.array([quat_from_rot(T[:3, :3]) for T in T_NB])
-    q *= np.sign(np.sum(out.x[:, 3:7] * q, axis=1, keepdims=True))
+    q *= np.sign(np.sum(out.x[:, XQ] * q, axis=1, keepdims=True))
 
     def tr(key, cols):
         return np.array([np.interp(out.t, truth["t"], truth[key][:, c]) for c in cols]).T
@@ -68,29 +70,28 @@ def errors(out: RunOutput, truth: dict) -> dict[str, np.ndarray]:
     T_NB = tru["T_NB"]
     xs = out.x
     q_true = tru["q_NB_xyzw"]
-    q_est = xs[:, 3:7]
-    R_est = np.array([quat_to_rot(q) for q in xs[:, 3:7]])
+    q_est = xs[:, XQ]
+    R_est = np.array([quat_to_rot(q) for q in q_est])
     dth = np.array([so3_log(Re.T @ T[:3, :3]) for Re, T in zip(R_est, T_NB)])
     eul_t = np.array([euler_zyx_from_rot(T[:3, :3]) for T in T_NB])
     eul_e = np.array([euler_zyx_from_rot(R) for R in R_est])
     de = eul_t - eul_e
-    de = np.arctan2(np.sin(de), np.cos(de))
+    de = wrap(de)
     T_glob, C_glob, _ = out.global_poses()
     return {
-        "position": T_NB[:, :3, 3] - xs[:, 0:3],
+        "position": T_NB[:, :3, 3] - xs[:, XP],
         "quaternion": q_true - q_est,
         "attitude": dth,
         "euler": de,
-        "velocity": tru["v_B"] - xs[:, 7:10],
-        "gyro bias": tru["b_g"] - xs[:, 10:13],
-        "accel bias": tru["b_a"] - xs[:, 13:15],
+        "velocity": tru["v_B"] - xs[:, XV],
+        "gyro bias": tru["b_g"] - xs[:, XBG],
+        "accel bias": tru["b_a"] - xs[:, XBA],
         "global position": tru["T_WB"][:, :3, 3] - T_glob[:, :3, 3],
         "_global_cov": C_glob,
     }
 
 
-_SL = {"position": slice(0, 3), "attitude": slice(3, 6), "velocity": slice(6, 9), "gyro bias": slice(9, 12),
-       "accel bias": slice(12, 14)}
+_SL = {"position": EP, "attitude": ETH, "velocity": EV, "gyro bias": EBG, "accel bias": EBA}
 
 
 def nees_series(err: dict, P: np.ndarray) -> dict[str, np.ndarray]:
@@ -194,7 +195,7 @@ def rms_table(err: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, list[flo
 
 def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple | None = None) -> dict:
     """Everything ``metrics.json`` holds. ``optimized``: ``(nodes (K,), T_WN (K, 4, 4))`` from the
-    back end (``frontend.pipeline.node_poses``), compared with the true node frames."""
+    back end (``tools.replay.node_poses``), compared with the true node frames."""
     err = errors(out, truth)
     sel = out.t >= out.t[0] + skip_s
     nees = nees_series(err, out.P)
@@ -335,9 +336,9 @@ def plots(out: RunOutput, truth: dict, out_dir, optimized: tuple | None = None) 
         figs.append((name, caption))
 
     three("fig5_relative_position.png", "Relative position p_NB: truth vs estimate (jumps at new nodes)",
-          out.x[:, 0:3], tru["T_NB"][:, :3, 3], ["front f", "right r", "down d"], "m")
+          out.x[:, XP], tru["T_NB"][:, :3, 3], ["front f", "right r", "down d"], "m")
     three("fig6_body_velocity.png", "Body-fixed velocity v_B: truth vs estimate",
-          out.x[:, 7:10], tru["v_B"], ["u", "v", "w"], "m/s")
+          out.x[:, XV], tru["v_B"], ["u", "v", "w"], "m/s")
     fig, ax = plt.subplots(figsize=(9, 3.2))
     ax.plot(t, tru["q_NB_xyzw"][:, 0], "k-", lw=1.0, label="truth")
     ax.plot(t, out.x[:, 3], "r--", lw=1.0, label="estimate")

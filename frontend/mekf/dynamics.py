@@ -1,4 +1,4 @@
-"""Prediction: the nonlinear model (paper eqs 5-11 in MODEL.md's convention), A, B, G, Q, and the
+"""Prediction: the nonlinear model (paper eqs 5-11 in shared/MODEL.md's convention), A, B, G, Q, and the
 covariance integration (paper eq. 24). Numpy reference implementation; ``fast.py`` holds the numba
 twin that the filter runs by default and that ``tests/test_mekf_filter.py`` checks against this.
 
@@ -35,7 +35,7 @@ class Params:
 
 
 def state_derivative(x: np.ndarray, u: np.ndarray, p: Params) -> np.ndarray:
-    """``dx/dt`` of the true state (MODEL.md "Inputs and dynamics"); quaternion rate as a 4-vector.
+    """``dx/dt`` of the true state (shared/MODEL.md "Inputs and dynamics"); quaternion rate as a 4-vector.
 
     p' = R v;  q' = 1/2 q (x) [w; 0];  v' = v x w + R^T g_N - D v + [0, 0, a_z].
     """
@@ -63,7 +63,7 @@ def rk4_step(x: np.ndarray, u0: np.ndarray, um: np.ndarray, u1: np.ndarray, dt: 
 
 
 def jacobian_A(x: np.ndarray, u: np.ndarray, p: Params, n: int) -> np.ndarray:
-    """Error-dynamics matrix A (n x n), MODEL.md "Error dynamics":
+    """Error-dynamics matrix A (n x n), shared/MODEL.md "Error dynamics":
 
     dp'  = R dv - R [v]x dth;  dth' = -[w]x dth - db_g;
     dv'  = -[w]x dv - [v]x db_g + [R^T g_N]x dth - D dv.

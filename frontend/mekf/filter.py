@@ -1,5 +1,5 @@
 """The relative MEKF: one class tying state, propagation, updates, delayed VO replay and keyframe
-resets together (MODEL.md; paper sections III.C-III.E). No I/O: messages in, messages out.
+resets together (shared/MODEL.md; paper sections III.C-III.E). No I/O: messages in, messages out.
 
 Event handling (causal and deterministic):
 - ``on_imu(s)``: interval ``(t_{k-1}, t_k]`` is processed when sample k arrives: sonar samples and VO
@@ -31,15 +31,17 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
+from shared import pose4
 from shared.config import VehicleConfig
 from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx
 from shared.messages import Edge, FilterState, ImuSample, SonarSample
 from frontend.config import FilterConfig
 from frontend.mekf import dynamics, fast, measurements, reset, update
 from frontend.mekf.dynamics import Params
-from frontend.mekf.global_chain import reexpress_goal
 from frontend.mekf.history import History
-from frontend.mekf.state import NE_EXT, make_state, sizes
+from frontend.mekf.recorder import FilterRecorder, NodeInfo
+from frontend.mekf.state import (NE_BASE, NE_EXT, XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, make_state,
+                                  sizes)
 
 __all__ = ["VoMeasurement", "RelativeMekf", "build_params"]
 
@@ -58,14 +60,6 @@ class VoMeasurement:
     T_CrC: np.ndarray | None
     cov: np.ndarray | None
     new_keyframe: bool = False
-
-
-@dataclass
-class NodeInfo:
-    node: int
-    t: float
-    roll: float
-    pitch: float
 
 
 def build_params(cfg: FilterConfig, vehicle: VehicleConfig, n: int) -> tuple[Params, np.ndarray]:
@@ -111,7 +105,7 @@ class _NumpyOps:
     def sonar(self, x, P, z):
         from shared.geometry import quat_to_rot
 
-        if quat_to_rot(x[3:7])[2, 2] < self.prm[fast.MINCOS]:
+        if quat_to_rot(x[XQ])[2, 2] < self.prm[fast.MINCOS]:
             return fast.SKIPPED
         r, H, R = measurements.sonar(x, z, self.prm[fast.SONVAR], P.shape[0])
         return self._apply(x, P, r, H, R, self.prm[fast.GATE1])
@@ -139,15 +133,20 @@ class _FastOps:
 class RelativeMekf:
     """Relative MEKF. ``x0`` (true-state vector, see ``state``) and ``P0`` default to a level state
     from the first accelerometer sample and the configured initial deviations; ``d_node0`` (global
-    down of node 0's origin, floor at 0) defaults to the first sonar range."""
+    down of node 0's origin, floor at 0) defaults to the first sonar range; ``yaw_WN0`` (rad) is
+    node 0's global yaw, used only by the global consider states (``global_covariance``).
+    ``recorder``: a :class:`frontend.mekf.recorder.FilterRecorder` that receives the real-time output
+    at every IMU sample and every node (None: nothing is kept)."""
 
     def __init__(self, cfg: FilterConfig, vehicle: VehicleConfig, x0: np.ndarray | None = None,
-                 P0: np.ndarray | None = None, d_node0: float | None = None):
+                 P0: np.ndarray | None = None, d_node0: float | None = None, yaw_WN0: float = 0.0,
+                 recorder: FilterRecorder | None = None):
         self.cfg, self.vehicle = cfg, vehicle
         self.nx, self.n = sizes(cfg.use_extrinsics, cfg.keyframe_clone, cfg.global_covariance)
         self.n_consider = 4 if cfg.global_covariance else 0
-        self.psi_WN = 0.0  # global yaw of the current node (only for the global consider states)
-        self.n_model = NE_EXT if cfg.use_extrinsics else 14
+        self._yaw_WN = float(yaw_WN0)  # global yaw of the current node (only for the global consider states)
+        self.recorder = recorder
+        self.n_model = NE_EXT if cfg.use_extrinsics else NE_BASE
         self.p, self.prm = build_params(cfg, vehicle, self.n)
         self.ops = _FastOps(self.p, self.prm) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm)
         self.T_BC = vehicle.camera.T_BC
@@ -175,7 +174,6 @@ class RelativeMekf:
         self._done = -1
         self._t_last = -math.inf
         self._max_gap = cfg.max_imu_gap_s
-        self.record: list | None = None  # set to [] to record (t, node, x, P) at every IMU sample
         self.last_vo_d2 = math.nan
 
     # ------------------------------------------------------------------ helpers
@@ -199,12 +197,17 @@ class RelativeMekf:
         """The current keyframe's roll/pitch rotation used by the VO model."""
         from shared.geometry import quat_to_rot
 
-        return quat_to_rot(self.x[-5:-1])
+        return quat_to_rot(self.x[XQR])
+
+    @property
+    def yaw_WN(self) -> float:
+        """Global yaw (rad) of the current node as chained from node 0's (consider states only)."""
+        return self._yaw_WN
 
     @property
     def d_node(self) -> float | None:
         """Global down of the current node's origin (floor at 0), None before it is known."""
-        return float(self.x[-1]) if self._d_known else None
+        return float(self.x[XD]) if self._d_known else None
 
     def _default_P0(self) -> np.ndarray:
         c = self.cfg
@@ -251,12 +254,10 @@ class RelativeMekf:
         covariance ``P`` (with the global consider states), or None without them."""
         if not self.n_consider:
             return None
-        c, s = np.cos(node_yaw), np.sin(node_yaw)
-        p = np.asarray(p_NB, float)
+        J_node, J_rel = pose4.compose_jacobians([0.0, 0.0, 0.0, node_yaw], [*np.asarray(p_NB, float), 0.0])
         A = np.zeros((3, self.n))
-        A[:, self.n - 4:self.n - 1] = np.eye(3)
-        A[:, self.n - 1] = [-s * p[0] - c * p[1], c * p[0] - s * p[1], 0.0]
-        A[:, 0:3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+        A[:, self.n - 4:] = J_node[:3]
+        A[:, 0:3] = J_rel[:3, :3]
         return A @ P @ A.T
 
     def set_goal(self, goal_id: int, position_N, yaw: float = 0.0) -> None:
@@ -268,10 +269,10 @@ class RelativeMekf:
         x = self.x
         kw = {}
         if self.cfg.use_extrinsics:
-            kw = dict(q_BC_xyzw=x[15:19].tolist(), p_BC=x[19:22].tolist())
+            kw = dict(q_BC_xyzw=x[XQC].tolist(), p_BC=x[XPC].tolist())
         nm = self.n_model
-        return FilterState(t=self.t, node=self.node, p_NB=x[0:3].tolist(), q_NB_xyzw=x[3:7].tolist(),
-                           v_B=x[7:10].tolist(), b_g=x[10:13].tolist(), b_a=x[13:15].tolist(),
+        return FilterState(t=self.t, node=self.node, p_NB=x[XP].tolist(), q_NB_xyzw=x[XQ].tolist(),
+                           v_B=x[XV].tolist(), b_g=x[XBG].tolist(), b_a=x[XBA].tolist(),
                            P=self.P[:nm, :nm].ravel().tolist(), **kw)
 
     def _check_spd(self) -> None:
@@ -351,12 +352,12 @@ class RelativeMekf:
 
     def _emit(self, k0: int, k1: int) -> None:
         """Record the real-time outputs of intervals k0..k1 (first processing only)."""
-        if self.record is None:
+        if self.recorder is None:
             return
         h = self.hist
         for k in range(k0, k1 + 1):
             b = h.slot(k)
-            self.record.append((float(h.imu_t[b]), self.node, h.snap_x[b].copy(), h.snap_P[b].copy()))
+            self.recorder.state(h.imu_t[b], self.node, h.snap_x[b], h.snap_P[b])
 
     def _initialise(self, s: ImuSample) -> None:
         h = self.hist
@@ -370,9 +371,9 @@ class RelativeMekf:
             if self.cfg.use_extrinsics:
                 ext = dict(q_BC_xyzw=self.vehicle.camera.q_BC_xyzw, p_BC=self.vehicle.camera.p_BC)
             self.x = make_state(q_NB_xyzw=quat_from_euler_zyx(roll, pitch, 0.0), **ext)
-        r, p, _ = euler_zyx_from_quat(self.x[3:7])
-        self.x[-5:-1] = quat_from_euler_zyx(r, p, 0.0)  # node 0's R_NBr: the initial roll/pitch
-        self.x[-1] = self._d0
+        r, p, _ = euler_zyx_from_quat(self.x[XQ])
+        self.x[XQR] = quat_from_euler_zyx(r, p, 0.0)  # node 0's R_NBr: the initial roll/pitch
+        self.x[XD] = self._d0
         h.k = 0
         self._done = 0
         self._t_last = s.t
@@ -382,7 +383,7 @@ class RelativeMekf:
         h.snap_x[0], h.snap_P[0] = self.x, self.P
         h.son_first[0] = h.son_count[0] = 0
         self._emit(0, 0)
-        self.nodes.append(NodeInfo(0, s.t, float(r), float(p)))
+        self._add_node(NodeInfo(0, float(s.t), float(r), float(p)))
         # Samples that arrived before the first IMU sample are dropped with a count.
         if h.son_n:
             self._warn("sonar_late", "sonar samples before the first IMU sample dropped")
@@ -408,10 +409,10 @@ class RelativeMekf:
             from shared.geometry import quat_to_rot
 
             self.flush()
-            d = -(s.range * quat_to_rot(self.x[3:7])[2, 2]) - float(self.x[2])
+            d = -(s.range * quat_to_rot(self.x[XQ])[2, 2]) - float(self.x[XP][2])
             self._d_known = True
-            h.snap_x[:, -1] = d  # every held snapshot (replays restore them)
-            self.x[-1] = d
+            h.snap_x[:, XD] = d  # every held snapshot (replays restore them)
+            self.x[XD] = d
             if self.n > self.n_model:
                 nd = self.n_model + 3
                 h.snap_P[:, nd, nd] = self.P[nd, nd] = self.vehicle.sonar.noise_std ** 2
@@ -603,11 +604,16 @@ class RelativeMekf:
         trans, yaw, C = reset.edge_from_state(x, P)
         self._edges.append(Edge(from_node=self.node, to_node=self.node + 1, t=float(t_img),
                                 translation=trans.tolist(), yaw=yaw, covariance=C.ravel().tolist()))
-        xn, Pn = reset.reset(x, P, self.psi_WN if self.n_consider else None)
+        xn, Pn = reset.reset(x, P, self._yaw_WN if self.n_consider else None)
         x[:], P[:] = xn, Pn
-        self.psi_WN += yaw
+        self._yaw_WN += yaw
         for gid, (g, gy) in list(self.goals.items()):
-            self.goals[gid] = reexpress_goal(g, gy, trans, yaw)
+            self.goals[gid] = pose4.reexpress(g, gy, trans, yaw)
         self.node += 1
-        r, p, _ = euler_zyx_from_quat(x[3:7])
-        self.nodes.append(NodeInfo(self.node, float(t_img), float(r), float(p)))
+        r, p, _ = euler_zyx_from_quat(x[XQ])
+        self._add_node(NodeInfo(self.node, float(t_img), float(r), float(p)))
+
+    def _add_node(self, info: NodeInfo) -> None:
+        self.nodes.append(info)
+        if self.recorder is not None:
+            self.recorder.node(info)

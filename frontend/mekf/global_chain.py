@@ -1,27 +1,22 @@
-"""Global estimate by chaining edges (reporting only; the filter never uses it) and goals held in
-current-node coordinates (MODEL.md "Global pose, goals").
+"""Global estimate by chaining edges (reporting only; the filter never uses it).
 
-Node frames are gravity-aligned, so ``T_WN`` is 4-DoF: ``[x, y, z, yaw]`` in W (NED).
+Node frames are gravity-aligned, so ``T_WN`` is 4-DoF: ``[x, y, z, yaw]`` in W (NED); the maths is
+:mod:`shared.pose4`'s.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from shared.geometry import rot_z, se3
+from shared import pose4
 from shared.messages import Edge
 
-__all__ = ["edge_transform", "GlobalChain", "reexpress_goal"]
-
-
-def _drz(psi: float) -> np.ndarray:
-    c, s = np.cos(psi), np.sin(psi)
-    return np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
+__all__ = ["edge_transform", "GlobalChain"]
 
 
 def edge_transform(edge: Edge) -> np.ndarray:
     """``T_N(j)N(j+1) = (Rz(yaw), translation)`` as 4x4."""
-    return se3(rot_z(edge.yaw), edge.translation)
+    return pose4.to_matrix([*edge.translation, edge.yaw])
 
 
 class GlobalChain:
@@ -41,15 +36,10 @@ class GlobalChain:
         j = edge.from_node
         if j not in self.T_WN:
             raise ValueError(f"edge {edge.from_node}->{edge.to_node}: node {j} is not in the chain")
-        psi = self.yaw(j)
-        t = np.asarray(edge.translation, float)
-        F = np.eye(4)
-        F[0:3, 3] = _drz(psi) @ t
-        Gm = np.eye(4)
-        Gm[0:3, 0:3] = rot_z(psi)
+        a = pose4.from_matrix(self.T_WN[j])
+        _, C = pose4.compose_cov(a, self.cov[j], [*edge.translation, edge.yaw], edge.matrix())
         self.T_WN[edge.to_node] = self.T_WN[j] @ edge_transform(edge)
-        C = F @ self.cov[j] @ F.T + Gm @ edge.matrix() @ Gm.T
-        self.cov[edge.to_node] = 0.5 * (C + C.T)
+        self.cov[edge.to_node] = C
         self.last = edge.to_node
         return self.T_WN[edge.to_node]
 
@@ -59,17 +49,7 @@ class GlobalChain:
 
     def position_cov(self, node: int, p_NB: np.ndarray, P_pp: np.ndarray) -> np.ndarray:
         """3x3 covariance of ``p_WB = p_WN + Rz(psi_N) p_NB`` (node and relative errors independent)."""
-        psi = self.yaw(node)
-        F = np.zeros((3, 4))
-        F[:, 0:3] = np.eye(3)
-        F[:, 3] = _drz(psi) @ np.asarray(p_NB, float)
-        Rz = rot_z(psi)
-        return F @ self.cov[node] @ F.T + Rz @ P_pp @ Rz.T
-
-
-def reexpress_goal(g_N: np.ndarray, goal_yaw: float, p_NB_new: np.ndarray, psi_new: float):
-    """Goal in the old node -> new node whose origin is ``p`` and yaw ``psi`` in the old one:
-    ``g' = Rz(psi)^T (g - p)``, ``yaw' = yaw - psi``."""
-    g2 = rot_z(psi_new).T @ (np.asarray(g_N, float) - np.asarray(p_NB_new, float))
-    y = goal_yaw - psi_new
-    return g2, float(np.arctan2(np.sin(y), np.cos(y)))
+        C_b = np.zeros((4, 4))
+        C_b[:3, :3] = P_pp
+        a = pose4.from_matrix(self.T_WN[node])
+        return pose4.compose_cov(a, self.cov[node], [*np.asarray(p_NB, float), 0.0], C_b)[1][:3, :3]

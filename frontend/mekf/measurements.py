@@ -1,4 +1,4 @@
-"""Measurement models (MODEL.md "Measurements"): each returns ``(r, H, R)``, the residual
+"""Measurement models (shared/MODEL.md "Measurements"): each returns ``(r, H, R)``, the residual
 ``z - h(x^)`` (or its Lie-group form), the Jacobian over the error state (n columns), and the
 measurement covariance. Numpy reference; the sonar and accelerometer models have numba twins in
 ``fast.py``.
@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared.geometry import quat_to_rot, se3, se3_adjoint, se3_inv, se3_log, skew
-from frontend.mekf.state import EBA, EP, EPC, ETH, ETHC, XBA, XD, XP, XPC, XQ, XQC, XQR, XV, has_ext, model_dim
+from frontend.mekf.state import EBA, EP, EPC, ETH, ETHC, EV, XBA, XD, XP, XPC, XQ, XQC, XQR, XV, has_ext, model_dim
 
 __all__ = ["sonar", "accel_xy", "vo_predict", "vo_full", "vo_split"]
 
@@ -24,7 +24,7 @@ def sonar(x, z_range: float, var: float, n: int):
     alt = -(x[2] + x[XD])
     h = alt / c
     H = np.zeros((1, n))
-    H[0, 2] = -1.0 / c
+    H[0, EP.start + 2] = -1.0 / c
     # (R Exp(dth))_zz ~= c - r3^T [e3]x dth,  r3 = third row of R
     H[0, ETH] = alt / (c * c) * (R[2, :] @ skew([0.0, 0.0, 1.0]))
     nm = model_dim(x)
@@ -37,13 +37,13 @@ def accel_xy(x, a_xy, mu_over_m: float, var: float, n: int):
     """x/y accelerometer through rotor drag: ``h = -(mu/m) [v_x, v_y] + b_a`` (paper eq. 33-35)."""
     h = -mu_over_m * x[XV][:2] + x[XBA]
     H = np.zeros((2, n))
-    H[0, 6] = H[1, 7] = -mu_over_m
+    H[0, EV.start] = H[1, EV.start + 1] = -mu_over_m
     H[:, EBA] = np.eye(2)
     return np.asarray(a_xy, float) - h, H, var * np.eye(2)
 
 
 def vo_predict(x, T_BC_fixed):
-    """Predicted ``T_CrC = (T_NBr T_BC)^-1 T_NB T_BC`` with ``T_NBr = (R_NBr, 0)`` (MODEL.md VO);
+    """Predicted ``T_CrC = (T_NBr T_BC)^-1 T_NB T_BC`` with ``T_NBr = (R_NBr, 0)`` (shared/MODEL.md VO);
     ``R_NBr`` is the state's last quaternion (the keyframe's roll and pitch)."""
     T_BC = se3(quat_to_rot(x[XQC]), x[XPC]) if has_ext(x) else T_BC_fixed
     T_NB = se3(quat_to_rot(x[XQ]), x[XP])

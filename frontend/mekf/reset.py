@@ -1,9 +1,10 @@
-"""New keyframe (paper III.E, MODEL.md "New keyframe"): the edge and the reset of the relative states."""
+"""New keyframe (paper III.E, shared/MODEL.md "New keyframe"): the edge and the reset of the relative states."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from shared import pose4
 from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx
 from frontend.mekf.state import EP, ETH, XD, XP, XQ, XQR, model_dim
 
@@ -66,16 +67,12 @@ def reset_state(x) -> np.ndarray:
 
 def global_rows(x, n: int, psi_WN: float) -> np.ndarray:
     """Rows (4 x n) of the reset map for the global consider states ``g = [dx, dy, dz, dyaw]`` of
-    the current node in W: ``g+ = F g + G J dx`` (chaining ``T_WN(j+1) = T_WN(j) T_N(j)N(j+1)``),
-    ``F = [[I3, dRz(psi)/dpsi t], [0, 1]]``, ``G = blkdiag(Rz(psi), 1)``, J the edge Jacobian."""
-    c, s = np.cos(psi_WN), np.sin(psi_WN)
-    t = np.asarray(x[XP], float)
+    the current node in W: ``g+ = F g + G J dx``, the first-order chaining of
+    ``T_WN(j+1) = T_WN(j) (+) T_N(j)N(j+1)`` (:func:`shared.pose4.compose_jacobians`: ``F = d/da``,
+    ``G = d/db``), J the edge Jacobian."""
+    F, G = pose4.compose_jacobians([0.0, 0.0, 0.0, psi_WN], [*np.asarray(x[XP], float), 0.0])
     rows = np.zeros((4, n))
-    G = np.eye(4)
-    G[0:3, 0:3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
     rows[:, : n - 4] = (G @ edge_jacobian(x, n))[:, : n - 4]
-    F = np.eye(4)
-    F[0:3, 3] = [-s * t[0] - c * t[1], c * t[0] - s * t[1], 0.0]
     rows[:, n - 4:] = F
     return rows
 

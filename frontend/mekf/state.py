@@ -1,22 +1,22 @@
-"""State layout of the relative MEKF (MODEL.md "State").
+"""State layout of the relative MEKF (shared/MODEL.md "State").
 
 True state ``x`` (flat float64 vector):
 ``[p_NB (3, m, in N), q_NB (4, xyzw), v_B (3, m/s, in B), b_g (3, rad/s), b_a (2, m/s^2)]``
 (15 numbers), followed with extrinsics by ``[q_BC (4, xyzw), p_BC (3, m, in B)]`` (22), and always
-last by ``q_NBr`` (4, xyzw): the keyframe's roll and pitch used by the VO model (MODEL.md
+last by ``q_NBr`` (4, xyzw): the keyframe's roll and pitch used by the VO model (shared/MODEL.md
 ``R_NBr``), and ``d_node`` (1, m): the node origin's global down coordinate used by the sonar
 model, so that snapshots and replays carry them (20 or 27 numbers).
 
-Error state ``dx`` (order binding, MODEL.md):
+Error state ``dx`` (order binding, shared/MODEL.md):
 ``[dp (3, in N), dth (3, body side: R_NB = R^_NB Exp(dth)), dv (3), db_g (3), db_a (2)]`` (14),
 with extrinsics ``[dth_c (3): R_BC = R^_BC Exp(dth_c), dp_c (3)]`` (20). Optionally (config
 ``keyframe_clone``) the keyframe attitude error ``dth_r`` (3): ``R_NBr = R^_NBr Exp(dth_r)`` is
-appended, and the node-down error ``dd`` (1): ``d_node = d^_node + dd`` (18 or 24). MODEL.md treats
+appended, and the node-down error ``dd`` (1): ``d_node = d^_node + dd`` (18 or 24). shared/MODEL.md treats
 R_NBr and d_node as exact; it is in fact the filter's roll/pitch estimate
 at the keyframe (and d_node the estimated height of the keyframe), whose errors are correlated
 with the state; ignoring that makes the VO update overconfident in roll and pitch and the sonar
 update overconfident in height (see tests/test_mekf_filter.py). The clones are copies of the
-attitude and height errors taken at the reset (stochastic cloning); outputs carry only MODEL.md's blocks.
+attitude and height errors taken at the reset (stochastic cloning); outputs carry only shared/MODEL.md's blocks.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def has_ext(x) -> bool:
 
 
 def model_dim(x) -> int:
-    """Length of MODEL.md's error state (14 or 20) for a true-state vector ``x``."""
+    """Length of shared/MODEL.md's error state (14 or 20) for a true-state vector ``x``."""
     return NE_EXT if has_ext(x) else NE_BASE
 
 
@@ -67,7 +67,7 @@ def make_state(q_NB_xyzw=(0, 0, 0, 1), v_B=(0, 0, 0), b_g=(0, 0, 0), b_a=(0, 0),
 
 
 def inject(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
-    """``x (+) dx``: additive blocks add, rotations right-multiply (MODEL.md update, paper eq. 31).
+    """``x (+) dx``: additive blocks add, rotations right-multiply (shared/MODEL.md update, paper eq. 31).
 
     ``q <- normalise(q (x) Exp_q(dth))``; the same for ``q_BC`` when present.
     """

@@ -1,6 +1,6 @@
 """Real-time factor of the relative MEKF (simulated seconds per wall second, one core).
 
-Flights of the filter's own model (frontend.mekf.modelsim) with sonar 40 Hz and synthetic VO at
+Flights of the filter's own model (tools.synthetic.modelsim) with sonar 40 Hz and synthetic VO at
 15 Hz delayed by exactly 100 ms (so every result is applied through the history: restore, update,
 replay), at 100 Hz and 1 kHz IMU; the compiled (numba) path and the numpy reference side by side.
 Medians of ``--repeat`` runs; compile time excluded (one warm-up run).
@@ -16,17 +16,17 @@ import time
 import numpy as np
 
 from shared.config import VehicleConfig, merge_overrides
-from frontend.config import FilterConfig, SyntheticVoConfig
-from frontend.mekf import modelsim
+from frontend.config import FilterConfig
+from tools.synthetic import modelsim
 from frontend.mekf.filter import RelativeMekf
-from frontend.synthetic_vo import draw_vo
+from tools.synthetic.vo import SyntheticVoConfig, draw_vo
 
 
 def run_once(fl, events, veh, kernels: str) -> tuple[float, RelativeMekf]:
     f = RelativeMekf(FilterConfig(kernels=kernels), veh, d_node0=float(fl.p_W[0, 2]))
     f.set_initial_state(modelsim.initial_state(fl, f.P, None))
     t0 = time.perf_counter()
-    modelsim.run_filter(f, events, record=False)
+    modelsim.run_filter(f, events)
     return time.perf_counter() - t0, f
 
 

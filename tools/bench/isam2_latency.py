@@ -3,7 +3,7 @@ accept latency and map lag at 5,000 nodes.
 
     python -m tools.bench.isam2_latency [--sizes 1000,5000,10000] [--window 200]
 
-Graphs: a ``loop`` flight (backend.synthetic) with short loops (a lap every 30 nodes) or long loops
+Graphs: a ``loop`` flight (tools.synthetic.graph) with short loops (a lap every 30 nodes) or long loops
 (a lap every 1,000 nodes); "with LC" adds a loop closure to the revisited place every 5th node.
 The graph is grown in chunks up to ``size - window``, then ``window`` single-edge updates are timed
 (odometry edge, plus its loop closure when one is due, in the same update). Loop closures join
@@ -22,14 +22,15 @@ import time
 
 import numpy as np
 
-from backend import synthetic as S
+from shared import pose4
+from tools.synthetic import graph as S
 from backend.incremental import Isam2Core, IncrementalOptimizer
 
 
 def flight(n: int, lap: int, rng, window: int | None = -1):
     """``window``: -1 = closures to the previous lap only; None = to the first visit of the place."""
     truth = S.loop_trajectory(n, radius=max(2.0, lap * 0.5 / (2 * np.pi)), laps=n / lap)
-    truth = np.array([S.relative4(truth[0], t) for t in truth])
+    truth = np.array([pose4.relative(truth[0], t) for t in truth])
     edges = S.noisy_edges(truth, rng)
     pairs = S.revisit_pairs(truth, every=5, max_dist=0.6, min_gap=lap // 2,
                             window=int(1.5 * lap) if window == -1 else window)

@@ -38,6 +38,7 @@ import msgspec
 import numpy as np
 
 from shared.config import ConfigError, VehicleConfig, merge_overrides
+from shared.pose4 import wrap
 from tools.sim.controller import Controller, ControllerGains, MinJerkSegment, ReferencePlan, SplineSegment, min_jerk_duration
 from tools.sim.layouts import Layout, get_layout
 from tools.sim.vehicle import DynamicsParams, Trajectory, fly_plan, state_from
@@ -212,10 +213,6 @@ def effective_vehicle(scenario: Scenario, base: VehicleConfig | None = None) -> 
 # --------------------------------------------------------------------------------------------
 # Plans
 # --------------------------------------------------------------------------------------------
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def _point_clear(layout: Layout, p, wall_margin: float, obstacle_margin: float) -> bool:
     x, y, z = float(p[0]), float(p[1]), float(p[2])
     if not (layout.x_range[0] + wall_margin <= x <= layout.x_range[1] - wall_margin):
@@ -296,7 +293,7 @@ def _wander_extend(sc: Scenario, layout: Layout, rng: np.random.Generator, pts: 
             continue
         heading = h
         target = h + rng.uniform(-1.0, 1.0) * math.radians(w.yaw_offset_max_deg) if sc.yaw == "velocity" else yaw0
-        yaw = yaws[-1] + _wrap(target - yaws[-1])
+        yaw = yaws[-1] + wrap(target - yaws[-1])
         v = rng.uniform(w.speed_min_mps, w.speed_max_mps)
         dist = float(np.linalg.norm(cand - pts[-1]))
         dts.append(max(dist / v, abs(yaw - yaws[-1]) / yr_nom, 0.8))
@@ -352,7 +349,7 @@ def build_plan(sc: Scenario, seed: int | None = None) -> tuple[ReferencePlan, np
                 target = math.atan2(d[1], d[0])
             else:
                 target = yaw_prev if sc.yaw != "fixed" else yaw0
-            yaw = yaw_prev + _wrap(target - yaw_prev)
+            yaw = yaw_prev + wrap(target - yaw_prev)
             T = min_jerk_duration(float(np.linalg.norm(d)), yaw - yaw_prev, sc.speed_mps,
                                   math.radians(sc.max_yaw_rate_dps), sc.max_accel_mps2)
             segments.append(MinJerkSegment(t, T, p_prev, p, yaw_prev, yaw))
@@ -370,7 +367,7 @@ def build_plan(sc: Scenario, seed: int | None = None) -> tuple[ReferencePlan, np
                 target = math.atan2(d[1], d[0]) if np.hypot(d[0], d[1]) > 0.2 else yaws[-1]
             else:
                 target = yaw0
-            yaws.append(yaws[-1] + _wrap(target - yaws[-1]))
+            yaws.append(yaws[-1] + wrap(target - yaws[-1]))
         seg = _timed_spline(pts, yaws, [sc.speed_mps] * (len(pts) - 1), sc)
         segments.append(_retime(seg, t))
     elif sc.kind == "wander":

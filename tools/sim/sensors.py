@@ -22,7 +22,7 @@ from tools.sim.vehicle import Trajectory, quat_to_rot_batch, time_grid
 
 __all__ = [
     "sample_times", "ImuData", "SonarData", "MocapData", "simulate_imu", "simulate_sonar",
-    "simulate_mocap", "flat_floor_range",
+    "simulate_mocap", "flat_floor_range", "draw_sonar_errors", "sonar_ranges",
 ]
 
 
@@ -110,6 +110,26 @@ def flat_floor_range(p_W, R_WB) -> np.ndarray:
 RaycastFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
+def draw_sonar_errors(K: int, cfg: SonarConfig, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """The random draws of K sonar samples, in this order: Gaussian noise (m), outlier flags,
+    outlier values (uniform in ``[min_range, max_range]``), dropout flags."""
+    return {"noise": rng.standard_normal(K) * cfg.noise_std, "outlier": rng.random(K) < cfg.outlier_prob,
+            "outlier_value": rng.uniform(cfg.min_range, cfg.max_range, K), "dropout": rng.random(K) < cfg.dropout_prob}
+
+
+def sonar_ranges(true_range, draws: dict[str, np.ndarray], cfg: SonarConfig, index=slice(None)) -> np.ndarray:
+    """Measured ranges (m, +inf for no return) from the true ranges and the samples' ``draws``
+    (``index`` selects the samples): noise added, anything outside ``[min_range, max_range]`` ->
+    +inf, then outliers replace the range and dropouts remove it."""
+    true_range = np.asarray(true_range, float)
+    true_range = np.where(np.isfinite(true_range) & (true_range >= 0), true_range, np.inf)
+    with np.errstate(invalid="ignore"):
+        r = true_range + draws["noise"][index]
+    r = np.where((r >= cfg.min_range) & (r <= cfg.max_range), r, np.inf)
+    r = np.where(draws["outlier"][index], draws["outlier_value"][index], r)
+    return np.where(draws["dropout"][index], np.inf, r)
+
+
 def simulate_sonar(traj: Trajectory, cfg: SonarConfig, rng: np.random.Generator,
                    raycast: RaycastFn | None = None) -> SonarData:
     """Range along body +z at ``cfg.rate_hz`` (exact grid), from the body origin.
@@ -130,15 +150,9 @@ def simulate_sonar(traj: Trajectory, cfg: SonarConfig, rng: np.random.Generator,
         hit = raycast(truth.p_W.copy(), R[:, :, 2].copy())
         true_range = np.asarray(hit[0], float).reshape(K)
         true_range = np.where(np.isfinite(true_range) & (true_range >= 0), true_range, np.inf)
-    noise = rng.standard_normal(K) * cfg.noise_std
-    outlier = rng.random(K) < cfg.outlier_prob
-    outlier_value = rng.uniform(cfg.min_range, cfg.max_range, K)
-    dropout = rng.random(K) < cfg.dropout_prob
-    with np.errstate(invalid="ignore"):
-        r = true_range + noise
-    r = np.where((r >= cfg.min_range) & (r <= cfg.max_range), r, np.inf)
-    r = np.where(outlier, outlier_value, r)
-    r = np.where(dropout, np.inf, r)
+    draws = draw_sonar_errors(K, cfg, rng)
+    r = sonar_ranges(true_range, draws, cfg)
+    outlier, dropout = draws["outlier"], draws["dropout"]
     return SonarData(t=t, t_arrival=t + cfg.latency_s, range=r, true_range=true_range,
                      outlier=outlier & ~dropout, dropout=dropout, min_range=cfg.min_range,
                      max_range=cfg.max_range)

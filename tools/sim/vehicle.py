@@ -1,6 +1,6 @@
 """Rigid-body multirotor dynamics for the simulator, and the flown trajectory (truth).
 
-Frames and conventions (``shared/reference/MODEL.md``): world ``W`` NED (floor ``z = 0``, heights are
+Frames and conventions (``shared/MODEL.md``): world ``W`` NED (floor ``z = 0``, heights are
 negative z), body ``B`` FRD, Hamilton quaternions stored ``[x, y, z, w]``, ``R_WB`` maps body to world.
 
 State ``x`` (14 numbers): ``p_W`` (3, m), ``q_WB`` (4, xyzw), ``v_B`` (3, m/s, body-frame velocity),
@@ -12,13 +12,13 @@ Continuous dynamics::
 
     p_W'     = R_WB v_B
     q_WB'    = 1/2 q_WB (x) [omega_B; 0]
-    v_B'     = v_B x omega_B + R_WB^T g_W + a_B          (MODEL.md, with a_B the specific force)
+    v_B'     = v_B x omega_B + R_WB^T g_W + a_B          (shared/MODEL.md, with a_B the specific force)
     a_B      = [-(mu/m) v_x, -(mu/m) v_y, -f]            (rotor drag on body x, y; thrust along -z)
     omega_B' = clip((omega_cmd_B - omega_B) / tau_rate, +-alpha_max)   (first-order rate loop)
     f'       = (f_cmd - f) / tau_thrust                    (motor lag)
 
 ``a_B`` is exactly what a perfect accelerometer reads (specific force): ``[0, 0, -g]`` at hover,
-and ``v_B'`` above is MODEL.md's ``v_B x w + R^T g - D v_B + [0, 0, a_z]`` with ``a_z = -f``.
+and ``v_B'`` above is shared/MODEL.md's ``v_B x w + R^T g - D v_B + [0, 0, a_z]`` with ``a_z = -f``.
 Integration is classic RK4 at a fixed internal rate (1 kHz default) in a numba kernel, the
 quaternion renormalised after every step. There is no ground contact model: a vehicle "on its
 landing gear" is one held at rest by thrust = weight.

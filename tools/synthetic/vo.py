@@ -14,14 +14,32 @@ Also: the true relative state (p_NB, R_NB) of the truth against the same keyfram
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
+import msgspec
 import numpy as np
 
+from shared.config import NonNeg, Pos
 from shared.geometry import euler_zyx_from_rot, rot_z, se3, se3_exp, se3_inv, so3_log
-from frontend.config import SyntheticVoConfig
 from frontend.mekf.filter import VoMeasurement
 
-__all__ = ["SyntheticVo", "draw_vo", "node_frames", "relative_truth"]
+Vec6 = Annotated[list[float], msgspec.Meta(min_length=6, max_length=6)]
+
+__all__ = ["SyntheticVoConfig", "SyntheticVo", "draw_vo", "node_frames", "relative_truth"]
+
+
+class SyntheticVoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """VO results drawn from the truth (``--vo synthetic``): ``T_meas = T_true Exp(n)``, n ~ N(0, cov)."""
+
+    std: Vec6 = msgspec.field(default_factory=lambda: [0.005, 0.005, 0.005, 0.01, 0.01, 0.01])  # [rad x3, m x3]
+    delay_min_s: NonNeg = 0.05
+    delay_max_s: NonNeg = 0.15
+    keyframe_dist_m: Pos = 0.25
+    keyframe_angle_rad: Pos = 0.15
+
+    def __post_init__(self) -> None:
+        if self.delay_max_s < self.delay_min_s:
+            raise ValueError("synthetic_vo.delay_max_s must be >= delay_min_s")
 
 
 @dataclass

@@ -1,16 +1,17 @@
-"""The front end run offline over a recording (``relnav run``): sensor messages and VO results in
-arrival order through the relative MEKF, the edges chained into a global trajectory.
+"""The whole system offline over a recording (``relnav run``): sensor messages and VO results in
+arrival order through the front end, every Edge and Keyframe on to a back end in the same process,
+the edges chained into a global trajectory, and one :class:`RunOutput` for the outputs.
 
 - ``vo="real"`` (default): the images go through the keyframe VO inside
   :class:`frontend.frontend.FrontEnd` (inline, ``threaded=False``: deterministic, each VO result
   released ``vo_delay_s`` after its image); with ``backend=True`` every Edge and Keyframe goes on
-  to a :class:`backend.service.BackEnd` (synchronous iSAM2, place recognition optional) in the
-  same process. Truth is optional (no truth.csv: node 0 at the W origin, yaw 0, the down of
-  node 0 from the first sonar range).
-- ``vo="synthetic"``: the VO is :mod:`frontend.synthetic_vo` drawn from the truth beside the bag
-  (the images' time stamps are used, their pixels are not); needs truth.csv.
+  to a :class:`backend.service.BackEnd` (synchronous iSAM2, place recognition optional). Truth is
+  optional (no truth.csv: node 0 at the W origin, yaw 0, the down of node 0 from the first sonar
+  range).
+- ``vo="synthetic"``: the VO is :mod:`tools.synthetic.vo` drawn from the truth beside the bag (the
+  images' time stamps are used, their pixels are not); needs truth.csv.
 
-No file I/O here except reading the recording; :mod:`tools.run` writes the outputs.
+No file I/O here except reading the recording; :mod:`tools.outputs` writes the files.
 """
 
 from __future__ import annotations
@@ -18,53 +19,67 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
-
-import numpy as np
+from typing import TYPE_CHECKING, Literal
 
 import msgspec
+import numpy as np
 
+from backend.config import BackendConfig
 from shared.config import VehicleConfig
 from shared.geometry import quat_slerp, quat_to_rot, quat_to_rot_batch, se3
 from shared.messages import Edge, ImuSample, Keyframe, RgbdFrame, SonarSample
 from frontend.config import FrontendConfig
 from frontend.mekf.filter import RelativeMekf
 from frontend.mekf.global_chain import GlobalChain
-from frontend.synthetic_vo import draw_vo
-from frontend.vo_config import VoConfig
+from frontend.mekf.recorder import FilterRecord, FilterRecorder
+from frontend.mekf.state import XP, XQ
+from tools.synthetic.vo import SyntheticVoConfig, draw_vo, node_frames
 
-__all__ = ["RunConfig", "RunOutput", "interp_poses", "start_pose", "run_recording", "run_messages",
-           "run_frontend", "vo_statistics", "optimized_graph", "node_poses"]
+if TYPE_CHECKING:
+    from backend.service import BackEnd
+
+__all__ = ["RunConfig", "RunOutput", "collect_output", "interp_poses", "start_pose", "run_recording",
+           "replay_filter", "replay_frontend", "vo_statistics", "node_poses"]
 
 
 class RunConfig(FrontendConfig):
-    """The ``--config FILE`` of ``relnav run``: ``[filter]``, ``[synthetic_vo]`` (``--vo synthetic``)
-    and ``[vo]`` (the keyframe VO, :class:`frontend.vo_config.VoConfig`), plus ``vo_delay_s``, the
-    time after its image at which an inline VO result reaches the filter (``--vo real``)."""
+    """The ``--config FILE`` of ``relnav run``: the front end's tree (``[filter]``, ``[vo]``,
+    ``vo_delay_s``) plus ``[synthetic_vo]`` (``--vo synthetic``) and ``[backend]``
+    (:class:`backend.config.BackendConfig`). Saved as ``config.toml`` with every run."""
 
-    vo: VoConfig = msgspec.field(default_factory=VoConfig)
-    vo_delay_s: Annotated[float, msgspec.Meta(ge=0.0)] = 0.1
+    synthetic_vo: SyntheticVoConfig = msgspec.field(default_factory=SyntheticVoConfig)
+    backend: BackendConfig = msgspec.field(default_factory=BackendConfig)
+
+    def frontend(self) -> FrontendConfig:
+        """The front end's part of the tree."""
+        return FrontendConfig(filter=self.filter, vo=self.vo, vo_delay_s=self.vo_delay_s)
 
 
 @dataclass
 class RunOutput:
-    t: np.ndarray  # (T,) filter output times (every IMU sample)
-    node: np.ndarray  # (T,) current node id
-    x: np.ndarray  # (T, nx) state vectors (frontend.mekf.state layout)
-    P: np.ndarray  # (T, n, n) MODEL.md error-state covariance (14 or 20)
-    node_id: np.ndarray  # (K,)
-    node_t: np.ndarray  # (K,) image time of each node's keyframe (node 0: filter start)
+    """Everything a run produced, for the output files and the evaluation (:mod:`tools.evaluate`).
+
+    Per filter output (T rows, every IMU sample): ``t`` (s), ``node`` (the node each state is in),
+    ``x`` (true-state vectors, :mod:`frontend.mekf.state` layout), ``P`` (shared/MODEL.md's error-state
+    covariance, 14x14 or 20x20), ``P_global_pos`` (3x3 covariance of the chained global position
+    from the filter's consider states, None without them). Per node (K): ``node_id``, ``node_t``
+    (image time of its keyframe; node 0: the filter start)."""
+
+    t: np.ndarray
+    node: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
+    node_id: np.ndarray
+    node_t: np.ndarray
     edges: list[Edge]
-    T_WN0: np.ndarray  # node 0's global pose used for the chain
+    T_WN0: np.ndarray  # node 0's global pose (4x4) used for the chain
+    config: FrontendConfig
+    vo: Literal["real", "synthetic"]
+    n_vo: int  # VO results made (real) or drawn (synthetic)
     counts: dict = field(default_factory=dict)
-    vo_keyframe_T_WB: np.ndarray | None = None  # true body poses at the keyframes (synthetic VO)
-    n_vo: int = 0
-    P_global_pos: np.ndarray | None = None  # (T, 3, 3) from the filter's global consider states
-    config: FrontendConfig | None = None  # the effective configuration
-    vo: str = "synthetic"  # which VO produced the results
+    P_global_pos: np.ndarray | None = None
     vo_stats: dict | None = None  # real VO: see vo_statistics
-    backend: object | None = None  # the BackEnd that received every Edge and Keyframe (or None)
-    keyframe_t: np.ndarray | None = None  # image times of the VO keyframes the filter used (= node_t[1:])
+    backend: "BackEnd | None" = None  # the back end that received every Edge and Keyframe
 
     def global_poses(self) -> tuple[np.ndarray, np.ndarray, GlobalChain]:
         """Chained global body poses ``T_WN(node) T_NB`` (T, 4, 4) and 3x3 position covariances."""
@@ -74,11 +89,40 @@ class RunOutput:
         T = np.empty((self.t.size, 4, 4))
         C = np.empty((self.t.size, 3, 3))
         for i, (j, x, P) in enumerate(zip(self.node, self.x, self.P)):
-            T[i] = chain.vehicle_pose(int(j), se3(quat_to_rot(x[3:7]), x[0:3]))
-            C[i] = chain.position_cov(int(j), x[0:3], P[0:3, 0:3])
+            T[i] = chain.vehicle_pose(int(j), se3(quat_to_rot(x[XQ]), x[XP]))
+            C[i] = chain.position_cov(int(j), x[XP], P[0:3, 0:3])
         if self.P_global_pos is not None:
             C = self.P_global_pos
         return T, C, chain
+
+
+def _global_position_covs(f: RelativeMekf, rec: FilterRecord, edges: list[Edge], yaw0: float) -> np.ndarray | None:
+    """(T, 3, 3) covariances of the chained global position from the filter's consider states
+    (None without them, or when the record holds only shared/MODEL.md's block); ``yaw0``: node 0's global yaw."""
+    if not f.n_consider or rec.P.shape[1] != f.n:
+        return None
+    yaw = {0: yaw0}
+    for e in edges:
+        yaw[e.to_node] = yaw[e.from_node] + e.yaw
+    return np.array([f.global_position_cov(P, yaw[int(j)], x[XP]) for j, x, P in zip(rec.node, rec.x, rec.P)])
+
+
+def collect_output(rec: FilterRecord, f: RelativeMekf, edges: list[Edge], T_WN0: np.ndarray | None, counts: dict,
+                   config: FrontendConfig, vo: Literal["real", "synthetic"], n_vo: int, **extra) -> RunOutput:
+    """The one place a :class:`RunOutput` is assembled: the record cut to shared/MODEL.md's covariance
+    block, the global-position covariances from the consider states, and node 0's pose (default:
+    the W origin, yaw 0, at node 0's down coordinate as the filter knew it)."""
+    if rec.t.size == 0:
+        raise ValueError("the recording has no usable IMU sample (the filter never started)")
+    if T_WN0 is None:
+        in0 = np.flatnonzero(rec.node == 0)
+        T_WN0 = se3(np.eye(3), [0.0, 0.0, float(rec.x[in0[-1], -1]) if in0.size else 0.0])
+    nm = f.n_model
+    yaw0 = float(np.arctan2(T_WN0[1, 0], T_WN0[0, 0]))
+    return RunOutput(t=rec.t, node=rec.node, x=rec.x, P=np.ascontiguousarray(rec.P[:, :nm, :nm]),
+                     node_id=rec.node_id, node_t=rec.node_t, edges=list(edges), T_WN0=np.asarray(T_WN0, float),
+                     config=config, vo=vo, n_vo=int(n_vo), counts=counts,
+                     P_global_pos=_global_position_covs(f, rec, edges, yaw0), **extra)
 
 
 def interp_poses(t_truth, p_W, q_WB_xyzw, t) -> np.ndarray:
@@ -94,35 +138,22 @@ def interp_poses(t_truth, p_W, q_WB_xyzw, t) -> np.ndarray:
 
 def _sampled_initial_state(truth, t0, T_WN0, cfg, vehicle, rng):
     from shared.geometry import quat_from_rot, so3_exp
-    from frontend.mekf.state import make_state
+    from frontend.mekf.state import EBA, EBG, ETH, EV, NE_BASE, make_state
 
-    P0 = RelativeMekf(cfg.filter, vehicle).P[:14, :14]
-    e = np.linalg.cholesky(P0) @ rng.normal(size=14)
+    P0 = RelativeMekf(cfg.filter, vehicle).P[:NE_BASE, :NE_BASE]
+    e = np.linalg.cholesky(P0) @ rng.normal(size=NE_BASE)
     T0 = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], [t0])[0]
     R_rel = T_WN0[:3, :3].T @ T0[:3, :3]
     i = int(np.clip(np.searchsorted(truth["t"], t0), 0, truth["t"].size - 1))
     ext = {}
     if cfg.filter.use_extrinsics:
         ext = dict(q_BC_xyzw=vehicle.camera.q_BC_xyzw, p_BC=vehicle.camera.p_BC)
-    return make_state(q_NB_xyzw=quat_from_rot(R_rel @ so3_exp(-e[3:6])), v_B=truth["v_B"][i] - e[6:9],
-                      b_g=truth["b_g"][i] - e[9:12], b_a=truth["b_a"][i][:2] - e[12:14], **ext)
-
-
-def _global_position_covs(f: RelativeMekf, rec: list, edges: list[Edge], psi0: float) -> np.ndarray | None:
-    """(T, 3, 3) covariances of the chained global position from the filter's consider states
-    (None without them); ``psi0``: node 0's global yaw."""
-    if not f.n_consider:
-        return None
-    yaw = {0: psi0}
-    for e in edges:
-        yaw[e.to_node] = yaw[e.from_node] + e.yaw
-    return np.array([f.global_position_cov(r[3], yaw[r[1]], r[2][0:3]) for r in rec])
+    return make_state(q_NB_xyzw=quat_from_rot(R_rel @ so3_exp(-e[ETH])), v_B=truth["v_B"][i] - e[EV],
+                      b_g=truth["b_g"][i] - e[EBG], b_a=truth["b_a"][i][:2] - e[EBA], **ext)
 
 
 def start_pose(truth: dict, t0: float) -> np.ndarray:
     """Node 0 in W (4x4): the true body pose at ``t0`` with roll and pitch removed (the known start)."""
-    from frontend.synthetic_vo import node_frames
-
     T0 = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], [t0])[0]
     return node_frames(T0, np.zeros((0, 4, 4)))[0]
 
@@ -144,9 +175,8 @@ def vo_statistics(counts: dict, n_frames: int, n_nodes: int) -> dict:
             "nodes": int(n_nodes), "failures": failures}
 
 
-def run_frontend(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_cfg: VoConfig | None = None, *,
-                 T_WN0: np.ndarray | None = None, backend=None, vo_delay_s: float = 0.1, progress=None,
-                 x0=None, keyframe_images: bool | None = None) -> RunOutput:
+def replay_frontend(messages, vehicle: VehicleConfig, cfg: FrontendConfig, *, T_WN0: np.ndarray | None = None,
+                    backend=None, progress=None, x0=None, keyframe_images: bool | None = None) -> RunOutput:
     """The real front end (:class:`frontend.frontend.FrontEnd`, inline VO, deterministic) over
     ``messages`` (ImuSample / SonarSample / RgbdFrame in arrival order; anything else is counted
     as ``unexpected_message``). Every Edge and Keyframe it emits is handed to ``backend``
@@ -160,14 +190,9 @@ def run_frontend(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_cfg: 
 
     if keyframe_images is None:
         keyframe_images = backend is not None
-    fe = FrontEnd(vehicle, cfg, vo_cfg, threaded=False, vo_delay_s=vo_delay_s, keyframe_images=keyframe_images)
-    f = fe.mekf
-    if x0 is not None:
-        f.set_initial_state(x0)
-    if T_WN0 is not None:
-        f.psi_WN = float(np.arctan2(T_WN0[1, 0], T_WN0[0, 0]))
-    psi0 = f.psi_WN
-    f.record = []
+    recorder = FilterRecorder()
+    fe = FrontEnd(vehicle, cfg, threaded=False, keyframe_images=keyframe_images, T_WN0=T_WN0, x0=x0,
+                  recorder=recorder)
     edges: list[Edge] = []
     n_frames = 0
 
@@ -185,41 +210,10 @@ def run_frontend(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_cfg: 
         if progress is not None and isinstance(msg, ImuSample):
             progress(msg.t)
     take(fe.finish())
-    f.flush()
-    take(fe._new_nodes())  # edges of keyframes applied by the last flush (none in practice)
-    rec = f.record
-    f.record = None
-    if not rec:
-        raise ValueError("the recording has no usable IMU sample (the filter never started)")
-    nm = f.n_model
-    if T_WN0 is None:
-        d0 = next((float(r[2][-1]) for r in reversed(rec) if r[1] == 0), 0.0)
-        T_WN0 = se3(np.eye(3), [0.0, 0.0, d0])
-    counts = {**fe.all_counts(), "sonar": f.sonar_counts.tolist(), "accel": f.accel_counts.tolist()}
-    node_t = np.array([n.t for n in f.nodes])
-    return RunOutput(
-        P_global_pos=_global_position_covs(f, rec, edges, psi0),
-        t=np.array([r[0] for r in rec]), node=np.array([r[1] for r in rec], dtype=np.int64),
-        x=np.array([r[2] for r in rec]), P=np.array([r[3][:nm, :nm] for r in rec]),
-        node_id=np.array([n.node for n in f.nodes], dtype=np.int64), node_t=node_t,
-        edges=edges, T_WN0=T_WN0, counts=counts, n_vo=int(counts.get("vo.ok", 0)), vo="real",
-        vo_stats=vo_statistics(counts, n_frames, len(edges)), backend=backend, keyframe_t=node_t[1:])
-
-
-def optimized_graph(backend):
-    """The back end's map as one :class:`backend.graph.PoseGraph`: odometry plus the loop closures
-    it accepted, optimised in batch (node 0 at the identity). None without edges."""
-    from backend.graph import PoseGraph
-
-    if backend is None or not backend.edges:
-        return None
-    pg = PoseGraph()
-    for e in backend.edges:
-        pg.add_edge(e)
-    for lc in backend.in_graph.values():
-        pg.add_loop_closure(lc)
-    pg.optimize()
-    return pg
+    counts = fe.all_counts()
+    return collect_output(recorder.arrays(), fe.mekf, edges, T_WN0, counts, cfg, "real",
+                          int(counts.get("vo.ok", 0)), vo_stats=vo_statistics(counts, n_frames, len(edges)),
+                          backend=backend)
 
 
 def node_poses(pg, T_WN0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -228,16 +222,15 @@ def node_poses(pg, T_WN0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return nodes, np.array([T_WN0 @ pg.T_WN(int(n)) for n in nodes]).reshape(-1, 4, 4)
 
 
-def run_messages(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_events, T_WN0=None,
-                 progress=None, x0=None) -> RunOutput:
-    """Run the filter over time-ordered sensor ``messages`` merged with ``vo_events``
-    (``(arrival_time, VoMeasurement)``, sorted). ``progress(t)`` is called with the IMU time. ``x0``:
-    initial state (default: level from the first accelerometer sample, at rest, zero biases)."""
-    f = RelativeMekf(cfg.filter, vehicle, x0=x0)
-    if T_WN0 is not None:
-        f.psi_WN = float(np.arctan2(T_WN0[1, 0], T_WN0[0, 0]))
-    psi0 = f.psi_WN
-    f.record = []
+def replay_filter(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_events, T_WN0=None,
+                  progress=None, x0=None) -> RunOutput:
+    """The filter alone over time-ordered sensor ``messages`` merged with ``vo_events``
+    (``(arrival_time, VoMeasurement)``, sorted: a VO running elsewhere, e.g. drawn from the truth).
+    ``progress(t)`` is called with the IMU time. ``x0``: initial state (default: level from the
+    first accelerometer sample, at rest, zero biases)."""
+    recorder = FilterRecorder()
+    yaw0 = 0.0 if T_WN0 is None else float(np.arctan2(T_WN0[1, 0], T_WN0[0, 0]))
+    f = RelativeMekf(cfg.filter, vehicle, x0=x0, yaw_WN0=yaw0, recorder=recorder)
     vo_i = 0
     edges: list[Edge] = []
     for msg in messages:
@@ -253,19 +246,8 @@ def run_messages(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_event
             f.on_sonar(msg)
     f.flush()
     edges += f.pop_edges()
-    rec = f.record
-    f.record = None
-    nm = f.n_model
-    if T_WN0 is None:
-        T_WN0 = se3(np.eye(3), [0.0, 0.0, f.d_node if f.d_node is not None else 0.0])
-    Cg = _global_position_covs(f, rec, edges, psi0)
-    return RunOutput(
-        P_global_pos=Cg,
-        t=np.array([r[0] for r in rec]), node=np.array([r[1] for r in rec], dtype=np.int64),
-        x=np.array([r[2] for r in rec]), P=np.array([r[3][:nm, :nm] for r in rec]),
-        node_id=np.array([n.node for n in f.nodes], dtype=np.int64), node_t=np.array([n.t for n in f.nodes]),
-        edges=edges, T_WN0=T_WN0, counts={**dict(f.counts), "sonar": f.sonar_counts.tolist(),
-                                          "accel": f.accel_counts.tolist()}, n_vo=vo_i)
+    counts = {**dict(f.counts), "sonar": f.sonar_counts.tolist(), "accel": f.accel_counts.tolist()}
+    return collect_output(recorder.arrays(), f, edges, T_WN0, counts, cfg, "synthetic", vo_i)
 
 
 def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo: str = "synthetic",
@@ -275,11 +257,12 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     """Run over a recording directory (a rosbag2 bag + ``vehicle.toml``, ``truth.csv`` optional).
     Returns ``(output, truth or None, vehicle)``.
 
-    ``vo="real"`` (the CLI's default; this function keeps ``"synthetic"`` as its default for the
-    existing callers): the keyframe VO on the images (``cfg.vo`` and ``cfg.vo_delay_s`` when ``cfg``
-    is a :class:`RunConfig`); ``backend=True`` also runs the back end (synchronous optimiser;
+    ``cfg``: a :class:`RunConfig` (a plain :class:`frontend.config.FrontendConfig` takes the
+    defaults of the other sections). ``vo="real"`` (the CLI's default; this function keeps
+    ``"synthetic"`` as its default for the existing callers): the keyframe VO on the images;
+    ``backend=True`` also runs the back end (synchronous optimiser, ``cfg.backend``;
     ``place_recognition=True`` searches keyframes for loop closures), available as
-    ``output.backend``. ``vo="synthetic"``: VO drawn from the truth with ``seed``.
+    ``output.backend``. ``vo="synthetic"``: VO drawn from the truth with ``seed`` (``cfg.synthetic_vo``).
     ``edit_messages(iterable) -> iterable``: applied to the recording's message stream before the
     run (tests inject bad frames with it).
 
@@ -298,6 +281,8 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     if init not in ("accel", "truth-sampled"):
         raise ValueError(f"init must be 'accel' or 'truth-sampled', got {init!r}")
     input_dir = Path(input_dir)
+    if not isinstance(cfg, RunConfig):
+        cfg = RunConfig(filter=cfg.filter, vo=cfg.vo, vo_delay_s=cfg.vo_delay_s)
     if global_covariance and cfg.filter.keyframe_clone and not cfg.filter.global_covariance:
         cfg = msgspec.structs.replace(cfg, filter=msgspec.structs.replace(cfg.filter, global_covariance=True))
     vehicle = read_vehicle(input_dir)
@@ -355,9 +340,8 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
                     from backend.place_recognition import PlaceRecognizer
 
                     pr = PlaceRecognizer()
-                be = BackEnd(optimizer=SyncOptimizer(), place_recognizer=pr)
-            out = run_frontend(all_msgs, vehicle, cfg, getattr(cfg, "vo", None), T_WN0=T_WN0, backend=be,
-                               vo_delay_s=getattr(cfg, "vo_delay_s", 0.1), progress=cb, x0=x0)
+                be = BackEnd(optimizer=SyncOptimizer(), cfg=cfg.backend, place_recognizer=pr)
+            out = replay_frontend(all_msgs, vehicle, cfg.frontend(), T_WN0=T_WN0, backend=be, progress=cb, x0=x0)
         else:
             msgs = []
             img_t = []
@@ -371,9 +355,7 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
             T_WB_img = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], img_t)
             svo = draw_vo(img_t, T_WB_img, vehicle.camera.T_BC, cfg.synthetic_vo, rng)
             vo_events = sorted(zip(svo.arrivals.tolist(), svo.results), key=lambda e: e[0])
-            out = run_messages(msgs, vehicle, cfg, vo_events, T_WN0=T_WN0, progress=cb, x0=x0)
-            out.vo_keyframe_T_WB = svo.keyframe_T_WB
-            out.keyframe_t = svo.keyframe_t
+            out = replay_filter(msgs, vehicle, cfg.frontend(), vo_events, T_WN0=T_WN0, progress=cb, x0=x0)
     finally:
         if bar is not None:
             bar.close()

@@ -1,10 +1,10 @@
 """A self-contained simulation of the filter's own model, for tests and benchmarks (no rendering).
 
-A multirotor obeying exactly the dynamics of MODEL.md (body velocity with rotor drag, thrust along
+A multirotor obeying exactly the dynamics of shared/MODEL.md (body velocity with rotor drag, thrust along
 body z) flies a smooth random velocity/yaw profile under a simple attitude controller; the sensors
 are those the filter models: gyro with bias random walk, accelerometer (x/y rotor drag plus bias,
 z specific force), sonar range along body z over a flat floor, and images at which
-:mod:`frontend.synthetic_vo` draws VO results. Truth is kept on a fine grid (``dt_sub``).
+:mod:`tools.synthetic.vo` draws VO results. Truth is kept on a fine grid (``dt_sub``).
 """
 
 from __future__ import annotations
@@ -143,15 +143,15 @@ def initial_state(flight: Flight, P0: np.ndarray, rng: np.random.Generator | Non
     """Filter x0 = the truth at t=0 in node 0 (yaw 0), perturbed by a draw from P0 on attitude
     (roll/pitch), velocity and biases (``rng`` None: no perturbation); with ``camera`` (a
     CameraConfig) the true extrinsics are included."""
-    from frontend.mekf.state import make_state
+    from frontend.mekf.state import EBA, EBG, ETH, EV, NE_BASE, make_state
 
     R_rel = rot_z(-np.arctan2(flight.R_WB[0, 1, 0], flight.R_WB[0, 0, 0])) @ flight.R_WB[0]
-    P0 = P0[:14, :14]
-    e = np.zeros(14) if rng is None else np.linalg.cholesky(P0) @ rng.normal(size=14)
+    P0 = P0[:NE_BASE, :NE_BASE]
+    e = np.zeros(NE_BASE) if rng is None else np.linalg.cholesky(P0) @ rng.normal(size=NE_BASE)
     e[0:3] = 0.0
-    R_hat = R_rel @ so3_exp(-e[3:6])
-    return make_state(q_NB_xyzw=quat_from_rot(R_hat), v_B=flight.v_B[0] - e[6:9],
-                      b_g=flight.b_g[0] - e[9:12], b_a=flight.b_a[0] - e[12:14],
+    R_hat = R_rel @ so3_exp(-e[ETH])
+    return make_state(q_NB_xyzw=quat_from_rot(R_hat), v_B=flight.v_B[0] - e[EV],
+                      b_g=flight.b_g[0] - e[EBG], b_a=flight.b_a[0] - e[EBA],
                       q_BC_xyzw=None if camera is None else camera.q_BC_xyzw,
                       p_BC=None if camera is None else camera.p_BC)
 
@@ -159,13 +159,11 @@ def initial_state(flight: Flight, P0: np.ndarray, rng: np.random.Generator | Non
 __all__ += ["initial_state"]
 
 
-def run_filter(filt, events, record: bool = True):
-    """Feed merged events to a RelativeMekf; with ``record`` return the real-time output after
-    every IMU sample ``(t, node, x, P)`` and the edges."""
+def run_filter(filt, events) -> list:
+    """Feed merged events to a RelativeMekf; returns the edges (the real-time outputs go to the
+    filter's recorder, if it has one)."""
     from shared.messages import ImuSample, SonarSample
 
-    if record:
-        filt.record = []
     edges = []
     on_imu, on_sonar, on_vo = filt.on_imu, filt.on_sonar, filt.on_vo
     for _, _, msg in events:
@@ -178,11 +176,7 @@ def run_filter(filt, events, record: bool = True):
             edges += filt.pop_edges()
     filt.flush()
     edges += filt.pop_edges()
-    if not record:
-        return edges
-    rec, filt.record = filt.record, None
-    return (np.array([r[0] for r in rec]), np.array([r[1] for r in rec]), np.array([r[2] for r in rec]),
-            np.array([r[3] for r in rec]), edges)
+    return edges
 
 
 __all__ += ["run_filter"]

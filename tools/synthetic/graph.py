@@ -1,4 +1,4 @@
-"""Synthetic flights for the back end's tests and benchmarks (until the front end emits real edges).
+"""Synthetic keyframe pose graphs for the back end's tests and benchmarks.
 
 A truth trajectory of gravity-aligned keyframe poses ``[x, y, z, yaw]`` in W, odometry edges drawn
 from their own 4x4 covariances (the front end's noise model: additive on x, y, z in the from-node
@@ -9,15 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from backend.graph import compose4
-from shared.geometry import rot_z
+from shared.pose4 import compose as compose4, relative as relative4, wrap
 from shared.messages import Edge, LoopClosure
 
-__all__ = ["loop_trajectory", "relative4", "noisy_edges", "loop_closures", "dead_reckon", "wrap"]
-
-
-def wrap(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+__all__ = ["loop_trajectory", "noisy_edges", "loop_closures", "dead_reckon"]
 
 
 def loop_trajectory(n: int, radius: float = 4.0, laps: float = 3.0, height: float = -1.5) -> np.ndarray:
@@ -27,12 +22,6 @@ def loop_trajectory(n: int, radius: float = 4.0, laps: float = 3.0, height: floa
     x, y = radius * np.cos(th), radius * np.sin(th)
     z = np.full(n, height) + 0.1 * np.sin(3 * th)
     return np.column_stack([x, y, z, wrap(th + np.pi / 2)])
-
-
-def relative4(a, b) -> np.ndarray:
-    """``a^-1 (+) b`` for 4-DoF poses: b's position and yaw in a's frame."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    return np.concatenate([rot_z(a[3]).T @ (b[:3] - a[:3]), [wrap(b[3] - a[3])]])
 
 
 def _cov(sig_xy: float, sig_z: float, sig_yaw: float) -> np.ndarray:
