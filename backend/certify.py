@@ -1,0 +1,605 @@
+"""Certificates of global optimality for pose graphs, after SE-Sync (Rosen, Carlone, Bandeira and
+Leonard, "SE-Sync: a certifiably correct algorithm for synchronization over the special Euclidean
+group", IJRR 2019; equation numbers below are those of its technical report, arXiv:1612.07386, which
+the SE-Sync reference code cites).
+
+What is certified
+-----------------
+SE-Sync's maximum-likelihood problem (report, Problem 1 / eq. 10), the *isotropic twin* of the graph::
+
+    f(t, R) = sum_e kappa_e ||R_j - R_i R~_e||_F^2 + tau_e ||t_j - t_i - R_i t~_e||_2^2,
+              over R_i in SO(d), t_i in R^d, one term per edge e = (i, j).
+
+Frames: ``(R_i, t_i)`` is pose ``i`` in the world frame (``T_wi``); ``(R~_e, t~_e)`` the measured pose of
+``j`` in ``i``'s frame (``T_i^-1 T_j``), as in g2o. Weights (SE-Sync's g2o reader, the benchmark README):
+``tau = d / tr(inv(I_tt))`` [1/length^2] and, in 3D, ``kappa = 3 / (2 tr(inv(I_RR)))`` [1/rad^2], with
+``I_tt``, ``I_RR`` the translation and rotation blocks of the edge's information matrix; in 2D
+``kappa = I_thth`` (``= d / (2 tr(Sigma_R))`` with ``Sigma_R = 1 / I_thth``). GTSAM's objective
+``0.5 sum ||Log(T~^-1 T_i^-1 T_j)||^2_I`` with the file's full information is a re-weighting of ``f``
+(geodesic instead of chordal rotation error, anisotropic weights): its optimum is close to ``f``'s but
+is not what the certificate is about. The certificate says: *the SE-Sync optimum reached from the
+given poses is the global minimum of f* (within the reported bound).
+
+Translations eliminated (report, Sec. 4.1): with ``X = [t R]``, ``f = tr(M X^T X)`` (eq. 18),
+``M = [[L(W^tau), V], [V^T, L(G^rho) + Sigma]]``: ``L(W^tau)`` the translation-weighted graph Laplacian,
+``L(G^rho)`` the rotational connection Laplacian (eq. 14; blocks ``kappa I`` on the diagonal,
+``-kappa R~_e`` at ``(i, j)``), ``V`` the translational data matrix (``+tau t~^T`` at ``(i, i)``,
+``-tau t~^T`` at ``(j, i)``), ``Sigma = BlockDiag(sum_{e out of i} tau t~ t~^T)``. Minimising over ``t``
+(``t = -R V^T L(W^tau)^+``) leaves ``F(R) = tr(Q R^T R)`` with (eq. 24)::
+
+    Q = L(G^rho) + Sigma - V^T L(W^tau)^+ V         (dn x dn, d x d blocks).
+
+Certificate (report, Sec. 4.2-4.3, Theorem 7 and eq. 119): at a first-order critical point ``R`` of
+``F`` over ``SO(d)^n`` the Lagrange multipliers of the constraints ``R_i^T R_i = I`` are::
+
+    Lambda = SymBlockDiag(Q R^T R),   Lambda_i = Sym((Q R^T)_i R_i),
+
+and ``S = Q - Lambda`` satisfies ``S R^T = 0`` (the Riemannian gradient is ``2 R S``). If ``S`` is
+positive semidefinite, ``R`` is a global minimiser of the semidefinite relaxation and hence of ``F``
+(and ``(t(R), R)`` of ``f``). For *any* ``R``, ``tr(Lambda) + dn min(lambda_min(S), 0)`` is a lower bound on
+the optimum (Lagrangian duality: ``f(R') = tr(S R'^T R') + tr(Lambda)`` for every feasible ``R'``), and
+``tr(Lambda) = F(R)``, so ``dn max(-lambda_min(S), 0)`` bounds the suboptimality of ``R``.
+``lambda_min(S)`` is computed by a sparse eigensolver (scipy ``eigsh`` in shift-invert mode, the
+inverse applied through the sparse matrix ``[[L_red, V_red], [V_red^T, C - Lambda - sigma I]]`` whose
+Schur complement is ``S - sigma I``) and is accepted as nonnegative when above ``-eta * scale``, with
+``scale = max_i ||C_ii||_2`` (``C = L(G^rho) + Sigma``, the largest per-pose weight of the problem).
+
+Optimisation of ``f`` itself is GTSAM's: ``FrobeniusBetweenFactorPose3`` / ``Pose2`` has the error
+``vec(T_j - T_i T~_e)``, whose rotation and translation entries are exactly SE-Sync's residuals, so
+Levenberg-Marquardt on those factors (precisions ``2 kappa`` and ``2 tau``: GTSAM's error equals ``f``)
+minimises ``f`` on ``SE(d)^n``. Escape from a point that is not certified: re-initialise the
+rotations from GTSAM's Shonan averaging (Dellaert et al. 2020, itself a certifiable Riemannian
+staircase for the rotation part), recover the optimal translations, minimise ``f`` again, certify.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+__all__ = ["SESyncProblem", "problem_from_edges", "sesync_graph", "objective", "poses_to_arrays",
+           "arrays_to_values", "chordal_initialization", "recover_translations", "refine", "Certificate",
+           "certificate", "shonan_rotations", "certify", "CertifyResult", "ETA"]
+
+#: Relative tolerance: ``lambda_min(S) >= -ETA * scale`` is accepted as positive semidefinite.
+ETA = 1e-7
+
+
+class ProblemError(ValueError):
+    """A graph that has no SE-Sync problem (non-positive weights); the message names the edge."""
+
+
+@dataclass
+class SESyncProblem:
+    """SE-Sync's data for a pose graph: ``n`` poses (index ``k`` is vertex ``ids[k]``) and ``m`` edges
+    ``i[e] -> j[e]`` with measurements ``R[e]`` (d x d), ``t[e]`` (d) and weights ``kappa[e]``, ``tau[e]``."""
+
+    d: int
+    ids: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    kappa: np.ndarray
+    tau: np.ndarray
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+    @property
+    def m(self) -> int:
+        return len(self.i)
+
+    # ------------------------------------------------------------------ data matrices
+    def laplacian_factor(self):
+        """Sparse LU of the reduced translational Laplacian ``L(W^tau)`` (pose 0 removed)."""
+        if "L" not in self._cache:
+            n, w = self.n, self.tau
+            L = sp.coo_matrix((np.concatenate([w, w, -w, -w]),
+                               (np.concatenate([self.i, self.j, self.i, self.j]),
+                                np.concatenate([self.i, self.j, self.j, self.i]))), shape=(n, n)).tocsc()
+            self._cache["Lfull"] = L
+            self._cache["L"] = sla.splu(L[1:, 1:], permc_spec="MMD_AT_PLUS_A")
+        return self._cache["L"]
+
+    def V(self) -> sp.csr_matrix:
+        """Translational data matrix ``V`` (n x dn), report eq. 16."""
+        if "V" not in self._cache:
+            d, m = self.d, self.m
+            vals = (self.tau[:, None] * self.t)  # (m, d)
+            cols = (self.i[:, None] * d + np.arange(d)[None, :]).ravel()
+            rows_i = np.repeat(self.i, d)
+            rows_j = np.repeat(self.j, d)
+            self._cache["V"] = sp.csr_matrix(
+                (np.concatenate([vals.ravel(), -vals.ravel()]),
+                 (np.concatenate([rows_i, rows_j]), np.concatenate([cols, cols]))), shape=(self.n, d * self.n))
+            del m
+        return self._cache["V"]
+
+    def C(self) -> sp.csr_matrix:
+        """``L(G^rho) + Sigma`` (dn x dn): the rotation-rotation block of ``M`` (report eq. 18)."""
+        if "C" not in self._cache:
+            d, n = self.d, self.n
+            I = np.eye(d)
+            k = self.kappa[:, None, None]
+            tt = self.tau[:, None, None] * self.t[:, :, None] * self.t[:, None, :]
+            blocks = np.concatenate([k * I + tt, k * I, -k * self.R, -k * self.R.transpose(0, 2, 1)])
+            bi = np.concatenate([self.i, self.j, self.i, self.j])
+            bj = np.concatenate([self.i, self.j, self.j, self.i])
+            r = (bi[:, None, None] * d + np.arange(d)[None, :, None]).repeat(d, axis=2)
+            c = (bj[:, None, None] * d + np.arange(d)[None, None, :]).repeat(d, axis=1)
+            self._cache["C"] = sp.csr_matrix((blocks.ravel(), (r.ravel(), c.ravel())), shape=(d * n, d * n))
+        return self._cache["C"]
+
+    def scale(self) -> float:
+        """``max_i ||C_ii||_2``: the largest per-pose weight (the unit of the eigenvalue tolerance)."""
+        if "scale" not in self._cache:
+            d = self.d
+            diag = np.zeros((self.n, d, d))
+            tt = self.tau[:, None, None] * self.t[:, :, None] * self.t[:, None, :]
+            np.add.at(diag, self.i, self.kappa[:, None, None] * np.eye(d) + tt)
+            np.add.at(diag, self.j, self.kappa[:, None, None] * np.eye(d))
+            self._cache["scale"] = float(np.max(np.linalg.eigvalsh(diag)[:, -1]))
+        return self._cache["scale"]
+
+    def Q_product(self, X: np.ndarray) -> np.ndarray:
+        """``Q X`` for ``X`` of shape (dn,) or (dn, k) (report eq. 24, via the Laplacian factor)."""
+        V = self.V()
+        y = V @ X
+        z = np.zeros_like(y)
+        z[1:] = self.laplacian_factor().solve(np.asarray(y[1:]))
+        return self.C() @ X - V.T @ z
+
+
+def problem_from_edges(dim: int, edges, ids=None) -> SESyncProblem:
+    """SE-Sync's problem from g2o edges ``(i, j, measurement, information)`` (information in GTSAM's
+    tangent order: Pose3 ``[r, t]``, Pose2 ``[x, y, theta]``). ``ids``: the vertices (default: those of
+    the edges), sorted; pose index 0 (the smallest id) is the gauge."""
+    if ids is None:
+        ids = sorted({e[0] for e in edges} | {e[1] for e in edges})
+    ids = np.asarray(ids, dtype=np.int64)
+    index = {int(v): k for k, v in enumerate(ids)}
+    I = np.array([index[e[0]] for e in edges], dtype=np.int64)
+    J = np.array([index[e[1]] for e in edges], dtype=np.int64)
+    meas = np.array([e[2] for e in edges], dtype=float)
+    info = np.array([e[3] for e in edges], dtype=float)
+    if dim == 3:
+        R, t = meas[:, :3, :3], meas[:, :3, 3]
+        with np.errstate(all="ignore"):
+            tau = 3.0 / np.trace(np.linalg.inv(info[:, 3:, 3:]), axis1=1, axis2=2)
+            kappa = 3.0 / (2.0 * np.trace(np.linalg.inv(info[:, :3, :3]), axis1=1, axis2=2))
+    else:
+        c, s = np.cos(meas[:, 2]), np.sin(meas[:, 2])
+        R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+        t = meas[:, :2]
+        with np.errstate(all="ignore"):
+            tau = 2.0 / np.trace(np.linalg.inv(info[:, :2, :2]), axis1=1, axis2=2)
+        kappa = info[:, 2, 2].copy()
+    bad = ~(np.isfinite(tau) & np.isfinite(kappa) & (tau > 0) & (kappa > 0))
+    if np.any(bad):
+        e = int(np.argmax(bad))
+        raise ProblemError(f"edge {edges[e][0]}->{edges[e][1]}: its information gives no positive SE-Sync "
+                           f"weights (kappa={kappa[e]:.3g}, tau={tau[e]:.3g})")
+    return SESyncProblem(dim, ids, I, J, R, t, kappa, tau)
+
+
+# ---------------------------------------------------------------------------------------------
+# Objective, in numpy and as a GTSAM factor graph
+# ---------------------------------------------------------------------------------------------
+def objective(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> float:
+    """``f(t, R)`` (report eq. 10); ``R`` (n, r, d) with blocks in St(d, r) (``SO(d)`` when r = d),
+    ``t`` (n, r)."""
+    Ri = R[P.i]
+    Er = R[P.j] - Ri @ P.R
+    Et = t[P.j] - t[P.i] - np.einsum("ers,es->er", Ri, P.t)
+    return float(np.sum(P.kappa * np.sum(Er**2, axis=(1, 2))) + np.sum(P.tau * np.sum(Et**2, axis=1)))
+
+
+def euclidean_gradient(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(df/dR, df/dt)`` at ``(R, t)``: arrays shaped like ``R`` and ``t``."""
+    Ri = R[P.i]
+    Er = R[P.j] - Ri @ P.R
+    Et = t[P.j] - t[P.i] - np.einsum("ers,es->er", Ri, P.t)
+    k = 2.0 * P.kappa[:, None, None]
+    w = 2.0 * P.tau[:, None]
+    gR = np.zeros_like(R)
+    np.add.at(gR, P.j, k * Er)
+    np.add.at(gR, P.i, -k * Er @ P.R.transpose(0, 2, 1) - (w * Et)[:, :, None] * P.t[:, None, :])
+    gt = np.zeros_like(t)
+    np.add.at(gt, P.j, w * Et)
+    np.add.at(gt, P.i, -w * Et)
+    return gR, gt
+
+
+def _rot_mask(d: int) -> np.ndarray:
+    """Entries of GTSAM's column-major ``vec`` of a (d+1)x(d+1) pose matrix: 1 rotation, 2 translation,
+    0 the constant last row."""
+    M = np.zeros((d + 1, d + 1), dtype=int)
+    M[:d, :d] = 1
+    M[:d, d] = 2
+    return M.T.ravel()
+
+
+def sesync_graph(P: SESyncProblem) -> gtsam.NonlinearFactorGraph:
+    """SE-Sync's objective as GTSAM factors on the keys ``P.ids``: ``FrobeniusBetweenFactorPose{2,3}``,
+    error ``vec(T_j - T_i T~)``, precision ``2 kappa`` on its rotation entries and ``2 tau`` on its
+    translation entries, so that ``graph.error(values) = f`` (GTSAM's error is ``0.5 sum p r^2``)."""
+    mask = _rot_mask(P.d)
+    factor = gtsam.FrobeniusBetweenFactorPose3 if P.d == 3 else gtsam.FrobeniusBetweenFactorPose2
+    graph = gtsam.NonlinearFactorGraph()
+    for e in range(P.m):
+        prec = np.where(mask == 1, 2.0 * P.kappa[e], np.where(mask == 2, 2.0 * P.tau[e], 1.0))
+        T = _pose(P.d, P.R[e], P.t[e])
+        graph.add(factor(int(P.ids[P.i[e]]), int(P.ids[P.j[e]]), T, gtsam.noiseModel.Diagonal.Precisions(prec)))
+    return graph
+
+
+def _pose(d: int, R: np.ndarray, t: np.ndarray):
+    if d == 3:
+        return gtsam.Pose3(gtsam.Rot3(R), np.asarray(t, float))
+    return gtsam.Pose2(float(t[0]), float(t[1]), float(np.arctan2(R[1, 0], R[0, 0])))
+
+
+def poses_to_arrays(P: SESyncProblem, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """``(R (n, d, d), t (n, d))`` of the poses ``P.ids`` in ``values``."""
+    if P.d == 3:
+        T = np.array([values.atPose3(int(k)).matrix() for k in P.ids])
+        return T[:, :3, :3].copy(), T[:, :3, 3].copy()
+    xyt = np.array([[p.x(), p.y(), p.theta()] for p in (values.atPose2(int(k)) for k in P.ids)])
+    c, s = np.cos(xyt[:, 2]), np.sin(xyt[:, 2])
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2), xyt[:, :2].copy()
+
+
+def arrays_to_values(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> gtsam.Values:
+    values = gtsam.Values()
+    for k, key in enumerate(P.ids):
+        values.insert(int(key), _pose(P.d, R[k], t[k]))
+    return values
+
+
+# ---------------------------------------------------------------------------------------------
+# Chordal initialisation and translation recovery
+# ---------------------------------------------------------------------------------------------
+def project_to_SOd(M: np.ndarray) -> np.ndarray:
+    """Nearest rotations (Frobenius norm) to a stack of d x d matrices."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.ones(M.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    D[D == 0] = 1.0
+    return (U * D[..., None, :]) @ Vt
+
+
+def recover_translations(P: SESyncProblem, R: np.ndarray, t0=None) -> np.ndarray:
+    """Optimal translations for rotations ``R`` (report eq. 21: ``t = -R V^T L(W^tau)^+``), shifted so
+    that pose 0 is at ``t0`` (default: the origin)."""
+    d, n = P.d, P.n
+    r = R.shape[1]
+    RT = R.transpose(0, 2, 1).reshape(n * d, r)  # R^T, (dn, r)
+    y = P.V() @ RT
+    t = np.zeros((n, r))
+    t[1:] = -P.laplacian_factor().solve(np.asarray(y[1:]))
+    if t0 is not None:
+        t += np.asarray(t0, float) - t[0]
+    return t
+
+
+def chordal_initialization(P: SESyncProblem, R0=None, t0=None) -> tuple[np.ndarray, np.ndarray]:
+    """SE-Sync's chordal initialisation (report Sec. 4.1, as in its code): the rotation-only problem
+    ``min sum kappa ||R_j - R_i R~||_F^2`` over unconstrained d x d matrices with pose 0 held at ``R0``
+    (a sparse linear system in the connection Laplacian), each block projected to SO(d), then the
+    optimal translations with pose 0 at ``t0``."""
+    d, n = P.d, P.n
+    R0 = np.eye(d) if R0 is None else np.asarray(R0, float)
+    if "Lrho" not in P._cache:
+        k = P.kappa[:, None, None]
+        I = np.eye(d)
+        kI = np.broadcast_to(k * I, P.R.shape)
+        blocks = np.concatenate([kI, kI, -k * P.R, -k * P.R.transpose(0, 2, 1)])
+        bi = np.concatenate([P.i, P.j, P.i, P.j])
+        bj = np.concatenate([P.i, P.j, P.j, P.i])
+        r = (bi[:, None, None] * d + np.arange(d)[None, :, None]).repeat(d, axis=2)
+        c = (bj[:, None, None] * d + np.arange(d)[None, None, :]).repeat(d, axis=1)
+        P._cache["Lrho"] = sp.csc_matrix((blocks.ravel(), (r.ravel(), c.ravel())), shape=(d * n, d * n))
+    L = P._cache["Lrho"]
+    # Unknown X = R^T (dn x d) with the first block fixed: L[u, u] X_u = -L[u, 0] R0^T.
+    rhs = -(L[d:, :d] @ R0.T)
+    X = sla.splu(L[d:, d:], permc_spec="MMD_AT_PLUS_A").solve(np.asarray(rhs.todense() if sp.issparse(rhs) else rhs))
+    Rt = np.concatenate([R0.T, X]).reshape(n, d, d)  # blocks R_k^T
+    R = project_to_SOd(Rt.transpose(0, 2, 1))
+    R[0] = R0
+    return R, recover_translations(P, R, t0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Local optimisation of f with GTSAM
+# ---------------------------------------------------------------------------------------------
+def anchored_sesync_graph(P: SESyncProblem, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+    """:func:`sesync_graph` plus a tight prior on pose 0 at its value in ``values`` (the gauge; its
+    residual is zero at every optimum, so it does not change f*)."""
+    g = sesync_graph(P)
+    k0 = int(P.ids[0])
+    w = 1e6 * P.scale()
+    if P.d == 3:
+        g.add(gtsam.PriorFactorPose3(k0, values.atPose3(k0), gtsam.noiseModel.Isotropic.Precision(6, w)))
+    else:
+        g.add(gtsam.PriorFactorPose2(k0, values.atPose2(k0), gtsam.noiseModel.Isotropic.Precision(3, w)))
+    return g
+
+
+def riemannian_gradient(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient of f on SE(d)^n at ``(R, t)``: ``(gR - R Sym(R^T gR), gt)``."""
+    gR, gt = euclidean_gradient(P, R, t)
+    A = R.transpose(0, 2, 1) @ gR
+    return gR - R @ (0.5 * (A + A.transpose(0, 2, 1))), gt
+
+
+def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
+           graph: gtsam.NonlinearFactorGraph | None = None, gtol: float = 1e-8) -> tuple[gtsam.Values, int]:
+    """Minimise SE-Sync's objective from ``values`` to a precise first-order critical point (the
+    certificate needs one): damped Riemannian Newton with GTSAM's linear algebra. Each step solves
+    GTSAM's Gauss-Newton system of :func:`anchored_sesync_graph` plus, per pose, the curvature of the
+    rotation retraction that Gauss-Newton leaves out (f is quadratic in the matrix entries; along
+    ``R Exp(w)`` its second-order term is ``0.5 <df/dR, R [w]^2>``, i.e. the Hessian block
+    ``A - tr(A) I`` with ``A = Sym(R^T df/dR)`` in 3D, ``-tr(A)`` in 2D), plus ``mu I`` (Levenberg).
+    Pure Newton converges quadratically (3-4 steps on the benchmarks) where GTSAM's Gauss-Newton on
+    these factors converges only linearly. Stops when ``||grad f|| <= gtol * scale``."""
+    g = anchored_sesync_graph(P, values) if graph is None else graph
+    d = P.d
+    q = 6 if d == 3 else 3
+    scale = P.scale()
+    f = g.error(values)
+    mu = 0.0
+    it = 0
+    for it in range(1, max_iterations + 1):
+        R, t = poses_to_arrays(P, values)
+        rg, gt = riemannian_gradient(P, R, t)
+        if np.sqrt(np.sum(rg**2) + np.sum(gt**2)) <= gtol * scale:
+            break
+        gR, _ = euclidean_gradient(P, R, t)
+        A = R.transpose(0, 2, 1) @ gR
+        A = 0.5 * (A + A.transpose(0, 2, 1))
+        tr = np.trace(A, axis1=1, axis2=2)
+        lin = g.linearize(values)
+        H = np.zeros((P.n, q, q))
+        if d == 3:
+            H[:, :3, :3] = A - tr[:, None, None] * np.eye(3)
+        else:
+            H[:, 2, 2] = -tr
+        while True:
+            gfg = lin.clone()
+            for k in range(P.n):
+                gfg.add(gtsam.HessianFactor(int(P.ids[k]), H[k] + mu * np.eye(q), np.zeros(q), 0.0))
+            try:
+                new = values.retract(gfg.optimize())
+                f_new = g.error(new)
+            except RuntimeError:  # indefinite Newton system: damp more
+                f_new = np.inf
+            if f_new <= f:
+                values, f = new, f_new
+                mu = 0.0 if mu <= 1e-9 * scale else mu / 10.0
+                break
+            mu = max(10.0 * mu, 1e-9 * scale)
+            if mu > 1e6 * scale:
+                return values, it
+    return values, it
+
+
+# ---------------------------------------------------------------------------------------------
+# The certificate
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Certificate:
+    """Result of the optimality check at rotations ``R`` (translations eliminated).
+
+    ``objective`` = F(R) = f(t(R), R); ``lower_bound`` = tr(Lambda) + dn min(lambda_min, 0), a lower
+    bound on the global optimum f*; ``suboptimality_bound`` = objective - lower_bound (>= f - f*);
+    ``duality_gap`` = objective - tr(Lambda) (SE-Sync's; zero up to rounding since tr(Lambda) = F(R));
+    ``gradient_norm`` = ||grad F(R)||_F = ||2 R S||_F (zero at a critical point)."""
+
+    certified: bool
+    objective: float
+    lambda_min: float
+    tolerance: float
+    scale: float
+    trace_lambda: float
+    lower_bound: float
+    suboptimality_bound: float
+    duality_gap: float
+    gradient_norm: float
+    eigenvector: np.ndarray | None
+    time_s: float
+
+    @property
+    def relative_suboptimality(self) -> float:
+        return self.suboptimality_bound / max(abs(self.objective), np.finfo(float).tiny)
+
+    def summary(self) -> dict:
+        return {k: (bool(v) if k == "certified" else float(v)) for k, v in (
+            ("certified", self.certified), ("objective", self.objective), ("lambda_min", self.lambda_min),
+            ("tolerance", self.tolerance), ("scale", self.scale), ("lower_bound", self.lower_bound),
+            ("suboptimality_bound", self.suboptimality_bound), ("duality_gap", self.duality_gap),
+            ("gradient_norm", self.gradient_norm), ("time_s", self.time_s))}
+
+
+def lagrange_multipliers(P: SESyncProblem, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Lambda blocks (n, d, d), optimal t, Euclidean gradient dF/dR)`` at rotations ``R``
+    (report eq. 119): ``Lambda_i = Sym((Q R^T)_i R_i)`` with ``(R Q)_i = 0.5 df/dR_i`` at ``t = t(R)``."""
+    t = recover_translations(P, R)
+    gR, _ = euclidean_gradient(P, R, t)
+    A = 0.5 * gR.transpose(0, 2, 1) @ R  # (Q R^T)_i R_i, (n, d, d)
+    return 0.5 * (A + A.transpose(0, 2, 1)), t, gR
+
+
+def _block_diag(blocks: np.ndarray) -> sp.csr_matrix:
+    n, d, _ = blocks.shape
+    r = (np.arange(n)[:, None, None] * d + np.arange(d)[None, :, None]).repeat(d, axis=2)
+    c = (np.arange(n)[:, None, None] * d + np.arange(d)[None, None, :]).repeat(d, axis=1)
+    return sp.csr_matrix((blocks.ravel(), (r.ravel(), c.ravel())), shape=(n * d, n * d))
+
+
+class _ShiftedInverse:
+    """The sparse symmetric matrix ``K_sigma = [[L_red, V_red], [V_red^T, C - Lambda - sigma I]]`` (its
+    Schur complement in ``L_red`` is ``S - sigma I``), factored without pivoting (SuperLU, symmetric
+    mode): ``solve(b) = (S - sigma I)^{-1} b``, and ``negative`` = the number of negative pivots = the
+    number of eigenvalues of ``S`` below ``sigma`` (Sylvester's law of inertia and Haynsworth's
+    inertia additivity, ``L_red`` being positive definite)."""
+
+    def __init__(self, P: SESyncProblem, Lam: sp.csr_matrix, sigma: float):
+        P.laplacian_factor()
+        Lred = P._cache["Lfull"][1:, 1:]
+        Vred = P.V()[1:]
+        self.dn = P.d * P.n
+        self.n1 = P.n - 1
+        K = sp.bmat([[Lred, Vred], [Vred.T, P.C() - Lam - sigma * sp.identity(self.dn)]], format="csc")
+        self.lu = sla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options=dict(SymmetricMode=True))
+        self.symmetric = bool(np.array_equal(self.lu.perm_r, self.lu.perm_c))
+        self.negative = int(np.sum(self.lu.U.diagonal() < 0)) if self.symmetric else -1
+
+    def solve(self, b):
+        b = np.asarray(b, float)
+        rhs = np.zeros((self.n1 + self.dn,) + b.shape[1:])
+        rhs[self.n1:] = b
+        return self.lu.solve(rhs)[self.n1:]
+
+    def operator(self) -> sla.LinearOperator:
+        return sla.LinearOperator((self.dn, self.dn), matvec=self.solve, dtype=float)
+
+
+def certificate(P: SESyncProblem, R: np.ndarray, eta: float = ETA) -> Certificate:
+    """The SE-Sync optimality check at rotations ``R`` (n, d, d) (see the module docstring).
+
+    ``S = Q - Lambda`` is positive semidefinite within ``tol = eta * scale`` exactly when ``K_{-tol}``
+    has no negative pivot (:class:`_ShiftedInverse`); ``lambda_min(S)`` and its eigenvector then come
+    from ``eigsh`` in shift-invert mode at ``-tol`` (no eigenvalue lies below it, so the nearest ones
+    are the smallest). Otherwise ``lambda_min`` is bracketed by bisection on the inertia (it lies
+    above ``-max_i ||Lambda_i||``, as ``S >= -Lambda``) and then found by shift-invert at the bracket's
+    lower end."""
+    t0 = time.perf_counter()
+    d, n = P.d, P.n
+    dn = d * n
+    Lam_blocks, t, gR = lagrange_multipliers(P, R)
+    Lam = _block_diag(Lam_blocks)
+    F = objective(P, R, t)
+    tr_lam = float(np.trace(Lam_blocks, axis1=1, axis2=2).sum())
+    rgrad = gR - R @ (2.0 * Lam_blocks)  # = 2 (R S)_i
+    scale = P.scale()
+    tol = eta * scale
+
+    def S_product(x):
+        return P.Q_product(x) - Lam @ x
+
+    S_op = sla.LinearOperator((dn, dn), matvec=S_product, matmat=S_product, dtype=float)
+    rng = np.random.default_rng(0)
+    k = min(d + 1, dn - 1)
+    K = _ShiftedInverse(P, Lam, -tol)
+    if K.negative < 0:  # SuperLU pivoted after all: inertia unknown, use the eigenvalues alone
+        w, vecs = sla.eigsh(S_op, k=k, sigma=-tol, which="LM", OPinv=K.operator(), v0=rng.standard_normal(dn))
+        w2, v2 = sla.eigsh(S_op, k=1, which="SA", tol=1e-8, maxiter=20 * dn, v0=rng.standard_normal(dn))
+        w, vecs = np.concatenate([w, w2]), np.column_stack([vecs, v2])
+        kmin = int(np.argmin(w))
+        lam_min, v = float(w[kmin]), vecs[:, kmin]
+    elif K.negative == 0:
+        w, vecs = sla.eigsh(S_op, k=k, sigma=-tol, which="LM", OPinv=K.operator(), v0=rng.standard_normal(dn))
+        kmin = int(np.argmin(w))
+        lam_min, v = float(w[kmin]), vecs[:, kmin]
+    else:
+        hi = -tol
+        lo = -(float(np.max(np.abs(np.linalg.eigvalsh(Lam_blocks)))) + 2.0 * tol)
+        Klo = _ShiftedInverse(P, Lam, lo)
+        while Klo.negative > 0:  # rounding: move further down
+            lo = 2.0 * lo
+            Klo = _ShiftedInverse(P, Lam, lo)
+        for _ in range(60):
+            if hi - lo <= 0.05 * abs(hi):
+                break
+            mid = -np.sqrt(lo * hi) if hi < 0 else 0.5 * (lo + hi)
+            Kmid = _ShiftedInverse(P, Lam, mid)
+            if Kmid.negative > 0:
+                hi = mid
+            else:
+                lo, Klo = mid, Kmid
+        w, vecs = sla.eigsh(S_op, k=1, sigma=lo, which="LM", OPinv=Klo.operator(), v0=rng.standard_normal(dn))
+        lam_min, v = float(w[0]), vecs[:, 0]
+    lower = tr_lam + dn * min(lam_min, 0.0)
+    return Certificate(
+        certified=bool(lam_min >= -tol), objective=F, lambda_min=lam_min, tolerance=tol, scale=scale,
+        trace_lambda=tr_lam, lower_bound=lower, suboptimality_bound=max(F - lower, 0.0),
+        duality_gap=F - tr_lam, gradient_norm=float(np.linalg.norm(rgrad)),
+        eigenvector=v, time_s=time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Escape and the whole check
+# ---------------------------------------------------------------------------------------------
+def shonan_rotations(P: SESyncProblem, p_max: int = 10) -> np.ndarray:
+    """Rotations from GTSAM's Shonan averaging of the rotation measurements alone (weights ``kappa``:
+    isotropic sigma ``1 / sqrt(2 kappa)``, so that its cost is ``sum kappa ||R_j - R_i R~||_F^2``), which
+    certifies its own global optimum by a Riemannian staircase. Returned with pose 0 at the identity."""
+    d = P.d
+    if d == 3:
+        ms = gtsam.BinaryMeasurementsRot3()
+        for e in range(P.m):
+            ms.append(gtsam.BinaryMeasurementRot3(int(P.i[e]), int(P.j[e]), gtsam.Rot3(P.R[e]),
+                                                  gtsam.noiseModel.Isotropic.Sigma(3, 1.0 / np.sqrt(2 * P.kappa[e]))))
+        sa = gtsam.ShonanAveraging3(ms, gtsam.ShonanAveragingParameters3(gtsam.LevenbergMarquardtParams.CeresDefaults()))
+        vals, _ = sa.run(sa.initializeRandomly(), d, max(p_max, d + 1))
+        R = np.array([vals.atRot3(k).matrix() for k in range(P.n)])
+    else:
+        ms = gtsam.BinaryMeasurementsRot2()
+        for e in range(P.m):
+            th = float(np.arctan2(P.R[e, 1, 0], P.R[e, 0, 0]))
+            ms.append(gtsam.BinaryMeasurementRot2(int(P.i[e]), int(P.j[e]), gtsam.Rot2(th),
+                                                  gtsam.noiseModel.Isotropic.Sigma(1, 1.0 / np.sqrt(2 * P.kappa[e]))))
+        sa = gtsam.ShonanAveraging2(ms, gtsam.ShonanAveragingParameters2(gtsam.LevenbergMarquardtParams.CeresDefaults()))
+        vals, _ = sa.run(sa.initializeRandomly(), d, max(p_max, d + 1))
+        R = np.array([vals.atRot2(k).matrix() for k in range(P.n)])
+    return R[0].T[None] @ R
+
+
+@dataclass
+class CertifyResult:
+    """``values``: the SE-Sync critical point that was checked (poses ``P.ids``); ``certificate``: its
+    check; ``start_objective``: f at the given poses; ``escaped``: whether the Shonan escape was needed
+    and gave the certified point; ``attempts``: every check made, in order."""
+
+    values: gtsam.Values
+    certificate: Certificate
+    start_objective: float
+    iterations: int
+    escaped: bool
+    attempts: list[Certificate]
+    time_s: float
+
+
+def certify(P: SESyncProblem, values: gtsam.Values, escape: bool = True, eta: float = ETA) -> CertifyResult:
+    """Minimise SE-Sync's objective from ``values`` (:func:`refine`) and check the critical point
+    (:func:`certificate`); when it is not certified and ``escape``, restart from Shonan-averaged
+    rotations (:func:`shonan_rotations`) with their optimal translations, pose 0 where it was, and
+    check again. The lower of the two is returned."""
+    t0 = time.perf_counter()
+    R0, tr0 = poses_to_arrays(P, values)
+    f0 = objective(P, R0, tr0)
+    vals, iters = refine(P, values)
+    R, _ = poses_to_arrays(P, vals)
+    cert = certificate(P, R, eta)
+    attempts = [cert]
+    escaped = False
+    if not cert.certified and escape:
+        Rs = R[0][None] @ shonan_rotations(P)
+        ts = recover_translations(P, Rs, poses_to_arrays(P, vals)[1][0])
+        vals2, it2 = refine(P, arrays_to_values(P, Rs, ts))
+        R2, _ = poses_to_arrays(P, vals2)
+        cert2 = certificate(P, R2, eta)
+        attempts.append(cert2)
+        iters += it2
+        if cert2.objective < cert.objective:
+            vals, cert, escaped = vals2, cert2, True
+    return CertifyResult(vals, cert, f0, iters, escaped, attempts, time.perf_counter() - t0)
