@@ -1,20 +1,31 @@
-"""Offline optimisation of a saved map or any g2o file: initialise, then Levenberg-Marquardt.
+"""Offline optimisation of a saved map or any g2o file: check, initialise, Levenberg-Marquardt, and
+optionally certify global optimality.
 
 Recipe (:func:`optimize_graph`):
-1. Gauge: a tight prior on the smallest vertex id at its initial pose.
-2. Initialisation. 3D: GTSAM's chordal relaxation (``gtsam.InitializePose3``: rotations from the
-   chordal problem, then one Gauss-Newton step on full poses). When that linear system is
-   ill-conditioned — known ahead when some information matrices are indefinite (cubicle: GTSAM
-   throws IndeterminantLinearSystem there), or when GTSAM throws — it is run on an *isotropic copy*
-   of the graph (each edge's rotation and translation information
-   replaced by ``3 / tr(Sigma)`` times identity, SE-Sync's approximation), which only affects the
-   starting point. 2D: GTSAM's LAGO (``gtsam.lago.initialize``), the planar analogue, which needs
-   diagonal noise models: run on the isotropic copy when the file's are not.
-3. Levenberg-Marquardt on the real graph (optionally with a robust kernel, or GNC).
+1. Structure: vertices without any edge are left out of the optimisation and written back where the
+   file puts them (a note says so); a graph whose edges form more than one connected part is an
+   error naming an edge of the part cut off (:class:`GraphError`: the gauge of each part would be
+   arbitrary).
+2. Gauge: a tight prior on the smallest vertex id at its pose in the file.
+3. Initialisation: SE-Sync's chordal relaxation (:func:`backend.certify.chordal_initialization`) on
+   the isotropic weights of SE-Sync's model (``kappa``, ``tau``; positive for every graph the reader
+   accepts): rotations from one sparse linear solve in the connection Laplacian, projected to SO(d),
+   then the optimal translations from one solve in the translation Laplacian; 2D and 3D alike. It
+   needs no vertices (files with only edges), and does not depend on how anisotropic the file's
+   information is (cubicle's indefinite matrices, relnav's 1e-5 rad roll/pitch sigmas, on which
+   GTSAM's own ``InitializePose3`` throws ``IndeterminantLinearSystem`` and ``lago.initialize``
+   ``map::at`` on ais2klinik). ``init="file"`` starts from the file's vertices instead.
+4. Levenberg-Marquardt on the real graph (optionally with a robust kernel, or GNC).
+5. Optionally (``certify=True``) the SE-Sync certificate (:mod:`backend.certify`): SE-Sync's
+   objective is minimised from the result and its critical point checked for global optimality;
+   if it is not certified, the escape (Shonan-averaged rotations) is tried, and when it finds a lower
+   certified SE-Sync optimum, LM on the real graph restarts from there.
 
 The result reports GTSAM's objective (``0.5 sum ||r||^2``) at the file's guess, after the
 initialisation and at the end, plus SE-Sync's objective (Rosen et al. 2019, eq. 10) for comparison
-with the certified optima in ``../shared/benchmarks/posegraph/README.md``.
+with the certified optima in ``../shared/benchmarks/posegraph/README.md``. What is certified is that
+objective's optimum (the isotropic twin of the graph, of which GTSAM's anisotropic problem is a
+re-weighting), see :mod:`backend.certify`.
 """
 
 from __future__ import annotations
@@ -27,12 +38,17 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from backend import certify as C
 from backend.g2o import G2oError, G2oGraph, from_gtsam_values, read_g2o, to_gtsam
 
 __all__ = [
-    "OptimizeResult", "load_input", "anchor_key", "add_anchor", "isotropic_copy", "initialize",
-    "lm_params", "run_lm", "optimize_graph", "se_sync_objective", "edges_isotropic",
+    "OptimizeResult", "GraphError", "load_input", "anchor_key", "add_anchor", "isotropic_copy", "initialize",
+    "lm_params", "run_lm", "optimize_graph", "se_sync_objective", "edges_isotropic", "check_structure",
 ]
+
+
+class GraphError(G2oError):
+    """A graph that cannot be optimised as one problem (not connected); the message names an edge."""
 
 SIGMA_ANCHOR = 1e-6
 
@@ -48,6 +64,14 @@ class OptimizeResult:
     time_lm_s: float
     init_method: str
     notes: list[str] = field(default_factory=list)
+    sesync_objective: float = float("nan")
+    certificate: dict | None = None  # see backend.certify.Certificate.summary, plus the escape's story
+    time_certificate_s: float = 0.0
+    isolated: list[int] = field(default_factory=list)
+
+    @property
+    def certified(self) -> bool | None:
+        return None if self.certificate is None else bool(self.certificate["certified"])
 
     @property
     def time_s(self) -> float:
@@ -121,34 +145,51 @@ def edges_isotropic(g: G2oGraph, rtol: float = 1e-6) -> bool:
     return True
 
 
-def initialize(g: G2oGraph, graph: gtsam.NonlinearFactorGraph, guess: gtsam.Values) -> tuple[gtsam.Values, str]:
-    """Chordal (3D) or LAGO (2D) initial values; falls back to an isotropic copy of the graph when the
-    initialisation's linear system is ill-conditioned. Returns ``(values, method)``."""
-    anchored = add_anchor(graph, guess, g.dim)
-    if g.dim == 2:
-        # LAGO assumes diagonal noise models: use the isotropic copy at once when they are not.
-        infos = np.array([info for _, _, _, info in g.edges])
-        diagonal = not np.any(infos * (1.0 - np.eye(3)))
-        if diagonal:
-            try:
-                return gtsam.lago.initialize(anchored), "lago"
-            except (RuntimeError, ValueError):
-                pass
-        return gtsam.lago.initialize(add_anchor(isotropic_copy(g), guess, 2)), "lago-isotropic"
-    if not g.indefinite:  # indefinite information (cubicle) makes the chordal system indeterminate
-        try:
-            vals = gtsam.InitializePose3.initialize(anchored)
-            if _finite_values(vals, 3):
-                return vals, "chordal"
-        except RuntimeError:
-            pass
-    vals = gtsam.InitializePose3.initialize(add_anchor(isotropic_copy(g), guess, 3))
-    return vals, "chordal-isotropic"
+def _pose0(g: G2oGraph, k: int) -> tuple[np.ndarray, np.ndarray]:
+    p = g.poses[k]
+    if g.dim == 3:
+        return p[:3, :3], p[:3, 3]
+    c, s = np.cos(p[2]), np.sin(p[2])
+    return np.array([[c, -s], [s, c]]), np.asarray(p[:2], float)
 
 
-def _finite_values(values: gtsam.Values, dim: int) -> bool:
-    arr = gtsam.utilities.extractPose3(values) if dim == 3 else gtsam.utilities.extractPose2(values)
-    return bool(np.all(np.isfinite(arr)))
+def initialize(g: G2oGraph, P: C.SESyncProblem | None = None) -> tuple[gtsam.Values, str]:
+    """SE-Sync's chordal initialisation of ``g`` (see the module docstring), with the smallest vertex
+    at its pose in the file. Returns ``(values, "chordal")``."""
+    P = C.problem_from_edges(g.dim, g.edges, sorted(g.poses)) if P is None else P
+    R, t = C.chordal_initialization(P, *_pose0(g, int(P.ids[0])))
+    return C.arrays_to_values(P, R, t), "chordal"
+
+
+def check_structure(g: G2oGraph) -> list[int]:
+    """The vertices without any edge (returned; they are left out of the optimisation). Raises
+    :class:`GraphError` when the edges form more than one connected part."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    ids = np.array(sorted(g.poses), dtype=np.int64)
+    ij = np.array([(i, j) for i, j, _, _ in g.edges], dtype=np.int64).reshape(-1, 2)
+    used = np.isin(ids, ij)
+    isolated = ids[~used].tolist()
+    used_ids = ids[used]
+    idx = np.searchsorted(used_ids, ij)
+    n = len(used_ids)
+    ncomp, label = connected_components(coo_matrix((np.ones(len(ij)), (idx[:, 0], idx[:, 1])), shape=(n, n)),
+                                        directed=False)
+    if ncomp > 1:
+        main = label[0]  # the part of the smallest vertex (the gauge)
+        e = int(np.flatnonzero(label[idx[:, 0]] != main)[0])
+        part = used_ids[label == label[idx[e, 0]]]
+        line = f" (line {g.edge_lines[e]})" if len(g.edge_lines) == len(g.edges) else ""
+        raise GraphError(f"{g.source}: the graph is not connected ({ncomp} parts): edge {ij[e, 0]}->{ij[e, 1]}"
+                         f"{line} belongs to a part of {len(part)} vertices ({_id_list(part)}) that no edge "
+                         f"joins to vertex {used_ids[0]}; optimise the parts separately or add an edge between them")
+    return isolated
+
+
+def _id_list(ids, k: int = 5) -> str:
+    ids = list(ids)
+    return ", ".join(map(str, ids[:k])) + (f", ... {ids[-1]}" if len(ids) > k else "")
 
 
 def lm_params(max_iterations: int = 100, relative_tol: float = 1e-6, lambda_initial: float | None = None) -> gtsam.LevenbergMarquardtParams:
@@ -182,15 +223,25 @@ def _robust_noise(kind: str):
 
 
 def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_iterations: int = 100,
-                   init: str = "auto", gnc_probability: float = 0.99) -> OptimizeResult:
-    """Optimise a g2o graph (see the module docstring). ``init``: ``"auto"`` (chordal / LAGO with the
-    isotropic fallback) or ``"file"`` (start LM from the file's vertices)."""
+                   init: str = "auto", gnc_probability: float = 0.99, certify: bool = False,
+                   escape: bool = True) -> OptimizeResult:
+    """Optimise a g2o graph (see the module docstring). ``init``: ``"auto"`` (SE-Sync's chordal
+    initialisation) or ``"file"`` (start LM from the file's vertices). ``certify``: run the SE-Sync
+    certificate on the result (``escape``: try to escape when it is not certified)."""
     notes = []
+    isolated = check_structure(g)
+    if isolated:
+        notes.append(f"{len(isolated)} vertices have no edge ({_id_list(isolated)}): left where the file puts "
+                     "them, outside the optimisation")
+        g = G2oGraph(dim=g.dim, poses={k: v for k, v in g.poses.items() if k not in set(isolated)},
+                     edges=g.edges, fixed=g.fixed, source=g.source, indefinite=g.indefinite,
+                     guess_from_edges=g.guess_from_edges, edge_lines=g.edge_lines)
     if g.indefinite:
         notes.append(f"{len(g.indefinite)} edges have information matrices that are not positive definite "
                      f"(first at line {g.indefinite[0]}); GTSAM uses their Cholesky factor as given")
     if g.guess_from_edges:
         notes.append("the file has no vertices: the initial guess composes the edges along a spanning tree")
+    P = C.problem_from_edges(g.dim, g.edges, sorted(g.poses))
     noise = None if robust in (None, "none") else _robust_noise(robust)
     graph_plain, guess = to_gtsam(g)
     graph, _ = to_gtsam(g, noise) if noise else (graph_plain, guess)
@@ -200,10 +251,13 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
     if init == "file":
         start, method = guess, "file"
     else:
-        start, method = initialize(g, graph_plain, guess)
+        start, method = initialize(g, P)
     t1 = time.perf_counter()
     err_init = float(anchored.error(start))
-    if gnc:
+
+    def solve(start):
+        if not gnc:
+            return (*run_lm(anchored, start, lm_params(max_iterations)), None)
         params = gtsam.GncLMParams(lm_params(max_iterations))
         # The anchor prior (last factor) is a known inlier.
         params.setKnownInliers([anchored.size() - 1])
@@ -212,38 +266,70 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
         # bound of its dimension (GTSAM's default, 1.0, would reject good edges of 6-dof factors).
         opt.setInlierCostThresholdsAtProbability(gnc_probability)
         out = opt.optimize()
-        iters = -1
         weights = np.asarray(opt.getWeights())
-        notes.append(f"GNC: {int(np.sum(weights < 0.5))} of {len(weights) - 1} edges rejected as outliers")
-    else:
-        out, iters = run_lm(anchored, start, lm_params(max_iterations))
+        return out, -1, f"GNC: {int(np.sum(weights < 0.5))} of {len(weights) - 1} edges rejected as outliers"
+
+    out, iters, gnc_note = solve(start)
+    if gnc_note:
+        notes.append(gnc_note)
     t2 = time.perf_counter()
-    return OptimizeResult(out, err_file, err_init, float(anchored.error(out)), iters, t1 - t0, t2 - t1, method, notes)
+    err = float(anchored.error(out))
+    cert, t_cert = None, 0.0
+    if certify:
+        cert, out, err, extra = _certify(P, anchored, out, err, solve, escape)
+        notes += extra
+        t_cert = time.perf_counter() - t2
+    R, t = C.poses_to_arrays(P, out)
+    result = OptimizeResult(out, err_file, err_init, err, iters, t1 - t0, t2 - t1, method, notes,
+                            sesync_objective=C.objective(P, R, t), certificate=cert, time_certificate_s=t_cert,
+                            isolated=isolated)
+    return result
+
+
+def _certify(P, anchored, out, err, solve, escape):
+    """The certificate of an LM result ``out`` (GTSAM error ``err``); on a successful escape, LM again
+    from the certified SE-Sync optimum. Returns ``(certificate dict, values, error, notes)``."""
+    notes = []
+    res = C.certify(P, out, escape=escape)
+    cert = res.certificate
+    story = {"escaped": res.escaped, "attempts": [a.summary() for a in res.attempts],
+             "sesync_iterations": res.iterations}
+    if res.escaped:
+        # The escape found a lower SE-Sync optimum, certified or not: LM on the real graph from it.
+        out2, _, _ = solve(res.values)
+        err2 = float(anchored.error(out2))
+        notes.append(f"certificate: the first SE-Sync optimum ({res.attempts[0].objective:.10g}) was not certified; "
+                     f"the escape found {cert.objective:.10g}; LM from there: GTSAM error {err2:.10g} "
+                     f"(was {err:.10g})")
+        if err2 <= err:
+            res2 = C.certify(P, out2, escape=False)
+            story["attempts"].append(res2.certificate.summary())
+            out, err, cert = out2, err2, res2.certificate
+    d = cert.summary()
+    d.update(story)
+    d["sesync_optimum"] = cert.objective
+    d["max_rotation_deviation_deg"], d["max_translation_deviation"] = _deviation(P, out, res.values)
+    return d, out, err, notes
+
+
+def _deviation(P, a: gtsam.Values, b: gtsam.Values) -> tuple[float, float]:
+    """Largest rotation angle (degrees) and translation distance between the poses of ``a`` and ``b``."""
+    Ra, ta = C.poses_to_arrays(P, a)
+    Rb, tb = C.poses_to_arrays(P, b)
+    c = (np.trace(Ra.transpose(0, 2, 1) @ Rb, axis1=1, axis2=2) - (P.d - 2)) / 2.0
+    ang = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    return float(ang.max()), float(np.linalg.norm(ta - tb, axis=1).max())
 
 
 def se_sync_objective(g: G2oGraph, values: gtsam.Values) -> float:
     """SE-Sync's objective (Rosen et al. 2019, eq. 10) at ``values``:
     ``sum_ij kappa ||R_j - R_i R~_ij||_F^2 + tau ||t_j - t_i - R_i t~_ij||^2``, with SE-Sync's own
     isotropic weights from each edge's information blocks: ``tau = d / tr(inv(I_tt))`` and, in 3D,
-    ``kappa = 3 / (2 tr(inv(I_RR)))``; in 2D ``kappa = I_thth`` (as SE-Sync's g2o reader does)."""
-    total = 0.0
-    for i, j, meas, info in g.edges:
-        if g.dim == 3:
-            Ri, ti = values.atPose3(i).rotation().matrix(), values.atPose3(i).translation()
-            Rj, tj = values.atPose3(j).rotation().matrix(), values.atPose3(j).translation()
-            Rm, tm = meas[:3, :3], meas[:3, 3]
-            tau = 3.0 / np.trace(np.linalg.inv(info[3:, 3:]))
-            kappa = 3.0 / (2.0 * np.trace(np.linalg.inv(info[:3, :3])))
-        else:
-            pi, pj = values.atPose2(i), values.atPose2(j)
-            Ri, ti = pi.rotation().matrix(), np.array([pi.x(), pi.y()])
-            Rj, tj = pj.rotation().matrix(), np.array([pj.x(), pj.y()])
-            c, s = np.cos(meas[2]), np.sin(meas[2])
-            Rm, tm = np.array([[c, -s], [s, c]]), meas[:2]
-            tau = 2.0 / np.trace(np.linalg.inv(info[:2, :2]))
-            kappa = info[2, 2]
-        total += kappa * np.sum((Rj - Ri @ Rm) ** 2) + tau * np.sum((tj - ti - Ri @ tm) ** 2)
-    return float(total)
+    ``kappa = 3 / (2 tr(inv(I_RR)))``; in 2D ``kappa = I_thth`` (as SE-Sync's g2o reader does).
+    (:func:`backend.certify.objective` on :func:`backend.certify.problem_from_edges`.)"""
+    ids = sorted({e[0] for e in g.edges} | {e[1] for e in g.edges})
+    P = C.problem_from_edges(g.dim, g.edges, ids)
+    return C.objective(P, *C.poses_to_arrays(P, values))
 
 
 def se_sync_twin(g: G2oGraph) -> G2oGraph:
@@ -265,13 +351,31 @@ def se_sync_twin(g: G2oGraph) -> G2oGraph:
 
 
 def optimized_g2o(g: G2oGraph, result: OptimizeResult) -> G2oGraph:
-    return from_gtsam_values(g, result.values)
+    """``g`` with the optimised vertices (those without edges keep their pose from the file)."""
+    out = from_gtsam_values(G2oGraph(dim=g.dim, poses={k: v for k, v in g.poses.items() if k not in set(result.isolated)},
+                                     edges=g.edges, fixed=g.fixed, source=g.source), result.values)
+    for k in result.isolated:
+        out.poses[k] = g.poses[k]
+    out.poses = dict(sorted(out.poses.items()))
+    return out
+
+
+def summary(result: OptimizeResult) -> dict:
+    """What ``relnav optimize`` writes as JSON beside the optimised graph."""
+    cert = result.certificate
+    out = {"gtsam_error": result.error_final, "sesync_objective": result.sesync_objective,
+           "certified": None if cert is None else cert["certified"],
+           "suboptimality_bound": None if cert is None else cert["suboptimality_bound"],
+           "time_s": result.time_s, "certificate_time_s": result.time_certificate_s}
+    out.update({k: getattr(result, k) for k in (
+        "error_file_guess", "error_initialized", "error_final", "iterations", "time_init_s", "time_lm_s",
+        "init_method", "notes", "isolated")})
+    out["certificate"] = cert
+    return out
 
 
 def summary_json(result: OptimizeResult) -> str:
-    return json.dumps({k: getattr(result, k) for k in (
-        "error_file_guess", "error_initialized", "error_final", "iterations", "time_init_s", "time_lm_s",
-        "init_method", "notes")}, indent=2)
+    return json.dumps(summary(result), indent=2)
 
 
-__all__ += ["optimized_g2o", "summary_json", "se_sync_twin"]
+__all__ += ["optimized_g2o", "summary", "summary_json", "se_sync_twin"]
