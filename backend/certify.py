@@ -70,6 +70,13 @@ __all__ = ["SESyncProblem", "problem_from_edges", "sesync_graph", "objective", "
 ETA = 1e-7
 
 
+def _spd_factor(A: sp.spmatrix):
+    """Sparse LU of a symmetric positive-definite matrix without pivoting (SuperLU's symmetric mode
+    with a minimum-degree ordering of A^T + A: an LDL^T in effect, and much less fill than pivoting)."""
+    return sla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                    options=dict(SymmetricMode=True))
+
+
 class ProblemError(ValueError):
     """A graph that has no SE-Sync problem (non-positive weights); the message names the edge."""
 
@@ -106,7 +113,7 @@ class SESyncProblem:
                                (np.concatenate([self.i, self.j, self.i, self.j]),
                                 np.concatenate([self.i, self.j, self.j, self.i]))), shape=(n, n)).tocsc()
             self._cache["Lfull"] = L
-            self._cache["L"] = sla.splu(L[1:, 1:], permc_spec="MMD_AT_PLUS_A")
+            self._cache["L"] = _spd_factor(L[1:, 1:])
         return self._cache["L"]
 
     def V(self) -> sp.csr_matrix:
@@ -249,10 +256,16 @@ def _pose(d: int, R: np.ndarray, t: np.ndarray):
 
 def poses_to_arrays(P: SESyncProblem, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
     """``(R (n, d, d), t (n, d))`` of the poses ``P.ids`` in ``values``."""
-    if P.d == 3:
+    if values.size() == P.n and np.array_equal(np.asarray(values.keys(), dtype=np.int64), P.ids):
+        if P.d == 3:  # rows [R (row-major), t], in key order
+            A = gtsam.utilities.extractPose3(values)
+            return A[:, :9].reshape(-1, 3, 3), A[:, 9:].copy()
+        xyt = gtsam.utilities.extractPose2(values)
+    elif P.d == 3:
         T = np.array([values.atPose3(int(k)).matrix() for k in P.ids])
         return T[:, :3, :3].copy(), T[:, :3, 3].copy()
-    xyt = np.array([[p.x(), p.y(), p.theta()] for p in (values.atPose2(int(k)) for k in P.ids)])
+    else:
+        xyt = np.array([[p.x(), p.y(), p.theta()] for p in (values.atPose2(int(k)) for k in P.ids)])
     c, s = np.cos(xyt[:, 2]), np.sin(xyt[:, 2])
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2), xyt[:, :2].copy()
 
@@ -310,7 +323,7 @@ def chordal_initialization(P: SESyncProblem, R0=None, t0=None) -> tuple[np.ndarr
     L = P._cache["Lrho"]
     # Unknown X = R^T (dn x d) with the first block fixed: L[u, u] X_u = -L[u, 0] R0^T.
     rhs = -(L[d:, :d] @ R0.T)
-    X = sla.splu(L[d:, d:], permc_spec="MMD_AT_PLUS_A").solve(np.asarray(rhs.todense() if sp.issparse(rhs) else rhs))
+    X = _spd_factor(L[d:, d:]).solve(np.asarray(rhs.todense() if sp.issparse(rhs) else rhs))
     Rt = np.concatenate([R0.T, X]).reshape(n, d, d)  # blocks R_k^T
     R = project_to_SOd(Rt.transpose(0, 2, 1))
     R[0] = R0
@@ -341,7 +354,8 @@ def riemannian_gradient(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> tuple
 
 
 def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
-           graph: gtsam.NonlinearFactorGraph | None = None, gtol: float = 1e-8) -> tuple[gtsam.Values, int]:
+           graph: gtsam.NonlinearFactorGraph | None = None, gtol: float = 1e-7,
+           verbose: bool = False) -> tuple[gtsam.Values, int]:
     """Minimise SE-Sync's objective from ``values`` to a precise first-order critical point (the
     certificate needs one): damped Riemannian Newton with GTSAM's linear algebra. Each step solves
     GTSAM's Gauss-Newton system of :func:`anchored_sesync_graph` plus, per pose, the curvature of the
@@ -349,7 +363,8 @@ def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
     ``R Exp(w)`` its second-order term is ``0.5 <df/dR, R [w]^2>``, i.e. the Hessian block
     ``A - tr(A) I`` with ``A = Sym(R^T df/dR)`` in 3D, ``-tr(A)`` in 2D), plus ``mu I`` (Levenberg).
     Pure Newton converges quadratically (3-4 steps on the benchmarks) where GTSAM's Gauss-Newton on
-    these factors converges only linearly. Stops when ``||grad f|| <= gtol * scale``."""
+    these factors converges only linearly. Stops when ``||grad f|| <= gtol * scale``, or when a step
+    no longer lowers f by more than 1e-13 of it (rounding)."""
     g = anchored_sesync_graph(P, values) if graph is None else graph
     d = P.d
     q = 6 if d == 3 else 3
@@ -357,9 +372,14 @@ def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
     f = g.error(values)
     mu = 0.0
     it = 0
+    eye = np.eye(q)
+    keys = [int(k) for k in P.ids]
+    zero = np.zeros(q)
     for it in range(1, max_iterations + 1):
         R, t = poses_to_arrays(P, values)
         rg, gt = riemannian_gradient(P, R, t)
+        if verbose:
+            print(f"refine {it}: f {f!r} |grad R| {np.linalg.norm(rg):.3g} |grad t| {np.linalg.norm(gt):.3g} mu {mu:.3g}")
         if np.sqrt(np.sum(rg**2) + np.sum(gt**2)) <= gtol * scale:
             break
         gR, _ = euclidean_gradient(P, R, t)
@@ -374,19 +394,23 @@ def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
             H[:, 2, 2] = -tr
         while True:
             gfg = lin.clone()
+            Hmu = H + mu * eye
             for k in range(P.n):
-                gfg.add(gtsam.HessianFactor(int(P.ids[k]), H[k] + mu * np.eye(q), np.zeros(q), 0.0))
+                gfg.add(gtsam.HessianFactor(keys[k], Hmu[k], zero, 0.0))
             try:
                 new = values.retract(gfg.optimize())
                 f_new = g.error(new)
             except RuntimeError:  # indefinite Newton system: damp more
                 f_new = np.inf
             if f_new <= f:
+                done = f - f_new <= 1e-13 * f
                 values, f = new, f_new
-                mu = 0.0 if mu <= 1e-9 * scale else mu / 10.0
+                mu = 0.0 if mu <= 1e-12 * scale else mu / 4.0
+                if done:
+                    return values, it
                 break
-            mu = max(10.0 * mu, 1e-9 * scale)
-            if mu > 1e6 * scale:
+            mu = max(8.0 * mu, 1e-12 * scale)
+            if mu > 1e-2 * scale:  # no step lowers f: at a critical point up to rounding
                 return values, it
     return values, it
 
@@ -544,21 +568,19 @@ def shonan_rotations(P: SESyncProblem, p_max: int = 10) -> np.ndarray:
     isotropic sigma ``1 / sqrt(2 kappa)``, so that its cost is ``sum kappa ||R_j - R_i R~||_F^2``), which
     certifies its own global optimum by a Riemannian staircase. Returned with pose 0 at the identity."""
     d = P.d
+    params = gtsam.LevenbergMarquardtParams.CeresDefaults()
     if d == 3:
-        ms = gtsam.BinaryMeasurementsRot3()
-        for e in range(P.m):
-            ms.append(gtsam.BinaryMeasurementRot3(int(P.i[e]), int(P.j[e]), gtsam.Rot3(P.R[e]),
-                                                  gtsam.noiseModel.Isotropic.Sigma(3, 1.0 / np.sqrt(2 * P.kappa[e]))))
-        sa = gtsam.ShonanAveraging3(ms, gtsam.ShonanAveragingParameters3(gtsam.LevenbergMarquardtParams.CeresDefaults()))
+        ms = [gtsam.BinaryMeasurementRot3(int(P.i[e]), int(P.j[e]), gtsam.Rot3(P.R[e]),
+                                          gtsam.noiseModel.Isotropic.Sigma(3, 1.0 / np.sqrt(2 * P.kappa[e])))
+              for e in range(P.m)]
+        sa = gtsam.ShonanAveraging3(ms, gtsam.ShonanAveragingParameters3(params))
         vals, _ = sa.run(sa.initializeRandomly(), d, max(p_max, d + 1))
         R = np.array([vals.atRot3(k).matrix() for k in range(P.n)])
-    else:
-        ms = gtsam.BinaryMeasurementsRot2()
-        for e in range(P.m):
-            th = float(np.arctan2(P.R[e, 1, 0], P.R[e, 0, 0]))
-            ms.append(gtsam.BinaryMeasurementRot2(int(P.i[e]), int(P.j[e]), gtsam.Rot2(th),
-                                                  gtsam.noiseModel.Isotropic.Sigma(1, 1.0 / np.sqrt(2 * P.kappa[e]))))
-        sa = gtsam.ShonanAveraging2(ms, gtsam.ShonanAveragingParameters2(gtsam.LevenbergMarquardtParams.CeresDefaults()))
+    else:  # ShonanAveraging2 takes Pose2 factors and keeps their rotation part and its sigma
+        fs = [gtsam.BetweenFactorPose2(int(P.i[e]), int(P.j[e]), _pose(2, P.R[e], P.t[e]),
+                                       gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0, 1.0, 1.0 / np.sqrt(2 * P.kappa[e])])))
+              for e in range(P.m)]
+        sa = gtsam.ShonanAveraging2(fs, gtsam.ShonanAveragingParameters2(params))
         vals, _ = sa.run(sa.initializeRandomly(), d, max(p_max, d + 1))
         R = np.array([vals.atRot2(k).matrix() for k in range(P.n)])
     return R[0].T[None] @ R

@@ -1,8 +1,8 @@
 """g2o reading/writing and offline optimisation against independent references.
 
 References: GTSAM's own g2o reader (``gtsam.readG2o``) and plain GTSAM LM on that graph; SE-Sync's
-certified optimum f* for parking-garage (Rosen et al. 2019, Table 1); the cubicle benchmark, on which
-GTSAM's chordal initialisation throws.
+certified optimum f* for intel (Rosen et al. 2019, Table 2); a map saved by relnav, on which GTSAM's
+chordal initialisation throws. Data: small copies in ``tests/data`` (nothing outside the repository).
 """
 
 import subprocess
@@ -16,7 +16,7 @@ import pytest
 from backend import offline as O
 from backend.g2o import G2oError, read_g2o, to_gtsam, write_g2o
 
-DATA = Path("/work/shared/benchmarks/posegraph")
+DATA = Path(__file__).parent / "data"
 
 
 def _gtsam_reference_optimum(path: Path, is3d: bool) -> float:
@@ -33,7 +33,7 @@ def _gtsam_reference_optimum(path: Path, is3d: bool) -> float:
     return graph.error(gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize())
 
 
-@pytest.mark.parametrize("name,is3d", [("smallGrid3D", True), ("intel", False), ("M3500", False)])
+@pytest.mark.parametrize("name,is3d", [("smallGrid3D", True), ("intel", False)])
 def test_reader_matches_gtsam_and_optimum_is_reached(name, is3d):
     path = DATA / f"{name}.g2o"
     g = read_g2o(path)
@@ -46,37 +46,29 @@ def test_reader_matches_gtsam_and_optimum_is_reached(name, is3d):
     assert r.error_final < r.error_initialized <= r.error_file_guess * 1.0001 or r.error_initialized < r.error_file_guess
 
 
-def test_parking_garage_reaches_se_sync_certified_optimum():
-    g = read_g2o(DATA / "parking-garage.g2o")
-    r = O.optimize_graph(g)
-    # f* = 1.263 (3 significant digits); edges are not isotropic, so GTSAM's optimum of its own
-    # objective sits slightly above SE-Sync's optimum of SE-Sync's objective.
-    f = O.se_sync_objective(g, r.values)
-    assert 1.2625 <= f < 1.263 * 1.005
-    assert r.init_method == "chordal"
-
-
-@pytest.mark.parametrize("name,fstar", [("intel", 52.35), ("parking-garage", 1.263)])
+@pytest.mark.parametrize("name,fstar", [("intel", 52.35)])
 def test_se_sync_objective_reaches_certified_optimum_on_its_twin(name, fstar):
     """Independent check of ``se_sync_objective``: LM on the graph re-weighted to SE-Sync's model
-    lands on SE-Sync's certified f* (Rosen et al. 2019, Tables 1-2; 4 significant digits)."""
+    lands on SE-Sync's certified f* (Rosen et al. 2019, Table 2; 4 significant digits)."""
     g = read_g2o(DATA / f"{name}.g2o")
     r = O.optimize_graph(O.se_sync_twin(g))
     assert O.se_sync_objective(g, r.values) == pytest.approx(fstar, rel=6e-4)
 
 
-def test_cubicle_falls_back_to_isotropic_chordal():
-    """cubicle: InitializePose3 throws on the real graph; relnav initialises on the isotropic copy
-    and reaches the optimum that plain LM from the file's guess reaches (in 4x the time)."""
-    g = read_g2o(DATA / "cubicle.g2o")
-    assert g.indefinite  # cubicle's information matrices are indefinite
+def test_relnav_map_initialises_where_gtsam_chordal_throws():
+    """A map saved by relnav (roll/pitch sigma 1e-5 rad): GTSAM's InitializePose3 throws; relnav's
+    chordal initialisation works and LM reaches what plain GTSAM LM from the file's guess reaches."""
+    g = read_g2o(DATA / "relnav_map" / "graph.g2o")
     graph, guess = to_gtsam(g)
+    anchored = O.add_anchor(graph, guess, 3)
     with pytest.raises(RuntimeError):
-        gtsam.InitializePose3.initialize(O.add_anchor(graph, guess, 3))
+        gtsam.InitializePose3.initialize(anchored)
     r = O.optimize_graph(g)
-    assert r.init_method == "chordal-isotropic"
-    # Plain GTSAM LM from the file's guess (measured: 1372.7779 after 39 iterations).
-    assert r.error_final == pytest.approx(1372.7779, rel=1e-5)
+    assert r.init_method == "chordal"
+    ref = gtsam.LevenbergMarquardtOptimizer(anchored, guess, O.lm_params()).optimize()
+    assert r.error_final <= max(anchored.error(ref), 1e-20) * 10
+    d = np.abs(gtsam.utilities.extractPose3(r.values) - gtsam.utilities.extractPose3(ref)).max()
+    assert d < 1e-6
 
 
 def test_write_read_round_trip(tmp_path):
