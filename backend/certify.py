@@ -54,13 +54,27 @@ staircase for the rotation part), recover the optimal translations, minimise ``f
 
 from __future__ import annotations
 
+import importlib
 import time
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as sla
+
+
+class _Lazy:
+    """A module imported on first use: scipy is needed by the certificate only, and its import
+    (a quarter of a second) is not paid by a plain ``relnav optimize``."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attr):
+        return getattr(importlib.import_module(self._name), attr)
+
+
+sp = _Lazy("scipy.sparse")
+sla = _Lazy("scipy.sparse.linalg")
 
 __all__ = ["SESyncProblem", "problem_from_edges", "sesync_graph", "objective", "poses_to_arrays",
            "arrays_to_values", "chordal_initialization", "recover_translations", "refine", "Certificate",
@@ -306,28 +320,42 @@ def recover_translations(P: SESyncProblem, R: np.ndarray, t0=None) -> np.ndarray
 def chordal_initialization(P: SESyncProblem, R0=None, t0=None) -> tuple[np.ndarray, np.ndarray]:
     """SE-Sync's chordal initialisation (report Sec. 4.1, as in its code): the rotation-only problem
     ``min sum kappa ||R_j - R_i R~||_F^2`` over unconstrained d x d matrices with pose 0 held at ``R0``
-    (a sparse linear system in the connection Laplacian), each block projected to SO(d), then the
-    optimal translations with pose 0 at ``t0``."""
-    d, n = P.d, P.n
+    (linear least squares), each block projected to SO(d), then the optimal translations
+    ``min sum tau ||t_j - t_i - R_i t~||^2`` with pose 0 at ``t0``. Both linear problems are solved by
+    GTSAM (a Gaussian factor graph, one factor per edge, multifrontal elimination)."""
+    d, n, m = P.d, P.n, P.m
     R0 = np.eye(d) if R0 is None else np.asarray(R0, float)
-    if "Lrho" not in P._cache:
-        k = P.kappa[:, None, None]
-        I = np.eye(d)
-        kI = np.broadcast_to(k * I, P.R.shape)
-        blocks = np.concatenate([kI, kI, -k * P.R, -k * P.R.transpose(0, 2, 1)])
-        bi = np.concatenate([P.i, P.j, P.i, P.j])
-        bj = np.concatenate([P.i, P.j, P.j, P.i])
-        r = (bi[:, None, None] * d + np.arange(d)[None, :, None]).repeat(d, axis=2)
-        c = (bj[:, None, None] * d + np.arange(d)[None, None, :]).repeat(d, axis=1)
-        P._cache["Lrho"] = sp.csc_matrix((blocks.ravel(), (r.ravel(), c.ravel())), shape=(d * n, d * n))
-    L = P._cache["Lrho"]
-    # Unknown X = R^T (dn x d) with the first block fixed: L[u, u] X_u = -L[u, 0] R0^T.
-    rhs = -(L[d:, :d] @ R0.T)
-    X = _spd_factor(L[d:, d:]).solve(np.asarray(rhs.todense() if sp.issparse(rhs) else rhs))
-    Rt = np.concatenate([R0.T, X]).reshape(n, d, d)  # blocks R_k^T
-    R = project_to_SOd(Rt.transpose(0, 2, 1))
+    t0 = np.zeros(d) if t0 is None else np.asarray(t0, float)
+    keys = [int(k) for k in P.ids]
+    I, J = P.i.tolist(), P.j.tolist()
+    # Rotations: unknown vec(R_k) (column-major, d^2); residual sqrt(kappa) (vec R_j - (R~^T kron I) vec R_i).
+    sk = np.sqrt(P.kappa)
+    Aj = sk[:, None, None] * np.eye(d * d)
+    Ai = -sk[:, None, None] * np.einsum("eba,cd->eacbd", P.R, np.eye(d)).reshape(m, d * d, d * d)
+    zero = np.zeros(d * d)
+    unit = gtsam.noiseModel.Unit.Create(d * d)
+    gfg = gtsam.GaussianFactorGraph()
+    for e in range(m):
+        gfg.add(gtsam.JacobianFactor(keys[I[e]], Ai[e], keys[J[e]], Aj[e], zero, unit))
+    w = 1e6 * float(P.kappa.max())
+    gfg.add(gtsam.JacobianFactor(keys[0], np.sqrt(w) * np.eye(d * d), np.sqrt(w) * R0.T.ravel(), unit))
+    sol = gfg.optimize()
+    R = project_to_SOd(np.array([sol.at(k) for k in keys]).reshape(n, d, d).transpose(0, 2, 1))
     R[0] = R0
-    return R, recover_translations(P, R, t0)
+    # Translations: residual sqrt(tau) (t_j - t_i - R_i t~).
+    st = np.sqrt(P.tau)
+    b = st[:, None] * np.einsum("eab,eb->ea", R[P.i], P.t)
+    Id = np.eye(d)
+    unit = gtsam.noiseModel.Unit.Create(d)
+    gfg = gtsam.GaussianFactorGraph()
+    for e in range(m):
+        gfg.add(gtsam.JacobianFactor(keys[I[e]], -st[e] * Id, keys[J[e]], st[e] * Id, b[e], unit))
+    w = 1e6 * float(P.tau.max())
+    gfg.add(gtsam.JacobianFactor(keys[0], np.sqrt(w) * Id, np.sqrt(w) * t0, unit))
+    sol = gfg.optimize()
+    t = np.array([sol.at(k) for k in keys])
+    t += t0 - t[0]
+    return R, t
 
 
 # ---------------------------------------------------------------------------------------------

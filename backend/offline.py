@@ -164,18 +164,14 @@ def initialize(g: G2oGraph, P: C.SESyncProblem | None = None) -> tuple[gtsam.Val
 def check_structure(g: G2oGraph) -> list[int]:
     """The vertices without any edge (returned; they are left out of the optimisation). Raises
     :class:`GraphError` when the edges form more than one connected part."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     ids = np.array(sorted(g.poses), dtype=np.int64)
     ij = np.array([(i, j) for i, j, _, _ in g.edges], dtype=np.int64).reshape(-1, 2)
     used = np.isin(ids, ij)
     isolated = ids[~used].tolist()
     used_ids = ids[used]
     idx = np.searchsorted(used_ids, ij)
-    n = len(used_ids)
-    ncomp, label = connected_components(coo_matrix((np.ones(len(ij)), (idx[:, 0], idx[:, 1])), shape=(n, n)),
-                                        directed=False)
+    label = _components(len(used_ids), idx)
+    ncomp = len(np.unique(label))
     if ncomp > 1:
         main = label[0]  # the part of the smallest vertex (the gauge)
         e = int(np.flatnonzero(label[idx[:, 0]] != main)[0])
@@ -185,6 +181,22 @@ def check_structure(g: G2oGraph) -> list[int]:
                          f"{line} belongs to a part of {len(part)} vertices ({_id_list(part)}) that no edge "
                          f"joins to vertex {used_ids[0]}; optimise the parts separately or add an edge between them")
     return isolated
+
+
+def _components(n: int, ij: np.ndarray) -> np.ndarray:
+    """Connected-component label of each of ``n`` vertices joined by the edges ``ij`` (index pairs):
+    union-find with path halving, vectorised over the edges until no label changes."""
+    label = np.arange(n)
+    while True:
+        a, b = label[ij[:, 0]], label[ij[:, 1]]
+        lo = np.minimum(a, b)
+        new = label.copy()
+        np.minimum.at(new, a, lo)
+        np.minimum.at(new, b, lo)
+        new = new[new]  # path halving
+        if np.array_equal(new, label):
+            return label
+        label = new
 
 
 def _id_list(ids, k: int = 5) -> str:
