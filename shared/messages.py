@@ -151,7 +151,12 @@ class FilterState(_Msg):
 
 
 class Edge(_Msg):
-    """Relative pose of node ``to_node`` in node ``from_node``'s frame: 4-DoF, ``[x, y, z, yaw]``."""
+    """Relative pose of node ``to_node`` in node ``from_node``'s frame: 4-DoF, ``[x, y, z, yaw]``.
+
+    ``cross_covariance`` (optional, 16 numbers row-major, or empty when unknown): ``E[e e_prev^T]``,
+    the 4x4 cross-covariance of this edge's error ``e`` with the error of the previous edge
+    ``from_node - 1 -> from_node`` (consecutive edges of the relative filter are correlated: the
+    velocity, bias and roll/pitch errors carry over a reset)."""
 
     from_node: NodeId
     to_node: NodeId
@@ -159,6 +164,7 @@ class Edge(_Msg):
     translation: F3
     yaw: float
     covariance: F16  # 4x4 over [x, y, z, yaw], row-major
+    cross_covariance: list[float] = msgspec.field(default_factory=list)
 
     def __post_init__(self) -> None:
         _finite("t", self.t)
@@ -167,9 +173,17 @@ class Edge(_Msg):
         _check_cov("covariance", self.covariance, 4)
         if self.to_node == self.from_node:
             raise ValueError("an edge must join two different nodes")
+        if self.cross_covariance:
+            if len(self.cross_covariance) != 16:
+                raise ValueError(f"cross_covariance must have 16 numbers (or none), got {len(self.cross_covariance)}")
+            _finite("cross_covariance", self.cross_covariance)
 
     def matrix(self) -> np.ndarray:
         return np.asarray(self.covariance).reshape(4, 4)
+
+    def cross_matrix(self) -> np.ndarray | None:
+        """``E[e e_prev^T]`` (4x4), or None when the edge carries none."""
+        return np.asarray(self.cross_covariance).reshape(4, 4) if self.cross_covariance else None
 
 
 class Keyframe(_Msg):
