@@ -57,8 +57,34 @@ class FilterConfig(_Section):
     # Reporting only: the estimate is identical with or without it (costs ~40% speed, so it is off
     # in flight; `relnav run` turns it on). Needs keyframe_clone.
     global_covariance: bool = False
+    # The z accelerometer bias b_az as a state (shared/MODEL.md Part II): a_z is the propagation
+    # input, v_z' = ... + a_z,m - b_az; random walk with vehicle.imu.accel_bias_walk.
+    accel_bias_z: bool = True
+    # Camera-IMU time offset t_d as a state (online temporal calibration, as OpenVINS): the image
+    # stamped t_img was taken at IMU time t_img + t_d. The VO result is applied at t_img + t_d^.
+    estimate_time_offset: bool = False
+    init_time_offset_s: Annotated[float, msgspec.Meta(ge=-0.5, le=0.5)] = 0.0  # t_d^ at the start
+    init_std_time_offset: Pos = 0.02  # s
+    q_time_offset: NonNeg = 0.0  # s^2/s, random walk of t_d
+    # Emit with every edge its cross-covariance with the previous edge (Edge.cross_covariance),
+    # from 4 Schmidt consider states carrying the last edge's error (shared/MODEL.md Part II).
+    edge_cross_covariance: bool = True
+    # VO covariance as the filter uses it: cov * vo_cov_scale + diag(vo_cov_floor_rad^2 x3,
+    # vo_cov_floor_m^2 x3). The VO's own covariance holds only its image noise; calibration
+    # errors that are not states (extrinsics off, time offset off, rolling shutter, ...) are not
+    # in it. Defaults: the VO's covariance as given.
+    vo_cov_scale: Pos = 1.0
+    vo_cov_floor_rad: NonNeg = 0.0
+    vo_cov_floor_m: NonNeg = 0.0
     vo_mode: Literal["full", "split"] = "full"  # one 6-DoF VO update, or the paper's position + attitude
     use_accel_drag: bool = True  # x/y accelerometer updates through the rotor-drag model
+    # Drag update every drag_decimation IMU samples with the mean of the last drag_decimation
+    # lateral accelerometer samples (rotor vibration is coloured: a low-passed, decimated
+    # measurement with the variance of the mean is closer to white; tools/euroc_drag.py fits it).
+    drag_decimation: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 1
+    # Standard deviation (m/s^2) of one (averaged) drag measurement; 0: the white-noise value
+    # accel_noise_density * sqrt(imu.rate_hz / drag_decimation).
+    drag_noise_std: NonNeg = 0.0
     use_sonar: bool = True
     sonar_max_tilt_cos: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.7  # skip sonar if (R_NB)_zz below
     kernels: Literal["numba", "numpy"] = "numba"  # compiled kernels or the numpy reference
@@ -66,6 +92,8 @@ class FilterConfig(_Section):
     def __post_init__(self) -> None:
         if self.global_covariance and not self.keyframe_clone:
             raise ValueError("filter.global_covariance needs filter.keyframe_clone = true")
+        if self.estimate_time_offset and not self.keyframe_clone:
+            raise ValueError("filter.estimate_time_offset needs filter.keyframe_clone = true")
 
 
 class FrontendConfig(_Section):

@@ -42,7 +42,7 @@ from shared.config import VehicleConfig
 from shared.geometry import yaw_of
 from shared.messages import Edge, FilterState, Goal, ImuSample, Keyframe, RgbdFrame, SonarSample
 from frontend.config import FrontendConfig
-from frontend.mekf.filter import RelativeMekf, VoMeasurement
+from frontend.mekf.filter import KEEP_NODES, RelativeMekf, VoMeasurement
 from frontend.mekf.measurements import vo_predict
 from frontend.mekf.recorder import FilterRecorder, NodeInfo
 from frontend.vo.odometry import KeyframeVO, VoResult
@@ -122,7 +122,7 @@ class FrontEnd:
         if kf is None or not self.mekf.initialised or self._node_of_seq.get(kf.seq) != self.mekf.node:
             return None, -1  # the VO is on a keyframe the filter has not reached yet: no prior
         x, _ = self.mekf.state()
-        return vo_predict(x, self.T_BC)[0], kf.seq  # with the estimated extrinsics when the filter has them
+        return vo_predict(x, self.T_BC, self.mekf.L)[0], kf.seq  # with the estimated extrinsics when the filter has them
 
     def _run_vo(self, frame: RgbdFrame, prior, prior_seq: int) -> _Pending:
         kf = self.vo.keyframe
@@ -194,11 +194,25 @@ class FrontEnd:
             if self.mekf.node == before + 1:
                 self._node_of_seq[p.keyframe.seq] = self.mekf.node
                 self._kf_by_node[self.mekf.node] = p.keyframe
+                self._prune()
             else:
                 # The filter could not use this keyframe (too old for its history, ...): make the VO
                 # start a new keyframe with its next image, so VO and filter agree again.
                 self.counts["vo_keyframe_rejected"] += 1
                 self._request_vo_reset()
+
+    def _prune(self) -> None:
+        """Bounded memory on long flights: VO results refer to the current node's keyframe (older
+        ones are rejected), so only the newest few keyframe seqs are kept; edges are kept for the
+        last KEEP_NODES nodes, for goals the back end sends about a recent node (an older one is
+        counted as goal_node_unknown). The recorder, when there is one, keeps everything."""
+        if len(self._node_of_seq) > 16:
+            for seq in sorted(self._node_of_seq)[:-8]:
+                del self._node_of_seq[seq]
+        if len(self._edges) > KEEP_NODES:
+            lo = self.mekf.node - KEEP_NODES
+            for j in [j for j in self._edges if j <= lo]:
+                del self._edges[j]
 
     def _request_vo_reset(self) -> None:
         if self._threaded:
@@ -242,7 +256,8 @@ class FrontEnd:
 
     @property
     def nodes(self) -> list[NodeInfo]:
-        """Every node the filter created (node 0 first)."""
+        """The newest nodes the filter created (at most ``KEEP_NODES``, oldest first; a
+        FilterRecorder keeps every one)."""
         return list(self.mekf.nodes)
 
     def state(self) -> FilterState:

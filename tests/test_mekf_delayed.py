@@ -24,7 +24,7 @@ def flight():
 
 def make(fl, **kw):
     f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]))
-    f.set_initial_state(modelsim.initial_state(fl, f.P, None))
+    f.set_initial_state(modelsim.initial_state(fl, f.P, None, L=f.L))
     return f
 
 

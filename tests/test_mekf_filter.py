@@ -29,7 +29,7 @@ def scenario(seed, duration, vo_cfg=None, **fly):
 
 def make(fl, rng=None, recorder=None, **kw):
     f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]), recorder=recorder)
-    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, VEH.camera if f.cfg.use_extrinsics else None))
+    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, VEH.camera if f.cfg.use_extrinsics else None, L=f.L))
     return f
 
 
@@ -185,7 +185,7 @@ def test_global_chain_composes_edges_and_tracks_truth(short):
 
 
 # ------------------------------------------------------------------ consistency on the own model
-def nees_blocks(fl, vo, ts, nodes, xs, Ps, skip=2.0):
+def nees_blocks(fl, vo, ts, nodes, xs, Ps, skip=2.0, L=None):
     T_WN = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
     T_NB = relative_truth(nodes, fl.T_WB(fl.imu_idx), T_WN)
     sel = ts > skip
@@ -194,13 +194,16 @@ def nees_blocks(fl, vo, ts, nodes, xs, Ps, skip=2.0):
         "attitude": np.array([so3_log(quat_to_rot(x[3:7]).T @ T[:3, :3]) for x, T in zip(xs, T_NB)]),
         "velocity": fl.v_B[fl.imu_idx] - xs[:, 7:10],
         "gyro bias": fl.b_g[fl.imu_idx] - xs[:, 10:13],
-        "accel bias": fl.b_a[fl.imu_idx] - xs[:, 13:15],
+        "accel bias": fl.b_a[fl.imu_idx][:, :2] - xs[:, 13:15],
     }
-    sl = {"position": slice(0, 3), "attitude": slice(3, 6), "velocity": slice(6, 9),
-          "gyro bias": slice(9, 12), "accel bias": slice(12, 14)}
+    sl = {"position": [0, 1, 2], "attitude": [3, 4, 5], "velocity": [6, 7, 8],
+          "gyro bias": [9, 10, 11], "accel bias": [12, 13]}
+    if L is not None and L.baz:
+        e["accel bias"] = np.column_stack([e["accel bias"], fl.b_a[fl.imu_idx][:, 2] - xs[:, L.xbaz]])
+        sl["accel bias"] = L.accel_bias()
     out = {}
     for k, ek in e.items():
-        P = Ps[sel][:, sl[k], sl[k]]
+        P = Ps[sel][:, sl[k]][:, :, sl[k]]
         out[k] = float(np.mean(np.einsum("ti,ti->t", ek[sel], np.linalg.solve(P, ek[sel][..., None])[..., 0])))
     return out
 
@@ -218,13 +221,13 @@ def weak_vo_runs():
             f = make(fl, rng, recorder=rec, keyframe_clone=clone, global_covariance=clone)
             modelsim.run_filter(f, modelsim.merge_events(fl, vo))
             r = rec.arrays()
-            vals.append(nees_blocks(fl, vo, r.t, r.node, r.x, r.P))
+            vals.append(nees_blocks(fl, vo, r.t, r.node, r.x, r.P, L=f.L))
         res[clone] = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
     return res
 
 
 def test_consistent_on_its_own_model_with_keyframe_clone(weak_vo_runs):
-    dof = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 2}
+    dof = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 3}
     for k, v in weak_vo_runs[True].items():
         assert 0.4 * dof[k] < v < 1.8 * dof[k], (k, v, weak_vo_runs[True])
 

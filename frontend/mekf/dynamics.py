@@ -3,8 +3,9 @@ covariance integration (paper eq. 24). Numpy reference implementation; ``fast.py
 twin that the filter runs by default and that ``tests/test_mekf_filter.py`` checks against this.
 
 Inputs ``u = [w_m (3, rad/s, B), a_z (1, m/s^2, B z specific force)]``. The true input is
-``w = w_m - b_g - n_g``, ``a_z = a_z,m - n_a``; noise vector ``n = [n_g (3), n_a (1)]`` with
-continuous densities ``G = diag(s_g^2 I3, s_a^2)``.
+``w = w_m - b_g - n_g``, ``a_z = a_z,m - b_az - n_a`` (``b_az`` the z accelerometer bias, a state
+when the layout has it, shared/MODEL.md Part II; else 0); noise vector ``n = [n_g (3), n_a (1)]``
+with continuous densities ``G = diag(s_g^2 I3, s_a^2)``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.geometry import quat_mul, quat_to_rot, skew
-from frontend.mekf.state import EBG, EP, ETH, EV, XBG, XP, XQ, XV
+from frontend.mekf.state import EBG, EP, ETH, EV, XBG, XP, XQ, XV, Layout
 
 __all__ = ["Params", "state_derivative", "rk4_step", "jacobian_A", "jacobian_B", "process_noise",
            "transition", "covariance_step", "propagate_step", "propagate"]
@@ -34,10 +35,10 @@ class Params:
     dt_max: float = 0.01
 
 
-def state_derivative(x: np.ndarray, u: np.ndarray, p: Params) -> np.ndarray:
+def state_derivative(x: np.ndarray, u: np.ndarray, p: Params, L: Layout) -> np.ndarray:
     """``dx/dt`` of the true state (shared/MODEL.md "Inputs and dynamics"); quaternion rate as a 4-vector.
 
-    p' = R v;  q' = 1/2 q (x) [w; 0];  v' = v x w + R^T g_N - D v + [0, 0, a_z].
+    p' = R v;  q' = 1/2 q (x) [w; 0];  v' = v x w + R^T g_N - D v + [0, 0, a_z,m - b_az].
     """
     R = quat_to_rot(x[XQ])
     v = x[XV]
@@ -46,28 +47,31 @@ def state_derivative(x: np.ndarray, u: np.ndarray, p: Params) -> np.ndarray:
     d[XP] = R @ v
     d[XQ] = 0.5 * quat_mul(x[XQ], np.array([w[0], w[1], w[2], 0.0]))
     gN = np.array([0.0, 0.0, p.g])
-    d[XV] = np.cross(v, w) + R.T @ gN - p.mu_over_m * np.array([v[0], v[1], 0.0]) + np.array([0.0, 0.0, u[3]])
+    b_az = x[L.xbaz] if L.baz else 0.0
+    d[XV] = np.cross(v, w) + R.T @ gN - p.mu_over_m * np.array([v[0], v[1], 0.0]) + np.array([0.0, 0.0, u[3] - b_az])
     return d
 
 
-def rk4_step(x: np.ndarray, u0: np.ndarray, um: np.ndarray, u1: np.ndarray, dt: float, p: Params) -> np.ndarray:
+def rk4_step(x: np.ndarray, u0: np.ndarray, um: np.ndarray, u1: np.ndarray, dt: float, p: Params,
+             L: Layout) -> np.ndarray:
     """One classical RK4 step with inputs at the start, middle and end; quaternion renormalised."""
-    k1 = state_derivative(x, u0, p)
-    k2 = state_derivative(x + 0.5 * dt * k1, um, p)
-    k3 = state_derivative(x + 0.5 * dt * k2, um, p)
-    k4 = state_derivative(x + dt * k3, u1, p)
+    k1 = state_derivative(x, u0, p, L)
+    k2 = state_derivative(x + 0.5 * dt * k1, um, p, L)
+    k3 = state_derivative(x + 0.5 * dt * k2, um, p, L)
+    k4 = state_derivative(x + dt * k3, u1, p, L)
     xn = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     q = xn[XQ] / np.linalg.norm(xn[XQ])
     xn[XQ] = -q if q[3] < 0 else q
     return xn
 
 
-def jacobian_A(x: np.ndarray, u: np.ndarray, p: Params, n: int) -> np.ndarray:
-    """Error-dynamics matrix A (n x n), shared/MODEL.md "Error dynamics":
+def jacobian_A(x: np.ndarray, u: np.ndarray, p: Params, L: Layout) -> np.ndarray:
+    """Error-dynamics matrix A (n x n), shared/MODEL.md "Error dynamics" (+ Part II's b_az):
 
     dp'  = R dv - R [v]x dth;  dth' = -[w]x dth - db_g;
-    dv'  = -[w]x dv - [v]x db_g + [R^T g_N]x dth - D dv.
+    dv'  = -[w]x dv - [v]x db_g + [R^T g_N]x dth - D dv - e_z db_az.
     """
+    n = L.n
     R = quat_to_rot(x[XQ])
     v = x[XV]
     w = u[:3] - x[XBG]
@@ -80,23 +84,24 @@ def jacobian_A(x: np.ndarray, u: np.ndarray, p: Params, n: int) -> np.ndarray:
     A[EV, ETH] = skew(gB)
     A[EV, EV] = -skew(w) - np.diag([p.mu_over_m, p.mu_over_m, 0.0])
     A[EV, EBG] = -skew(v)
+    if L.baz:
+        A[8, L.ebaz] = -1.0
     return A
 
 
-def jacobian_B(x: np.ndarray, n: int) -> np.ndarray:
+def jacobian_B(x: np.ndarray, L: Layout) -> np.ndarray:
     """Input-noise matrix B (n x 4) for ``n = [n_g, n_a]``: dth' = -n_g, dv' = -[v]x n_g - e_z n_a."""
     v = x[XV]
-    B = np.zeros((n, 4))
+    B = np.zeros((L.n, 4))
     B[ETH, 0:3] = -np.eye(3)
     B[EV, 0:3] = -skew(v)
     B[8, 3] = -1.0
     return B
 
 
-def process_noise(x: np.ndarray, p: Params) -> np.ndarray:
+def process_noise(x: np.ndarray, p: Params, L: Layout) -> np.ndarray:
     """Continuous ``Qc = gamma (B G B^T + Q)`` (n x n), paper eq. 24."""
-    n = p.Q_diag.size
-    B = jacobian_B(x, n)
+    B = jacobian_B(x, L)
     return p.gamma * (B @ np.diag(p.G_diag) @ B.T + np.diag(p.Q_diag))
 
 
@@ -116,13 +121,12 @@ def covariance_step(P, A, Qc, dt):
     return 0.5 * (Pn + Pn.T)
 
 
-def propagate_step(x, P, u0, um, u1, dt, p: Params):
+def propagate_step(x, P, u0, um, u1, dt, p: Params, L: Layout):
     """One step: RK4 on the state, :func:`covariance_step` with A and Qc at the step's start
     state and mid-step input."""
-    n = P.shape[0]
-    A = jacobian_A(x, um, p, n)
-    Qc = process_noise(x, p)
-    return rk4_step(x, u0, um, u1, dt, p), covariance_step(P, A, Qc, dt)
+    A = jacobian_A(x, um, p, L)
+    Qc = process_noise(x, p, L)
+    return rk4_step(x, u0, um, u1, dt, p, L), covariance_step(P, A, Qc, dt)
 
 
 def _lerp(t, ta, ua, tb, ub):
@@ -132,7 +136,7 @@ def _lerp(t, ta, ua, tb, ub):
     return ua + s * (ub - ua)
 
 
-def propagate(x, P, t0, t1, ta, ua, tb, ub, p: Params):
+def propagate(x, P, t0, t1, ta, ua, tb, ub, p: Params, L: Layout):
     """Propagate from ``t0`` to ``t1`` inside the IMU interval ``[ta, tb]`` whose end samples are
     ``ua``, ``ub`` (input linearly interpolated), in ``ceil((t1 - t0) / dt_max)`` equal steps."""
     span = t1 - t0
@@ -144,5 +148,5 @@ def propagate(x, P, t0, t1, ta, ua, tb, ub, p: Params):
     for i in range(m):
         s0 = t0 + i * h
         x, P = propagate_step(x, P, _lerp(s0, ta, ua, tb, ub), _lerp(s0 + 0.5 * h, ta, ua, tb, ub),
-                              _lerp(s0 + h, ta, ua, tb, ub), h, p)
+                              _lerp(s0 + h, ta, ua, tb, ub), h, p, L)
     return x, P

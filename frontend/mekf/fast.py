@@ -6,8 +6,10 @@ Each kernel is the twin of a numpy reference function (``dynamics.propagate``,
 checks that a whole run agrees with the reference to ~1e-10. Arrays are float64, C-contiguous;
 ``x`` and ``P`` are updated in place.
 
-``prm`` (float64 array): ``[mu_over_m, g, gamma, dt_max, sonar_var, accel_var, gate_chi2_1,
-gate_chi2_2, sonar_min_cos, use_sonar, use_accel, n_consider]``.
+``prm`` (float64 array, indices below): ``[mu_over_m, g, gamma, dt_max, sonar_var, accel_var,
+gate_chi2_1, gate_chi2_2, sonar_min_cos, use_sonar, use_accel, n_consider, ext (0/1), x index of
+b_az (-1: none), its error index, x index of t_d, its error index, error index of the keyframe
+clone, drag decimation]`` (the layout offsets of :class:`frontend.mekf.state.Layout`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ import math
 import numpy as np
 from numba import njit
 
-MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC, NCONS = range(12)
+(MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC, NCONS, EXT, XBAZ, EBAZ,
+ XTD, ETD, ECLONE, DRAGM) = range(19)
+NPRM = 19
 # sonar / accel status codes (also the indices of the counts arrays)
 PENDING, ACCEPTED, GATED, SKIPPED = 0, 1, 2, 3
 
@@ -35,8 +39,9 @@ def _rot(q):
 
 
 @njit(cache=True)
-def _deriv(x, u, mu, g, out):
-    """Twin of dynamics.state_derivative (no allocation: R_NB's entries as scalars)."""
+def _deriv(x, u, mu, g, ibaz, out):
+    """Twin of dynamics.state_derivative (no allocation: R_NB's entries as scalars); ``ibaz``:
+    index of b_az in x (-1: none)."""
     qx, qy, qz, qw = x[3], x[4], x[5], x[6]
     nq = qx * qx + qy * qy + qz * qz + qw * qw
     ix, iy, iz, iw = qx / math.sqrt(nq), qy / math.sqrt(nq), qz / math.sqrt(nq), qw / math.sqrt(nq)
@@ -56,24 +61,26 @@ def _deriv(x, u, mu, g, out):
     out[7] = vy * wz - vz * wy + r20 * g - mu * vx
     out[8] = vz * wx - vx * wz + r21 * g - mu * vy
     out[9] = vx * wy - vy * wx + r22 * g + u[3]
+    if ibaz >= 0:
+        out[9] -= x[ibaz]
     for i in range(10, x.size):
         out[i] = 0.0
 
 
 @njit(cache=True)
-def _rk4(x, u0, um, u1, dt, mu, g):
+def _rk4(x, u0, um, u1, dt, mu, g, ibaz):
     nx = x.size
     k1 = np.empty(nx); k2 = np.empty(nx); k3 = np.empty(nx); k4 = np.empty(nx); y = np.empty(nx)
-    _deriv(x, u0, mu, g, k1)
+    _deriv(x, u0, mu, g, ibaz, k1)
     for i in range(nx):
         y[i] = x[i] + 0.5 * dt * k1[i]
-    _deriv(y, um, mu, g, k2)
+    _deriv(y, um, mu, g, ibaz, k2)
     for i in range(nx):
         y[i] = x[i] + 0.5 * dt * k2[i]
-    _deriv(y, um, mu, g, k3)
+    _deriv(y, um, mu, g, ibaz, k3)
     for i in range(nx):
         y[i] = x[i] + dt * k3[i]
-    _deriv(y, u1, mu, g, k4)
+    _deriv(y, u1, mu, g, ibaz, k4)
     xn = np.empty(nx)
     for i in range(nx):
         xn[i] = x[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
@@ -87,13 +94,23 @@ def _rk4(x, u0, um, u1, dt, mu, g):
 @njit(cache=True)
 def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
     """One propagation step (dynamics.propagate_step); x, P in place. A is nonzero only in rows
-    0..8 and columns 3..11, so products with A use that 9x9 block ``As``."""
+    0..8 and columns 3..11 (and the b_az column), so products with A use that 9 x nc block
+    ``As[i, j] = A[i, cols[j]]``, ``cols = [3..11, e_baz]``; only columns 3..8 are also rows."""
     n = P.shape[0]
     mu, g, gam = prm[MU], prm[GRAV], prm[GAMMA]
+    ebaz = int(prm[EBAZ])
+    nc = 10 if ebaz >= 0 else 9
+    cols = np.empty(nc, np.int64)
+    for j in range(9):
+        cols[j] = j + 3
+    if nc == 10:
+        cols[9] = ebaz
     R = _rot(x[3:7])
     vx, vy, vz = x[7], x[8], x[9]
     wx, wy, wz = um[0] - x[10], um[1] - x[11], um[2] - x[12]
-    As = np.zeros((9, 9))  # As[i, j] = A[i, j + 3]
+    As = np.zeros((9, nc))  # As[i, j] = A[i, cols[j]]
+    if nc == 10:
+        As[8, 9] = -1.0  # dv_z' = ... - db_az
     # dp row: -R [v]x on dth, R on dv
     for i in range(3):
         As[i, 0] = -(R[i, 1] * vz - R[i, 2] * vy)
@@ -116,21 +133,21 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
     Bs[3, 1] = vz; Bs[3, 2] = -vy; Bs[4, 0] = -vz; Bs[4, 2] = vx; Bs[5, 0] = vy; Bs[5, 1] = -vx
     Bs[5, 3] = -1.0
     # Phi = I + E, E = A dt + (A dt)^2/2 + (A dt)^3/6. A (hence E) is nonzero only in rows 0..8 and
-    # columns 3..11 (As[i, j] = A[i, j + 3]); with Ad = As dt, powers are As-block products.
+    # columns cols; with Ad = As dt, powers are As-block products (inner index over cols 3..8).
     Ad = As * dt
-    Ad2 = np.zeros((9, 9))  # (A dt)^2 block: sum over k in 3..8 of A[i, k] A[k, j + 3]
+    Ad2 = np.zeros((9, nc))  # (A dt)^2 block: sum over k in 3..8 of A[i, k] A[k, cols[j]]
     for i in range(9):
         for k in range(6):
             a = Ad[i, k]
             if a != 0.0:
-                for j in range(9):
+                for j in range(nc):
                     Ad2[i, j] += a * Ad[k + 3, j]
     E = Ad + 0.5 * Ad2
     for i in range(9):
         for k in range(6):
             a = Ad2[i, k]
             if a != 0.0:
-                for j in range(9):
+                for j in range(nc):
                     E[i, j] += a * Ad[k + 3, j] / 6.0
     # Qc = gamma (B G B^T + Q): block 3..8 plus the diagonal
     Qb = np.zeros((6, 6))
@@ -149,13 +166,14 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
             P[i + 3, j + 3] += h * Qb[i, j]
     for i in range(n):
         P[i, i] += h * gam * Qd[i]
-    EM = np.zeros((9, n))  # E (9 x cols 3..11) times M rows 3..11
+    EM = np.zeros((9, n))  # E (9 x cols) times M rows cols
     for i in range(9):
-        for k in range(9):
+        for k in range(nc):
             a = E[i, k]
             if a != 0.0:
+                ck = cols[k]
                 for j in range(n):
-                    EM[i, j] += a * P[k + 3, j]
+                    EM[i, j] += a * P[ck, j]
     for i in range(9):
         for j in range(n):
             P[i, j] += EM[i, j]
@@ -163,8 +181,8 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
     for i in range(9):
         for j in range(9):
             s = 0.0
-            for k in range(9):
-                s += EM[i, k + 3] * E[j, k]
+            for k in range(nc):
+                s += EM[i, cols[k]] * E[j, k]
             P[i, j] += s
     for i in range(6):
         for j in range(6):
@@ -176,7 +194,7 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
             v = 0.5 * (P[i, j] + P[j, i])
             P[i, j] = v
             P[j, i] = v
-    xn = _rk4(x, u0, um, u1, dt, mu, g)
+    xn = _rk4(x, u0, um, u1, dt, mu, g, int(prm[XBAZ]))
     x[:] = xn
 
 
@@ -219,7 +237,7 @@ def _lerp_into(out, t, ta, ua, tb, ub):
 
 
 @njit(cache=True)
-def _inject(x, dx):
+def _inject(x, dx, prm):
     """Twin of state.inject (in place)."""
     for i in range(3):
         x[i] += dx[i]
@@ -228,15 +246,18 @@ def _inject(x, dx):
     for i in range(10, 15):
         x[i] += dx[i - 1]
     _qright(x, 3, dx[3], dx[4], dx[5])
-    nm = 14
-    if x.size == 27:  # extrinsics
-        nm = 20
+    if prm[EXT] > 0:  # extrinsics
         _qright(x, 15, dx[14], dx[15], dx[16])
         for i in range(19, 22):
             x[i] += dx[i - 2]
-    if dx.size > nm:  # keyframe clones -> q_NBr (x[-5:-1]) and d_node (x[-1])
-        _qright(x, x.size - 5, dx[nm], dx[nm + 1], dx[nm + 2])
-        x[x.size - 1] += dx[nm + 3]
+    if prm[XBAZ] >= 0:
+        x[int(prm[XBAZ])] += dx[int(prm[EBAZ])]
+    if prm[XTD] >= 0:
+        x[int(prm[XTD])] += dx[int(prm[ETD])]
+    c = int(prm[ECLONE])
+    if c >= 0:  # keyframe clones -> q_NBr (x[-5:-1]) and d_node (x[-1])
+        _qright(x, x.size - 5, dx[c], dx[c + 1], dx[c + 2])
+        x[x.size - 1] += dx[c + 3]
 
 
 @njit(cache=True)
@@ -258,7 +279,7 @@ def _qright(x, o, a, b, c):
 
 
 @njit(cache=True)
-def kalman_update(x, P, r, H, R, gate, nc):
+def kalman_update(x, P, r, H, R, gate, nc, prm):
     """Twin of update.kalman_update (in place) for m = 1 or 2 measurements; the last ``nc`` states
     are consider states (zero gain rows). Returns (accepted, d2).
 
@@ -338,7 +359,7 @@ def kalman_update(x, P, r, H, R, gate, nc):
         for k in range(m):
             s += K[i, k] * r[k]
         dx[i] = s
-    _inject(x, dx)
+    _inject(x, dx, prm)
     return True, d2
 
 
@@ -353,16 +374,16 @@ def sonar_update(x, P, z, prm):
     alt = -(x[2] + x[x.size - 1])
     H = np.zeros((1, n))
     H[0, 2] = -1.0 / c
-    nm = 20 if x.size == 27 else 14
-    if n > nm:
-        H[0, nm + 3] = -1.0 / c
+    ec = int(prm[ECLONE])
+    if ec >= 0:
+        H[0, ec + 3] = -1.0 / c
     k = alt / (c * c)
     # r3^T [e3]x = [R[2,1], -R[2,0], 0]
     H[0, 3] = k * R[2, 1]
     H[0, 4] = -k * R[2, 0]
     r = np.array([z - alt / c])
     Rm = np.array([[prm[SONVAR]]])
-    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE1], prm[NCONS])
+    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE1], prm[NCONS], prm)
     return ACCEPTED if ok else GATED
 
 
@@ -376,7 +397,7 @@ def accel_update(x, P, ax, ay, prm):
     r = np.array([ax - (-mu * x[7] + x[13]), ay - (-mu * x[8] + x[14])])
     Rm = np.zeros((2, 2))
     Rm[0, 0] = prm[ACCVAR]; Rm[1, 1] = prm[ACCVAR]
-    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE2], prm[NCONS])
+    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE2], prm[NCONS], prm)
     return ACCEPTED if ok else GATED
 
 
@@ -386,7 +407,9 @@ def process_intervals(k0, k1, x, P, imu_t, imu_u, cap, son_t, son_z, son_first, 
     """Process IMU intervals k0..k1 (global indices, slot = k % cap) from the state at t_{k0-1}.
 
     Interval k = (t_{k-1}, t_k]: sonar samples with t < t_k in order (propagate to each, update),
-    propagate to t_k, x/y accelerometer update with sample k, sonar samples at t_k. The state after
+    propagate to t_k, x/y accelerometer update with sample k (with decimation m = prm[DRAGM] > 1:
+    only when k % m == 0, with the mean of samples k-m+1..k; otherwise SKIPPED), sonar samples at
+    t_k. The state after
     interval k is stored in snap_x/snap_P[k % cap]. Status arrays record each measurement's outcome
     and the counts are corrected when a replay changes it.
     """
@@ -412,7 +435,16 @@ def process_intervals(k0, k1, x, P, imu_t, imu_u, cap, son_t, son_z, son_first, 
                 t = tb
                 st = SKIPPED
                 if prm[USEACC] > 0:
-                    st = accel_update(x, P, imu_u[b, 3], imu_u[b, 4], prm)
+                    m = int(prm[DRAGM])
+                    if m <= 1:
+                        st = accel_update(x, P, imu_u[b, 3], imu_u[b, 4], prm)
+                    elif k % m == 0 and k >= m - 1:
+                        sx = 0.0
+                        sy = 0.0
+                        for i in range(m):
+                            sx += imu_u[(k - i) % cap, 3]
+                            sy += imu_u[(k - i) % cap, 4]
+                        st = accel_update(x, P, sx / m, sy / m, prm)
                 if acc_status[b] != PENDING:
                     acc_counts[acc_status[b]] -= 1
                 acc_status[b] = st

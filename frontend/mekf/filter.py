@@ -15,8 +15,16 @@ Event handling (causal and deterministic):
 Bad input never raises: it is counted in ``counts`` (a Counter, keys below) and logged once per kind.
 Keys: imu_nonfinite, imu_time_not_increasing, imu_gap_bridged, sonar_nonfinite, sonar_out_of_range,
 sonar_late, sonar_out_of_order, sonar_overflow, vo_nonfinite, vo_bad_covariance, vo_wrong_node,
-vo_out_of_order, vo_too_old, vo_same_interval, vo_gated, cov_repaired; and (not warnings)
-vo_accepted (updates applied) and vo_replayed (results applied through the history).
+vo_out_of_order, vo_too_old, vo_gated, cov_repaired; and (not warnings) vo_accepted (updates
+applied), vo_replayed (results applied through the history) and vo_shared_interval (results that
+shared one IMU interval with an earlier one; each is applied at its own time).
+
+Time offset (``[filter] estimate_time_offset``, shared/MODEL.md Part II): a VO result for the image
+stamped ``t_img`` is applied at ``t_a = t_img + t_d^``, with ``t_d^`` the estimate when the result
+reaches the filter; ``t_a`` is then frozen (a later replay applies it at the same instant, so a
+replay still equals the on-time answer), and the measurement model accounts for the difference
+``t_d^ - (t_a - t_img)`` that later updates of ``t_d^`` make, to first order through the body twist.
+Results are kept in image order with ``t_a`` non-decreasing.
 Gate results of sonar and accelerometer updates are in ``sonar_counts`` / ``accel_counts``
 (index ``fast.ACCEPTED``, ``fast.GATED``, ``fast.SKIPPED``).
 """
@@ -40,12 +48,15 @@ from frontend.mekf import dynamics, fast, measurements, reset, update
 from frontend.mekf.dynamics import Params
 from frontend.mekf.history import History
 from frontend.mekf.recorder import FilterRecorder, NodeInfo
-from frontend.mekf.state import (NE_BASE, NE_EXT, XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, make_state,
-                                  sizes)
+from frontend.mekf.state import XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, layout_of, make_state
 
-__all__ = ["VoMeasurement", "RelativeMekf", "build_params"]
+__all__ = ["VoMeasurement", "RelativeMekf", "build_params", "KEEP_NODES"]
 
 log = logging.getLogger(__name__)
+
+#: Nodes kept in :attr:`RelativeMekf.nodes` (the recorder keeps them all): a long flight's memory
+#: stays bounded.
+KEEP_NODES = 256
 
 
 @dataclass(frozen=True)
@@ -62,43 +73,54 @@ class VoMeasurement:
     new_keyframe: bool = False
 
 
-def build_params(cfg: FilterConfig, vehicle: VehicleConfig, n: int) -> tuple[Params, np.ndarray]:
+def build_params(cfg: FilterConfig, vehicle: VehicleConfig, L: Layout) -> tuple[Params, np.ndarray]:
     """Model constants (dynamics.Params) and the kernel parameter array (fast.prm)."""
     imu = vehicle.imu
     G = np.array([imu.gyro_noise_density ** 2] * 3 + [imu.accel_noise_density ** 2])
-    Q = np.zeros(n)
+    Q = np.zeros(L.n)
     Q[0:3], Q[3:6], Q[6:9] = cfg.q_pos, cfg.q_att, cfg.q_vel
     Q[9:12] = imu.gyro_bias_walk ** 2
     Q[12:14] = imu.accel_bias_walk ** 2
     if cfg.use_extrinsics:
         Q[14:20] = cfg.q_calib
+    if L.baz:
+        Q[L.ebaz] = imu.accel_bias_walk ** 2
+    if L.td:
+        Q[L.etd] = cfg.q_time_offset
     p = Params(mu_over_m=vehicle.airframe.mu_over_m, g=vehicle.airframe.gravity, gamma=cfg.gamma,
                G_diag=G, Q_diag=Q, dt_max=cfg.max_step_s)
-    prm = np.zeros(12)
+    prm = np.zeros(fast.NPRM)
     prm[fast.MU], prm[fast.GRAV], prm[fast.GAMMA], prm[fast.DTMAX] = p.mu_over_m, p.g, p.gamma, p.dt_max
     prm[fast.SONVAR] = vehicle.sonar.noise_std ** 2
-    prm[fast.ACCVAR] = imu.accel_noise_density ** 2 * imu.rate_hz  # discrete variance of one sample
+    m = cfg.drag_decimation
+    # variance of one drag measurement: white noise averaged over m samples, or the fitted value
+    prm[fast.ACCVAR] = cfg.drag_noise_std ** 2 if cfg.drag_noise_std > 0 else imu.accel_noise_density ** 2 * imu.rate_hz / m
+    prm[fast.DRAGM] = m
+    prm[fast.EXT] = 1.0 if L.ext else 0.0
+    prm[fast.XBAZ], prm[fast.EBAZ] = L.xbaz, L.ebaz
+    prm[fast.XTD], prm[fast.ETD] = L.xtd, L.etd
+    prm[fast.ECLONE] = L.eclone
     prm[fast.GATE1] = chi2.ppf(cfg.gate_prob, 1)
     prm[fast.GATE2] = chi2.ppf(cfg.gate_prob, 2)
     prm[fast.MINCOS] = cfg.sonar_max_tilt_cos
     prm[fast.USESON] = 1.0 if cfg.use_sonar else 0.0
     prm[fast.USEACC] = 1.0 if cfg.use_accel_drag else 0.0
-    prm[fast.NCONS] = 4.0 if cfg.global_covariance else 0.0
+    prm[fast.NCONS] = float(L.n_consider)
     return p, prm
 
 
 class _NumpyOps:
     """The numpy reference kernels with the in-place interface of ``fast``."""
 
-    def __init__(self, p: Params, prm: np.ndarray):
-        self.p, self.prm = p, prm
+    def __init__(self, p: Params, prm: np.ndarray, L: Layout):
+        self.p, self.prm, self.L = p, prm, L
 
     def propagate(self, x, P, t0, t1, ta, ua, tb, ub):
-        xn, Pn = dynamics.propagate(x, P, t0, t1, ta, ua, tb, ub, self.p)
+        xn, Pn = dynamics.propagate(x, P, t0, t1, ta, ua, tb, ub, self.p, self.L)
         x[:], P[:] = xn, Pn
 
     def _apply(self, x, P, r, H, R, gate):
-        xn, Pn, ok, _ = update.kalman_update(x, P, r, H, R, gate, int(self.prm[fast.NCONS]))
+        xn, Pn, ok, _ = update.kalman_update(x, P, r, H, R, gate, self.L)
         x[:], P[:] = xn, Pn
         return fast.ACCEPTED if ok else fast.GATED
 
@@ -107,17 +129,17 @@ class _NumpyOps:
 
         if quat_to_rot(x[XQ])[2, 2] < self.prm[fast.MINCOS]:
             return fast.SKIPPED
-        r, H, R = measurements.sonar(x, z, self.prm[fast.SONVAR], P.shape[0])
+        r, H, R = measurements.sonar(x, z, self.prm[fast.SONVAR], self.L)
         return self._apply(x, P, r, H, R, self.prm[fast.GATE1])
 
     def accel(self, x, P, ax, ay):
-        r, H, R = measurements.accel_xy(x, [ax, ay], self.p.mu_over_m, self.prm[fast.ACCVAR], P.shape[0])
+        r, H, R = measurements.accel_xy(x, [ax, ay], self.p.mu_over_m, self.prm[fast.ACCVAR], self.L)
         return self._apply(x, P, r, H, R, self.prm[fast.GATE2])
 
 
 class _FastOps:
-    def __init__(self, p: Params, prm: np.ndarray):
-        self.p, self.prm = p, prm
+    def __init__(self, p: Params, prm: np.ndarray, L: Layout):
+        self.p, self.prm, self.L = p, prm, L
         self.Qd, self.Gd = np.ascontiguousarray(p.Q_diag), np.ascontiguousarray(p.G_diag)
 
     def propagate(self, x, P, t0, t1, ta, ua, tb, ub):
@@ -128,6 +150,19 @@ class _FastOps:
 
     def accel(self, x, P, ax, ay):
         return fast.accel_update(x, P, ax, ay, self.prm)
+
+
+@dataclass(frozen=True)
+class _AppliedVo:
+    """A VO result with the IMU time it is applied at: ``t_a = t_img + t_d^`` (``t_d^`` when it
+    reached the filter; ``tau = t_a - t_img``)."""
+
+    vo: VoMeasurement
+    t_a: float
+
+    @property
+    def tau(self) -> float:
+        return self.t_a - self.vo.t_img
 
 
 class RelativeMekf:
@@ -142,34 +177,41 @@ class RelativeMekf:
                  P0: np.ndarray | None = None, d_node0: float | None = None, yaw_WN0: float = 0.0,
                  recorder: FilterRecorder | None = None):
         self.cfg, self.vehicle = cfg, vehicle
-        self.nx, self.n = sizes(cfg.use_extrinsics, cfg.keyframe_clone, cfg.global_covariance)
-        self.n_consider = 4 if cfg.global_covariance else 0
+        self.L = L = layout_of(cfg)
+        self.nx, self.n = L.nx, L.n
+        self.n_consider = L.n_consider
         self._yaw_WN = float(yaw_WN0)  # global yaw of the current node (only for the global consider states)
         self.recorder = recorder
-        self.n_model = NE_EXT if cfg.use_extrinsics else NE_BASE
-        self.p, self.prm = build_params(cfg, vehicle, self.n)
-        self.ops = _FastOps(self.p, self.prm) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm)
+        self.n_model = L.n_model
+        self.p, self.prm = build_params(cfg, vehicle, L)
+        self.ops = _FastOps(self.p, self.prm, L) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm, L)
         self.T_BC = vehicle.camera.T_BC
         self._x0 = None if x0 is None else self._complete_x0(x0)
+        self._P0_default = P0 is None
         self.P = self._default_P0() if P0 is None else np.array(P0, dtype=float)
         if self.P.shape != (self.n, self.n):
             raise ValueError(f"P0 must be {self.n}x{self.n}, got {self.P.shape}")
         self.x = np.zeros(self.nx)
         cap = int(math.ceil(cfg.history_s * vehicle.imu.rate_hz * 1.5)) + 8
+        if cfg.drag_decimation > cap // 2:
+            raise ValueError(f"filter.drag_decimation = {cfg.drag_decimation} exceeds half the history "
+                             f"({cap // 2} IMU samples); raise filter.history_s")
         self.hist = History(cap, self.nx, self.n)
+        self._vo_snap: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # interval -> state after its last VO
         self.node = 0
         self._d_known = d_node0 is not None
         self._d0 = 0.0 if d_node0 is None else float(d_node0)
-        self.nodes: list[NodeInfo] = []
+        self.nodes: list[NodeInfo] = []  # the last KEEP_NODES nodes (the recorder keeps every one)
         self.counts: Counter = Counter()
         self.sonar_counts = np.zeros(4, dtype=np.int64)
         self.accel_counts = np.zeros(4, dtype=np.int64)
         self.goals: dict[int, tuple[np.ndarray, float]] = {}
         self._edges: list[Edge] = []
-        self._pending_vo: list[VoMeasurement] = []
+        self._pending_vo: list[_AppliedVo] = []
         self._pending_son = 0  # global index of the first sonar sample not yet given an interval
         self._last_son_t = -math.inf
         self._last_vo_t = -math.inf
+        self._last_t_a = -math.inf
         self._since_check = 0
         self._done = -1
         self._t_last = -math.inf
@@ -178,13 +220,9 @@ class RelativeMekf:
 
     # ------------------------------------------------------------------ helpers
     def _complete_x0(self, x0) -> np.ndarray:
-        """Accept x0 with or without the trailing q_NBr (then the initial roll/pitch)."""
-        x0 = np.array(x0, dtype=float)
-        if x0.size == self.nx - 5:
-            x0 = np.concatenate([x0, [0, 0, 0, 1.0, 0.0]])  # q_NBr, d_node: set at the first sample
-        if x0.size != self.nx:
-            raise ValueError(f"x0 has {x0.size} numbers, expected {self.nx - 5} or {self.nx}")
-        return x0
+        """Accept x0 in the full layout, or shared/MODEL.md's (with or without the trailing q_NBr,
+        d_node): relnav's states are inserted (b_az = 0, t_d = the configured initial offset)."""
+        return self.L.complete_x(x0, self.cfg.init_time_offset_s)
 
     def set_initial_state(self, x0) -> None:
         """Replace the initial state before the first IMU sample."""
@@ -209,22 +247,44 @@ class RelativeMekf:
         """Global down of the current node's origin (floor at 0), None before it is known."""
         return float(self.x[XD]) if self._d_known else None
 
+    @property
+    def time_offset(self) -> float | None:
+        """The estimated camera-IMU time offset t_d (s), None when it is not a state."""
+        self.flush()
+        return float(self.x[self.L.xtd]) if self.L.td else None
+
     def _default_P0(self) -> np.ndarray:
-        c = self.cfg
+        """Diagonal initial covariance of the configured deviations; node 0's keyframe clone is
+        completed at the first sample (:meth:`_clone_initial_attitude`), when the initial attitude
+        is known."""
+        c, L = self.cfg, self.L
         d = [c.init_std_pos] * 3 + [c.init_std_att] * 3 + [c.init_std_vel] * 3 + \
             [c.init_std_gyro_bias] * 3 + [c.init_std_accel_bias] * 2
-        if self.cfg.use_extrinsics:
+        if L.ext:
             d += [c.init_std_calib_rot] * 3 + [c.init_std_calib_pos] * 3
+        if L.baz:
+            d += [c.init_std_accel_bias]
+        if L.td:
+            d += [c.init_std_time_offset]
         P = np.diag(np.square(d))
-        if self.n > len(d):  # clone of the initial attitude error: node 0's R_NBr is the initial estimate
-            m = len(d)
-            P = np.pad(P, (0, self.n - m))  # (global consider states: node 0's pose is known)
-            Pi = np.diag([1.0, 1.0, 0.0])  # the roll/pitch part of the attitude error (near level)
-            P[3:6, m:m + 3] = P[3:6, 3:6] @ Pi
-            P[m:m + 3, 3:6] = Pi @ P[3:6, 3:6]
-            P[m:m + 3, m:m + 3] = Pi @ P[3:6, 3:6] @ Pi
-            P[m + 3, m + 3] = 1e-12  # node 0's down: given (d_node0) or set by the first sonar range
+        P = np.pad(P, (0, self.n - len(d)))  # (consider states: node 0's pose is known, no edge yet)
+        if L.clone:
+            P[L.eclone + 3, L.eclone + 3] = 1e-12  # node 0's down: given (d_node0) or set by the first sonar range
         return P
+
+    def _clone_initial_attitude(self) -> None:
+        """Node 0's R_NBr is the initial estimate's roll and pitch, so its clone error is the reset
+        attitude error of the initial one: ``dth_r = N_th(x0) dth`` (shared/MODEL.md Part II), i.e.
+        ``P[r, r] = N_th P[th, th] N_th^T``, ``P[th, r] = P[th, th] N_th^T``."""
+        L, P = self.L, self.P
+        if not L.clone:
+            return
+        Nth = reset.reset_jacobian_model(self.x, L.n_model)[3:6, 3:6]
+        c = L.eclone
+        Patt = P[3:6, 3:6].copy()
+        P[3:6, c:c + 3] = Patt @ Nth.T
+        P[c:c + 3, 3:6] = Nth @ Patt
+        P[c:c + 3, c:c + 3] = Nth @ Patt @ Nth.T
 
     def _warn(self, key: str, msg: str) -> None:
         self.counts[key] += 1
@@ -252,11 +312,11 @@ class RelativeMekf:
     def global_position_cov(self, P: np.ndarray, node_yaw: float, p_NB) -> np.ndarray | None:
         """3x3 covariance of the chained global position ``p_WN + Rz(psi_N) p_NB`` from a full
         covariance ``P`` (with the global consider states), or None without them."""
-        if not self.n_consider:
+        if not self.L.glob:
             return None
         J_node, J_rel = pose4.compose_jacobians([0.0, 0.0, 0.0, node_yaw], [*np.asarray(p_NB, float), 0.0])
         A = np.zeros((3, self.n))
-        A[:, self.n - 4:] = J_node[:3]
+        A[:, self.L.eglob:self.L.eglob + 4] = J_node[:3]
         A[:, 0:3] = J_rel[:3, :3]
         return A @ P @ A.T
 
@@ -323,9 +383,12 @@ class RelativeMekf:
         self._pending_son = first + cnt
         self._t_last = t
         h.k = k
-        if self._pending_vo and self._pending_vo[0].t_img <= s.t:
+        if self._pending_vo and self._pending_vo[0].t_a <= s.t:
             self.flush(k - 1)
-            self._process_vo_interval(k, self._pending_vo.pop(0))
+            due = []
+            while self._pending_vo and self._pending_vo[0].t_a <= s.t:  # all results inside this interval
+                due.append(self._pending_vo.pop(0))
+            self._process_vo_interval(k, due)
             self._emit(k, k)
             self._done = k
         elif k - self._done >= h.cap // 2:
@@ -370,10 +433,12 @@ class RelativeMekf:
             ext = {}
             if self.cfg.use_extrinsics:
                 ext = dict(q_BC_xyzw=self.vehicle.camera.q_BC_xyzw, p_BC=self.vehicle.camera.p_BC)
-            self.x = make_state(q_NB_xyzw=quat_from_euler_zyx(roll, pitch, 0.0), **ext)
+            self.x = self._complete_x0(make_state(q_NB_xyzw=quat_from_euler_zyx(roll, pitch, 0.0), **ext))
         r, p, _ = euler_zyx_from_quat(self.x[XQ])
         self.x[XQR] = quat_from_euler_zyx(r, p, 0.0)  # node 0's R_NBr: the initial roll/pitch
         self.x[XD] = self._d0
+        if self._P0_default:
+            self._clone_initial_attitude()
         h.k = 0
         self._done = 0
         self._t_last = s.t
@@ -413,8 +478,8 @@ class RelativeMekf:
             self._d_known = True
             h.snap_x[:, XD] = d  # every held snapshot (replays restore them)
             self.x[XD] = d
-            if self.n > self.n_model:
-                nd = self.n_model + 3
+            if self.L.clone:
+                nd = self.L.eclone + 3
                 h.snap_P[:, nd, nd] = self.P[nd, nd] = self.vehicle.sonar.noise_std ** 2
             self._last_son_t = s.t
             return
@@ -475,18 +540,22 @@ class RelativeMekf:
             return
         h = self.hist
         self.flush()
-        if vo.t_img > self.t:
-            self._last_vo_t = vo.t_img
-            self._pending_vo.append(vo)
+        t_a = vo.t_img
+        if self.L.td:  # the image's IMU time by the current offset estimate, kept in image order
+            t_a = max(vo.t_img + float(self.x[self.L.xtd]), self._last_t_a)
+        av = _AppliedVo(vo, t_a)
+        if t_a > self.t:
+            self._last_vo_t, self._last_t_a = vo.t_img, t_a
+            self._pending_vo.append(av)
             return
-        k0 = h.interval_of(vo.t_img)
-        if k0 is None and h.oldest_restorable() == 1 and abs(vo.t_img - h.imu_t[0]) <= 1e-9:
+        k0 = h.interval_of(t_a)
+        if k0 is None and h.oldest_restorable() == 1 and abs(t_a - h.imu_t[0]) <= 1e-9:
             # an image taken exactly at the first IMU sample: apply it to the initial state
-            self._last_vo_t = vo.t_img
+            self._last_vo_t, self._last_t_a = vo.t_img, t_a
             self.counts["vo_replayed"] += 1
             self.x[:], self.P[:] = h.snap_x[0], h.snap_P[0]
-            h.vo_interval[0] = vo
-            self._apply_vo(vo)
+            h.vo_interval[0] = [av]
+            self._apply_vo(av, self._body_rate(0, t_a))
             h.snap_x[0], h.snap_P[0] = self.x, self.P
             if h.k >= 1:
                 self._process_range(1, h.k)
@@ -495,16 +564,22 @@ class RelativeMekf:
             self._warn("vo_too_old", f"VO result for t={vo.t_img:.6f} is older than the history "
                        f"({self.cfg.history_s} s); dropped")
             return
-        if k0 in h.vo_interval:
-            self._warn("vo_same_interval", f"second VO result in one IMU interval (t={vo.t_img:.6f}); dropped")
-            return
-        self._last_vo_t = vo.t_img
+        self._last_vo_t, self._last_t_a = vo.t_img, t_a
         self.counts["vo_replayed"] += 1
         k_now = h.k
-        b = h.slot(k0 - 1)
-        self.x[:] = h.snap_x[b]
-        self.P[:] = h.snap_P[b]
-        self._process_vo_interval(k0, vo)
+        if k0 in h.vo_interval and k0 in self._vo_snap:
+            # an earlier result in the same interval: resume from the state right after it
+            self.counts["vo_shared_interval"] += 1
+            t_prev, xs, Ps = self._vo_snap[k0]
+            self.x[:], self.P[:] = xs, Ps
+            h.vo_interval[k0].append(av)
+            self._process_interval_py(k0, h.vo_interval[k0], resume_t=t_prev, skip=len(h.vo_interval[k0]) - 1)
+            self._after_vo_interval(k0)
+        else:
+            b = h.slot(k0 - 1)
+            self.x[:] = h.snap_x[b]
+            self.P[:] = h.snap_P[b]
+            self._process_vo_interval(k0, [av])
         if k0 < k_now:
             self._process_range(k0 + 1, k_now)
 
@@ -524,15 +599,52 @@ class RelativeMekf:
             for k in range(k0, k1 + 1):
                 self._process_interval_py(k, None)
 
-    def _process_vo_interval(self, k: int, vo: VoMeasurement) -> None:
-        self.hist.vo_interval[k] = vo
-        self._process_interval_py(k, vo)
+    def _process_vo_interval(self, k: int, vos: list[_AppliedVo]) -> None:
+        self.hist.vo_interval[k] = list(vos)
+        if len(vos) > 1:
+            self.counts["vo_shared_interval"] += len(vos) - 1
+        self._process_interval_py(k, vos)
+        self._after_vo_interval(k)
+
+    def _after_vo_interval(self, k: int) -> None:
         self._check_spd()
         h = self.hist
         h.snap_P[h.slot(k)] = self.P
+        if len(self._vo_snap) > 64:  # only intervals still in the history can be resumed
+            lo = h.oldest_restorable()
+            for kk in [kk for kk in self._vo_snap if kk < lo]:
+                del self._vo_snap[kk]
 
-    def _process_interval_py(self, k: int, vo: VoMeasurement | None) -> None:
-        """Python twin of fast.process_intervals for one interval, with an optional VO result."""
+    def _body_rate(self, k: int, t: float) -> np.ndarray:
+        """Body angular rate ``w_m - b^_g`` (rad/s) at time t inside interval k (input interpolated)."""
+        h = self.hist
+        b = h.slot(k)
+        if k <= 0:
+            w = h.imu_u[b, :3]
+        else:
+            a = h.slot(k - 1)
+            ta, tb = h.imu_t[a], h.imu_t[b]
+            s = 0.0 if tb <= ta else min(max((t - ta) / (tb - ta), 0.0), 1.0)
+            w = h.imu_u[a, :3] + s * (h.imu_u[b, :3] - h.imu_u[a, :3])
+        return np.asarray(w, float) - self.x[XBG]
+
+    def _accel_xy(self, k: int) -> tuple[float, float] | None:
+        """The drag measurement of interval k: sample k's lateral accelerometer, or with
+        ``drag_decimation = m`` the mean of samples k-m+1..k when k % m == 0 (None otherwise)."""
+        h, m = self.hist, self.cfg.drag_decimation
+        if m <= 1:
+            b = h.slot(k)
+            return float(h.imu_u[b, 3]), float(h.imu_u[b, 4])
+        if k % m or k < m - 1:
+            return None
+        idx = [h.slot(k - i) for i in range(m)]
+        return float(np.mean(h.imu_u[idx, 3])), float(np.mean(h.imu_u[idx, 4]))
+
+    def _process_interval_py(self, k: int, vos: list[_AppliedVo] | None, resume_t: float | None = None,
+                             skip: int = 0) -> None:
+        """Python twin of fast.process_intervals for one interval, with VO results ``vos`` (each at
+        its ``t_a``). ``resume_t``: the state is the one right after the ``skip``-th VO result of the
+        interval (at ``resume_t``); the events up to and including it are not repeated."""
         h, x, P, ops = self.hist, self.x, self.P, self.ops
         a, b = h.slot(k - 1), h.slot(k)
         ta, tb = h.imu_t[a], h.imu_t[b]
@@ -540,19 +652,26 @@ class RelativeMekf:
         ub = np.array([*h.imu_u[b, :3], h.imu_u[b, 5]])
         events = [(h.son_t[j % h.son_cap], 0, j % h.son_cap)
                   for j in range(h.son_first[b], h.son_first[b] + h.son_count[b])]
-        if vo is not None:
-            events.append((vo.t_img, 1, -1))
+        for i, av in enumerate(vos or []):
+            events.append((av.t_a, 1, i))
         # ties: sonar before VO inside the interval; at t_k itself the VO goes first, as on time
         # (a result there arrived before sample k; a sonar stamped t_k arrives after it)
-        events.sort(key=lambda e: (e[0], e[1] if e[0] < tb else -e[1]))
+        events.sort(key=lambda e: (e[0], e[1] if e[0] < tb else -e[1], e[2]))
+        if resume_t is not None:  # drop what came before, and the VO result we resume after
+            cut = next(i for i, e in enumerate(events) if e[1] == 1 and e[2] == skip - 1)
+            events = events[cut + 1:]
         events.append((tb, 2, -1))  # sentinel: the end of the interval
-        t = ta
-        done_accel = False
+        t = ta if resume_t is None else resume_t
+        done_accel = resume_t is not None and resume_t >= tb and h.acc_status[b] != fast.PENDING
         for ts, kind, s in events:
             if ts >= tb and not done_accel:
                 ops.propagate(x, P, t, tb, ta, ua, tb, ub)
                 t = tb
-                st = ops.accel(x, P, h.imu_u[b, 3], h.imu_u[b, 4]) if self.cfg.use_accel_drag else fast.SKIPPED
+                st = fast.SKIPPED
+                if self.cfg.use_accel_drag:
+                    a_xy = self._accel_xy(k)
+                    if a_xy is not None:
+                        st = ops.accel(x, P, a_xy[0], a_xy[1])
                 if h.acc_status[b] != fast.PENDING:
                     self.accel_counts[h.acc_status[b]] -= 1
                 h.acc_status[b] = st
@@ -571,14 +690,25 @@ class RelativeMekf:
                 h.son_status[s] = st
                 self.sonar_counts[st] += 1
             else:
-                self._apply_vo(vo)
+                self._apply_vo(vos[s], self._body_rate(k, ts))
+                self._vo_snap[k] = (t, x.copy(), P.copy())
         h.snap_x[b], h.snap_P[b] = x, P
 
-    def _apply_vo(self, vo: VoMeasurement) -> None:
-        x, P = self.x, self.P
+    def _vo_cov(self, cov) -> np.ndarray:
+        """The VO covariance as the filter uses it (``vo_cov_scale``, ``vo_cov_floor_*``)."""
+        c = self.cfg
+        C = np.asarray(cov, float) * c.vo_cov_scale
+        if c.vo_cov_floor_rad > 0 or c.vo_cov_floor_m > 0:
+            C = C + np.diag([c.vo_cov_floor_rad ** 2] * 3 + [c.vo_cov_floor_m ** 2] * 3)
+        return C
+
+    def _apply_vo(self, av: _AppliedVo, w_B: np.ndarray) -> None:
+        x, P, L = self.x, self.P, self.L
+        vo = av.vo
+        shift = float(x[L.xtd]) - av.tau if L.td else 0.0  # t_d^ now minus t_d^ when it arrived
         if vo.T_CrC is not None:
             mode = self.cfg.vo_mode
-            args = (x, np.asarray(vo.T_CrC, float), np.asarray(vo.cov, float), self.T_BC, self.n)
+            args = (x, np.asarray(vo.T_CrC, float), self._vo_cov(vo.cov), self.T_BC, L, w_B, shift)
             if mode == "full":
                 parts = [measurements.vo_full(*args)]
                 gates = [chi2.ppf(self.cfg.gate_prob, 6)]
@@ -589,7 +719,7 @@ class RelativeMekf:
                 if i > 0:  # split form: the attitude model at the state after the position update
                     parts = measurements.vo_split(x, *args[1:])
                 r, H, R = parts[i]
-                xn, Pn, ok, d2 = update.kalman_update(x, P, r, H, R, gate, self.n_consider)
+                xn, Pn, ok, d2 = update.kalman_update(x, P, r, H, R, gate, L)
                 self.last_vo_d2 = d2
                 if ok:
                     x[:], P[:] = xn, Pn
@@ -597,14 +727,16 @@ class RelativeMekf:
                 else:
                     self._warn("vo_gated", f"VO result at t={vo.t_img:.6f} failed the Mahalanobis gate (d2={d2:.1f})")
         if vo.new_keyframe:
-            self._new_keyframe(vo.t_img)
+            self._new_keyframe(vo.t_img, w_B)
 
-    def _new_keyframe(self, t_img: float) -> None:
-        x, P = self.x, self.P
-        trans, yaw, C = reset.edge_from_state(x, P)
+    def _new_keyframe(self, t_img: float, w_B: np.ndarray) -> None:
+        x, P, L = self.x, self.P, self.L
+        trans, yaw, C = reset.edge_from_state(x, P, L, w_B)
+        X = reset.edge_cross_covariance(x, P, L, w_B) if self.node > 0 else None
         self._edges.append(Edge(from_node=self.node, to_node=self.node + 1, t=float(t_img),
-                                translation=trans.tolist(), yaw=yaw, covariance=C.ravel().tolist()))
-        xn, Pn = reset.reset(x, P, self._yaw_WN if self.n_consider else None)
+                                translation=trans.tolist(), yaw=yaw, covariance=C.ravel().tolist(),
+                                cross_covariance=[] if X is None else X.ravel().tolist()))
+        xn, Pn = reset.reset(x, P, L, self._yaw_WN, w_B)
         x[:], P[:] = xn, Pn
         self._yaw_WN += yaw
         for gid, (g, gy) in list(self.goals.items()):
@@ -615,5 +747,7 @@ class RelativeMekf:
 
     def _add_node(self, info: NodeInfo) -> None:
         self.nodes.append(info)
+        if len(self.nodes) > KEEP_NODES:
+            del self.nodes[: len(self.nodes) - KEEP_NODES]
         if self.recorder is not None:
             self.recorder.node(info)

@@ -1,20 +1,20 @@
-"""Measurement models (shared/MODEL.md "Measurements"): each returns ``(r, H, R)``, the residual
-``z - h(x^)`` (or its Lie-group form), the Jacobian over the error state (n columns), and the
-measurement covariance. Numpy reference; the sonar and accelerometer models have numba twins in
-``fast.py``.
+"""Measurement models (shared/MODEL.md "Measurements", Part II): each returns ``(r, H, R)``, the
+residual ``z - h(x^)`` (or its Lie-group form), the Jacobian over the error state (``L.n``
+columns, :class:`frontend.mekf.state.Layout`), and the measurement covariance. Numpy reference;
+the sonar and accelerometer models have numba twins in ``fast.py``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from shared.geometry import quat_to_rot, se3, se3_adjoint, se3_inv, se3_log, skew
-from frontend.mekf.state import EBA, EP, EPC, ETH, ETHC, EV, XBA, XD, XP, XPC, XQ, XQC, XQR, XV, has_ext, model_dim
+from shared.geometry import quat_to_rot, se3, se3_adjoint, se3_exp, se3_inv, se3_log, skew
+from frontend.mekf.state import EBA, EBG, EP, EPC, ETH, ETHC, EV, XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, has_ext
 
-__all__ = ["sonar", "accel_xy", "vo_predict", "vo_full", "vo_split"]
+__all__ = ["sonar", "accel_xy", "vo_predict", "vo_full", "vo_split", "body_twist"]
 
 
-def sonar(x, z_range: float, var: float, n: int):
+def sonar(x, z_range: float, var: float, L: Layout):
     """Sonar range along body +z to a flat floor at global down 0; ``d_node = x[-1]``.
 
     altitude = -(p_z + d_node);  h = altitude / (R_NB)_zz  (tilted range axis; paper eq. 32 without tilt).
@@ -23,68 +23,89 @@ def sonar(x, z_range: float, var: float, n: int):
     c = R[2, 2]
     alt = -(x[2] + x[XD])
     h = alt / c
-    H = np.zeros((1, n))
+    H = np.zeros((1, L.n))
     H[0, EP.start + 2] = -1.0 / c
     # (R Exp(dth))_zz ~= c - r3^T [e3]x dth,  r3 = third row of R
     H[0, ETH] = alt / (c * c) * (R[2, :] @ skew([0.0, 0.0, 1.0]))
-    nm = model_dim(x)
-    if n > nm:
-        H[0, nm + 3] = -1.0 / c  # node-down clone
+    if L.clone:
+        H[0, L.eclone + 3] = -1.0 / c  # node-down clone
     return np.array([z_range - h]), H, np.array([[var]])
 
 
-def accel_xy(x, a_xy, mu_over_m: float, var: float, n: int):
+def accel_xy(x, a_xy, mu_over_m: float, var: float, L: Layout):
     """x/y accelerometer through rotor drag: ``h = -(mu/m) [v_x, v_y] + b_a`` (paper eq. 33-35)."""
     h = -mu_over_m * x[XV][:2] + x[XBA]
-    H = np.zeros((2, n))
+    H = np.zeros((2, L.n))
     H[0, EV.start] = H[1, EV.start + 1] = -mu_over_m
     H[:, EBA] = np.eye(2)
     return np.asarray(a_xy, float) - h, H, var * np.eye(2)
 
 
-def vo_predict(x, T_BC_fixed):
-    """Predicted ``T_CrC = (T_NBr T_BC)^-1 T_NB T_BC`` with ``T_NBr = (R_NBr, 0)`` (shared/MODEL.md VO);
-    ``R_NBr`` is the state's last quaternion (the keyframe's roll and pitch)."""
-    T_BC = se3(quat_to_rot(x[XQC]), x[XPC]) if has_ext(x) else T_BC_fixed
+def body_twist(x, w_B) -> np.ndarray:
+    """``xi_B = [w_B; v_B]`` (rad/s, m/s), the body's twist in tangent order ``[omega, v]``:
+    ``T_NB(t + s) ~= T_NB(t) Exp(s xi_B)``."""
+    return np.concatenate([np.asarray(w_B, float), x[XV]])
+
+
+def vo_predict(x, T_BC_fixed, L: Layout | None = None, shift_s: float = 0.0, w_B=None):
+    """Predicted ``T_CrC = (T_NBr T_BC)^-1 T_NB Exp(s xi_B) T_BC`` with ``T_NBr = (R_NBr, 0)``
+    (shared/MODEL.md VO); ``R_NBr`` is the state's last quaternion (the keyframe's roll and
+    pitch); ``L`` the filter's layout (None: ``x`` in :func:`frontend.mekf.state.make_state`'s
+    layout). ``shift_s`` = s: the image's IMU time minus the state's time (time-offset model,
+    Part II; 0 when the update is at the estimated image time), ``w_B`` the body rate then."""
+    ext = has_ext(x) if L is None else L.ext  # L None: x in make_state's layout
+    T_BC = se3(quat_to_rot(x[XQC]), x[XPC]) if ext else T_BC_fixed
     T_NB = se3(quat_to_rot(x[XQ]), x[XP])
+    if shift_s != 0.0:
+        T_NB = T_NB @ se3_exp(shift_s * body_twist(x, w_B))
     T_NCr = se3(quat_to_rot(x[XQR]), np.zeros(3)) @ T_BC
     return se3_inv(T_NCr) @ T_NB @ T_BC, T_BC
 
 
-def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, n: int):
+def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float = 0.0):
     """One 6-DoF VO update: ``r = Log(T^_CrC^-1 T_meas)``, tangent ``[omega, v]``, R = cov6.
 
     With body twist ``xi_B = [dth; R_NB^T dp]``, extrinsic twist ``xi_c = [dth_c; R_BC^T dp_c]`` and
     keyframe twist ``xi_r = [dth_r; 0]``:
-    ``r ~= Ad(T_CB) xi_B + (I - Ad(T^_CrC^-1)) xi_c - Ad(T^_CrC^-1) Ad(T_CB) xi_r + n``.
+    ``r ~= Ad(T_CB) Ad(Exp(-s xi)) xi_B + (I - Ad(T^_CrC^-1)) xi_c - Ad(T^_CrC^-1) Ad(T_CB) xi_r
+    + Ad(T_CB) xi dt_d + n`` (shared/MODEL.md Part II), ``xi = [w_B; v_B]`` the body twist at the
+    image (``w_B`` rad/s, needed with the time-offset state), ``s = shift_s``; with ``s != 0``
+    also ``s Ad(T_CB) [-db_g; dv]`` to first order.
     """
-    T_hat, T_BC = vo_predict(x, T_BC_fixed)
+    T_hat, T_BC = vo_predict(x, T_BC_fixed, L, shift_s, w_B)
     r = se3_log(se3_inv(T_hat) @ T_CrC_meas)
     R_NB = quat_to_rot(x[XQ])
     Ad_CB = se3_adjoint(se3_inv(T_BC))
     Ad_inv = se3_adjoint(se3_inv(T_hat))
-    H = np.zeros((6, n))
-    H[:, ETH] = Ad_CB[:, 0:3]
-    H[:, EP] = Ad_CB[:, 3:6] @ R_NB.T
-    nm = model_dim(x)
-    if nm == 20:
-        M = np.eye(6) - Ad_inv
-        H[:, ETHC] = M[:, 0:3]
-        H[:, EPC] = M[:, 3:6] @ T_BC[:3, :3].T
-    if n > nm:
-        H[:, nm:nm + 3] = -(Ad_inv @ Ad_CB)[:, 0:3]
+    M = Ad_CB
+    if shift_s != 0.0:
+        M = Ad_CB @ se3_adjoint(se3_exp(-shift_s * body_twist(x, w_B)))
+    H = np.zeros((6, L.n))
+    H[:, ETH] = M[:, 0:3]
+    H[:, EP] = M[:, 3:6] @ R_NB.T
+    if shift_s != 0.0:
+        H[:, EV] += shift_s * Ad_CB[:, 3:6]
+        H[:, EBG] -= shift_s * Ad_CB[:, 0:3]
+    if L.ext:
+        Mc = np.eye(6) - Ad_inv
+        H[:, ETHC] = Mc[:, 0:3]
+        H[:, EPC] = Mc[:, 3:6] @ T_BC[:3, :3].T
+    if L.clone:
+        H[:, L.eclone:L.eclone + 3] = -(Ad_inv @ Ad_CB)[:, 0:3]
+    if L.td:
+        H[:, L.etd] = Ad_CB @ body_twist(x, w_B)
     return r, H, np.asarray(cov6, float)
 
 
-def vo_split(x, T_CrC_meas, cov6, T_BC_fixed, n: int):
+def vo_split(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float = 0.0):
     """The paper's split form (eqs 36-41): a position update then an attitude update, each with
     its own block of the covariance (cross terms dropped). Returns ``[(r_p, H_p, R_p), (r_q, H_q, R_q)]``.
 
     position: ``r_p = t_meas - t^`` (in Cr), ``R_p = R_meas S_vv R_meas^T``;
     attitude: ``r_q = Log(R^^T R_meas)``, ``R_q = S_ww``.
     """
-    T_hat, _ = vo_predict(x, T_BC_fixed)
-    r6, H6, S = vo_full(x, T_CrC_meas, cov6, T_BC_fixed, n)
+    T_hat, _ = vo_predict(x, T_BC_fixed, L, shift_s, w_B)
+    r6, H6, S = vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L, w_B, shift_s)
     Rm = np.asarray(T_CrC_meas)[:3, :3]
     r_p = np.asarray(T_CrC_meas)[:3, 3] - T_hat[:3, 3]
     H_p = T_hat[:3, :3] @ H6[3:6]

@@ -24,7 +24,7 @@ from tools.synthetic.vo import SyntheticVoConfig, draw_vo
 
 def run_once(fl, events, veh, kernels: str) -> tuple[float, RelativeMekf]:
     f = RelativeMekf(FilterConfig(kernels=kernels), veh, d_node0=float(fl.p_W[0, 2]))
-    f.set_initial_state(modelsim.initial_state(fl, f.P, None))
+    f.set_initial_state(modelsim.initial_state(fl, f.P, None, L=f.L))
     t0 = time.perf_counter()
     modelsim.run_filter(f, events)
     return time.perf_counter() - t0, f

@@ -27,7 +27,7 @@ class Flight:
     R_WB: np.ndarray  # (T, 3, 3)
     v_B: np.ndarray  # (T, 3)
     b_g: np.ndarray  # (T, 3)
-    b_a: np.ndarray  # (T, 2)
+    b_a: np.ndarray  # (T, 3) x, y, z
     imu: list[ImuSample]
     sonar: list[SonarSample]
     imu_idx: np.ndarray  # indices into the truth grid of the IMU samples
@@ -67,10 +67,10 @@ def simulate_flight(vehicle: VehicleConfig, duration: float, rng: np.random.Gene
     # y = [p (3), q (4), v (3), w (3), a_z (1)]
     y = np.concatenate([[0.0, 0.0, -altitude], quat_from_rot(R0), np.zeros(3), np.zeros(3), [-g]])
     bg = np.asarray(imu_c.gyro_bias_init, float) + rng.normal(size=3) * 0.002
-    ba = np.asarray(imu_c.accel_bias_init[:2], float) + rng.normal(size=2) * 0.02
+    ba = np.asarray(imu_c.accel_bias_init, float) + rng.normal(size=3) * 0.02
     yaw0 = np.arctan2(R0[1, 0], R0[0, 0])
     out_p, out_R, out_v, out_bg, out_ba = (np.zeros((T, 3)), np.zeros((T, 3, 3)), np.zeros((T, 3)),
-                                           np.zeros((T, 3)), np.zeros((T, 2)))
+                                           np.zeros((T, 3)), np.zeros((T, 3)))
     w_hist, az_hist = np.zeros((T, 3)), np.zeros(T)
 
     def deriv(y, w_cmd, az_cmd):
@@ -108,7 +108,7 @@ def simulate_flight(vehicle: VehicleConfig, duration: float, rng: np.random.Gene
         y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         y[3:7] /= np.linalg.norm(y[3:7])
         bg = bg + rng.normal(size=3) * imu_c.gyro_bias_walk * np.sqrt(dt)
-        ba = ba + rng.normal(size=2) * imu_c.accel_bias_walk * np.sqrt(dt)
+        ba = ba + rng.normal(size=3) * imu_c.accel_bias_walk * np.sqrt(dt)
 
     t = np.arange(T) * dt
     imu_idx = np.arange(0, T, m)
@@ -117,7 +117,7 @@ def simulate_flight(vehicle: VehicleConfig, duration: float, rng: np.random.Gene
     imu = []
     for i in imu_idx:
         gyro = w_hist[i] + out_bg[i] + rng.normal(size=3) * sg
-        acc = np.array([-mu * out_v[i, 0] + out_ba[i, 0], -mu * out_v[i, 1] + out_ba[i, 1], az_hist[i]])
+        acc = np.array([-mu * out_v[i, 0] + out_ba[i, 0], -mu * out_v[i, 1] + out_ba[i, 1], az_hist[i] + out_ba[i, 2]])
         acc = acc + rng.normal(size=3) * sa
         imu.append(ImuSample(t=float(t[i]), gyro=gyro.tolist(), accel=acc.tolist()))
     son_step = max(1, int(round(1.0 / (son_c.rate_hz * dt))))
@@ -139,21 +139,37 @@ def merge_events(flight: Flight, vo) -> list:
     return ev
 
 
-def initial_state(flight: Flight, P0: np.ndarray, rng: np.random.Generator | None, camera=None):
+def initial_state(flight: Flight, P0: np.ndarray, rng: np.random.Generator | None, camera=None, L=None,
+                  t_d: float = 0.0):
     """Filter x0 = the truth at t=0 in node 0 (yaw 0), perturbed by a draw from P0 on attitude
     (roll/pitch), velocity and biases (``rng`` None: no perturbation); with ``camera`` (a
-    CameraConfig) the true extrinsics are included."""
+    CameraConfig) the extrinsics it holds are included. ``L`` (the filter's Layout): the full
+    state, with the true z accelerometer bias and the time offset ``t_d`` (s) perturbed the same way
+    (None: shared/MODEL.md's layout, the filter inserts its states)."""
     from frontend.mekf.state import EBA, EBG, ETH, EV, NE_BASE, make_state
 
     R_rel = rot_z(-np.arctan2(flight.R_WB[0, 1, 0], flight.R_WB[0, 0, 0])) @ flight.R_WB[0]
-    P0 = P0[:NE_BASE, :NE_BASE]
-    e = np.zeros(NE_BASE) if rng is None else np.linalg.cholesky(P0) @ rng.normal(size=NE_BASE)
+    idx = list(range(NE_BASE))
+    if L is not None:
+        idx += [i for i in (L.ebaz, L.etd) if i >= 0]
+    P0 = P0[np.ix_(idx, idx)]
+    e = np.zeros(len(idx)) if rng is None else np.linalg.cholesky(P0) @ rng.normal(size=len(idx))
     e[0:3] = 0.0
     R_hat = R_rel @ so3_exp(-e[ETH])
-    return make_state(q_NB_xyzw=quat_from_rot(R_hat), v_B=flight.v_B[0] - e[EV],
-                      b_g=flight.b_g[0] - e[EBG], b_a=flight.b_a[0] - e[EBA],
-                      q_BC_xyzw=None if camera is None else camera.q_BC_xyzw,
-                      p_BC=None if camera is None else camera.p_BC)
+    x = make_state(q_NB_xyzw=quat_from_rot(R_hat), v_B=flight.v_B[0] - e[EV],
+                   b_g=flight.b_g[0] - e[EBG], b_a=flight.b_a[0][:2] - e[EBA],
+                   q_BC_xyzw=None if camera is None else camera.q_BC_xyzw,
+                   p_BC=None if camera is None else camera.p_BC)
+    if L is None:
+        return x
+    x = L.complete_x(x)
+    j = NE_BASE
+    if L.baz:
+        x[L.xbaz] = flight.b_a[0][2] - e[j]
+        j += 1
+    if L.td:
+        x[L.xtd] = t_d - e[j]
+    return x
 
 
 __all__ += ["initial_state"]
