@@ -23,7 +23,8 @@ from scipy.stats import chi2
 
 from shared.geometry import euler_zyx_from_rot, quat_from_rot, quat_to_rot, so3_log
 from shared.pose4 import wrap
-from frontend.mekf.state import EBA, EBG, EP, ETH, EV, XBA, XBG, XP, XQ, XV
+from frontend.mekf.state import EBA, EBG, EP, EPC, ETH, ETHC, EV, XBA, XBG, XP, XPC, XQ, XQC, XV, layout_of
+from shared.geometry import quat_to_rot_batch
 from tools.replay import RunOutput, interp_poses
 from tools.synthetic.vo import node_frames, relative_truth
 
@@ -37,13 +38,31 @@ PAPER_TABLE_I = {
     "body velocity u/v/w (m/s)": [0.086, 0.147, 0.057],
     "global position n/e/d (m)": [0.548, 0.325, 0.061],
 }
-DOF = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 2, "global position": 3}
+DOF = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 3, "global position": 3}
+
+
+def dof_of(out: RunOutput) -> dict[str, int]:
+    """The NEES blocks of a run and their degrees of freedom: shared/MODEL.md's blocks (accel bias
+    3 with the z bias state, else 2), the time offset and the extrinsics when they are states, and
+    the chained global position."""
+    fc = out.config.filter
+    d = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3,
+         "accel bias": 3 if fc.accel_bias_z and out.P_relnav is not None else 2}
+    if fc.estimate_time_offset and out.P_relnav is not None:
+        d["time offset"] = 1
+    if fc.use_extrinsics:
+        d["extrinsic rotation"] = 3
+        d["extrinsic position"] = 3
+    d["global position"] = 3
+    return d
 
 
 def true_node_frames(out: RunOutput, truth: dict) -> np.ndarray:
     """True ``T_WN`` (K, 4, 4) of the run's nodes (:func:`tools.synthetic.vo.node_frames` with
-    node 0 at ``out.T_WN0``, nodes 1.. at the true body poses of their image times)."""
-    T = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.node_t[1:])
+    node 0 at ``out.T_WN0``, nodes 1.. at the true body poses of their images' exposure times:
+    the image stamp minus the true camera time offset of a simulation with ``[realism]``)."""
+    t = out.node_t[1:] - truth.get("time_offset_s", 0.0)
+    T = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], t)
     return node_frames(out.T_WN0, T)
 
 
@@ -61,7 +80,7 @@ def truth_at_outputs(out: RunOutput, truth: dict) -> dict[str, np.ndarray]:
         return np.array([np.interp(out.t, truth["t"], truth[key][:, c]) for c in cols]).T
 
     return {"T_WB": T_WB, "T_NB": T_NB, "q_NB_xyzw": q, "v_B": tr("v_B", [0, 1, 2]),
-            "b_g": tr("b_g", [0, 1, 2]), "b_a": tr("b_a", [0, 1])}
+            "b_g": tr("b_g", [0, 1, 2]), "b_a": tr("b_a", [0, 1, 2])}
 
 
 def errors(out: RunOutput, truth: dict) -> dict[str, np.ndarray]:
@@ -78,31 +97,59 @@ def errors(out: RunOutput, truth: dict) -> dict[str, np.ndarray]:
     de = eul_t - eul_e
     de = wrap(de)
     T_glob, C_glob, _ = out.global_poses()
-    return {
+    res = {
         "position": T_NB[:, :3, 3] - xs[:, XP],
         "quaternion": q_true - q_est,
         "attitude": dth,
         "euler": de,
         "velocity": tru["v_B"] - xs[:, XV],
         "gyro bias": tru["b_g"] - xs[:, XBG],
-        "accel bias": tru["b_a"] - xs[:, XBA],
+        "accel bias": tru["b_a"][:, :2] - xs[:, XBA],
         "global position": tru["T_WB"][:, :3, 3] - T_glob[:, :3, 3],
         "_global_cov": C_glob,
     }
+    L = layout_of(out.config.filter)
+    if L.baz and xs.shape[1] == L.nx:
+        res["accel bias"] = np.column_stack([res["accel bias"], tru["b_a"][:, 2] - xs[:, L.xbaz]])
+    if L.td and xs.shape[1] == L.nx:
+        res["time offset"] = (truth.get("t_d", 0.0) - xs[:, L.xtd])[:, None]
+    if L.ext:
+        T_BC = truth.get("T_BC")
+        if T_BC is not None:
+            R_est = quat_to_rot_batch(xs[:, XQC])
+            res["extrinsic rotation"] = np.array([so3_log(R.T @ T_BC[:3, :3]) for R in R_est])
+            res["extrinsic position"] = T_BC[:3, 3][None, :] - xs[:, XPC]
+    return res
 
 
-_SL = {"position": EP, "attitude": ETH, "velocity": EV, "gyro bias": EBG, "accel bias": EBA}
+_SL = {"position": EP, "attitude": ETH, "velocity": EV, "gyro bias": EBG, "accel bias": EBA,
+       "extrinsic rotation": ETHC, "extrinsic position": EPC}
 
 
-def nees_series(err: dict, P: np.ndarray) -> dict[str, np.ndarray]:
-    """NEES of each block at every output (T,)."""
-    out = {}
+def _nees(e, C):
+    return np.einsum("ti,ti->t", e, np.linalg.solve(C, e[..., None])[..., 0])
+
+
+def nees_series(err: dict, P: np.ndarray, out: RunOutput | None = None) -> dict[str, np.ndarray]:
+    """NEES of each block at every output (T,). With ``out`` the accelerometer bias is over its 3
+    components and the time offset is added when they are states (``out.P_relnav``)."""
+    res = {}
     for k, sl in _SL.items():
+        if k not in err or (sl.stop > P.shape[1]):
+            continue
         e = err[k]
-        out[k] = np.einsum("ti,ti->t", e, np.linalg.solve(P[:, sl, sl], e[..., None])[..., 0])
-    e, C = err["global position"], err["_global_cov"]
-    out["global position"] = np.einsum("ti,ti->t", e, np.linalg.solve(C, e[..., None])[..., 0])
-    return out
+        if k == "accel bias" and e.shape[1] == 3:
+            if out is None or out.P_relnav is None:
+                e = e[:, :2]
+            else:
+                res[k] = _nees(e, out.P_relnav[:, :3, :3])
+                continue
+        res[k] = _nees(e, P[:, sl, sl])
+    if "time offset" in err and out is not None and out.P_relnav is not None:
+        j = len(out.P_relnav_idx) - 1
+        res["time offset"] = err["time offset"][:, 0] ** 2 / out.P_relnav[:, j, j]
+    res["global position"] = _nees(err["global position"], err["_global_cov"])
+    return res
 
 
 def chi2_bounds(dof: int, n_runs: int, p: float = 0.95) -> tuple[float, float]:
@@ -198,7 +245,7 @@ def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple |
     back end (``tools.replay.node_poses``), compared with the true node frames."""
     err = errors(out, truth)
     sel = out.t >= out.t[0] + skip_s
-    nees = nees_series(err, out.P)
+    nees = nees_series(err, out.P, out)
     T_glob, _, _ = out.global_poses()
     T_WB = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], out.t)
     traj = {"global.tum": trajectory_errors(out.t, T_glob, T_WB)}
@@ -224,7 +271,7 @@ def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple |
         "rms": rms_table(err, sel),
         "paper_table_I": PAPER_TABLE_I,
         "nees_mean": {k: float(np.mean(v[sel])) for k, v in nees.items()},
-        "nees_dof": DOF,
+        "nees_dof": dof_of(out),
         "trajectory": traj,
         "vo_stats": out.vo_stats,
         "counts": out.counts,

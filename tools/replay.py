@@ -78,6 +78,10 @@ class RunOutput:
     n_vo: int  # VO results made (real) or drawn (synthetic)
     counts: dict = field(default_factory=dict)
     P_global_pos: np.ndarray | None = None
+    #: (T, m, m) covariance over relnav's extra calibration/bias states beside the accelerometer
+    #: bias x, y: indices ``P_relnav_idx`` of the full error state (b_a x, b_a y, b_az, t_d, as present)
+    P_relnav: np.ndarray | None = None
+    P_relnav_idx: tuple = ()
     vo_stats: dict | None = None  # real VO: see vo_statistics
     backend: "BackEnd | None" = None  # the back end that received every Edge and Keyframe
 
@@ -119,6 +123,10 @@ def collect_output(rec: FilterRecord, f: RelativeMekf, edges: list[Edge], T_WN0:
         T_WN0 = se3(np.eye(3), [0.0, 0.0, float(rec.x[in0[-1], -1]) if in0.size else 0.0])
     nm = f.n_model
     yaw0 = float(np.arctan2(T_WN0[1, 0], T_WN0[0, 0]))
+    idx = [12, 13] + [i for i in (f.L.ebaz, f.L.etd) if i >= 0]
+    if rec.P.shape[1] == f.n and len(idx) > 2:
+        extra.setdefault("P_relnav", np.ascontiguousarray(rec.P[:, idx][:, :, idx]))
+        extra.setdefault("P_relnav_idx", tuple(idx))
     return RunOutput(t=rec.t, node=rec.node, x=rec.x, P=np.ascontiguousarray(rec.P[:, :nm, :nm]),
                      node_id=rec.node_id, node_t=rec.node_t, edges=list(edges), T_WN0=np.asarray(T_WN0, float),
                      config=config, vo=vo, n_vo=int(n_vo), counts=counts,
@@ -140,7 +148,8 @@ def _sampled_initial_state(truth, t0, T_WN0, cfg, vehicle, rng):
     from shared.geometry import quat_from_rot, so3_exp
     from frontend.mekf.state import EBA, EBG, ETH, EV, NE_BASE, make_state
 
-    P0 = RelativeMekf(cfg.filter, vehicle).P[:NE_BASE, :NE_BASE]
+    f0 = RelativeMekf(cfg.filter, vehicle)
+    P0 = f0.P[:NE_BASE, :NE_BASE]
     e = np.linalg.cholesky(P0) @ rng.normal(size=NE_BASE)
     T0 = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], [t0])[0]
     R_rel = T_WN0[:3, :3].T @ T0[:3, :3]
@@ -148,8 +157,14 @@ def _sampled_initial_state(truth, t0, T_WN0, cfg, vehicle, rng):
     ext = {}
     if cfg.filter.use_extrinsics:
         ext = dict(q_BC_xyzw=vehicle.camera.q_BC_xyzw, p_BC=vehicle.camera.p_BC)
-    return make_state(q_NB_xyzw=quat_from_rot(R_rel @ so3_exp(-e[ETH])), v_B=truth["v_B"][i] - e[EV],
-                      b_g=truth["b_g"][i] - e[EBG], b_a=truth["b_a"][i][:2] - e[EBA], **ext)
+    x = f0.L.complete_x(make_state(q_NB_xyzw=quat_from_rot(R_rel @ so3_exp(-e[ETH])), v_B=truth["v_B"][i] - e[EV],
+                                   b_g=truth["b_g"][i] - e[EBG], b_a=truth["b_a"][i][:2] - e[EBA], **ext))
+    L = f0.L  # relnav's states: the truth perturbed by their own initial deviations
+    if L.baz:
+        x[L.xbaz] = truth["b_a"][i][2] - np.sqrt(f0.P[L.ebaz, L.ebaz]) * rng.normal()
+    if L.td:
+        x[L.xtd] = truth.get("t_d", 0.0) - np.sqrt(f0.P[L.etd, L.etd]) * rng.normal()
+    return x
 
 
 def start_pose(truth: dict, t0: float) -> np.ndarray:
@@ -289,6 +304,11 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     truth = read_truth(input_dir) if (input_dir / "truth.csv").exists() else None
     if truth is not None and truth["t"].size < 2:
         truth = None
+    if truth is not None:  # a simulated flight with [realism]: the true camera calibration
+        from tools.synthetic.vo import read_calibration_truth
+
+        cal = read_calibration_truth(input_dir) or {"T_BC": vehicle.camera.T_BC, "t_d": 0.0, "time_offset_s": 0.0}
+        truth.update(T_BC=cal["T_BC"], t_d=cal["t_d"], time_offset_s=cal["time_offset_s"])
     if truth is None and (vo == "synthetic" or init == "truth-sampled"):
         from shared.bag import BagError
 
@@ -352,8 +372,11 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
                     msgs.append(m)
             img_t = np.asarray(img_t)
             rng = np.random.default_rng(seed)
-            T_WB_img = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], img_t)
-            svo = draw_vo(img_t, T_WB_img, vehicle.camera.T_BC, cfg.synthetic_vo, rng)
+            # drawn with the realism's calibration errors: the poses at the true exposure times, the
+            # true mounting (the filter has the stamps and vehicle.toml's mounting)
+            t_exp = img_t - truth.get("time_offset_s", 0.0)
+            T_WB_img = interp_poses(truth["t"], truth["p_W"], truth["q_WB_xyzw"], t_exp)
+            svo = draw_vo(img_t, T_WB_img, truth.get("T_BC", vehicle.camera.T_BC), cfg.synthetic_vo, rng)
             vo_events = sorted(zip(svo.arrivals.tolist(), svo.results), key=lambda e: e[0])
             out = replay_filter(msgs, vehicle, cfg.frontend(), vo_events, T_WN0=T_WN0, progress=cb, x0=x0)
     finally:

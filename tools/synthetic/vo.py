@@ -25,7 +25,7 @@ from frontend.mekf.filter import VoMeasurement
 
 Vec6 = Annotated[list[float], msgspec.Meta(min_length=6, max_length=6)]
 
-__all__ = ["SyntheticVoConfig", "SyntheticVo", "draw_vo", "node_frames", "relative_truth"]
+__all__ = ["SyntheticVoConfig", "SyntheticVo", "draw_vo", "node_frames", "relative_truth", "read_calibration_truth"]
 
 
 class SyntheticVoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -99,3 +99,21 @@ def relative_truth(node: np.ndarray, T_WB: np.ndarray, T_WN: np.ndarray) -> np.n
     filter reported (a real-time output is still in the old node until the keyframe's VO result
     has arrived), with the true node frames ``T_WN`` from :func:`node_frames`."""
     return np.einsum("nij,njk->nik", np.linalg.inv(T_WN[np.asarray(node)]), T_WB)
+
+
+def read_calibration_truth(folder) -> dict | None:
+    """The true camera calibration of a simulated flight (``calibration_truth.toml`` beside the bag,
+    written when the scenario's ``[realism]`` is on), or None: ``{"T_BC": 4x4 true mounting,
+    "time_offset_s": camera stamp minus true exposure time (s), "t_d": the filter's time offset
+    (IMU time of an image minus its stamp = -time_offset_s)}``."""
+    from pathlib import Path
+
+    from shared.geometry import pose_from_quat
+
+    path = Path(folder) / "calibration_truth.toml"
+    if not path.exists():
+        return None
+    d = msgspec.toml.decode(path.read_bytes())
+    cam = d["camera"]
+    off = float(cam["time_offset_s"])
+    return {"T_BC": pose_from_quat(cam["p_BC"], cam["q_BC_xyzw"]), "time_offset_s": off, "t_d": -off}
