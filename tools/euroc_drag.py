@@ -12,7 +12,13 @@ S with the truth attitude). Both signals are averaged over a window (the IMU car
 vibration far above the drag's bandwidth); the fit is reported per window length, with the
 fraction of lateral specific-force variance the model explains (R^2) and RMS before and after.
 
-``relnav euroc-drag [DIR]`` prints the table (DIR defaults to ../shared/datasets/euroc-v1_01-imu).
+Rotor vibration is coloured, not white at the IMU rate: :func:`vibration_noise_table` fits the
+drag measurement's noise model the filter uses (``[filter] drag_decimation``, ``drag_noise_std``):
+the residual of the fit at the IMU rate, averaged over non-overlapping blocks of m samples, per m
+its standard deviation and the lag-1 correlation of consecutive block means; the smallest m whose
+block means are close to white (lag-1 correlation below 0.2) is recommended, with that std.
+
+``relnav euroc-drag [DIR]`` prints both tables (DIR defaults to ../shared/datasets/euroc-v1_01-imu).
 """
 
 from __future__ import annotations
@@ -98,6 +104,70 @@ def euroc_drag_table(folder: Path = DEFAULT_DIR, windows_s=(0.005, 0.1, 0.25, 0.
     return [fit_drag(a_lat, v_lat, max(1, int(round(w / dt))), w) for w in windows_s]
 
 
+@dataclass(frozen=True)
+class NoiseFit:
+    decimation: int  # m: IMU samples per drag update
+    std: float  # m/s^2, standard deviation of one m-sample mean of the residual (per axis)
+    white_std: float  # m/s^2, what white noise of the same per-sample variance would give: std_1 / sqrt(m)
+    lag1: float  # correlation of consecutive m-sample means (both axes pooled)
+    rate_hz: float = 200.0  # IMU rate
+
+    @property
+    def update_std(self) -> float:
+        """m/s^2: the std to give one update so that a run of correlated updates carries no more
+        information than it has: ``std sqrt((1 + rho) / (1 - rho))`` (AR(1) long-run variance)."""
+        r = min(max(self.lag1, -0.9), 0.9)
+        return self.std * float(np.sqrt((1 + r) / (1 - r)))
+
+    @property
+    def long_run_density(self) -> float:
+        """(m/s^2)^2/Hz: the low-frequency noise density this row implies, update_std^2 m / rate."""
+        return self.update_std ** 2 * self.decimation / self.rate_hz
+
+
+def vibration_noise_table(folder: Path = DEFAULT_DIR, decimations=(1, 2, 5, 10, 20, 40, 80),
+                          window_s: float = 0.5) -> list[NoiseFit]:
+    """The drag residual's noise per decimation m (see the module docstring), with mu/m and the
+    biases of the ``window_s`` fit."""
+    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder))
+    f = fit_drag(a_lat, v_lat, max(1, int(round(window_s / dt))), window_s)
+    res = a_lat - (-f.mu_over_m * v_lat + np.asarray(f.bias))
+    return noise_fits(res, decimations)
+
+
+def noise_fits(res: np.ndarray, decimations) -> list[NoiseFit]:
+    """:class:`NoiseFit` rows of a residual (K, 2) sampled at the IMU rate."""
+    res = np.asarray(res, float)
+    s1 = float(np.sqrt(np.mean(res ** 2)))
+    out = []
+    for m in decimations:
+        k = res.shape[0] // m
+        b = res[: k * m].reshape(k, m, -1).mean(axis=1)
+        b = b - b.mean(axis=0)
+        lag = float(np.sum(b[1:] * b[:-1]) / np.sum(b * b))
+        out.append(NoiseFit(int(m), float(np.sqrt(np.mean(b ** 2))), s1 / np.sqrt(m), lag))
+    return out
+
+
+def recommended_noise(fits: list[NoiseFit]) -> NoiseFit:
+    """The row with the largest long-run noise density (the drag model's error is largest at low
+    frequency, where it matters for the velocity): its decimation and update_std are the
+    filter's ``drag_decimation`` and ``drag_noise_std``."""
+    return max(fits, key=lambda f: f.long_run_density)
+
+
+def format_noise_table(fits: list[NoiseFit]) -> str:
+    rec = recommended_noise(fits)
+    lines = ["| drag decimation m | update rate (Hz) | std of the m-sample mean (m/s^2) | "
+             "white-noise prediction std_1/sqrt(m) | lag-1 correlation | update std (m/s^2) | "
+             "long-run density ((m/s^2)^2/Hz) |", "|---|---|---|---|---|---|---|"]
+    for f in fits:
+        mark = " (recommended)" if f is rec else ""
+        lines.append(f"| {f.decimation}{mark} | {f.rate_hz / f.decimation:.1f} | {f.std:.3f} | {f.white_std:.3f} | "
+                     f"{f.lag1:.2f} | {f.update_std:.3f} | {f.long_run_density:.2e} |")
+    return "\n".join(lines)
+
+
 def format_table(fits: list[DragFit]) -> str:
     lines = ["| averaging window (s) | mu/m (1/s) | R^2 explained | lateral RMS before (m/s^2) | after | samples |",
              "|---|---|---|---|---|---|"]
@@ -121,4 +191,6 @@ def main(args) -> int:
         return 2
     print(f"rotor-drag fit on {folder} (lateral plane perpendicular to the mean thrust axis)")
     print(format_table(fits))
+    print("\nvibration noise of the drag measurement (residual of the 0.5 s fit, block means of m samples):")
+    print(format_noise_table(vibration_noise_table(folder)))
     return 0

@@ -7,9 +7,12 @@ from the IMU frame S: ``z_B`` opposite the mean specific force (the thrust axis)
 in the lateral plane (the drag model is isotropic there). The accelerometer's lateral white-noise
 density is set from the measured lateral vibration and the gyro's from its residual against the
 mocap body rate (both ~10-20x the datasheet in flight), ``mu/m`` from the rotor-drag fit
-(:mod:`tools.euroc_drag`). Compared: the full filter, the filter without the x/y accelerometer
-(drag) updates, and both without VO (IMU + sonar only, where the drag model is what bounds the
-body velocity and the roll/pitch). Metrics: RMS body-velocity and roll/pitch errors.
+(:mod:`tools.euroc_drag`). Compared: the full filter with the drag update at the IMU rate as white
+noise (the vibration's variance), with the coloured-noise model fitted on the same flight
+(:func:`tools.euroc_drag.vibration_noise_table`: one update per ``drag_decimation`` samples with the
+mean of those samples and ``drag_noise_std``), the filter without the x/y accelerometer (drag)
+updates, and the same without VO (IMU + sonar only, where the drag model is what bounds the body
+velocity and the roll/pitch). Metrics: RMS body-velocity and roll/pitch errors.
 """
 
 from __future__ import annotations
@@ -88,7 +91,10 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     from tools.euroc_drag import euroc_drag_table
     from tools.evaluate import errors
 
+    from tools.euroc_drag import recommended_noise, vibration_noise_table
+
     mu = euroc_drag_table(folder, windows_s=(0.5,))[0].mu_over_m
+    noise = recommended_noise(vibration_noise_table(folder))
     t_imu, gyro_B, acc_B, truth = load(folder)
     if duration_s is not None:
         keep = t_imu < t_imu[0] + duration_s
@@ -113,11 +119,18 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     R_rel = T_WN0[:3, :3].T @ T0[:3, :3]
     x0 = make_state(q_NB_xyzw=quat_from_rot(R_rel), v_B=truth["v_B"][i0])
     res = {"mu_over_m": mu, "accel_density": veh.imu.accel_noise_density,
-           "gyro_density": veh.imu.gyro_noise_density, "duration_s": float(t_imu[-1] - t_imu[0])}
-    for name, use_vo, drag in (("VO + sonar + drag", True, True), ("VO + sonar, no drag", True, False),
-                               ("sonar + drag (no VO)", False, True), ("sonar only (no VO, no drag)", False, False)):
+           "gyro_density": veh.imu.gyro_noise_density, "duration_s": float(t_imu[-1] - t_imu[0]),
+           "drag_decimation": noise.decimation, "drag_noise_std": noise.update_std}
+    coloured = dict(drag_decimation=noise.decimation, drag_noise_std=noise.update_std,
+                    history_s=max(0.5, 1.5 * noise.decimation / veh.imu.rate_hz))
+    for name, use_vo, drag, kw in (("VO + sonar + drag (coloured-noise model)", True, True, coloured),
+                                   ("VO + sonar + drag (white at 200 Hz)", True, True, {}),
+                                   ("VO + sonar, no drag", True, False, {}),
+                                   ("sonar + drag (coloured-noise model, no VO)", False, True, coloured),
+                                   ("sonar + drag (white at 200 Hz, no VO)", False, True, {}),
+                                   ("sonar only (no VO, no drag)", False, False, {})):
         cfg = FrontendConfig(filter=FilterConfig(use_accel_drag=drag, init_std_gyro_bias=0.1,
-                                                 init_std_accel_bias=0.3, init_std_vel=0.1))
+                                                 init_std_accel_bias=0.3, init_std_vel=0.1, **kw))
         out = replay_filter(msgs, veh, cfg, vo_events if use_vo else [], T_WN0=T_WN0, x0=x0)
         err = errors(out, truth)
         res[name] = {
@@ -142,7 +155,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     print(f"EuRoC V1_01, {res['duration_s']:.0f} s of real IMU at 200 Hz; sonar and VO synthesised from mocap; "
           f"mu/m = {res['mu_over_m']:.3f} 1/s; in-flight noise (vibration) gyro {res['gyro_density']:.3g} rad/s/sqrt(Hz), "
-          f"lateral accel {res['accel_density']:.3g} m/s^2/sqrt(Hz)")
+          f"lateral accel {res['accel_density']:.3g} m/s^2/sqrt(Hz); coloured-noise drag model: one update per "
+          f"{res['drag_decimation']} samples, std {res['drag_noise_std']:.3f} m/s^2 (relnav euroc-drag)")
     print("| filter | body velocity RMS u/v/w (m/s) | roll/pitch RMS (rad) | nodes |")
     print("|---|---|---|---|")
     for k, v in res.items():
