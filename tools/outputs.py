@@ -3,8 +3,9 @@
 - ``states.npz``: ``t`` (T,) filter output times (every IMU sample, s), ``node`` (T,) the node each
   state is in, ``p_NB`` (T, 3) m, ``q_NB_xyzw`` (T, 4), ``v_B`` (T, 3) m/s, ``b_g`` (T, 3) rad/s,
   ``b_a`` (T, 2) m/s^2, ``P`` (T, n, n) error-state covariance (n = 14, or 20 with extrinsics, which
-  add ``q_BC_xyzw`` (T, 4) and ``p_BC`` (T, 3)), ``node_id`` (K,) and ``node_t`` (K,) each node's
-  keyframe image time (node 0: the filter start);
+  add ``q_BC_xyzw`` (T, 4) and ``p_BC`` (T, 3)), ``b_az`` (T,) m/s^2 the z accelerometer bias and
+  ``t_d`` (T,) s the camera-IMU time offset when they are states, ``node_id`` (K,) and ``node_t``
+  (K,) each node's keyframe image time (node 0: the filter start);
 - ``edges.csv``: ``from,to,t,x,y,z,yaw,c00..c33`` (one row per new node, 4x4 covariance row-major);
 - ``global.tum``: ``t x y z qx qy qz qw`` dead-reckoned body pose in W (NED);
 - ``config.toml``: the effective configuration;
@@ -29,6 +30,16 @@ def write_states(path: Path, out, extrinsics: bool) -> None:
     """``states.npz`` of a :class:`tools.replay.RunOutput` (see the module docstring)."""
     x = out.x
     ext = dict(q_BC_xyzw=x[:, XQC], p_BC=x[:, XPC]) if extrinsics else {}
+    fc = getattr(getattr(out, "config", None), "filter", None)
+    if fc is not None:  # relnav's states (shared/MODEL.md Part II): z accelerometer bias, time offset
+        from frontend.mekf.state import layout_of
+
+        L = layout_of(fc)
+        if x.shape[1] == L.nx:
+            if L.baz:
+                ext["b_az"] = x[:, L.xbaz]
+            if L.td:
+                ext["t_d"] = x[:, L.xtd]
     np.savez_compressed(path, t=out.t, node=out.node, p_NB=x[:, XP], q_NB_xyzw=x[:, XQ], v_B=x[:, XV],
                         b_g=x[:, XBG], b_a=x[:, XBA], P=out.P, node_id=out.node_id, node_t=out.node_t, **ext)
 
