@@ -189,8 +189,10 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
             P[i + 3, j + 3] += h * Qb[i, j]
     for i in range(n):
         P[i, i] += h * gam * Qd[i]
-    for i in range(n):
-        for j in range(i + 1, n):
+    # every increment outside rows/columns 0..8 is mirrored exactly; the 9x9 block's E M E^T is
+    # symmetric up to round-off
+    for i in range(9):
+        for j in range(i + 1, 9):
             v = 0.5 * (P[i, j] + P[j, i])
             P[i, j] = v
             P[j, i] = v
@@ -283,8 +285,8 @@ def kalman_update(x, P, r, H, R, gate, nc, prm):
     """Twin of update.kalman_update (in place) for m = 1 or 2 measurements; the last ``nc`` states
     are consider states (zero gain rows). Returns (accepted, d2).
 
-    Joseph form in rank-m arithmetic: ``M = P - K (H P)``, ``P <- M - (M H^T) K^T + K R K^T``,
-    which is exactly ``(I - K H) P (I - K H)^T + K R K^T``.
+    Joseph form in rank-m arithmetic: ``P <- P - K (H P) - (K (H P))^T + K S K^T``, which is
+    exactly ``(I - K H) P (I - K H)^T + K R K^T`` for any K (``S = H P H^T + R``).
     """
     n = P.shape[0]
     m = r.size
@@ -323,34 +325,20 @@ def kalman_update(x, P, r, H, R, gate, nc, prm):
             for k in range(m):
                 s += HP[k, i] * Si[k, j]
             K[i, j] = s
-    M = P.copy()
-    for i in range(n):
-        for k in range(m):
-            a = K[i, k]
-            for j in range(n):
-                M[i, j] -= a * HP[k, j]
-    MHt = np.zeros((n, m))
-    for i in range(n):
-        for k in range(m):
-            s = 0.0
-            for j in range(n):
-                s += M[i, j] * H[k, j]
-            MHt[i, k] = s
-    KR = np.zeros((n, m))
+    # (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T for any gain K (the
+    # consider rows of K are zero): upper triangle, then mirrored.
+    KS = np.zeros((n, m))
     for i in range(n):
         for j in range(m):
             s = 0.0
             for k in range(m):
-                s += K[i, k] * R[k, j]
-            KR[i, j] = s
+                s += K[i, k] * S[k, j]
+            KS[i, j] = s
     for i in range(n):
         for j in range(i, n):
-            s = M[i, j]
-            t = M[j, i]
+            v = P[i, j]
             for k in range(m):
-                s += -MHt[i, k] * K[j, k] + KR[i, k] * K[j, k]
-                t += -MHt[j, k] * K[i, k] + KR[j, k] * K[i, k]
-            v = 0.5 * (s + t)
+                v += -K[i, k] * HP[k, j] - K[j, k] * HP[k, i] + KS[i, k] * K[j, k]
             P[i, j] = v
             P[j, i] = v
     dx = np.zeros(n)
