@@ -1,16 +1,15 @@
 """relnav's extensions of the relative MEKF (shared/MODEL.md Part II) against independent references:
 the edge cross-covariance against a Monte Carlo of the filter's own model, node 0's keyframe clone
 against finite differences of the roll/pitch extraction, two VO results in one IMU interval against
-the replay path, bounded memory, the global chain against the truth with the filter's own
-covariance, and consistency over long flights (slow)."""
+the replay path, bounded memory, and consistency over long flights (slow)."""
 
 import numpy as np
 import pytest
 
 from shared.config import VehicleConfig, merge_overrides
-from shared.geometry import euler_zyx_from_rot, quat_from_rot, quat_to_rot, rot_from_euler_zyx, so3_exp, so3_log
+from shared.geometry import euler_zyx_from_rot, quat_from_rot, rot_from_euler_zyx, so3_exp, so3_log
 from frontend.config import FilterConfig
-from frontend.mekf.filter import KEEP_NODES, RelativeMekf, VoMeasurement
+from frontend.mekf.filter import KEEP_NODES, RelativeMekf
 from frontend.mekf.recorder import FilterRecorder
 from frontend.mekf.state import make_state
 from tools.synthetic import modelsim
@@ -57,7 +56,7 @@ def test_edge_cross_covariance_matches_monte_carlo_of_the_own_model():
     over many flights of the filter's own model: per component, |sample - emitted| correlation
     within 3 standard errors (1/sqrt(pairs)), and the correlation is real (not ~0)."""
     vo_cfg = SyntheticVoConfig(std=[0.005, 0.005, 0.005, 0.05, 0.05, 0.05])
-    prods, pred, var_a, var_b = [], [], [], []
+    prods, pred = [], []
     for seed in range(8):
         fl, vo, rng = flight(100 + seed, 20.0, vo_cfg)
         f = make(fl, rng)
@@ -146,38 +145,6 @@ def test_nodes_are_bounded_and_the_recorder_keeps_them_all():
     assert f.node > KEEP_NODES + 50
     assert len(f.nodes) == KEEP_NODES and f.nodes[-1].node == f.node
     assert len(rec.arrays().nodes) == f.node + 1
-
-
-# ------------------------------------------------------------------ the global chain
-def test_chained_nodes_against_truth_with_the_filters_own_covariance():
-    """Edges chained into node poses (pose4 composition) against the TRUE node frames, with the
-    covariance of each node's global pose from the filter's consider states (a bound derived from
-    the filter, not slack): the mean NEES over every node of 4 flights is inside [0.5, 1.7] x 4."""
-    from shared import pose4
-
-    vals = []
-    for seed in range(4):
-        fl, vo, rng = flight(30 + seed, 15.0, SyntheticVoConfig(std=[0.005, 0.005, 0.005, 0.05, 0.05, 0.05]))
-        rec = FilterRecorder()
-        f = make(fl, rng, recorder=rec, global_covariance=True)
-        f._yaw_WN = float(np.arctan2(fl.R_WB[0, 1, 0], fl.R_WB[0, 0, 0]))
-        edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
-        r = rec.arrays()
-        T_true = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
-        a = pose4.from_matrix(T_true[0])
-        for e in edges:
-            a = pose4.compose(a, [*e.translation, e.yaw])
-            j = e.to_node
-            k = np.flatnonzero(r.node == j)
-            if j < 3 or not k.size:
-                continue
-            C = r.P[k[0]][f.L.eglob:f.L.eglob + 4, f.L.eglob:f.L.eglob + 4]
-            d = pose4.from_matrix(T_true[j]) - a
-            d[3] = pose4.wrap(d[3])
-            vals.append(d @ np.linalg.solve(C, d))
-    m = float(np.mean(vals))
-    assert len(vals) > 60
-    assert 0.5 * 4 < m < 1.7 * 4, m
 
 
 # ------------------------------------------------------------------ long flights (slow)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from shared.config import VehicleConfig
-from shared.geometry import quat_to_rot, rot_z, se3, se3_inv, so3_log
+from shared.geometry import quat_to_rot, se3, se3_inv, so3_log
 from shared.messages import Edge, ImuSample, SonarSample
 from frontend.config import FilterConfig
 from tools.synthetic import modelsim
@@ -166,22 +166,40 @@ def test_goal_reexpressed_at_each_new_node_matches_truth(short):
     assert np.allclose(g2, [-1.0, -1.0, 0]) and abs(y2 + np.pi / 2) < 1e-12
 
 
-def test_global_chain_composes_edges_and_tracks_truth(short):
-    fl, vo, _ = short
-    f = make(fl)
-    edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
-    chain = GlobalChain(T_WN0=node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)[0])
-    for e in edges:
-        chain.add_edge(e)
-    T_WN = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
-    T = chain.T_WN[0]
-    for e in edges:
-        T = T @ se3(rot_z(e.yaw), e.translation)
-    assert np.allclose(T, chain.T_WN[len(edges)])
-    err = np.linalg.norm(chain.T_WN[len(edges)][:3, 3] - T_WN[len(edges)][:3, 3])
-    sig = np.sqrt(np.trace(chain.cov[len(edges)][:3, :3]))
-    assert err < 4 * sig + 0.01 and sig > 0
-    assert all(isinstance(e, Edge) and e.to_node == e.from_node + 1 for e in edges)
+def test_global_chain_against_truth_with_the_filters_own_covariance():
+    """GlobalChain's node poses (edges chained) against the TRUE node frames of the flight, with a
+    bound from the filter itself: the covariance of each node's global pose from the filter's
+    global consider states (not slack). Mean NEES over every node of 4 flights in [0.5, 1.7] x 4
+    (a factor-2 over- or under-confidence fails)."""
+    from shared import pose4
+
+    vals = []
+    for seed in range(4):
+        fl, vo, rng = scenario(30 + seed, 15.0, SyntheticVoConfig(std=[0.005, 0.005, 0.005, 0.05, 0.05, 0.05]))
+        rec = FilterRecorder()
+        T_true = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
+        f = RelativeMekf(FilterConfig(global_covariance=True), VEH, d_node0=float(fl.p_W[0, 2]), recorder=rec,
+                         yaw_WN0=float(pose4.from_matrix(T_true[0])[3]))
+        f.set_initial_state(modelsim.initial_state(fl, f.P, rng, L=f.L))
+        edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
+        assert all(isinstance(e, Edge) and e.to_node == e.from_node + 1 for e in edges)
+        chain = GlobalChain(T_WN0=T_true[0])
+        for e in edges:
+            chain.add_edge(e)
+        r = rec.arrays()
+        g = f.L.eglob
+        for e in edges[2:]:
+            j = e.to_node
+            k = np.flatnonzero(r.node == j)
+            if not k.size:
+                continue
+            C = r.P[k[0]][g:g + 4, g:g + 4]  # node j's global pose covariance, right after its reset
+            d = pose4.from_matrix(T_true[j]) - pose4.from_matrix(chain.T_WN[j])
+            d[3] = pose4.wrap(d[3])
+            vals.append(d @ np.linalg.solve(C, d))
+    m = float(np.mean(vals))
+    assert len(vals) > 60
+    assert 0.5 * 4 < m < 1.7 * 4, m
 
 
 # ------------------------------------------------------------------ consistency on the own model

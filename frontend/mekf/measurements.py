@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared.geometry import quat_to_rot, se3, se3_adjoint, se3_exp, se3_inv, se3_log, skew
-from frontend.mekf.state import EBA, EBG, EP, EPC, ETH, ETHC, EV, XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, has_ext
+from frontend.mekf.state import EBA, EBG, EP, EPC, ETH, ETHC, EV, XBA, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, has_ext
 
 __all__ = ["sonar", "accel_xy", "vo_predict", "vo_full", "vo_split", "body_twist"]
 
