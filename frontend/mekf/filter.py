@@ -549,8 +549,10 @@ class RelativeMekf:
             self._pending_vo.append(av)
             return
         k0 = h.interval_of(t_a)
-        if k0 is None and h.oldest_restorable() == 1 and abs(t_a - h.imu_t[0]) <= 1e-9:
-            # an image taken exactly at the first IMU sample: apply it to the initial state
+        if k0 is None and h.oldest_restorable() == 1 and t_a <= h.imu_t[0] + 1e-9 and (
+                abs(t_a - h.imu_t[0]) <= 1e-9 or (self.L.td and vo.t_img > h.imu_t[0])):
+            # an image taken at the first IMU sample: apply it to the initial state (with the time
+            # offset, also an image stamped after the start whose estimated IMU time is before it)
             self._last_vo_t, self._last_t_a = vo.t_img, t_a
             self.counts["vo_replayed"] += 1
             self.x[:], self.P[:] = h.snap_x[0], h.snap_P[0]
