@@ -9,7 +9,7 @@ import pytest
 from shared.config import VehicleConfig, merge_overrides
 from shared.geometry import euler_zyx_from_rot, quat_from_rot, rot_from_euler_zyx, so3_exp, so3_log
 from frontend.config import FilterConfig
-from frontend.mekf.filter import KEEP_NODES, RelativeMekf
+from frontend.mekf.filter import KEEP_NODES, RelativeMekf, VoMeasurement
 from frontend.mekf.recorder import FilterRecorder
 from frontend.mekf.state import make_state
 from tools.synthetic import modelsim
@@ -189,3 +189,20 @@ def test_consistent_over_long_flights_of_the_own_model_with_z_bias():
         assert 0.5 * d < mean[k] < 1.7 * d, (k, mean)
     g = float(np.mean(glob))
     assert 0.5 * 3 < g < 1.7 * 3, g
+
+
+# ------------------------------------------------------------------ time offset at the start
+def test_first_image_before_the_start_by_the_offset_estimate_still_makes_node_1():
+    """With t_d^ < 0 the first image (stamped 35 ms after the first IMU sample) has an estimated
+    IMU time before the filter's start: it is applied to the initial state, so node 1 exists and
+    every later result is used (it was rejected as too old, and with it all results after it)."""
+    fl, vo, _ = flight(6, 3.0)
+    assert vo.results[0].t_img - fl.imu[0].t < 0.04  # the first image, 35 ms after the start
+    f = RelativeMekf(FilterConfig(estimate_time_offset=True, init_time_offset_s=-0.05, init_std_time_offset=0.05),
+                     VEH, d_node0=float(fl.p_W[0, 2]))
+    f.set_initial_state(modelsim.initial_state(fl, f.P, None, L=f.L, t_d=-0.05))
+    modelsim.run_filter(f, modelsim.merge_events(fl, vo))
+    assert f.counts["vo_too_old"] == 0 and f.counts["vo_wrong_node"] == 0
+    assert f.node == sum(r.new_keyframe for r in vo.results)
+    assert f.counts["vo_accepted"] + f.counts["vo_gated"] == sum(r.T_CrC is not None for r in vo.results)
+    assert f.counts["vo_accepted"] > 30
