@@ -123,11 +123,11 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
            "drag_decimation": noise.decimation, "drag_noise_std": noise.update_std}
     coloured = dict(drag_decimation=noise.decimation, drag_noise_std=noise.update_std,
                     history_s=max(0.5, 1.5 * noise.decimation / veh.imu.rate_hz))
-    for name, use_vo, drag, kw in (("VO + sonar + drag (coloured-noise model)", True, True, coloured),
-                                   ("VO + sonar + drag (white at 200 Hz)", True, True, {}),
+    for name, use_vo, drag, kw in (("VO + sonar + drag, coloured-noise model", True, True, coloured),
+                                   ("VO + sonar + drag", True, True, {}),  # white at the IMU rate
                                    ("VO + sonar, no drag", True, False, {}),
-                                   ("sonar + drag (coloured-noise model, no VO)", False, True, coloured),
-                                   ("sonar + drag (white at 200 Hz, no VO)", False, True, {}),
+                                   ("sonar + drag, coloured-noise model (no VO)", False, True, coloured),
+                                   ("sonar + drag (no VO)", False, True, {}),
                                    ("sonar only (no VO, no drag)", False, False, {})):
         cfg = FrontendConfig(filter=FilterConfig(use_accel_drag=drag, init_std_gyro_bias=0.1,
                                                  init_std_accel_bias=0.3, init_std_vel=0.1, **kw))
