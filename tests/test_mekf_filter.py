@@ -39,14 +39,16 @@ def short():
 
 
 # ------------------------------------------------------------------ fast path == reference
-@pytest.mark.parametrize("ext", [False, True])
-def test_numba_kernels_equal_numpy_reference(short, ext):
+@pytest.mark.parametrize("ext,extra", [(False, {}), (True, {}),
+                                       (True, dict(estimate_time_offset=True, global_covariance=True, drag_decimation=3)),
+                                       (False, dict(accel_bias_z=False, edge_cross_covariance=False))])
+def test_numba_kernels_equal_numpy_reference(short, ext, extra):
     fl, vo, _ = short
     ev = [e for e in modelsim.merge_events(fl, vo) if e[0] <= 3.0]
     outs = []
     for kernels in ("numba", "numpy"):
         rec = FilterRecorder()
-        f = make(fl, kernels=kernels, use_extrinsics=ext, recorder=rec)
+        f = make(fl, kernels=kernels, use_extrinsics=ext, recorder=rec, **extra)
         modelsim.run_filter(f, ev)
         r = rec.arrays()
         outs.append((r.x, r.P, r.node, f))
