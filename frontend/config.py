@@ -41,6 +41,7 @@ class FilterConfig(_Section):
     init_std_pos: Pos = 1e-6  # m (the node frame starts at the body: known by definition)
     init_std_gyro_bias: Pos = 0.005  # rad/s
     init_std_accel_bias: Pos = 0.05  # m/s^2
+    init_std_accel_bias_z: Pos = 0.05  # m/s^2 (b_az, with accel_bias_z)
     init_std_calib_rot: Pos = 0.01  # rad
     init_std_calib_pos: Pos = 0.01  # m
     gate_prob: Prob = 0.999  # Mahalanobis gate: reject when r^T S^-1 r > chi2.ppf(gate_prob, dim r)

@@ -128,9 +128,13 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
                                    ("VO + sonar, no drag", True, False, {}),
                                    ("sonar + drag, coloured-noise model (no VO)", False, True, coloured),
                                    ("sonar + drag (no VO)", False, True, {}),
-                                   ("sonar only (no VO, no drag)", False, False, {})):
+                                   # neither VO nor drag: nothing observes roll/pitch or the vertical
+                                   # channel but the sonar; the paper's dead reckoning, without b_az
+                                   ("sonar only (no VO, no drag)", False, False, {"accel_bias_z": False})):
+        # b_az: the ADIS16448's z bias after its factory calibration is of the order of 1 mg
         cfg = FrontendConfig(filter=FilterConfig(use_accel_drag=drag, init_std_gyro_bias=0.1,
-                                                 init_std_accel_bias=0.3, init_std_vel=0.1, **kw))
+                                                 init_std_accel_bias=0.3, init_std_accel_bias_z=0.01,
+                                                 init_std_vel=0.1, **kw))
         out = replay_filter(msgs, veh, cfg, vo_events if use_vo else [], T_WN0=T_WN0, x0=x0)
         err = errors(out, truth)
         res[name] = {

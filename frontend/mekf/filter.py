@@ -263,7 +263,7 @@ class RelativeMekf:
         if L.ext:
             d += [c.init_std_calib_rot] * 3 + [c.init_std_calib_pos] * 3
         if L.baz:
-            d += [c.init_std_accel_bias]
+            d += [c.init_std_accel_bias_z]
         if L.td:
             d += [c.init_std_time_offset]
         P = np.diag(np.square(d))
