@@ -28,7 +28,7 @@ import gtsam
 import numpy as np
 
 from backend.graph import PoseGraph, edge_pose3
-from shared.messages import Edge, LoopClosure, decode, encode
+from shared.messages import Edge, LoopClosure, NodeGuess, decode, encode
 
 __all__ = ["Isam2Core", "Snapshot", "IncrementalOptimizer", "SyncOptimizer"]
 
@@ -102,9 +102,15 @@ class Isam2Core:
         return self.isam.calculateEstimatePose3(node)
 
     def add(self, item, seq: int | None = None) -> None:
-        """Take one Edge or LoopClosure (not yet optimised: call :meth:`update`)."""
+        """Take one Edge, LoopClosure or NodeGuess (the first node of a part of the map that no
+        edge joins to the rest: ``backend/parts.py``); not yet optimised: call :meth:`update`."""
         try:
-            if isinstance(item, Edge):
+            if isinstance(item, NodeGuess):
+                from backend.parts import add_node_guess
+
+                if add_node_guess(self.graph, item.node, item.pose, item.anchor):
+                    self._new_values.insert(item.node, self.graph.estimate.atPose3(item.node))
+            elif isinstance(item, Edge):
                 idx = self.graph.add_edge(item)
                 first = self.graph.first_node
                 if first is not None and not self.isam.valueExists(first) and not self._new_values.exists(first):
@@ -232,6 +238,8 @@ class SyncOptimizer:
 
     def wait_for(self, seq=None, timeout=0.0) -> Snapshot | None:
         return self.snapshot()
+
+    alive = True
 
     def close(self) -> None:
         pass
@@ -377,9 +385,14 @@ class IncrementalOptimizer:
         self._q.put((seq, tag, payload))
         return seq
 
-    def add(self, msg: Edge | LoopClosure) -> int:
-        """Queue an edge or loop closure; returns its sequence number. Never waits for the optimiser."""
+    def add(self, msg: Edge | LoopClosure | NodeGuess) -> int:
+        """Queue an edge, loop closure or node guess; returns its sequence number. Never waits for the optimiser."""
         return self._put(_EDGE, encode(msg))
+
+    @property
+    def alive(self) -> bool:
+        """False once the worker has died (it should not; the back end then starts a new one)."""
+        return self._thread.is_alive() if self.kind == "thread" else self._proc.is_alive()
 
     def request_batch(self) -> int:
         """Ask for a batch Levenberg-Marquardt over the whole graph (runs in the worker)."""

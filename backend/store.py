@@ -1,18 +1,30 @@
 """The map store: an append-only journal, and whole maps saved as directories.
 
 Journal file: an 8-byte magic ``RELNAVJ1``, then records ``<u32 length><u32 crc32> payload``
-(little-endian; payload = ``shared.messages.encode(msg)``: Edge, Keyframe, LoopClosure, Goal).
+(little-endian; payload = ``shared.messages.encode(msg)``: Edge, Keyframe, LoopClosure, Goal, and
+Reject -- an edge the back end refused, which restarts that flight's chain, see backend/service.py).
 :meth:`Journal.append` writes one record, flushes and fsyncs it, and only then returns the
 ``Ack``: whatever was acknowledged survives a crash. A record cut short at the end of the file
 (a crash mid-write: it was never acknowledged) is detected on open, dropped with a warning and
 truncated away; a bad record with valid data after it is corruption and raises
-:class:`StoreError` naming the file and byte offset.
+:class:`StoreError` naming the file and byte offset. A record whose checksum is right but which
+does not decode (written by another relnav version) is skipped with a warning and counted
+(:attr:`Journal.skipped`); the back end checks the content of every record again when it replays
+the journal, and skips (and counts) what it would refuse today.
+
+Map folder lock (:class:`MapLock`): ``DIR/lock``, held with ``fcntl.flock`` for the life of the back
+end and holding its pid. A second back end on the same folder stops at once naming the holder; the
+lock of a process that died is released by the kernel and taken over.
 
 Map directory (:func:`save_map` / :func:`load_map`)::
 
-    graph.g2o          the graph as standard g2o (VERTEX_SE3:QUAT, EDGE_SE3:QUAT)
-    metadata.json      format and software versions, counts, the kind of each edge
-    keyframes/NNNNNNNN.msgpack   each Keyframe message (images included)
+    graph.g2o          the graph as standard g2o (VERTEX_SE3:QUAT, EDGE_SE3:QUAT; with several
+                       parts, one ``FIX`` line per part's anchor)
+    metadata.json      format and software versions, counts, the kind of each edge, the parts
+                       (``parts``: anchor node, node count, first and last node, file of each)
+    parts/part-K.g2o   with more than one part: each part alone (``relnav optimize`` takes one
+                       connected graph at a time)
+    keyframes/NNNNNNNN.msgpack   each Keyframe message (images included; ``node`` is its map key)
     keyframes/NNNNNNNN.png       its colour image, for people and other tools
 
 It is written to a temporary directory beside the target and renamed into place; a corrupt or
@@ -22,6 +34,8 @@ truncated file in it gives a :class:`StoreError` naming the file, and nothing is
 from __future__ import annotations
 
 import datetime as _dt
+import errno
+import fcntl
 import json
 import logging
 import os
@@ -36,10 +50,13 @@ import numpy as np
 
 from backend.g2o import G2oError, G2oGraph, read_g2o, write_g2o
 from backend.graph import PoseGraph, edge_cov_from_pose3_cov, pose3_cov_from_edge_cov
+from backend.parts import add_node_guess, components
 from shared.geometry import rot_z, yaw_of
-from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure, MessageError, decode, encode
+from shared.messages import (Ack, Edge, Goal, Keyframe, LoopClosure, MessageError, Reject, decode, digest,
+                             encode)
 
-__all__ = ["StoreError", "Journal", "read_journal", "ack_for", "save_map", "load_map", "MAP_FORMAT_VERSION"]
+__all__ = ["StoreError", "Journal", "read_journal", "ack_for", "save_map", "load_map", "MAP_FORMAT_VERSION",
+           "MapLock", "JOURNALED"]
 
 log = logging.getLogger(__name__)
 MAGIC = b"RELNAVJ1"
@@ -51,20 +68,26 @@ class StoreError(ValueError):
     """A journal or map file that cannot be used (the message names the file)."""
 
 
+#: The message types a journal stores.
+JOURNALED = (Edge, Keyframe, LoopClosure, Goal, Reject)
+
+
 def ack_for(msg) -> Ack:
+    """The acknowledgement of ``msg`` (kind, key, the flight of an edge or keyframe, its digest)."""
     if isinstance(msg, Edge):
-        return Ack(kind="edge", key=msg.to_node)
+        return Ack(kind="edge", key=msg.to_node, session=msg.session, digest=digest(msg))
     if isinstance(msg, Keyframe):
-        return Ack(kind="keyframe", key=msg.node)
+        return Ack(kind="keyframe", key=msg.node, session=msg.session, digest=digest(msg))
     if isinstance(msg, LoopClosure):
-        return Ack(kind="loop_closure", key=msg.id)
+        return Ack(kind="loop_closure", key=msg.id, digest=digest(msg))
     if isinstance(msg, Goal):
-        return Ack(kind="goal", key=msg.goal_id)
-    raise StoreError(f"the journal does not store {type(msg).__name__} messages")
+        return Ack(kind="goal", key=msg.goal_id, digest=digest(msg))
+    raise StoreError(f"the journal does not acknowledge {type(msg).__name__} messages")
 
 
-def _scan(path: Path, data: bytes) -> tuple[list, int, str | None]:
-    """Parse journal bytes: (messages, offset of the end of the last good record, tail warning)."""
+def _scan(path: Path, data: bytes, skipped: list | None = None) -> tuple[list, int, str | None]:
+    """Parse journal bytes: (messages, offset of the end of the last good record, tail warning).
+    Records that are intact but do not decode as a journaled message go to ``skipped`` (text)."""
     if len(data) < len(MAGIC):
         if MAGIC.startswith(data):
             return [], 0, ("empty journal header (crash while creating it)" if data else None)
@@ -87,9 +110,17 @@ def _scan(path: Path, data: bytes) -> tuple[list, int, str | None]:
                 return msgs, off, f"last record at byte {off} fails its checksum"
             raise StoreError(f"{path}: corrupt record at byte {off} (checksum mismatch) followed by more data")
         try:
-            msgs.append(decode(payload))
+            m = decode(payload)
+            if not isinstance(m, JOURNALED):
+                raise MessageError(f"a {type(m).__name__} message is not a journal record")
+            msgs.append(m)
         except MessageError as e:
-            raise StoreError(f"{path}: record at byte {off}: {e}") from None
+            # intact (checksum right) but not readable by this version: skipped, counted, never fatal
+            why = f"record at byte {off}: {e}"
+            if skipped is None:
+                log.warning("%s: %s: skipped", path, why)
+            else:
+                skipped.append(why)
         off = end
     return msgs, off, None
 
@@ -101,9 +132,13 @@ def read_journal(path) -> list:
         data = path.read_bytes()
     except OSError as e:
         raise StoreError(f"{path}: cannot read: {e}") from None
-    msgs, _, warn = _scan(path, data)
+    skipped: list[str] = []
+    msgs, _, warn = _scan(path, data, skipped)
     if warn:
         log.warning("%s: %s: dropped (it was never acknowledged)", path, warn)
+    if skipped:
+        log.warning("%s: %d records this version cannot read were skipped (first: %s)", path, len(skipped),
+                    skipped[0])
     return msgs
 
 
@@ -115,10 +150,14 @@ class Journal:
         self.path = Path(path)
         self.fsync = fsync
         self.dropped_tail: str | None = None
+        self.skipped: list[str] = []  # intact records this version cannot read (skipped, never fatal)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         exists = self.path.exists()
         data = self.path.read_bytes() if exists else b""
-        self.messages, good_end, warn = _scan(self.path, data) if exists else ([], 0, None)
+        self.messages, good_end, warn = _scan(self.path, data, self.skipped) if exists else ([], 0, None)
+        if self.skipped:
+            log.warning("%s: %d records this version cannot read were skipped (first: %s)", self.path,
+                        len(self.skipped), self.skipped[0])
         self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         if warn:
             self.dropped_tail = warn
@@ -150,9 +189,12 @@ class Journal:
             k = os.write(self._fd, view)
             view = view[k:]
 
-    def append(self, msg) -> Ack:
-        """Store ``msg`` durably; the returned Ack may be sent only after this returns."""
-        ack = ack_for(msg)
+    def append(self, msg) -> Ack | None:
+        """Store ``msg`` durably; the returned Ack (None for a Reject record) may be sent only after
+        this returns."""
+        if not isinstance(msg, JOURNALED):
+            raise StoreError(f"the journal does not store {type(msg).__name__} messages")
+        ack = None if isinstance(msg, Reject) else ack_for(msg)
         payload = encode(msg)
         self._write(_HDR.pack(len(payload), zlib.crc32(payload)) + payload)
         self._sync()
@@ -168,6 +210,77 @@ class Journal:
 
     def __exit__(self, *exc):
         self.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Map folder lock
+# ---------------------------------------------------------------------------------------------
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class MapLock:
+    """An exclusive lock on a map folder (``DIR/lock``, ``fcntl.flock``) for as long as it is held.
+
+    ``MapLock(dir)`` takes it or raises :class:`StoreError` naming the pid of the process holding
+    it. The kernel releases a flock when its process dies (even by SIGKILL), so the lock of a dead
+    back end is simply taken over (:attr:`took_over` names that pid). The file keeps the holder's pid.
+    """
+
+    def __init__(self, directory):
+        self.directory = Path(directory)
+        self.path = self.directory / "lock"
+        self.took_over: int | None = None
+        self.directory.mkdir(parents=True, exist_ok=True)
+        try:
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise StoreError(f"{self.path}: cannot open the map folder's lock file: {e.strerror}") from None
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as e:
+            holder = self._read_pid()
+            os.close(self._fd)
+            self._fd = -1
+            if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                who = f"pid {holder}" if holder else "another process"
+                raise StoreError(f"{self.directory}: map folder in use by another relnav backend ({who}); "
+                                 "stop it first or use another --map") from None
+            raise StoreError(f"{self.path}: cannot lock: {e.strerror}") from None
+        old = self._read_pid()
+        if old and old != os.getpid() and not _pid_alive(old):
+            self.took_over = old
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+        os.fsync(self._fd)
+
+    def _read_pid(self) -> int | None:
+        try:
+            text = os.pread(self._fd, 64, 0).decode(errors="replace").strip()
+            return int(text) if text.isdigit() else None
+        except OSError:
+            return None
+
+    def release(self) -> None:
+        if self._fd >= 0:
+            try:
+                os.ftruncate(self._fd, 0)
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            finally:
+                os.close(self._fd)
+                self._fd = -1
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -190,13 +303,37 @@ def _graph_to_g2o(pg: PoseGraph) -> tuple[G2oGraph, list[dict]]:
     return g, kinds
 
 
+def graph_parts(pg: PoseGraph) -> list[list[int]]:
+    """The connected parts of ``pg`` (odometry and loop closures), each sorted, by smallest node."""
+    return components(pg.nodes(), [(r.i, r.j) for r in pg.records if r is not None])
+
+
 def save_map(directory, pg: PoseGraph, keyframes: dict[int, Keyframe] | None = None, extra: dict | None = None) -> Path:
-    """Write a whole map directory atomically (temp directory + rename). Returns its path."""
+    """Write a whole map directory atomically (temp directory + rename). Returns its path.
+
+    A graph of several disconnected parts is saved as one ``graph.g2o`` (a ``FIX`` line for the
+    anchor, the smallest node, of each part), each part alone in ``parts/part-K.g2o``, and the
+    parts listed in the metadata."""
     directory = Path(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
     try:
         g, kinds = _graph_to_g2o(pg)
+        parts = graph_parts(pg)
+        part_meta = []
+        if len(parts) > 1:
+            g.fixed = [p[0] for p in parts]
+            (tmp / "parts").mkdir()
+            for k, nodes in enumerate(parts, 1):
+                inside = set(nodes)
+                sub = G2oGraph(dim=3, poses={n: g.poses[n] for n in nodes},
+                               edges=[e for e in g.edges if e[0] in inside], fixed=[nodes[0]])
+                write_g2o(tmp / "parts" / f"part-{k}.g2o", sub)
+                part_meta.append({"anchor": nodes[0], "n_nodes": len(nodes), "first": nodes[0], "last": nodes[-1],
+                                  "file": f"parts/part-{k}.g2o"})
+        elif parts:
+            part_meta.append({"anchor": parts[0][0], "n_nodes": len(parts[0]), "first": parts[0][0],
+                              "last": parts[0][-1], "file": "graph.g2o"})
         write_g2o(tmp / "graph.g2o", g)
         kdir = tmp / "keyframes"
         kdir.mkdir()
@@ -219,6 +356,7 @@ def save_map(directory, pg: PoseGraph, keyframes: dict[int, Keyframe] | None = N
             "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "first_node": pg.first_node, "sigma_roll_pitch": pg.sigma_rp,
             "n_nodes": len(g.poses), "n_edges": len(g.edges), "edges": kinds,
+            "n_parts": len(parts), "parts": part_meta,
             "keyframes": sorted(int(k) for k in (keyframes or {})), **(extra or {}),
         }
         (tmp / "metadata.json").write_text(json.dumps(meta, indent=1))
@@ -242,7 +380,8 @@ def save_map(directory, pg: PoseGraph, keyframes: dict[int, Keyframe] | None = N
 
 
 def load_map(directory) -> tuple[PoseGraph, dict[int, Keyframe], dict]:
-    """Read a map directory back: (graph with its optimised estimate, keyframes, metadata)."""
+    """Read a map directory back: (graph with its optimised estimate, keyframes, metadata). A map of
+    several parts gets the anchor prior of each part at its saved pose."""
     directory = Path(directory)
     meta_path = directory / "metadata.json"
     try:
@@ -264,10 +403,21 @@ def load_map(directory) -> tuple[PoseGraph, dict[int, Keyframe], dict]:
     if len(kinds) != len(g.edges) or meta.get("n_nodes") != len(g.poses):
         raise StoreError(f"{directory / 'graph.g2o'}: {len(g.poses)} vertices / {len(g.edges)} edges, but "
                          f"{meta_path.name} says {meta.get('n_nodes')} / {len(kinds)} (truncated?)")
+    if not g.poses:
+        raise StoreError(f"{directory / 'graph.g2o'}: no vertices")
     pg = PoseGraph(sigma_rp=float(meta.get("sigma_roll_pitch", PoseGraph().sigma_rp)))
     first = meta.get("first_node")
     first = min(g.poses) if first is None else int(first)
+    anchors = [first] + [p[0] for p in components(g.poses, [(i, j) for i, j, _, _ in g.edges]) if first not in p]
+    for a in anchors:
+        if a not in g.poses:
+            raise StoreError(f"{meta_path}: anchor node {a} is not a vertex of graph.g2o")
     pg.anchor(first, g.poses[first])
+    for a in anchors[1:]:
+        add_node_guess(pg, a, _pose4_of_matrix(g.poses[a]), anchor=True)
+    for n, T in g.poses.items():  # every vertex known first: edges may then come in any order
+        if not pg.has_node(n):
+            pg.estimate.insert(int(n), gtsam.Pose3(T))
     for (i, j, T, info), k in zip(g.edges, kinds):
         yaw = yaw_of(T[:3, :3])
         cov4 = edge_cov_from_pose3_cov(np.linalg.inv(info), yaw)
@@ -294,3 +444,8 @@ def load_map(directory) -> tuple[PoseGraph, dict[int, Keyframe], dict]:
             raise StoreError(f"{f}: not a Keyframe")
         keyframes[int(node)] = kf
     return pg, keyframes, meta
+
+
+def _pose4_of_matrix(T) -> list[float]:
+    T = np.asarray(T, float)
+    return [float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), float(yaw_of(T[:3, :3]))]

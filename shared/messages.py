@@ -10,10 +10,22 @@ Frames and units (``shared/MODEL.md``): times in seconds (float, sensor clock);
 body B is FRD; positions in metres; node frames N are gravity-aligned; quaternions Hamilton
 ``xyzw``. Covariance matrices are flattened row-major; :meth:`matrix` gives them back as arrays.
 Edge and loop-closure covariances are 4x4 over ``[x, y, z, yaw]``.
+
+Sessions (``shared/MODEL.md``, "Flights as sessions"): the front end draws a random ``session`` id
+at start and puts it into every ``Edge`` and ``Keyframe``; their node ids are the flight's own
+(node 0 = where the filter started). Old messages without the field decode with ``session = 0``.
+What the back end sends back (``Ack``, ``Reject``, ``Goal``) carries the front end's ``session``,
+the back end's own random ``backend`` id (announced in its liveliness token) and the ``digest``
+of the message it answers; with a shared secret also an HMAC (``mac``, see ``shared/transport.py``).
+
+Decoding checks the form of a message (lengths, finite numbers, symmetric covariances); whether its
+content is sane (positive definite covariances, node ids that follow the graph) is the back end's
+check (``backend/validation.py``), so that a journal written by an older version still decodes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 from typing import Annotated, Literal, Union
 
@@ -22,7 +34,8 @@ import numpy as np
 
 __all__ = [
     "MessageError", "ImuSample", "SonarSample", "RgbdFrame", "FilterState", "Edge", "Keyframe",
-    "LoopClosure", "Goal", "Ack", "MapUpdate", "Message", "encode", "decode", "decode_as",
+    "LoopClosure", "Goal", "Ack", "Reject", "MapUpdate", "NodeGuess", "Message", "encode", "decode",
+    "decode_as", "digest", "SessionId",
 ]
 
 F3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
@@ -30,10 +43,18 @@ F2 = Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)]
 F4 = Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)]
 F16 = Annotated[list[float], msgspec.Meta(min_length=16, max_length=16)]
 NodeId = Annotated[int, msgspec.Meta(ge=0)]
+#: A random id (front-end flight or back-end run), 0 = none / older sender; fits a signed 64-bit int.
+SessionId = Annotated[int, msgspec.Meta(ge=0, le=(1 << 63) - 1)]
 
 
 class MessageError(ValueError):
-    """Bytes that are not a valid relnav message (the reason is in the text)."""
+    """Bytes that are not a valid relnav message (the reason is in the text). ``kind`` classifies it
+    for counting and logging once: ``"malformed"`` (not msgpack / not a message), ``"invalid"`` (a
+    message that fails its checks) or ``"unexpected"`` (a valid message of the wrong type)."""
+
+    def __init__(self, text: str, kind: str = "invalid"):
+        super().__init__(text)
+        self.kind = kind
 
 
 def _finite(name: str, values) -> None:
@@ -165,6 +186,7 @@ class Edge(_Msg):
     yaw: float
     covariance: F16  # 4x4 over [x, y, z, yaw], row-major
     cross_covariance: list[float] = msgspec.field(default_factory=list)
+    session: SessionId = 0  # the front end's flight (0: older front ends)
 
     def __post_init__(self) -> None:
         _finite("t", self.t)
@@ -204,6 +226,7 @@ class Keyframe(_Msg):
     depth: bytes = b""  # uint16 mm or empty
     keypoints: list[float] = msgspec.field(default_factory=list)  # u, v, depth triples
     descriptors: bytes = b""  # N x 32 ORB descriptors, uint8
+    session: SessionId = 0  # the front end's flight (as in Edge)
 
     def __post_init__(self) -> None:
         for name in ("t", "roll", "pitch", "fx", "fy", "cx", "cy"):
@@ -242,13 +265,20 @@ class LoopClosure(_Msg):
 
 
 class Goal(_Msg):
-    """A goal position (and yaw) in a frame: ``"node"`` (node ``node``'s frame) or ``"global"`` (W)."""
+    """A goal position (and yaw) in a frame: ``"node"`` (node ``node``'s frame) or ``"global"`` (W).
+
+    From an operator, ``node`` is a node of the map (its key, as in ``MapUpdate``). From the back end
+    to a front end (``backend/goal``), ``node`` is the front end's own node id in flight ``session``,
+    and ``backend`` / ``mac`` authenticate the sender as for :class:`Ack`."""
 
     goal_id: int
     frame: Literal["node", "global"]
     position: F3
     yaw: float = 0.0
     node: NodeId = 0
+    session: SessionId = 0
+    backend: SessionId = 0
+    mac: bytes = b""
 
     def __post_init__(self) -> None:
         _finite("position", self.position)
@@ -256,10 +286,34 @@ class Goal(_Msg):
 
 
 class Ack(_Msg):
-    """The back end has stored (journal flushed) the message ``kind`` with the given key."""
+    """The back end has stored (journal flushed) the message ``kind`` with the given key.
+
+    ``session``: the flight of an edge / keyframe (0 otherwise); ``digest``: :func:`digest` of the
+    message acknowledged (a sender drops only the message it holds with that digest); ``backend``:
+    the acknowledging back end's random id (its liveliness token ``<prefix>/alive/backend/<id hex>``);
+    ``mac``: HMAC-SHA256 over the rest with the shared secret, when one is configured."""
 
     kind: Literal["edge", "keyframe", "loop_closure", "goal"]
     key: int  # edge: to_node; keyframe: node; loop closure / goal: its id
+    session: SessionId = 0
+    digest: SessionId = 0
+    backend: SessionId = 0
+    mac: bytes = b""
+
+
+class Reject(_Msg):
+    """The back end refused the message ``kind`` / ``key`` (same fields as :class:`Ack`) and will
+    never store it: ``reason`` says why (``code``: a short class of the reason, e.g.
+    ``"covariance"``, ``"node_id"``, ``"conflict"``). The sender stops re-sending it."""
+
+    kind: Literal["edge", "keyframe", "loop_closure", "goal"]
+    key: int
+    code: Annotated[str, msgspec.Meta(max_length=40)]
+    reason: Annotated[str, msgspec.Meta(max_length=1000)]
+    session: SessionId = 0
+    digest: SessionId = 0
+    backend: SessionId = 0
+    mac: bytes = b""
 
 
 class MapUpdate(_Msg):
@@ -272,10 +326,13 @@ class MapUpdate(_Msg):
     poses: list[float]
     odometry: list[int] = msgspec.field(default_factory=list)
     loops: list[int] = msgspec.field(default_factory=list)
+    parts: list[int] = msgspec.field(default_factory=list)  # per node: which disconnected part (0, 1, ...)
 
     def __post_init__(self) -> None:
         if len(self.poses) != 4 * len(self.nodes):
             raise ValueError(f"poses must have 4 numbers per node ({len(self.nodes)} nodes, {len(self.poses)} numbers)")
+        if self.parts and len(self.parts) != len(self.nodes):
+            raise ValueError(f"parts must have one number per node ({len(self.nodes)} nodes, {len(self.parts)} numbers)")
         _finite("poses", self.poses)
         if len(self.odometry) % 2 or len(self.loops) % 2:
             raise ValueError("odometry and loops are (from, to) pairs")
@@ -284,7 +341,21 @@ class MapUpdate(_Msg):
             raise ValueError("an edge refers to a node that is not in the map")
 
 
-Message = Union[ImuSample, SonarSample, RgbdFrame, FilterState, Edge, Keyframe, LoopClosure, Goal, Ack, MapUpdate]
+class NodeGuess(_Msg):
+    """Back-end internal (to its optimiser worker): node ``node``'s initial pose ``[x, y, z, yaw]``
+    in W, and with ``anchor`` a tight prior there that fixes the gauge of a part of the map that no
+    edge joins to the rest (``backend/parts.py``)."""
+
+    node: NodeId
+    pose: F4
+    anchor: bool = False
+
+    def __post_init__(self) -> None:
+        _finite("pose", self.pose)
+
+
+Message = Union[ImuSample, SonarSample, RgbdFrame, FilterState, Edge, Keyframe, LoopClosure, Goal, Ack, Reject,
+                MapUpdate, NodeGuess]
 
 def _enc_hook(obj):
     # Structs built from numpy values (``list(arr)``, ``float(np.float64)`` forgotten) still encode.
@@ -306,14 +377,20 @@ def decode(data: bytes) -> Message:
     try:
         return _decoder.decode(data)
     except msgspec.ValidationError as e:
-        raise MessageError(f"invalid message: {e}") from None
+        raise MessageError(f"invalid message: {e}", "invalid") from None
     except msgspec.DecodeError as e:
-        raise MessageError(f"malformed message: {e}") from None
+        raise MessageError(f"malformed message: {e}", "malformed") from None
 
 
 def decode_as(data: bytes, kind: type) -> Message:
     """Like :func:`decode` but also insists on the message type."""
     msg = decode(data)
     if not isinstance(msg, kind):
-        raise MessageError(f"expected {kind.__name__}, got {type(msg).__name__}")
+        raise MessageError(f"expected {kind.__name__}, got {type(msg).__name__}", "unexpected")
     return msg
+
+
+def digest(msg: Message) -> int:
+    """A 63-bit fingerprint of ``msg`` (BLAKE2b of its encoding): what an :class:`Ack` or
+    :class:`Reject` names, so that the sender drops exactly the message it was about."""
+    return int.from_bytes(hashlib.blake2b(encode(msg), digest_size=8).digest(), "little") >> 1

@@ -7,7 +7,7 @@ from tools.synthetic import graph as S
 from shared.pose4 import compose as compose4
 from backend.incremental import IncrementalOptimizer
 from backend.service import BackEnd
-from backend.store import Journal
+from backend.store import Journal, ack_for
 from shared.messages import Ack, Goal
 
 
@@ -31,14 +31,14 @@ def _feed(be, edges, good, bad, goal_at=60):
     goal = Goal(goal_id=9, frame="global", position=[0.5, -1.0, -1.0], yaw=0.0)
     for e in edges:
         r = be.handle(e)
-        assert r[0] == Ack(kind="edge", key=e.to_node)
+        assert r[0] == ack_for(e)
         out.append(r)
         for lc in lc_at.get(e.to_node, []):
             r = be.handle(lc)
-            assert r[0] == Ack(kind="loop_closure", key=lc.id)
+            assert r[0] == ack_for(lc)
         if e.to_node == goal_at:
             r = be.handle(goal)
-            assert r[0] == Ack(kind="goal", key=9)
+            assert r[0] == ack_for(goal)
             assert r[1].frame == "node" and r[1].node == e.to_node
     return out, goal
 
@@ -72,7 +72,7 @@ def test_back_end_flow_rejects_wrong_loop_closures_and_sends_node_goals(tmp_path
         assert max(np.linalg.norm(P2[n][:3] - P[n][:3]) for n in P) < 0.05
         assert set(be2.in_graph) == set(be.in_graph) or len(set(be2.in_graph) ^ set(be.in_graph)) <= 1
         r = be2.handle(edges[-1])
-        assert r[0] == Ack(kind="edge", key=edges[-1].to_node) and len(be2.edges) == len(edges)
+        assert r[0] == ack_for(edges[-1]) and len(be2.edges) == len(edges)
         assert be2.goals.goals and be2.current_node == len(truth) - 1
 
 
@@ -102,7 +102,7 @@ def test_out_of_order_edges_all_reach_the_map(tmp_path):
     be.handle(Goal(goal_id=1, frame="global", position=[0.5, 0.5, -1.0]))
     for i in order:
         out = be.handle(edges[i])
-        assert out[0] == Ack(kind="edge", key=edges[i].to_node)
+        assert out[0] == ack_for(edges[i])
         goals = [m for m in out if isinstance(m, Goal)]
         # goals only ever in the frame of a node that is in the map
         assert all(g.node in be.poses() for g in goals)

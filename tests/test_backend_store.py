@@ -15,7 +15,7 @@ import pytest
 from tools.synthetic import graph as S
 from backend.graph import PoseGraph
 from backend.store import Journal, StoreError, load_map, read_journal, save_map
-from shared.messages import Ack, Keyframe
+from shared.messages import Ack, Keyframe, digest
 
 ROOT = Path(__file__).parents[1]
 
@@ -30,7 +30,10 @@ def test_journal_round_trip_and_acks(tmp_path):
     edges, lcs, _ = _edges()
     with Journal(tmp_path / "j.bin") as j:
         acks = [j.append(e) for e in edges] + [j.append(lc) for lc in lcs]
-    assert acks[0] == Ack(kind="edge", key=1) and acks[-1] == Ack(kind="loop_closure", key=lcs[0].id)
+    # each ack names the message it acknowledges by its digest (so a sender drops exactly that one)
+    assert acks[0] == Ack(kind="edge", key=1, digest=digest(edges[0]))
+    assert acks[-1] == Ack(kind="loop_closure", key=lcs[0].id, digest=digest(lcs[0]))
+    assert len({a.digest for a in acks}) == len(acks)
     again = Journal(tmp_path / "j.bin")
     assert again.messages == [*edges, *lcs]
     assert again.dropped_tail is None
