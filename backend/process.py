@@ -5,23 +5,36 @@ journal in ``DIR/journal.bin``; it only moves messages:
 
 - in: ``frontend/edge``, ``frontend/keyframe`` (from the front end), ``operator/goal``,
   ``operator/loop_closure`` (from the viewer, an operator or another robot);
-- out: ``backend/ack`` (after the journal is flushed), ``backend/goal`` (goals in the current
-  node's coordinates, again after every new node and every map update), ``backend/map``
-  (:class:`shared.messages.MapUpdate` for live viewers, at most twice a second, when it changed).
+- out: ``backend/ack`` (after the journal is flushed), ``backend/reject`` (a message refused, and
+  why: :mod:`backend.validation`), ``backend/goal`` (goals in the current node's coordinates, again
+  after every new node and every map update), ``backend/map`` (:class:`shared.messages.MapUpdate`
+  for live viewers, at most twice a second, when it changed).
+
+The folder is locked (``DIR/lock``, :class:`backend.store.MapLock`): a second back end on it stops
+at once naming the first one's pid. Each run draws a random back-end id, announced in its
+liveliness token ``<prefix>/alive/backend/<id hex>`` and put into every Ack, Reject and Goal it
+sends (signed with HMAC-SHA256 when ``RELNAV_ACK_SECRET`` is set), so that front ends believe
+only the back end they see (``shared/transport.py``).
 
 Loop closures are screened (PCM) as they arrive; GNC over the whole graph runs when new ones have
 come and the inbox is idle (at most every ``robust_period_s`` of :class:`backend.config.BackendConfig`,
 ``--config FILE``) and before the map is saved.
 On start it rebuilds the graph from the journal, so a crash or restart loses nothing that was
-acknowledged; the front end re-sends what was not. On SIGINT / SIGTERM it saves the map as
-``DIR/map`` (g2o graph, keyframes, metadata) and exits. Malformed messages are dropped and counted
-by the transport; messages the back end cannot use are logged and counted, never fatal.
+acknowledged; the front end re-sends what was not; journal records this version refuses are skipped
+and counted. On SIGINT / SIGTERM it saves the map as ``DIR/map`` (g2o graph, keyframes, metadata)
+and exits; if the optimised map cannot be saved it saves the unoptimised one, and if that fails too
+it says so and exits with code 1 (the journal has everything; restarting rebuilds the map). Closing
+is bounded (``close_timeout_s``); a second signal exits at once. Malformed messages are dropped and
+counted by the transport; messages the back end refuses are answered, logged once per kind and
+counted, never fatal. A dead optimiser worker is replaced and given the whole graph.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
+import secrets
 import signal
 import sys
 import threading
@@ -29,8 +42,8 @@ import time
 from pathlib import Path
 
 from backend.config import BackendConfig
-from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure, MapUpdate
-from shared.transport import Bus, TransportConfig
+from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure, MapUpdate, Reject
+from shared.transport import Bus, LogOnce, TransportConfig, secret_from_env, stamp
 
 __all__ = ["BackendProcess", "add_arguments", "main"]
 
@@ -41,22 +54,30 @@ class BackendProcess:
     """The back end behind a bus. ``run()`` loops until :meth:`stop` (or a signal)."""
 
     def __init__(self, map_dir: Path, transport: TransportConfig, place_recognition: bool = False,
-                 cfg: BackendConfig | None = None):
+                 cfg: BackendConfig | None = None, secret: bytes | None = None):
         from backend.service import BackEnd
-        from backend.store import Journal
+        from backend.store import Journal, MapLock
 
         self.map_dir = Path(map_dir)
-        self.map_dir.mkdir(parents=True, exist_ok=True)
+        self.lock = MapLock(self.map_dir)  # raises StoreError naming the holder's pid
+        if self.lock.took_over:
+            log.info("took over the lock of %s from pid %d (no longer running)", self.map_dir, self.lock.took_over)
+        try:
+            self._open(transport, place_recognition, cfg, secret, BackEnd, Journal)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def _open(self, transport, place_recognition, cfg, secret, BackEnd, Journal) -> None:
         self.journal = Journal(self.map_dir / "journal.bin")
         from backend.incremental import IncrementalOptimizer
 
         # iSAM2 in a worker process: storing and acknowledging an edge never waits for an update.
         self.cfg = cfg or BackendConfig()
+        self.secret = secret
+        self.backend_id = secrets.randbits(62) | 1
         self.backend = BackEnd(journal=self.journal, optimizer=IncrementalOptimizer(kind="process"), cfg=self.cfg)
         restored = self.journal.messages
-        if restored:
-            self.backend.restore(restored)
-        self.restored = len(restored)
         # Place recognition runs in its own thread (about 0.2 s per keyframe): storing and
         # acknowledging a keyframe never waits for it. Its loop closures come back through the
         # inbox and are journaled, screened and optimised like any other.
@@ -66,9 +87,15 @@ class BackendProcess:
             from backend.place_recognition import PlaceRecognizer
 
             self.recognizer = PlaceRecognizer()
-            for m in restored:
-                if isinstance(m, Keyframe) and m.color and m.depth:
-                    self.recognizer.index(m)
+            self.backend.place_recognizer = self.recognizer  # indexes the restored keyframes
+        if restored:
+            self.backend.restore(restored)
+        self.backend.place_recognizer = None  # from now on searched in the thread, not inline
+        self.restored = len(restored)
+        self.skipped = len(self.journal.skipped) + sum(
+            v for k, v in self.backend.counts.items() if k.startswith("journal_skipped"))
+        if self.recognizer is not None:
+            self.backend.on_new_keyframe = self._queue_keyframe
             self._pr_thread = threading.Thread(target=self._recognise, name="relnav-place-recognition",
                                                daemon=True)
             self._pr_thread.start()
@@ -80,7 +107,10 @@ class BackendProcess:
         self._stop = threading.Event()
         self.handled = 0
         self.errors = 0
-        self.bus = Bus(transport, name="backend")
+        self.failures = LogOnce(log, what="failures")
+        self.optimizer_restarts = 0
+        self.save_problem: str | None = None
+        self.bus = Bus(transport, name="backend", instance=f"{self.backend_id:016x}")
         for topic, kind in (("frontend/edge", Edge), ("frontend/keyframe", Keyframe),
                             ("operator/goal", Goal), ("operator/loop_closure", LoopClosure)):
             self.bus.subscribe(topic, self.inbox.put, kind=kind)
@@ -88,9 +118,19 @@ class BackendProcess:
     def _send(self, out: list) -> None:
         for m in out:
             if isinstance(m, Ack):
-                self.bus.publish("backend/ack", m)
+                self.bus.publish("backend/ack", stamp(m, self.backend_id, self.secret))
+            elif isinstance(m, Reject):
+                self.bus.publish("backend/reject", stamp(m, self.backend_id, self.secret))
             elif isinstance(m, Goal):
-                self.bus.publish("backend/goal", m)
+                self.bus.publish("backend/goal", stamp(m, self.backend_id, self.secret))
+
+    def _queue_keyframe(self, kf: Keyframe) -> None:
+        if kf.color and kf.depth:
+            self._kf_jobs.put((kf, self.backend.keyframe_candidates(kf.node)))
+
+    def _fail(self, what: str) -> None:
+        self.errors += 1
+        self.failures.note(what, what, exc_info=True)
 
     def _recognise(self) -> None:
         while True:
@@ -102,20 +142,15 @@ class BackendProcess:
                 for lc in self.recognizer.add(kf, extra_candidates=extra):
                     self.inbox.put(lc)
             except Exception:
-                self.errors += 1
-                log.exception("place recognition failed on node %d", kf.node)
+                self._fail("place recognition failed")
 
     def _handle(self, msg) -> None:
-        if (self.recognizer is not None and isinstance(msg, Keyframe) and msg.color and msg.depth
-                and msg.node not in self.backend.keyframes):
-            self._kf_jobs.put((msg, self.backend.keyframe_candidates(msg.node)))
         if isinstance(msg, LoopClosure):
             self._new_loops += 1
         try:
             self._send(self.backend.handle(msg))
         except Exception:  # a bug on one message must not take the map down: log, count, go on
-            self.errors += 1
-            log.exception("failed to handle %s", type(msg).__name__)
+            self._fail(f"failed to handle a {type(msg).__name__}")
 
     def step(self, timeout: float) -> int:
         """Handle what has arrived (waiting up to ``timeout`` for the first); returns the count."""
@@ -143,8 +178,21 @@ class BackendProcess:
         try:
             self._send(self.backend.robust_batch())
         except Exception:
-            self.errors += 1
-            log.exception("robust (GNC) optimisation failed")
+            self._fail("robust (GNC) optimisation failed")
+
+    def _check_optimizer(self) -> None:
+        """A dead iSAM2 worker is replaced (at most every 5 s) and given the whole graph."""
+        if self.backend.opt.alive or time.monotonic() < getattr(self, "_next_restart", 0.0):
+            return
+        from backend.incremental import IncrementalOptimizer
+
+        self._next_restart = time.monotonic() + 5.0
+        self.optimizer_restarts += 1
+        log.warning("the optimiser worker died; starting a new one with the whole graph")
+        try:
+            self.backend.restart_optimizer(IncrementalOptimizer(kind="process"))
+        except Exception:
+            self._fail("restarting the optimiser failed")
 
     def run(self) -> None:
         next_poll = time.monotonic()
@@ -156,11 +204,11 @@ class BackendProcess:
             self.step(c.poll_s)
             now = time.monotonic()
             if now >= next_poll:
+                self._check_optimizer()
                 try:
                     self._send(self.backend.poll())
                 except Exception:
-                    self.errors += 1
-                    log.exception("map update failed")
+                    self._fail("map update failed")
                 next_poll = now + c.poll_s
             if self._new_loops and now >= next_robust and self.inbox.empty():
                 self._robust()
@@ -172,15 +220,24 @@ class BackendProcess:
                         self.bus.publish("backend/map", self.map_update())
                         published = key
                     except Exception:
-                        self.errors += 1
-                        log.exception("publishing the map failed")
+                        self._fail("publishing the map failed")
                 next_map = now + c.map_period_s
 
     def stop(self) -> None:
         self._stop.set()
 
     def close(self, save: bool = True) -> Path | None:
+        """Stop, save the map (``DIR/map``) and release everything. Never raises: what fails is
+        logged and, for the map, kept in :attr:`save_problem` (the journal keeps everything)."""
         path = None
+
+        def step(what, fn):
+            try:
+                return fn()
+            except Exception:
+                self._fail(what)
+                return None
+
         if self.recognizer is not None:
             self._kf_jobs.put(None)
             self._pr_thread.join(timeout=30)
@@ -189,11 +246,31 @@ class BackendProcess:
         if save and self.backend.in_graph:
             self._robust()  # the saved map holds only the loop closures GNC keeps
         if save:
-            path = self.backend.save_map(self.map_dir / "map")  # odometry + accepted loop closures, batch
-        self.backend.opt.close()
-        self.journal.close()
-        self.bus.close()
+            path = self._save()
+        step("stopping the optimiser", self.backend.opt.close)
+        step("closing the journal", self.journal.close)
+        step("closing the zenoh session", self.bus.close)
+        step("releasing the lock", self.lock.release)
         return path
+
+    def _save(self) -> Path | None:
+        from backend.store import save_map
+
+        target = self.map_dir / "map"
+        try:
+            return self.backend.save_map(target)  # odometry + accepted loop closures, batch
+        except Exception as e:
+            first = f"{type(e).__name__}: {e}"
+            log.error("could not save the optimised map (%s); saving the unoptimised graph", first)
+        try:
+            pg = self.backend._graph()
+            return save_map(target, pg, self.backend.keyframes,
+                            extra={"optimised": False, "sessions": self.backend.sessions_summary()})
+        except Exception as e:
+            self.save_problem = (f"could not save the map ({first}; unoptimised: {type(e).__name__}: {e}); "
+                                 f"the journal {self.journal.path} has everything: restart the back end to rebuild it")
+            log.error("%s", self.save_problem)
+            return None
 
 
 def add_arguments(p) -> None:
@@ -205,6 +282,11 @@ def add_arguments(p) -> None:
                    help="search every keyframe with images for loop closures")
     p.add_argument("--config", type=Path, default=None,
                    help="back-end TOML (backend.config.BackendConfig: probabilities, periods)")
+    p.add_argument("--zenoh-config", type=Path, default=None,
+                   help="zenoh JSON5 configuration to start from (TLS, access control); default "
+                        "$RELNAV_ZENOH_CONFIG if set")
+    p.add_argument("--close-timeout", type=float, default=120.0,
+                   help="seconds allowed for saving the map and closing on exit (default 120)")
 
 
 def main(args) -> int:
@@ -213,23 +295,49 @@ def main(args) -> int:
         from shared.config import load
 
         bcfg = load(args.config, BackendConfig) if args.config else BackendConfig()
-        cfg = TransportConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], connect=args.connect)
-        proc = BackendProcess(args.map, cfg, place_recognition=args.place_recognition, cfg=bcfg)
+        cfg = TransportConfig(listen=args.listen or ["tcp/127.0.0.1:7447"], connect=args.connect,
+                              zenoh_config=str(args.zenoh_config or ""))
+        proc = BackendProcess(args.map, cfg, place_recognition=args.place_recognition, cfg=bcfg,
+                              secret=secret_from_env())
     except (ValueError, OSError, RuntimeError) as e:
         print(f"relnav backend: {e}", file=sys.stderr)
         return 2
+
+    def on_signal(*_):
+        if proc._stop.is_set():  # a second signal: no more waiting
+            print("relnav backend: interrupted again; exiting without saving (the journal has everything)",
+                  file=sys.stderr, flush=True)
+            os._exit(130)
+        proc.stop()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: proc.stop())
+        signal.signal(sig, on_signal)
+    skipped = f", {proc.skipped} skipped" if proc.skipped else ""
     print(f"relnav backend: listening on {', '.join(cfg.listen)}; map {args.map.resolve()} "
-          f"({proc.restored} records restored from the journal)", flush=True)
+          f"({proc.restored} records restored from the journal{skipped}); back-end id {proc.backend_id:016x}"
+          + ("; acks signed" if proc.secret else ""), flush=True)
     try:
         proc.run()
     finally:
+        def too_slow():
+            print(f"relnav backend: closing took more than {args.close_timeout:g} s; exiting now (the journal "
+                  f"{proc.journal.path} has everything)", file=sys.stderr, flush=True)
+            os._exit(1)
+
+        watchdog = threading.Timer(args.close_timeout, too_slow)
+        watchdog.daemon = True
+        watchdog.start()
+        proc._stop.set()
         path = proc.close()
+        watchdog.cancel()
         b = proc.backend
+        refused = sum(v for k, v in b.counts.items() if k.startswith("refused"))
         print(f"relnav backend: handled {proc.handled} messages, {len(b.edges)} edges, "
-              f"{len(b.keyframes)} keyframes, {len(b.in_graph)} loop closures; dropped "
+              f"{len(b.keyframes)} keyframes, {len(b.in_graph)} loop closures, {len(b.sessions)} flights; "
+              f"refused {refused}, dropped "
               f"{sum(v for k, v in proc.bus.stats.items() if k.startswith('dropped'))} malformed, "
               f"{proc.errors} failed"
               + (f"; map saved to {path}" if path else ""), flush=True)
-    return 0
+        if proc.save_problem:
+            print(f"relnav backend: {proc.save_problem}", file=sys.stderr, flush=True)
+    return 1 if proc.save_problem else 0

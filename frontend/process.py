@@ -7,23 +7,35 @@ possible with ``--rate 0`` (then the VO runs inline and the run is deterministic
 to the back end over zenoh:
 
 - out: ``frontend/state`` (every ``--state-every`` IMU samples), ``frontend/edge`` and
-  ``frontend/keyframe`` (kept and re-sent until the back end acknowledges them);
-- in: ``backend/ack``, ``backend/goal`` (goals in current-node coordinates).
+  ``frontend/keyframe`` (kept and re-sent until the back end acknowledges or refuses them);
+- in: ``backend/ack``, ``backend/reject``, ``backend/goal`` (goals in current-node coordinates).
+
+Each run is a flight with a random session id, put into every edge and keyframe (the back end
+keeps flights apart by it: ``shared/MODEL.md``, "Flights as sessions"). Acks, refusals and goals
+are believed only from the back end whose liveliness token is alive, naming this flight and the
+message pending (and signed, with ``RELNAV_ACK_SECRET``): ``shared.transport.ReliableSender``.
+Anything else is dropped and counted (``answers_dropped`` in the summary).
 
 The front end never needs the back end to fly: if it is not there, or dies, edges wait in the
-re-send queue and go out when it comes back; the process says so on stderr.
+re-send queue and go out when it comes back; the process says so on stderr. A message the back end
+refuses is given up: the reason is printed once per kind, counted (``refused``) and the exit
+code is 4 (3 if something was never acknowledged at all).
 """
 
 from __future__ import annotations
 
 import logging
 import queue
+import secrets
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
-from shared.messages import Ack, Edge, FilterState, Goal, Keyframe
-from shared.transport import Bus, ReliableSender, TransportConfig
+import msgspec
+
+from shared.messages import Ack, Edge, FilterState, Goal, Keyframe, Reject
+from shared.transport import Bus, LogOnce, ReliableSender, TransportConfig, secret_from_env
 
 __all__ = ["play_recording", "add_arguments", "main"]
 
@@ -31,8 +43,10 @@ log = logging.getLogger("relnav.frontend")
 
 
 def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float = 1.0, state_every: int = 10,
-                 linger_s: float = 10.0, config_path: Path | None = None, echo=print) -> dict:
-    """Play ``input_dir`` through the front end on the bus; returns a summary dict."""
+                 linger_s: float = 10.0, config_path: Path | None = None, echo=print,
+                 session: int | None = None, secret: bytes | None = None) -> dict:
+    """Play ``input_dir`` through the front end on the bus; returns a summary dict. ``session``:
+    this flight's id (random by default); ``secret``: the shared secret of signed answers, if any."""
     from shared.bag import read_bag, read_vehicle
     from shared.config import load
     from frontend.config import FrontendConfig
@@ -42,17 +56,51 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
     cfg = load(config_path, FrontendConfig) if config_path else FrontendConfig()
     fe = FrontEnd(vehicle, cfg, threaded=rate > 0, state_every=1)
     goals_in: queue.Queue = queue.Queue()
-    summary = {"edges": 0, "keyframes": 0, "states": 0, "goals": 0, "backend_seen": False}
+    sid = session if session is not None else secrets.randbits(62) | 1
+    summary = {"edges": 0, "keyframes": 0, "states": 0, "goals": 0, "backend_seen": False,
+               "session": f"{sid:016x}"}
+    refusals = LogOnce(log, what="refusals")
+    odd = LogOnce(log, what="answers not believed")
+    goals_dropped: Counter[str] = Counter()
     with Bus(transport, name="frontend") as bus:
-        sender = ReliableSender(bus.publish, period_s=transport.resend_period_s)
-        bus.subscribe("backend/ack", sender.on_ack, kind=Ack)
-        bus.subscribe("backend/goal", goals_in.put, kind=Goal)
+        sender = ReliableSender(bus.publish, period_s=transport.resend_period_s, session=sid, secret=secret)
 
-        def on_backend(alive: bool) -> None:
+        def on_ack(a: Ack) -> None:
+            before = sum(sender.dropped.values())
+            sender.on_ack(a)
+            if sum(sender.dropped.values()) > before:
+                odd.note(("ack", a.backend), f"ignored an acknowledgement of {a.kind} {a.key} from back end "
+                         f"{a.backend:x}: {sender.authentic(a) or 'not for a message pending here'}")
+
+        def on_reject(r: Reject) -> None:
+            if sender.on_reject(r):
+                refusals.note((r.kind, r.code), f"the back end refused {r.kind} {r.key}: {r.reason}")
+            elif sender.authentic(r) is not None:
+                odd.note(("reject", r.backend), f"ignored a refusal of {r.kind} {r.key} from back end "
+                         f"{r.backend:x}: {sender.authentic(r)}")
+
+        def on_goal(g: Goal) -> None:
+            why = sender.authentic(g)
+            if why is not None:
+                goals_dropped[why] += 1
+                odd.note(("goal", why), f"ignored goal {g.goal_id} from back end {g.backend:x}: {why}")
+                return
+            goals_in.put(g)
+
+        bus.subscribe("backend/ack", on_ack, kind=Ack)
+        bus.subscribe("backend/reject", on_reject, kind=Reject)
+        bus.subscribe("backend/goal", on_goal, kind=Goal)
+
+        def on_backend(instance: str, alive: bool) -> None:
+            sender.backend_seen(instance, alive)
+            if not instance:
+                echo("relnav frontend: a peer declares itself a back end without an id; nothing it says is believed")
+                return
             summary["backend_seen"] = summary["backend_seen"] or alive
-            echo(f"relnav frontend: back end {'connected' if alive else 'gone (edges are kept until it returns)'}")
+            echo(f"relnav frontend: back end connected (id {instance})" if alive else
+                 f"relnav frontend: back end gone (edges are kept until it returns; id {instance})")
 
-        bus.watch_peer("backend", on_backend)
+        bus.watch_peers("backend", on_backend)
         t_wall0 = time.monotonic()
         t_data0 = None
         next_resend = time.monotonic()
@@ -67,10 +115,10 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
                         bus.publish("frontend/state", o)
                         summary["states"] += 1
                 elif isinstance(o, Edge):
-                    sender.send("frontend/edge", o)
+                    sender.send("frontend/edge", msgspec.structs.replace(o, session=sid))
                     summary["edges"] += 1
                 elif isinstance(o, Keyframe):
-                    sender.send("frontend/keyframe", o)
+                    sender.send("frontend/keyframe", msgspec.structs.replace(o, session=sid))
                     summary["keyframes"] += 1
 
         reader = read_bag(input_dir, vehicle)
@@ -100,6 +148,9 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
             summary["goals"] += 1
         summary["unacknowledged"] = sender.pending
         summary["resent"] = sender.resent
+        summary["refused"] = len(sender.rejected)
+        summary["refusals"] = [f"{r.kind} {r.key}: {r.reason}" for r in sender.rejected[:20]]
+        summary["answers_dropped"] = {**dict(sender.dropped), **{f"goal: {k}": v for k, v in goals_dropped.items()}}
         summary["counts"] = fe.all_counts()
         summary["goals_held"] = {k: (p.tolist(), y) for k, (p, y) in fe.goals().items()}
         summary["final_node"] = fe.node
@@ -117,6 +168,9 @@ def add_arguments(p) -> None:
     p.add_argument("--linger", type=float, default=10.0, help="seconds to wait for the last acknowledgements")
     p.add_argument("--config", type=Path, default=None,
                    help="front-end TOML ([filter], [vo], vo_delay_s: frontend.config.FrontendConfig)")
+    p.add_argument("--zenoh-config", type=Path, default=None,
+                   help="zenoh JSON5 configuration to start from (TLS, access control); default "
+                        "$RELNAV_ZENOH_CONFIG if set")
 
 
 def main(args) -> int:
@@ -124,17 +178,23 @@ def main(args) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="relnav frontend: %(message)s")
     try:
-        cfg = TransportConfig(listen=args.listen, connect=args.connect or ["tcp/127.0.0.1:7447"])
+        cfg = TransportConfig(listen=args.listen, connect=args.connect or ["tcp/127.0.0.1:7447"],
+                              zenoh_config=str(args.zenoh_config or ""))
         s = play_recording(args.input, cfg, rate=args.rate, state_every=max(1, args.state_every),
-                         linger_s=args.linger, config_path=args.config,
+                         linger_s=args.linger, config_path=args.config, secret=secret_from_env(),
                          echo=lambda m: print(m, file=sys.stderr, flush=True))
     except (ValueError, OSError, RuntimeError) as e:
         print(f"relnav frontend: {e}", file=sys.stderr)
         return 2
-    print(json.dumps({k: s[k] for k in ("edges", "keyframes", "states", "goals", "unacknowledged", "resent",
-                                         "final_node", "goals_held", "counts")}, default=str), flush=True)
+    print(json.dumps({k: s[k] for k in ("session", "edges", "keyframes", "states", "goals", "unacknowledged",
+                                         "resent", "refused", "refusals", "answers_dropped", "final_node",
+                                         "goals_held", "counts")}, default=str), flush=True)
     if s["unacknowledged"]:
         print(f"relnav frontend: {s['unacknowledged']} edges/keyframes were never acknowledged "
               f"(is the back end running on {cfg.connect}?)", file=sys.stderr)
         return 3
+    if s["refused"]:
+        print(f"relnav frontend: the back end refused {s['refused']} edges/keyframes (first: "
+              f"{s['refusals'][0]}); they are not in the map", file=sys.stderr)
+        return 4
     return 0

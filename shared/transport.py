@@ -194,9 +194,15 @@ class Bus:
         with self._lock:
             self.stats[f"sent:{topic}"] += 1
 
-    def publish_raw(self, topic: str, data: bytes) -> None:
-        """Send bytes as they are (for tests of malformed input and for bridges)."""
-        self._session.put(self._key(topic), data)
+    def publish_raw(self, topic: str, data: bytes, block: bool = False) -> None:
+        """Send bytes as they are (for tests of malformed input and for bridges). ``block``: wait
+        rather than drop when the link is congested (zenoh's default for a put is to drop)."""
+        if block:
+            import zenoh
+
+            self._session.put(self._key(topic), data, congestion_control=zenoh.CongestionControl.BLOCK)
+        else:
+            self._session.put(self._key(topic), data)
 
     def subscribe(self, topic: str, callback: Callable[[Message], None], kind: type | tuple | None = None) -> None:
         """Call ``callback(msg)`` for every valid message on ``topic`` (of type ``kind`` if given)."""
