@@ -476,10 +476,10 @@ class BackEnd:
         try:
             check_goal(g, self.limits)
             if g.frame == "node" and self._segment_of(g.node) is None:
-                raise Invalid("unknown_node", f"goal {g.goal_id}: node {g.node} is not in the map")
+                raise Invalid("unknown_node", f"node {g.node} is not in the map")
             poses = self._current_part_poses()
             if not poses:
-                raise Invalid("goal", f"goal {g.goal_id}: no map yet (a goal needs at least one node)")
+                raise Invalid("goal", "no map yet (a goal needs at least one node)")
         except Invalid as inv:
             return self._refuse(g, inv, replay)
         out = [] if replay else [self._journal(g)]

@@ -88,22 +88,22 @@ def check_covariance(C, name: str = "covariance", lim: Limits = Limits()) -> Non
                                     f"{lim.max_cond:g}")
 
 
-def _check_pose(translation, yaw: float, max_m: float, lim: Limits, what: str) -> None:
+def _check_pose(translation, yaw: float, max_m: float, lim: Limits) -> None:
     d = float(np.linalg.norm(translation))
     if d > max_m:
-        raise Invalid("translation", f"{what} translation of {d:.4g} m is beyond {max_m:g} m")
+        raise Invalid("translation", f"translation of {d:.4g} m is beyond {max_m:g} m")
     if abs(yaw) > lim.max_yaw_rad:
-        raise Invalid("yaw", f"{what} yaw {yaw:.4g} rad is outside +-{lim.max_yaw_rad:.4g}")
+        raise Invalid("yaw", f"yaw {yaw:.4g} rad is outside +-{lim.max_yaw_rad:.4g}")
 
 
 def check_edge(e: Edge, lim: Limits = Limits()) -> None:
     """Content of an odometry edge (not whether it fits the graph)."""
     if e.to_node != e.from_node + 1:
-        raise Invalid("node_id", f"edge {e.from_node}->{e.to_node}: an edge goes from a node to the next one")
+        raise Invalid("node_id", f"an edge goes from a node to the next one (got {e.from_node} -> {e.to_node})")
     if e.to_node > MAX_NODE:
-        raise Invalid("node_id", f"edge {e.from_node}->{e.to_node}: node ids of a flight stay below {MAX_NODE + 1}")
-    _check_pose(e.translation, e.yaw, lim.max_step_m, lim, f"edge {e.from_node}->{e.to_node}:")
-    check_covariance(e.matrix(), f"edge {e.from_node}->{e.to_node}: covariance", lim)
+        raise Invalid("node_id", f"node ids of a flight stay below {MAX_NODE + 1} (got {e.to_node})")
+    _check_pose(e.translation, e.yaw, lim.max_step_m, lim)
+    check_covariance(e.matrix(), "covariance", lim)
 
 
 def check_cross_covariance(e: Edge, prev: Edge) -> None:
@@ -113,43 +113,42 @@ def check_cross_covariance(e: Edge, prev: Edge) -> None:
         return
     bound = np.sqrt(np.outer(np.diag(e.matrix()), np.diag(prev.matrix())))
     if np.any(np.abs(X) > bound * (1 + 1e-9) + 1e-300):
-        raise Invalid("cross_covariance", f"edge {e.from_node}->{e.to_node}: cross-covariance with the previous "
-                                          "edge exceeds what the two covariances allow")
+        raise Invalid("cross_covariance", "cross-covariance with the previous edge exceeds what the two "
+                                          "covariances allow (Cauchy-Schwarz)")
 
 
 def check_loop_closure(lc: LoopClosure, lim: Limits = Limits()) -> None:
-    _check_pose(lc.translation, lc.yaw, lim.max_loop_m, lim, f"loop closure {lc.id}:")
-    check_covariance(lc.matrix(), f"loop closure {lc.id}: covariance", lim)
+    _check_pose(lc.translation, lc.yaw, lim.max_loop_m, lim)
+    check_covariance(lc.matrix(), "covariance", lim)
 
 
 def check_keyframe(kf: Keyframe, lim: Limits = Limits()) -> None:
-    w = f"keyframe {kf.node}:"
     if kf.node > MAX_NODE:
-        raise Invalid("node_id", f"{w} node ids of a flight stay below {MAX_NODE + 1}")
+        raise Invalid("node_id", f"node ids of a flight stay below {MAX_NODE + 1} (got {kf.node})")
     if kf.width * kf.height > lim.max_pixels:
-        raise Invalid("size", f"{w} {kf.width}x{kf.height} images are larger than {lim.max_pixels} pixels")
+        raise Invalid("size", f"{kf.width}x{kf.height} images are larger than {lim.max_pixels} pixels")
     if len(kf.keypoints) // 3 > lim.max_keypoints:
-        raise Invalid("size", f"{w} {len(kf.keypoints) // 3} keypoints (at most {lim.max_keypoints})")
+        raise Invalid("size", f"{len(kf.keypoints) // 3} keypoints (at most {lim.max_keypoints})")
     if kf.keypoints and not np.all(np.isfinite(kf.keypoints)):
-        raise Invalid("size", f"{w} keypoints are not finite")
+        raise Invalid("size", "keypoints are not finite")
     if not (0 < kf.fx < 1e5 and 0 < kf.fy < 1e5):
-        raise Invalid("camera", f"{w} focal lengths {kf.fx:g}, {kf.fy:g} px are not in (0, 1e5)")
+        raise Invalid("camera", f"focal lengths {kf.fx:g}, {kf.fy:g} px are not in (0, 1e5)")
     if not (-kf.width <= kf.cx <= 2 * kf.width and -kf.height <= kf.cy <= 2 * kf.height):
-        raise Invalid("camera", f"{w} principal point ({kf.cx:g}, {kf.cy:g}) is far outside the image")
+        raise Invalid("camera", f"principal point ({kf.cx:g}, {kf.cy:g}) is far outside the image")
     if abs(kf.roll) > math.pi / 2 or abs(kf.pitch) > math.pi / 2:
-        raise Invalid("camera", f"{w} roll / pitch ({kf.roll:.3g}, {kf.pitch:.3g}) rad beyond +-90 degrees")
+        raise Invalid("camera", f"roll / pitch ({kf.roll:.3g}, {kf.pitch:.3g}) rad beyond +-90 degrees")
     T = np.asarray(kf.T_BC, float).reshape(4, 4)
     R = T[:3, :3]
     if (not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6)
             or np.linalg.det(R) < 0 or np.linalg.norm(T[:3, 3]) > 10.0):
-        raise Invalid("camera", f"{w} T_BC is not a rigid transform of the camera mounting (within 10 m)")
+        raise Invalid("camera", "T_BC is not a rigid transform of the camera mounting (within 10 m)")
 
 
 def check_goal(g: Goal, lim: Limits = Limits()) -> None:
     if float(np.linalg.norm(g.position)) > lim.max_goal_m:
-        raise Invalid("goal", f"goal {g.goal_id}: position is beyond {lim.max_goal_m:g} m")
+        raise Invalid("goal", f"position is beyond {lim.max_goal_m:g} m")
     if abs(g.yaw) > lim.max_yaw_rad:
-        raise Invalid("yaw", f"goal {g.goal_id}: yaw {g.yaw:.4g} rad is outside +-{lim.max_yaw_rad:.4g}")
+        raise Invalid("yaw", f"yaw {g.yaw:.4g} rad is outside +-{lim.max_yaw_rad:.4g}")
 
 
 def check_content(msg, lim: Limits = Limits()) -> None:

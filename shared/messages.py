@@ -391,6 +391,9 @@ def decode_as(data: bytes, kind: type) -> Message:
 
 
 def digest(msg: Message) -> int:
-    """A 63-bit fingerprint of ``msg`` (BLAKE2b of its encoding): what an :class:`Ack` or
-    :class:`Reject` names, so that the sender drops exactly the message it was about."""
-    return int.from_bytes(hashlib.blake2b(encode(msg), digest_size=8).digest(), "little") >> 1
+    """A 63-bit fingerprint of ``msg``: what an :class:`Ack` or :class:`Reject` names, so that the
+    sender drops exactly the message it was about. BLAKE2b of the canonical encoding (encoded,
+    decoded, encoded again: ``position=[1, 0, 0]`` and ``[1.0, 0.0, 0.0]`` are one message, as the
+    receiver sees it)."""
+    data = encode(_decoder.decode(encode(msg)))
+    return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little") >> 1
