@@ -175,3 +175,57 @@ def test_map_directory_round_trip_and_corruption(tmp_path):
     (d / "metadata.json").write_text('{"format": "relnav-map", ')
     with pytest.raises(StoreError, match="metadata.json"):
         load_map(d)
+
+
+def test_an_intact_record_this_version_cannot_read_is_skipped_not_fatal(tmp_path, caplog):
+    """A record with a right checksum that does not decode (another version's message type): the
+    journal opens, the record is skipped and counted with its byte offset, the rest is kept."""
+    import struct
+    import zlib
+
+    import msgspec
+
+    edges, _, _ = _edges(4)
+    p = tmp_path / "j.bin"
+    with Journal(p) as j:
+        j.append(edges[0])
+    alien = msgspec.msgpack.encode({"type": "EdgeV9", "from_node": 1, "to_node": 2})
+    off = p.stat().st_size
+    with open(p, "ab") as f:
+        f.write(struct.pack("<II", len(alien), zlib.crc32(alien)) + alien)
+    with Journal(p) as j:
+        j.append(edges[1])
+    with caplog.at_level(logging.WARNING):
+        j = Journal(p)
+    assert j.messages == edges[:2] and len(j.skipped) == 1 and f"record at byte {off}" in j.skipped[0]
+    assert "cannot read were skipped" in caplog.text
+    j.close()
+    assert read_journal(p) == edges[:2]
+
+
+def test_a_map_of_two_parts_round_trips(tmp_path):
+    """Two chains that nothing joins: each anchored at its first node; saved with a FIX line per
+    part and each part alone; loaded back with the same parts, estimate and error."""
+    from backend.parts import apply_items, components
+    from shared.messages import NodeGuess
+
+    edges, _, truth = _edges(30, seed=3)
+    second = [type(e)(from_node=e.from_node + 1000, to_node=e.to_node + 1000, t=e.t, translation=e.translation,
+                      yaw=e.yaw, covariance=e.covariance) for e in edges[:12]]
+    pg = apply_items(PoseGraph(), [NodeGuess(node=0, pose=[0, 0, 0, 0], anchor=True), *edges,
+                                   NodeGuess(node=1000, pose=[0, 0, 0, 0], anchor=True), *second])
+    pg.optimize()
+    assert components(pg.nodes(), [(r.i, r.j) for r in pg.records if r]) == [list(range(30)),
+                                                                               list(range(1000, 1013))]
+    d = tmp_path / "map"
+    save_map(d, pg)
+    pg2, _, meta = load_map(d)
+    assert meta["n_parts"] == 2 and [(q["anchor"], q["n_nodes"]) for q in meta["parts"]] == [(0, 30), (1000, 13)]
+    assert sorted(x.name for x in (d / "parts").iterdir()) == ["part-1.g2o", "part-2.g2o"]
+    assert pg2.nodes() == pg.nodes() and pg2.error() == pytest.approx(pg.error(), rel=1e-6, abs=1e-9)
+    for n in (5, 1007):
+        np.testing.assert_allclose(pg2.T_WN(n), pg.T_WN(n), atol=1e-9)
+    # the second part starts at the identity: its node poses are its own dead reckoning
+    np.testing.assert_allclose(pg2.T_WN(1000), np.eye(4), atol=1e-5)
+    pg2.optimize()  # the loaded graph is well posed (one anchor per part)
+    assert pg2.error() == pytest.approx(pg.error(), rel=1e-3, abs=1e-6)

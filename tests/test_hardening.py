@@ -254,6 +254,7 @@ def test_two_flights_into_one_map_are_two_parts_until_a_loop_closure_joins_them(
     assert np.linalg.norm(landed[:3] - goal_W) < 0.1
     be.save_map(tmp_path / "map")
     assert load_map(tmp_path / "map")[2]["n_parts"] == 1
+    assert not (tmp_path / "map" / "parts").exists()
 
     # restart: the journal rebuilds both flights, the join and the same keys
     be.journal.close()
@@ -263,6 +264,34 @@ def test_two_flights_into_one_map_are_two_parts_until_a_loop_closure_joins_them(
     assert sorted(be2.poses()) == keys and set(be2.in_graph) == {100, 101, 102}
     assert be2.handle(eB[-1])[0] == ack_for(eB[-1]) and be2.counts["resent"] == 1
     assert be2.current_node == NODE_STRIDE + 44
+
+
+def test_relnav_optimize_on_a_map_of_two_parts(tmp_path, capsys):
+    """Each part alone (parts/part-K.g2o) optimises; the whole graph.g2o either optimises (each part
+    anchored at its FIX vertex) or is refused in one line naming the parts."""
+    import argparse
+
+    from tools import optimize
+
+    _, _, eA, eB, _ = _two_flights(1)
+    be = BackEnd()
+    for e in [*eA, *eB]:
+        be.handle(e)
+    be.save_map(tmp_path / "map")
+    g2o = (tmp_path / "map" / "graph.g2o").read_text()
+    assert "FIX 0\n" in g2o and f"FIX {NODE_STRIDE}\n" in g2o
+
+    def run(inp, out):
+        p = argparse.ArgumentParser()
+        optimize.add_arguments(p)
+        return optimize.main(p.parse_args([str(inp), "--out", str(out)]))
+
+    for k, n in ((1, 60), (2, 45)):
+        assert run(tmp_path / "map" / "parts" / f"part-{k}.g2o", tmp_path / f"p{k}.g2o") == 0
+        assert f"{n} poses, {n - 1} edges" in capsys.readouterr().out
+    rc = run(tmp_path / "map", tmp_path / "all.g2o")
+    err = capsys.readouterr().err
+    assert rc == 0 or (rc == 2 and "not connected (2 parts)" in err and len(err.strip().splitlines()) == 1), err
 
 
 def test_refused_edge_restarts_the_chain_and_a_right_resend_links_it_back(tmp_path):
@@ -571,6 +600,7 @@ def summary_of(p: Proc) -> dict:
     return json.loads(next(line for line in p.lines if line.startswith("{")))
 
 
+@pytest.mark.slow
 def test_a_rogue_peer_acking_everything_loses_no_edge(short_flight, tmp_path, endpoint, free_port):
     """Without a back end, the rogue's acks are dropped and the front end says nothing was stored
     (exit 3). With the real back end on the bus as well, every edge is in its journal exactly once."""
@@ -597,6 +627,7 @@ def test_a_rogue_peer_acking_everything_loses_no_edge(short_flight, tmp_path, en
     assert {m.session for m in stored if isinstance(m, Edge)} == {int(s["session"], 16)}
 
 
+@pytest.mark.slow
 def test_a_refusal_reaches_the_real_frontend(short_flight, endpoint):
     peer = Proc(endpoint, "--mode", "reject", script=str(ROOT / "tests" / "_peer_ack.py"))
     assert peer.wait_for("ready", 30)

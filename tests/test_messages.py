@@ -35,8 +35,13 @@ def all_examples():
                       covariance=np.eye(4).ravel().tolist(), source="operator", id=7),
         m.Goal(goal_id=1, frame="global", position=[2.0, 1.0, -1.0], yaw=0.5),
         m.Ack(kind="edge", key=1),
+        m.Ack(kind="keyframe", key=4, session=(1 << 62) + 5, digest=123, backend=(1 << 63) - 1, mac=bytes(16)),
+        m.Reject(kind="edge", key=2, code="covariance", reason="covariance is singular", session=7, digest=9,
+                 backend=11),
         m.MapUpdate(version=3, nodes=[0, 1, 2], poses=[0, 0, 0, 0, 1, 0, 0, 0.1, 2, 0, 0, 0.2],
-                    odometry=[0, 1, 1, 2], loops=[2, 0]),
+                    odometry=[0, 1, 1, 2], loops=[2, 0], parts=[0, 0, 1]),
+        m.NodeGuess(node=1_000_000, pose=[0.0, 0.0, 0.0, 0.5], anchor=True),
+        edge(session=(1 << 63) - 1),
     ]
 
 
@@ -115,8 +120,40 @@ def test_random_bytes_never_half_decode():
             assert len(msg.translation) == 3 and len(msg.covariance) == 16
 
 
+def test_messages_of_older_senders_decode_with_the_new_fields_at_their_defaults():
+    raw = msgspec.to_builtins(edge())
+    del raw["session"], raw["cross_covariance"]
+    raw["type"] = "Edge"
+    e = m.decode(msgspec.msgpack.encode(raw))
+    assert e.session == 0 and e == edge()
+    a = m.decode(msgspec.msgpack.encode({"type": "Ack", "kind": "edge", "key": 3}))
+    assert (a.session, a.digest, a.backend, a.mac) == (0, 0, 0, b"")
+    with pytest.raises(m.MessageError, match="<= 9223372036854775807"):
+        m.decode(msgspec.msgpack.encode({**raw, "session": 1 << 63}))
+
+
+def test_digest_names_one_message_whatever_the_number_types():
+    g1 = m.Goal(goal_id=3, frame="node", position=[1, 0, 0])
+    g2 = m.Goal(goal_id=3, frame="node", position=[1.0, 0.0, 0.0])
+    assert m.digest(g1) == m.digest(g2) == m.digest(m.decode(m.encode(g1)))
+    assert 0 < m.digest(edge()) < (1 << 63) and m.digest(edge()) != m.digest(edge(yaw=0.1 + 1e-12))
+    assert m.digest(edge()) != m.digest(edge(session=1))
+
+
+def test_error_kinds_for_counting():
+    for data, kind in ((b"\xc1", "malformed"), (msgspec.msgpack.encode({"type": "Edge"}), "invalid")):
+        with pytest.raises(m.MessageError) as e:
+            m.decode(data)
+        assert e.value.kind == kind
+    with pytest.raises(m.MessageError) as e:
+        m.decode_as(m.encode(m.Ack(kind="edge", key=1)), m.Edge)
+    assert e.value.kind == "unexpected"
+
+
 def test_map_update_validation():
     with pytest.raises(ValueError, match="4 numbers per node"):
         m.MapUpdate(version=0, nodes=[0, 1], poses=[0.0] * 4)
     with pytest.raises(ValueError, match="not in the map"):
         m.MapUpdate(version=0, nodes=[0], poses=[0.0] * 4, odometry=[0, 1])
+    with pytest.raises(ValueError, match="one number per node"):
+        m.MapUpdate(version=0, nodes=[0, 1], poses=[0.0] * 8, parts=[0])
