@@ -91,9 +91,9 @@ class BackendProcess:
         if restored:
             self.backend.restore(restored)
         self.backend.place_recognizer = None  # from now on searched in the thread, not inline
-        self.restored = len(restored)
-        self.skipped = len(self.journal.skipped) + sum(
-            v for k, v in self.backend.counts.items() if k.startswith("journal_skipped"))
+        refused = sum(v for k, v in self.backend.counts.items() if k.startswith("journal_skipped"))
+        self.restored = len(restored) - refused  # records replayed into the map
+        self.skipped = len(self.journal.skipped) + refused  # unreadable, or refused by this version
         if self.recognizer is not None:
             self.backend.on_new_keyframe = self._queue_keyframe
             self._pr_thread = threading.Thread(target=self._recognise, name="relnav-place-recognition",
@@ -291,6 +291,22 @@ def add_arguments(p) -> None:
 
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="relnav backend: %(message)s")
+    # Signals from the very start: one that comes while the journal is replayed stops the back end
+    # as soon as it is up (it then saves the map); a second one exits at once.
+    stopping = threading.Event()
+    holder: list = []
+
+    def on_signal(*_):
+        if stopping.is_set():  # a second signal: no more waiting
+            print("relnav backend: interrupted again; exiting without saving (the journal has everything)",
+                  file=sys.stderr, flush=True)
+            os._exit(130)
+        stopping.set()
+        if holder:
+            holder[0].stop()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
     try:
         from shared.config import load
 
@@ -302,19 +318,13 @@ def main(args) -> int:
     except (ValueError, OSError, RuntimeError) as e:
         print(f"relnav backend: {e}", file=sys.stderr)
         return 2
-
-    def on_signal(*_):
-        if proc._stop.is_set():  # a second signal: no more waiting
-            print("relnav backend: interrupted again; exiting without saving (the journal has everything)",
-                  file=sys.stderr, flush=True)
-            os._exit(130)
+    holder.append(proc)
+    if stopping.is_set():
         proc.stop()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
     skipped = f", {proc.skipped} skipped" if proc.skipped else ""
     print(f"relnav backend: listening on {', '.join(cfg.listen)}; map {args.map.resolve()} "
-          f"({proc.restored} records restored from the journal{skipped}); back-end id {proc.backend_id:016x}"
+          f"({proc.restored} records restored from the journal{skipped}); "
+          f"back-end id {proc.backend_id:016x}"
           + ("; acks signed" if proc.secret else ""), flush=True)
     try:
         proc.run()

@@ -363,6 +363,39 @@ def test_an_old_journal_with_bad_records_replays_without_them(tmp_path):
     assert load_map(tmp_path / "map")[2]["n_parts"] == 2
 
 
+def test_closing_never_raises_and_saves_what_it_can(tmp_path, endpoint, monkeypatch):
+    """If the optimised map cannot be saved the unoptimised graph is; if that fails too, close()
+    says why (the journal has everything) and still releases the bus, the worker and the lock."""
+    from backend.process import BackendProcess
+    from backend import store
+
+    edges, kfs = _good_flight(6)
+    for attempt in ("optimised fails", "both fail"):
+        d = tmp_path / attempt.replace(" ", "-")
+        proc = BackendProcess(d, TransportConfig(listen=[endpoint]))
+        for m in [*edges, *kfs]:
+            proc.backend.handle(m)
+
+        def boom(*a, **k):
+            raise np.linalg.LinAlgError("Singular matrix")
+
+        monkeypatch.setattr(proc.backend, "save_map", boom)
+        if attempt == "both fail":
+            monkeypatch.setattr(store, "save_map", boom)
+        path = proc.close()
+        monkeypatch.undo()
+        if attempt == "optimised fails":
+            pg, keyframes, meta = load_map(path)
+            assert proc.save_problem is None and meta["optimised"] is False and pg.nodes() == list(range(7))
+            assert len(keyframes) == 6
+        else:
+            assert path is None and "LinAlgError: Singular matrix" in proc.save_problem
+            assert str(d / "journal.bin") in proc.save_problem and not (d / "map").exists()
+        with MapLock(d):  # released
+            pass
+        assert len(read_journal(d / "journal.bin")) == 12
+
+
 def test_the_lock_names_its_holder_and_is_taken_over_after_a_crash(tmp_path):
     d = tmp_path / "m"
     child = subprocess.Popen([sys.executable, "-c", "import sys, time; from backend.store import MapLock; "
