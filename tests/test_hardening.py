@@ -396,6 +396,28 @@ def test_closing_never_raises_and_saves_what_it_can(tmp_path, endpoint, monkeypa
         assert len(read_journal(d / "journal.bin")) == 12
 
 
+def test_a_dead_optimiser_worker_is_replaced_with_the_whole_graph(tmp_path, endpoint):
+    from backend.process import BackendProcess
+
+    edges, _ = _good_flight(8)
+    proc = BackendProcess(tmp_path / "m", TransportConfig(listen=[endpoint]))
+    try:
+        for e in edges:
+            proc.backend.handle(e)
+        proc.backend.opt.wait_for(timeout=60)
+        proc.backend.opt._proc.kill()  # the worker dies (it should not; a bug, the OOM killer)
+        proc.backend.opt._proc.join(10)
+        assert not proc.backend.opt.alive
+        proc._check_optimizer()
+        assert proc.optimizer_restarts == 1 and proc.backend.opt.alive
+        snap = proc.backend.opt.wait_for(timeout=60)
+        dr = S.dead_reckon(edges)
+        P = snap.as_dict()
+        assert sorted(P) == list(range(9)) and max(err4(P[k], dr[k]) for k in range(9)) < 1e-5
+    finally:
+        proc.close(save=False)
+
+
 def test_the_lock_names_its_holder_and_is_taken_over_after_a_crash(tmp_path):
     d = tmp_path / "m"
     child = subprocess.Popen([sys.executable, "-c", "import sys, time; from backend.store import MapLock; "
