@@ -55,11 +55,13 @@ class BackendProcess:
 
     def __init__(self, map_dir: Path, transport: TransportConfig, place_recognition: bool = False,
                  cfg: BackendConfig | None = None, secret: bytes | None = None):
-        from backend.service import BackEnd
-        from backend.store import Journal, MapLock
+        from backend.maplock import MapLock
 
         self.map_dir = Path(map_dir)
-        self.lock = MapLock(self.map_dir)  # raises StoreError naming the holder's pid
+        self.lock = MapLock(self.map_dir)  # first, before anything heavy: raises StoreError naming the holder
+        from backend.service import BackEnd
+        from backend.store import Journal
+
         if self.lock.took_over:
             log.info("took over the lock of %s from pid %d (no longer running)", self.map_dir, self.lock.took_over)
         try:

@@ -65,19 +65,22 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
     with Bus(transport, name="frontend") as bus:
         sender = ReliableSender(bus.publish, period_s=transport.resend_period_s, session=sid, secret=secret)
 
+        def note_dropped(before: dict, what: str, m) -> None:
+            # one line per reason (never per sender id: a rogue could vary it), then counted
+            for k, v in sender.dropped.items():
+                if v > before.get(k, 0):
+                    odd.note(k, f"ignored {what} {m.kind} {m.key} from back end {m.backend:x}: {k.split(': ', 1)[1]}")
+
         def on_ack(a: Ack) -> None:
-            before = sum(sender.dropped.values())
+            before = dict(sender.dropped)
             sender.on_ack(a)
-            if sum(sender.dropped.values()) > before:
-                odd.note(("ack", a.backend), f"ignored an acknowledgement of {a.kind} {a.key} from back end "
-                         f"{a.backend:x}: {sender.authentic(a) or 'not for a message pending here'}")
+            note_dropped(before, "an acknowledgement of", a)
 
         def on_reject(r: Reject) -> None:
+            before = dict(sender.dropped)
             if sender.on_reject(r):
                 refusals.note((r.kind, r.code), f"the back end refused {r.kind} {r.key}: {r.reason}")
-            elif sender.authentic(r) is not None:
-                odd.note(("reject", r.backend), f"ignored a refusal of {r.kind} {r.key} from back end "
-                         f"{r.backend:x}: {sender.authentic(r)}")
+            note_dropped(before, "a refusal of", r)
 
         def on_goal(g: Goal) -> None:
             why = sender.authentic(g)
