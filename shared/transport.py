@@ -366,16 +366,23 @@ class ReliableSender:
         self._publish(topic, msg)
 
     def _match(self, answer) -> str | None:
+        # An answer about nothing pending here (another flight's, an operator's goal, the ack of a
+        # re-send) is no one's business: ignored quietly. One that would release a pending message
+        # must be authentic and name that very message.
+        key = (answer.kind, answer.session, answer.key)
+        with self._lock:
+            if key not in self._pending:
+                return "not pending"
         why = self.authentic(answer)
         if why is not None:
             return why
         with self._lock:
-            p = self._pending.get((answer.kind, answer.session, answer.key))
+            p = self._pending.get(key)
             if p is None:
                 return "not pending"
             if p[3] != answer.digest:
                 return "different message"
-            del self._pending[(answer.kind, answer.session, answer.key)]
+            del self._pending[key]
         return None
 
     def on_ack(self, ack: Ack) -> bool:

@@ -199,15 +199,17 @@ def test_reliable_sender_logic_without_network():
     assert s.resend_due() == 0
     now[0] = 1.5
     assert s.resend_due() == 2 and [m.to_node for m in sent[3:]] == [1, 3]
-    # not believed: unknown back end, another flight, another message under the same key, no id at all
+    # not believed: unknown back end, another message under the same key, no id at all
     assert not s.on_ack(ack(e1, backend=0x123))
-    assert not s.on_ack(ack(e1, session=5))
     assert not s.on_ack(ack(e1, digest=digest(edge(1, session=4)) ^ 1))
     assert not s.on_ack(ack(e1, backend=0))
-    assert s.dropped == {"ack: unknown back end": 2, "ack: another flight": 1, "ack: different message": 1}
+    assert s.dropped == {"ack: unknown back end": 2, "ack: different message": 1}
+    # another flight's ack, an operator's goal ack: nothing pending here, ignored quietly
+    assert not s.on_ack(ack(e1, session=5)) and not s.on_ack(Ack(kind="goal", key=7, backend=0xABC))
+    assert s.duplicate_acks == 2 and sum(s.dropped.values()) == 3
     assert s.pending == 2
     assert s.on_ack(ack(e1))
-    assert not s.on_ack(ack(e1)) and s.duplicate_acks == 1  # the ack of a re-send: normal, not suspicious
+    assert not s.on_ack(ack(e1)) and s.duplicate_acks == 3  # the ack of a re-send: normal, not suspicious
     assert not s.on_ack(Ack(kind="keyframe", key=3, session=4, backend=0xABC))  # a different kind
     assert s.pending == 1
     # a token without an id (an older back end, or not a back end) is never believed
