@@ -8,7 +8,7 @@ from shared.pose4 import compose as compose4
 from backend.incremental import IncrementalOptimizer
 from backend.service import BackEnd
 from backend.store import Journal, ack_for
-from shared.messages import Ack, Goal
+from shared.messages import Goal
 
 
 def _flight(seed=0, n=240):
