@@ -675,7 +675,8 @@ def test_a_rogue_peer_acking_everything_loses_no_edge(short_flight, tmp_path, en
     fe = Proc("frontend", str(short_flight), "--listen", fe_ep, "--connect", endpoint, "--rate", "1", "--linger", "20")
     assert fe.p.wait(240) == 0, fe.output() + "\n--- back end:\n" + b.output()
     s = summary_of(fe)
-    assert s["answers_dropped"]["ack: unknown back end"] >= 1 and s["unacknowledged"] == 0, s
+    # (whichever answers first: the back end's ack releases an edge, the rogue's never does)
+    assert s["unacknowledged"] == 0 and any(line.startswith("ack ") for line in rogue.lines), s
     assert b.stop()[0] == 0
     stored = read_journal(tmp_path / "lab" / "journal.bin")
     assert sorted(m.to_node for m in stored if isinstance(m, Edge)) == list(range(1, s["edges"] + 1))
