@@ -76,7 +76,7 @@ class Proc:
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory):
     out = tmp_path_factory.mktemp("proc") / "flight"
-    simulate("manual", out, duration_s=10.0, seed=11, width=320, height=240, progress=False)
+    simulate("manual", out, duration_s=16.0, seed=11, width=320, height=240, progress=False)
     return out
 
 
@@ -94,7 +94,9 @@ def test_backend_killed_and_restarted_mid_flight(flight, tmp_path, endpoint):
         op.subscribe("backend/goal", goals_out.append, kind=Goal)
         op.subscribe("backend/map", maps.append, kind=MapUpdate)
         time.sleep(0.5)
-        frontend = Proc("frontend", str(flight), "--connect", endpoint, "--rate", "2", "--linger", "20")
+        # real time (the deployment case): faster playback makes the VO thread drop frames on a loaded
+        # machine, and a flight with few keyframes can end before the back end is killed
+        frontend = Proc("frontend", str(flight), "--connect", endpoint, "--rate", "1", "--linger", "20")
         try:
             end = time.monotonic() + 90
             edges_acked = lambda: {a.key for a in acked if a.kind == "edge"}  # noqa: E731
