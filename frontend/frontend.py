@@ -30,6 +30,7 @@ Bad input is counted in :attr:`counts` (with the filter's and the VO's counts) a
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 from collections import Counter
@@ -151,6 +152,17 @@ class FrontEnd:
                 self._pending.append(p)
 
     def _on_frame(self, frame: RgbdFrame) -> None:
+        # Time sanity: a frame stamped far ahead of the IMU clock would become a keyframe the filter
+        # never reaches (and hold every later result back); drop it, counted, logged once.
+        t = float(frame.t)
+        ahead = t - self.mekf.t if self.mekf.initialised else 0.0
+        if not (math.isfinite(t) and ahead <= self.mekf.horizon_s):
+            self.counts["frame_time_bad"] += 1
+            if self.counts["frame_time_bad"] == 1:
+                log.warning("image at t=%.6f is %s; dropped (further cases are only counted under "
+                            "'frame_time_bad')", t, "not finite" if not math.isfinite(t) else
+                            f"{ahead:.6g} s ahead of the IMU clock")
+            return
         prior, seq = self._prior()
         if not self._threaded:
             try:
@@ -254,7 +266,7 @@ class FrontEnd:
         out: list = []
         if isinstance(msg, ImuSample):
             self.mekf.on_imu(msg)
-            self._deliver(msg.t)
+            self._deliver(self.mekf.t)  # the filter's clock (an outlier stamp is not "now")
             self._imu_n += 1
             if self.mekf.initialised and self._imu_n % self.state_every == 0:
                 out.append(self.mekf.filter_state())

@@ -166,7 +166,8 @@ def vo_statistics(counts: dict, n_frames: int, n_nodes: int) -> dict:
     from frontend.vo.quality import REASONS
 
     failures = {r: int(counts[f"vo.{r}"]) for r in REASONS if counts.get(f"vo.{r}", 0)}
-    for k in ("vo_bad_frame", "vo_exception", "vo_busy_dropped", "vo_keyframe_unknown", "vo_keyframe_rejected"):
+    for k in ("vo_bad_frame", "frame_time_bad", "vo_exception", "vo_busy_dropped", "vo_keyframe_unknown",
+              "vo_keyframe_rejected"):
         if counts.get(k, 0):
             failures[k] = int(counts[k])
     return {"frames": int(n_frames), "estimates": int(counts.get("vo.ok", 0)),

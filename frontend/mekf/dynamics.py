@@ -16,6 +16,10 @@ import numpy as np
 from shared.geometry import quat_mul, quat_to_rot, skew
 from frontend.mekf.state import EBG, EP, ETH, EV, XBG, XP, XQ, XV
 
+#: Most steps one propagation call takes (a longer span gets longer steps; the filter restarts the
+#: propagation after gaps longer than its bridge, so this only bounds the time of a bad call).
+MAX_STEPS = 10000
+
 __all__ = ["Params", "state_derivative", "rk4_step", "jacobian_A", "jacobian_B", "process_noise",
            "transition", "covariance_step", "propagate_step", "propagate"]
 
@@ -138,7 +142,7 @@ def propagate(x, P, t0, t1, ta, ua, tb, ub, p: Params):
     span = t1 - t0
     if span <= 0.0:
         return x, P
-    m = int(np.ceil(span / p.dt_max - 1e-9))
+    m = int(np.ceil(min(span / p.dt_max, MAX_STEPS) - 1e-9))  # bounded whatever the gap
     m = max(m, 1)
     h = span / m
     for i in range(m):

@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from frontend.mekf.dynamics import MAX_STEPS  # noqa: F401  (a compile-time constant of propagate)
+
 MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC, NCONS = range(12)
 # sonar / accel status codes (also the indices of the counts arrays)
 PENDING, ACCEPTED, GATED, SKIPPED = 0, 1, 2, 3
@@ -194,7 +196,7 @@ def propagate(x, P, t0, t1, ta, ua, tb, ub, prm, Qd, Gd):
     span = t1 - t0
     if span <= 0.0:
         return
-    m = int(math.ceil(span / prm[DTMAX] - 1e-9))
+    m = int(math.ceil(min(span / prm[DTMAX], MAX_STEPS) - 1e-9))  # bounded whatever the gap
     if m < 1:
         m = 1
     h = span / m

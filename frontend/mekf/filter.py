@@ -13,10 +13,24 @@ Event handling (causal and deterministic):
   and emits an :class:`shared.messages.Edge` (``pop_edges``).
 
 Bad input never raises: it is counted in ``counts`` (a Counter, keys below) and logged once per kind.
-Keys: imu_nonfinite, imu_time_not_increasing, imu_gap_bridged, sonar_nonfinite, sonar_out_of_range,
-sonar_late, sonar_out_of_order, sonar_overflow, vo_nonfinite, vo_bad_covariance, vo_wrong_node,
-vo_out_of_order, vo_too_old, vo_same_interval, vo_gated, cov_repaired; and (not warnings)
+Keys: imu_nonfinite, imu_time_not_increasing, imu_time_outlier, imu_gap_bridged, imu_gap_restart,
+sonar_nonfinite, sonar_out_of_range, sonar_late, sonar_out_of_order, sonar_overflow, sonar_future,
+sonar_in_imu_gap, vo_nonfinite, vo_bad_covariance, vo_wrong_node, vo_out_of_order, vo_too_old,
+vo_same_interval, vo_gated, vo_future, vo_in_imu_gap, held_overflow, cov_repaired; and (not warnings)
 vo_accepted (updates applied) and vo_replayed (results applied through the history).
+
+IMU time stamps (shared/MODEL.md "Time stamps and gaps"): the filter's clock is the newest accepted
+IMU sample. A sample up to ``bridge_s = BRIDGE_FACTOR * max_imu_gap_s`` (1 s by default) after it is
+accepted at once (a gap longer than ``max_imu_gap_s`` is bridged by propagation, at most
+``bridge_s / max_step_s`` steps). The first sample starts the clock. A sample further ahead is only a
+candidate: it becomes the clock when the next ``CONFIRM`` samples continue it (each within
+``max_imu_gap_s`` of the one before); a sample that continues the old clock instead makes the
+candidates outliers (dropped, ``imu_time_outlier``). Sonar and VO messages that arrive while a
+candidate waits are held with it and handled in their order afterwards. A confirmed gap longer than
+``bridge_s`` restarts the propagation (``imu_gap_restart``): the state is kept as it was before the
+gap, the covariance is inflated (:meth:`RelativeMekf._restart`), and measurements inside the gap
+are dropped. Sonar and VO stamped more than ``bridge_s`` after the filter's clock are dropped
+(``sonar_future``, ``vo_future``) instead of waiting for an IMU time that may never come.
 Gate results of sonar and accelerometer updates are in ``sonar_counts`` / ``accel_counts``
 (index ``fast.ACCEPTED``, ``fast.GATED``, ``fast.SKIPPED``).
 """
@@ -43,9 +57,15 @@ from frontend.mekf.recorder import FilterRecorder, NodeInfo
 from frontend.mekf.state import (NE_BASE, NE_EXT, XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, make_state,
                                   sizes)
 
-__all__ = ["VoMeasurement", "RelativeMekf", "build_params"]
+__all__ = ["VoMeasurement", "RelativeMekf", "build_params", "BRIDGE_FACTOR", "CONFIRM"]
 
 log = logging.getLogger(__name__)
+
+#: A gap up to BRIDGE_FACTOR * max_imu_gap_s is bridged by propagation; a sample further ahead of
+#: the clock needs confirming, and a confirmed gap that long restarts the propagation.
+BRIDGE_FACTOR = 20
+#: Samples that must continue a jump of the IMU clock before it is adopted.
+CONFIRM = 3
 
 
 @dataclass(frozen=True)
@@ -174,6 +194,9 @@ class RelativeMekf:
         self._done = -1
         self._t_last = -math.inf
         self._max_gap = cfg.max_imu_gap_s
+        self._bridge_s = BRIDGE_FACTOR * cfg.max_imu_gap_s  # s: longest gap bridged by propagation
+        self._held: list | None = None  # IMU jump candidates (and messages after them) awaiting confirmation
+        self._restart_k = -1  # interval of the last propagation restart (nothing is replayed across it)
         self.last_vo_d2 = math.nan
 
     # ------------------------------------------------------------------ helpers
@@ -242,6 +265,11 @@ class RelativeMekf:
         return self.x.copy(), self.P.copy()
 
     @property
+    def horizon_s(self) -> float:
+        """How far (s) a measurement may be stamped ahead of :attr:`t` before it is dropped."""
+        return self._bridge_s
+
+    @property
     def initialised(self) -> bool:
         return self.hist.k >= 0
 
@@ -293,19 +321,121 @@ class RelativeMekf:
     # ------------------------------------------------------------------ inputs
     def on_imu(self, s: ImuSample) -> None:
         g, a = s.gyro, s.accel
-        if not math.isfinite(g[0] + g[1] + g[2] + a[0] + a[1] + a[2]):  # NaN/inf propagate through a sum
+        if not math.isfinite(s.t + g[0] + g[1] + g[2] + a[0] + a[1] + a[2]):  # NaN/inf propagate through a sum
             self._warn("imu_nonfinite", f"IMU sample at t={s.t:.6f} has NaN/inf values; dropped")
             return
+        if self._held is not None:
+            self._on_imu_held(s)
+            return
+        if not self.initialised:  # the first sample starts the clock
+            self._accept_imu(s)
+            return
+        t, t_prev = s.t, self._t_last
+        if not t > t_prev:
+            self._warn("imu_time_not_increasing",
+                       f"IMU time {t:.6f} not after the previous {t_prev:.6f}; sample dropped")
+            return
+        if t - t_prev > self._bridge_s:  # far ahead of the clock: confirm it first
+            self._held = [s]
+            return
+        self._accept_imu(s)
+
+    def _on_imu_held(self, s: ImuSample) -> None:
+        """An IMU sample while jump candidates wait (see the module docstring)."""
+        imu = [m for m in self._held if isinstance(m, ImuSample)]
+        first, last = imu[0].t, imu[-1].t
+        if last < s.t <= last + self._max_gap:  # continues the candidate clock
+            self._held.append(s)
+            if len(imu) + 1 > CONFIRM:
+                self._release_held(adopt=True)
+            return
+        if s.t <= self._t_last or first <= s.t <= last:
+            self._warn("imu_time_not_increasing",
+                       f"IMU time {s.t:.6f} not after the previous {max(self._t_last, first):.6f}; sample dropped")
+            return
+        self._release_held(adopt=False)  # the candidates were not confirmed
+        self.on_imu(s)
+
+    def _hold(self, m) -> bool:
+        """Keep a sonar / VO message that arrives while IMU jump candidates wait; True if held."""
+        if self._held is None:
+            return False
+        if len(self._held) < self.hist.son_cap:
+            self._held.append(m)
+        else:
+            self._warn("held_overflow", "too many messages while an IMU time jump waits for confirmation; dropped")
+        return True
+
+    def _release_held(self, adopt: bool) -> None:
+        held, self._held = self._held, None
+        first = True
+        for m in held:
+            if not isinstance(m, ImuSample):
+                (self.on_sonar if isinstance(m, SonarSample) else self.on_vo)(m)
+            elif not adopt:
+                self._warn("imu_time_outlier", f"IMU time {m.t:.6f} jumps {m.t - self._t_last:.6g} s from the "
+                           "stream's clock and the next samples do not follow it; dropped")
+            elif first:
+                self._restart(m)
+            else:
+                self.on_imu(m)
+            first = first and not isinstance(m, ImuSample)
+
+    def _restart(self, s: ImuSample) -> None:
+        """Restart the propagation at ``s`` after a confirmed gap longer than ``bridge_s``: nothing
+        is known of the motion in the gap, so the state stays as it was at the last sample before
+        it and the covariance grows by (shared/MODEL.md "Time stamps and gaps")
+        ``diag(min(sigma_v T, depth_max)^2 I3, sigma_th^2 I3, sigma_v^2 I3, min(q_bg T, sigma_bg^2) I3,
+        min(q_ba T, sigma_ba^2) I2)`` with T the gap and sigma_* the configured initial deviations;
+        sonar and VO inside the gap are dropped, and no replay reaches back across it."""
+        self.flush()
+        h, c = self.hist, self.cfg
+        gap = s.t - self._t_last
+        self._warn("imu_gap_restart", f"IMU gap of {gap:.6g} s at t={s.t:.3f} (longer than {self._bridge_s:g} s): "
+                   "propagation restarted with inflated covariance")
+        keep = [v for v in self._pending_vo if v.t_img > s.t]
+        for v in self._pending_vo[:len(self._pending_vo) - len(keep)]:
+            self._warn("vo_in_imu_gap", f"VO result at t={v.t_img:.6f} inside an IMU gap; dropped")
+        self._pending_vo = keep
+        infl = np.zeros(self.n)
+        infl[0:3] = min(c.init_std_vel * gap, self.vehicle.camera.depth_max) ** 2
+        infl[3:6] = c.init_std_att ** 2
+        infl[6:9] = c.init_std_vel ** 2
+        infl[9:12] = min(self.p.Q_diag[9] * gap, c.init_std_gyro_bias ** 2)
+        infl[12:14] = min(self.p.Q_diag[12] * gap, c.init_std_accel_bias ** 2)
+        self.P[np.diag_indices(self.n)] += infl
+        self._check_spd()
+        k = h.k + 1
+        b = k % h.cap
+        g, a = s.gyro, s.accel
+        h.imu_t[b] = s.t
+        h.imu_u[b] = (g[0], g[1], g[2], a[0], a[1], a[2])
+        h.acc_status[b] = fast.SKIPPED
+        self.accel_counts[fast.SKIPPED] += 1
+        first = self._pending_son
+        cnt = 0
+        while first + cnt < h.son_n and h.son_t[(first + cnt) % h.son_cap] <= s.t:
+            h.son_status[(first + cnt) % h.son_cap] = fast.SKIPPED
+            self._warn("sonar_in_imu_gap", f"sonar sample inside an IMU gap (t={s.t - gap:.3f}..{s.t:.3f}); dropped")
+            cnt += 1
+        self.sonar_counts[fast.SKIPPED] += cnt
+        h.son_first[b], h.son_count[b] = first, cnt
+        self._pending_son = first + cnt
+        h.snap_x[b], h.snap_P[b] = self.x, self.P
+        h.k = self._done = self._restart_k = k
+        self._t_last = s.t
+        h.forget_vo_before(k + 1)
+        self._emit(k, k)
+
+    def _accept_imu(self, s: ImuSample) -> None:
+        """Store an IMU sample that continues the clock (or the first one) as interval k."""
+        g, a = s.gyro, s.accel
         h = self.hist
         if h.k < 0:
             self._initialise(s)
             return
         t = s.t
         t_prev = self._t_last
-        if not t > t_prev:
-            self._warn("imu_time_not_increasing",
-                       f"IMU time {t:.6f} not after the previous {t_prev:.6f}; sample dropped")
-            return
         if t - t_prev > self._max_gap:
             self._warn("imu_gap_bridged", f"IMU gap of {t - t_prev:.3f} s at t={t:.3f} bridged")
         k = h.k + 1
@@ -391,8 +521,13 @@ class RelativeMekf:
 
     def on_sonar(self, s: SonarSample) -> None:
         h = self.hist
-        if not math.isfinite(s.range):
+        if not math.isfinite(s.range + s.t):
             self._warn("sonar_nonfinite", f"sonar range at t={s.t:.6f} is NaN/inf; dropped")
+            return
+        if self._hold(s):
+            return
+        if self.initialised and s.t > self.t + self._bridge_s:
+            self._warn("sonar_future", f"sonar time {s.t:.6f} is {s.t - self.t:.6g} s ahead of the IMU clock; dropped")
             return
         sc = self.vehicle.sonar
         if not sc.min_range <= s.range <= sc.max_range:
@@ -464,6 +599,12 @@ class RelativeMekf:
             except np.linalg.LinAlgError:
                 self._warn("vo_bad_covariance", f"VO covariance at t={vo.t_img:.6f} is not positive definite; dropped")
                 return
+        if self._hold(vo):
+            return
+        if self.initialised and vo.t_img > self.t + self._bridge_s:
+            self._warn("vo_future", f"VO result at t={vo.t_img:.6f} is {vo.t_img - self.t:.6g} s ahead of the IMU "
+                       "clock; dropped")
+            return
         if vo.node != self.node:
             self._warn("vo_wrong_node", f"VO result against node {vo.node}, filter is in node {self.node}; dropped")
             return
@@ -480,7 +621,11 @@ class RelativeMekf:
             self._pending_vo.append(vo)
             return
         k0 = h.interval_of(vo.t_img)
-        if k0 is None and h.oldest_restorable() == 1 and abs(vo.t_img - h.imu_t[0]) <= 1e-9:
+        if k0 is not None and k0 <= self._restart_k:
+            self._warn("vo_in_imu_gap", f"VO result for t={vo.t_img:.6f} is before an IMU gap the filter "
+                       "restarted after; dropped")
+            return
+        if k0 is None and self._restart_k < 0 and h.oldest_restorable() == 1 and abs(vo.t_img - h.imu_t[0]) <= 1e-9:
             # an image taken exactly at the first IMU sample: apply it to the initial state
             self._last_vo_t = vo.t_img
             self.counts["vo_replayed"] += 1
