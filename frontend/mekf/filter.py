@@ -66,6 +66,12 @@ log = logging.getLogger(__name__)
 BRIDGE_FACTOR = 20
 #: Samples that must continue a jump of the IMU clock before it is adopted.
 CONFIRM = 3
+#: After a restart (a gap of T s beyond the bridge) the vehicle may have moved: the position
+#: deviation grows by min(RESTART_SPEED T, camera.depth_max) (beyond the camera's range the VO cannot
+#: re-find the keyframe anyway), the velocity's by RESTART_SPEED, the yaw's by min(RESTART_YAW_RATE T,
+#: 1 rad); roll / pitch by the initial deviation. m/s and rad/s of an indoor multirotor.
+RESTART_SPEED = 1.0
+RESTART_YAW_RATE = 0.3
 
 
 @dataclass(frozen=True)
@@ -384,10 +390,12 @@ class RelativeMekf:
     def _restart(self, s: ImuSample) -> None:
         """Restart the propagation at ``s`` after a confirmed gap longer than ``bridge_s``: nothing
         is known of the motion in the gap, so the state stays as it was at the last sample before
-        it and the covariance grows by (shared/MODEL.md "Time stamps and gaps")
-        ``diag(min(sigma_v T, depth_max)^2 I3, sigma_th^2 I3, sigma_v^2 I3, min(q_bg T, sigma_bg^2) I3,
-        min(q_ba T, sigma_ba^2) I2)`` with T the gap and sigma_* the configured initial deviations;
-        sonar and VO inside the gap are dropped, and no replay reaches back across it."""
+        it and the covariance grows (shared/MODEL.md "Time stamps and gaps"; T the gap, S =
+        RESTART_SPEED, W = RESTART_YAW_RATE): position ``min(S T, depth_max)^2 I3``, attitude
+        ``R_NB^T diag(s_att^2, s_att^2, min(W T, 1)^2) R_NB`` (N-frame roll/pitch/yaw, as body-side
+        errors), velocity ``S^2 I3``, biases their random walk over T capped at the initial variance
+        (``s_*``: ``[filter] init_std_*``). Sonar and VO inside the gap are dropped, and no replay
+        reaches back across it."""
         self.flush()
         h, c = self.hist, self.cfg
         gap = s.t - self._t_last
@@ -397,13 +405,17 @@ class RelativeMekf:
         for v in self._pending_vo[:len(self._pending_vo) - len(keep)]:
             self._warn("vo_in_imu_gap", f"VO result at t={v.t_img:.6f} inside an IMU gap; dropped")
         self._pending_vo = keep
-        infl = np.zeros(self.n)
-        infl[0:3] = min(c.init_std_vel * gap, self.vehicle.camera.depth_max) ** 2
-        infl[3:6] = c.init_std_att ** 2
-        infl[6:9] = c.init_std_vel ** 2
-        infl[9:12] = min(self.p.Q_diag[9] * gap, c.init_std_gyro_bias ** 2)
-        infl[12:14] = min(self.p.Q_diag[12] * gap, c.init_std_accel_bias ** 2)
-        self.P[np.diag_indices(self.n)] += infl
+        from shared.geometry import quat_to_rot
+
+        infl = np.zeros((self.n, self.n))
+        infl[0:3, 0:3] = np.eye(3) * min(RESTART_SPEED * gap, self.vehicle.camera.depth_max) ** 2
+        R_NB = quat_to_rot(self.x[XQ])  # dth is body-side: cov = R_NB^T diag(N-frame variances) R_NB
+        infl[3:6, 3:6] = R_NB.T @ np.diag([c.init_std_att ** 2, c.init_std_att ** 2,
+                                           min(RESTART_YAW_RATE * gap, 1.0) ** 2]) @ R_NB
+        infl[6:9, 6:9] = np.eye(3) * RESTART_SPEED ** 2
+        infl[9:12, 9:12] = np.eye(3) * min(self.p.Q_diag[9] * gap, c.init_std_gyro_bias ** 2)
+        infl[12:14, 12:14] = np.eye(2) * min(self.p.Q_diag[12] * gap, c.init_std_accel_bias ** 2)
+        self.P += infl
         self._check_spd()
         k = h.k + 1
         b = k % h.cap

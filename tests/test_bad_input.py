@@ -1,0 +1,175 @@
+"""Bad input end to end: time stamps that would hang or lose a flight, and every command's bad
+arguments and files (one line on stderr, exit code 2, no traceback, no hang).
+
+The filter-level cases run on the filter's own model (tools.synthetic.modelsim, synthetic VO with
+exactly its reported covariance); the recording-level ones on a short rendered flight through the
+real front end (`relnav run`'s path, tools.replay.run_recording with an edited message stream).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+
+import msgspec
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from shared.config import VehicleConfig
+from shared.geometry import quat_to_rot, so3_log
+from shared.messages import ImuSample, SonarSample
+from frontend.config import FilterConfig
+from frontend.mekf.filter import BRIDGE_FACTOR, CONFIRM, RelativeMekf
+from frontend.mekf.recorder import FilterRecorder
+from tools.synthetic import modelsim
+from tools.synthetic.vo import SyntheticVoConfig, draw_vo, node_frames, relative_truth
+
+from conftest import ROOT
+
+VEH = VehicleConfig()
+PY = sys.executable
+
+
+# ============================================================================ the filter's clock
+@pytest.fixture(scope="module")
+def model_flight():
+    rng = np.random.default_rng(21)
+    fl = modelsim.simulate_flight(VEH, 10.0, rng)
+    vo = draw_vo(fl.t[fl.img_idx], fl.T_WB(fl.img_idx), VEH.camera.T_BC, SyntheticVoConfig(), rng)
+    return fl, vo, modelsim.merge_events(fl, vo)
+
+
+def run_model(fl, events, **kw):
+    rec = FilterRecorder()
+    f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]), recorder=rec)
+    f.set_initial_state(modelsim.initial_state(fl, f.P, None))
+    modelsim.run_filter(f, events)
+    return f, rec.arrays()
+
+
+def shifted(m, dt: float):
+    """The same message ``dt`` seconds later (sensor samples: stamp; VO results: image time)."""
+    if isinstance(m, (ImuSample, SonarSample)):
+        return msgspec.structs.replace(m, t=m.t + dt)
+    return dataclasses.replace(m, t_img=m.t_img + dt)
+
+
+def kinematic_errors(fl, vo, r, shift_after: float = math.inf, shift: float = 0.0):
+    """Errors (truth - estimate) of relative position, attitude (body-side) and body velocity at
+    every recorded output, and their 9x9 covariances; outputs later than ``shift_after`` had their
+    stamps moved by ``shift`` (undone here to find the truth)."""
+    t = np.where(r.t > shift_after, r.t - shift, r.t)
+    ii = fl.imu_idx[np.clip(np.searchsorted(fl.t[fl.imu_idx], t - 1e-9), 0, fl.imu_idx.size - 1)]
+    T_NB = relative_truth(r.node, fl.T_WB(ii), node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB))
+    e = np.concatenate([T_NB[:, :3, 3] - r.x[:, 0:3],
+                        np.array([so3_log(quat_to_rot(x[3:7]).T @ T[:3, :3]) for x, T in zip(r.x, T_NB)]),
+                        fl.v_B[ii] - r.x[:, 7:10]], axis=1)
+    return t, e, r.P[:, 0:9, 0:9]
+
+
+@pytest.mark.parametrize("jump_s", [100.0, 1e6])
+def test_one_future_imu_stamp_is_an_outlier_not_the_new_clock(model_flight, jump_s):
+    """A single IMU sample stamped 100 s or 10^6 s ahead (on main: 300+ samples lost and a 148 m
+    error, or a hang): dropped and counted, and the run is exactly the run without that sample."""
+    fl, vo, ev = model_flight
+    i = next(k for k, e in enumerate(ev) if isinstance(e[2], ImuSample) and e[2].t >= 3.0)
+    bad = ev[:i] + [(ev[i][0], 0, shifted(ev[i][2], jump_s))] + ev[i + 1:]
+    ref = ev[:i] + ev[i + 1:]
+    f_bad, r_bad = run_model(fl, bad)
+    f_ref, r_ref = run_model(fl, ref)
+    assert f_bad.counts["imu_time_outlier"] == 1 and f_bad.counts["imu_time_not_increasing"] == 0
+    assert f_bad.counts["imu_gap_restart"] == 0
+    assert np.array_equal(r_bad.t, r_ref.t) and np.array_equal(r_bad.x, r_ref.x) and np.array_equal(r_bad.P, r_ref.P)
+    assert f_bad.node == f_ref.node >= 10
+
+
+def test_a_burst_shorter_than_the_confirmation_is_dropped(model_flight):
+    """CONFIRM - 1 consecutive samples continuing a jump are not enough: all dropped as outliers."""
+    fl, vo, ev = model_flight
+    idx = [k for k, e in enumerate(ev) if isinstance(e[2], ImuSample) and e[2].t >= 4.0][:CONFIRM]
+    bad = [(e[0], e[1], shifted(e[2], 50.0)) if k in idx else e for k, e in enumerate(ev)]
+    f, _ = run_model(fl, bad)
+    assert f.counts["imu_time_outlier"] == CONFIRM and f.counts["imu_gap_restart"] == 0
+
+
+def test_short_gap_is_bridged_and_long_gap_restarts(model_flight):
+    """Gaps up to BRIDGE_FACTOR * max_imu_gap_s (1 s) are propagated across; a longer one (the clock
+    then confirmed by the next samples) restarts the propagation instead of integrating across it."""
+    fl, vo, ev = model_flight
+    bridge_s = BRIDGE_FACTOR * FilterConfig().max_imu_gap_s
+    for gap, key in ((0.8 * bridge_s, "imu_gap_bridged"), (1.5 * bridge_s, "imu_gap_restart")):
+        cut = [e for e in ev if not (isinstance(e[2], ImuSample) and 5.0 < e[2].t < 5.0 + gap)]
+        f, r = run_model(fl, cut)
+        assert f.counts[key] == 1, (gap, dict(f.counts))
+        assert np.all(np.isfinite(r.x)) and np.all(np.isfinite(r.P))
+
+
+@pytest.mark.parametrize("pause_s", [5.0, 1e6])
+def test_driver_pause_restarts_in_bounded_time_with_honest_covariance(model_flight, pause_s):
+    """Every message after t = 5 s arrives ``pause_s`` later (a driver pause of 5 s; a clock that
+    jumps by 10^6 s): the filter restarts its propagation once (no integration across the gap: on
+    main a 10^6 s gap spins in fast.process_intervals), its inflated covariance covers the true
+    error just after the gap, and with the VO it is as accurate at the end as without the pause."""
+    fl, vo, ev = model_flight
+    t_cut = 5.0
+    moved = [(a + pause_s, b, shifted(m, pause_s)) if a > t_cut else (a, b, m) for a, b, m in ev]
+    f, r = run_model(fl, moved)
+    f_ref, r_ref = run_model(fl, ev)
+    assert f.counts["imu_gap_restart"] == 1 and f.counts["imu_time_outlier"] == 0
+    assert r.t.size == r_ref.t.size and np.all(np.isfinite(r.x)) and np.all(np.isfinite(r.P))
+    t, e, P = kinematic_errors(fl, vo, r, t_cut, pause_s)
+    nees = np.einsum("ti,ti->t", e, np.linalg.solve(P, e[..., None])[..., 0])
+    after = np.flatnonzero(r.t > t_cut + pause_s)
+    # just after the restart the (inflated) covariance covers the error: 99.9% chi-square, 9 dof
+    assert nees[after[0]] < chi2.ppf(0.999, 9), nees[after[0]]
+    # two seconds later the VO has brought it back: the covariance is honest (RMS error per
+    # component within 2 reported standard deviations; a 4x overconfident covariance fails this) and
+    # the error within 3 standard deviations of what the filter reports without the pause
+    late = t > t_cut + 2.0
+    _, e_ref, P_ref = kinematic_errors(fl, vo, r_ref)
+    rms = np.sqrt(np.mean(e[late] ** 2, axis=0))
+    sd = np.sqrt(np.mean(np.diagonal(P[late], axis1=1, axis2=2), axis=0))
+    sd_ref = np.sqrt(np.mean(np.diagonal(P_ref[late], axis1=1, axis2=2), axis=0))
+    assert np.all(rms < 2.0 * sd), rms / sd
+    assert np.all(rms < 3.0 * sd_ref), rms / sd_ref
+
+
+def test_sonar_and_vo_far_in_the_future_are_dropped_not_waited_for(model_flight):
+    """A sonar sample and a VO result stamped 100 s ahead must not block the later ones
+    (on main the sonar one made every later sample 'out of order')."""
+    fl, vo, ev = model_flight
+    js = next(k for k, e in enumerate(ev) if isinstance(e[2], SonarSample) and e[2].t >= 3.0)
+    jv = next(k for k, e in enumerate(ev) if e[1] == 2 and e[0] >= 3.0 and not e[2].new_keyframe)
+    bad = list(ev)
+    bad[js] = (ev[js][0], 1, shifted(ev[js][2], 100.0))
+    bad[jv] = (ev[jv][0], 2, shifted(ev[jv][2], 100.0))
+    f, r = run_model(fl, bad)
+    f_ref, r_ref = run_model(fl, [e for k, e in enumerate(ev) if k not in (js, jv)])
+    assert f.counts["sonar_future"] == 1 and f.counts["vo_future"] == 1
+    assert f.counts["sonar_out_of_order"] == 0 and f.counts["vo_out_of_order"] == 0
+    assert np.array_equal(r.x, r_ref.x) and np.array_equal(r.P, r_ref.P)
+
+
+def test_propagation_steps_are_bounded_whatever_the_span(monkeypatch):
+    """fast.propagate and its numpy twin take at most MAX_STEPS steps, even over 10^9 s
+    (10^11 steps of max_step_s without the bound)."""
+    from frontend.mekf import dynamics, fast
+    from frontend.mekf.filter import build_params
+    from frontend.mekf.state import make_state, sizes
+
+    nx, n = sizes(False, True, False)
+    p, prm = build_params(FilterConfig(), VEH, n)
+    x = make_state()
+    x = np.concatenate([x, np.zeros(nx - x.size)])
+    x[nx - 2] = 1.0  # the clone's quaternion w
+    u = np.array([0.0, 0.0, 0.0, -VEH.airframe.gravity])
+    fast.propagate(x.copy(), np.eye(n) * 1e-4, 0.0, 1e9, 0.0, u, 1e9, u, prm, p.Q_diag, p.G_diag)  # returns
+    steps = []
+    step = dynamics.propagate_step
+    monkeypatch.setattr(dynamics, "propagate_step", lambda *a: steps.append(a[-2]) or step(*a))
+    dynamics.propagate(x.copy(), np.eye(n) * 1e-4, 0.0, 1e9, 0.0, u, 1e9, u, p)
+    assert len(steps) == dynamics.MAX_STEPS and abs(sum(steps) - 1e9) < 1e-3
