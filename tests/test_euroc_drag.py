@@ -1,8 +1,15 @@
-"""Rotor-drag fit: recovers a known mu/m on synthetic data, and gives a physical value on real EuRoC."""
+"""Rotor-drag fit: recovers a known mu/m on synthetic data, and gives a physical value on real EuRoC
+(70 s of V1_01 in tests/data/euroc-v1_01-imu)."""
+
+import subprocess
+import sys
 
 import numpy as np
 
-from tools.euroc_drag import DEFAULT_DIR, euroc_drag_table, fit_drag, lateral_basis, thrust_axis
+from conftest import DATA, ROOT
+from tools.euroc_drag import euroc_drag_table, fit_drag, lateral_basis, thrust_axis
+
+EUROC = DATA / "euroc-v1_01-imu"
 
 
 def test_recovers_known_coefficient_under_vibration_noise():
@@ -28,10 +35,22 @@ def test_lateral_basis_is_orthonormal_and_perpendicular():
 
 
 def test_real_euroc_flight():
-    fits = {round(f.window_s, 3): f for f in euroc_drag_table(DEFAULT_DIR)}
+    fits = {round(f.window_s, 3): f for f in euroc_drag_table(EUROC)}
     # one physical coefficient whatever the averaging window, in the range of small multirotors
     ks = [f.mu_over_m for f in fits.values()]
     assert 0.1 < min(ks) and max(ks) < 0.4 and max(ks) - min(ks) < 0.02
     # with 0.1 s averaging the model explains a real part of the lateral specific force
     assert fits[0.1].r2 > 0.2
     assert fits[1.0].r2 > fits[0.1].r2
+
+
+def test_command_takes_the_folder_and_names_a_bad_one(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "euroc-drag", str(EUROC)], capture_output=True,
+                       text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "| 0.100 |" in r.stdout and str(EUROC) in r.stdout
+    (tmp_path / "imu0.csv").write_text("#t,wx,wy,wz,ax,ay,az\n")
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "euroc-drag", str(tmp_path)], capture_output=True,
+                       text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and r.stderr.strip() == (f"relnav euroc-drag: error: {tmp_path}: no groundtruth-200hz.tum "
+                                                      "(expected EuRoC V1_01's imu0.csv and groundtruth-200hz.tum)")

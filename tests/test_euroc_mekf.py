@@ -1,12 +1,14 @@
-"""The relative MEKF on real IMU data (EuRoC V1_01, 60 s), against motion-capture truth."""
+"""The relative MEKF on real IMU data (EuRoC V1_01: the first 60 s of the 70 s in
+tests/data/euroc-v1_01-imu), against motion-capture truth."""
 
 import numpy as np
 
+from conftest import DATA
 from tools.euroc_mekf import run_variants
 
 
 def test_drag_model_bounds_velocity_on_a_real_hexacopter():
-    r = run_variants(duration_s=60.0)
+    r = run_variants(DATA / "euroc-v1_01-imu", duration_s=60.0)
     assert 0.1 < r["mu_over_m"] < 0.4
     vel = {k: np.array(v["velocity u/v/w (m/s)"]) for k, v in r.items() if isinstance(v, dict)}
     rp = {k: np.array(v["roll/pitch (rad)"]) for k, v in r.items() if isinstance(v, dict)}

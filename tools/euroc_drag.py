@@ -12,7 +12,8 @@ S with the truth attitude). Both signals are averaged over a window (the IMU car
 vibration far above the drag's bandwidth); the fit is reported per window length, with the
 fraction of lateral specific-force variance the model explains (R^2) and RMS before and after.
 
-``relnav euroc-drag [DIR]`` prints the table (DIR defaults to ../shared/datasets/euroc-v1_01-imu).
+``relnav euroc-drag [DIR]`` prints the table (DIR defaults to ../shared/datasets/euroc-v1_01-imu beside
+the repository).
 """
 
 from __future__ import annotations
@@ -26,7 +27,21 @@ import numpy as np
 from shared.datasets import read_euroc_imu, read_tum
 from shared.geometry import quat_to_rot
 
+#: ``../shared/datasets/euroc-v1_01-imu`` beside the repository (the workspace's data sets); a
+#: 70 s slice of the same files is in tests/data/euroc-v1_01-imu.
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "euroc-v1_01-imu"
+
+
+def check_folder(folder: Path) -> None:
+    """A readable EuRoC folder (imu0.csv, groundtruth-200hz.tum), else a ValueError naming what is missing."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: no such folder (give the EuRoC V1_01 folder with imu0.csv and "
+                         "groundtruth-200hz.tum)")
+    missing = [f for f in ("imu0.csv", "groundtruth-200hz.tum") if not (folder / f).is_file()]
+    if missing:
+        raise ValueError(f"{folder}: no {' or '.join(missing)} (expected EuRoC V1_01's imu0.csv and "
+                         "groundtruth-200hz.tum)")
 
 
 @dataclass(frozen=True)
@@ -79,11 +94,16 @@ def fit_drag(a_lat: np.ndarray, v_lat: np.ndarray, window: int = 1, window_s: fl
                    float(np.sqrt(np.mean(res**2))), n)
 
 
-def euroc_lateral_signals(folder: Path, trim_s: float = 5.0):
-    """Lateral specific force and lateral body velocity at the truth's times (200 Hz)."""
+def euroc_lateral_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None):
+    """Lateral specific force and lateral body velocity at the truth's times (200 Hz), ``trim_s``
+    inside the IMU's span (and inside ``t_range``, absolute seconds, when given)."""
     t_imu, _, acc = read_euroc_imu(folder / "imu0.csv")
     t_gt, p_W, q_WS = read_tum(folder / "groundtruth-200hz.tum")
     keep = (t_gt > t_imu[0] + trim_s) & (t_gt < t_imu[-1] - trim_s)
+    if t_range is not None:
+        keep &= (t_gt >= t_range[0]) & (t_gt <= t_range[1])
+    if keep.sum() < 10:
+        raise ValueError(f"{folder}: too little overlap of IMU and truth for the drag fit")
     v_W = np.gradient(p_W, t_gt, axis=0)
     R_WS = np.array([quat_to_rot(q) for q in q_WS])
     v_S = np.einsum("kji,kj->ki", R_WS, v_W)
@@ -93,8 +113,9 @@ def euroc_lateral_signals(folder: Path, trim_s: float = 5.0):
     return acc_gt @ E.T, v_S @ E.T, float(np.median(np.diff(t_gt)))
 
 
-def euroc_drag_table(folder: Path = DEFAULT_DIR, windows_s=(0.005, 0.1, 0.25, 0.5, 1.0)) -> list[DragFit]:
-    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder))
+def euroc_drag_table(folder: Path = DEFAULT_DIR, windows_s=(0.005, 0.1, 0.25, 0.5, 1.0),
+                     t_range: tuple[float, float] | None = None) -> list[DragFit]:
+    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder), t_range=t_range)
     return [fit_drag(a_lat, v_lat, max(1, int(round(w / dt))), w) for w in windows_s]
 
 
@@ -115,9 +136,10 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     folder = Path(args.folder)
     try:
+        check_folder(folder)
         fits = euroc_drag_table(folder)
     except (OSError, ValueError) as e:
-        print(f"relnav euroc-drag: {e}", file=sys.stderr)
+        print(f"relnav euroc-drag: error: {e}", file=sys.stderr)
         return 2
     print(f"rotor-drag fit on {folder} (lateral plane perpendicular to the mean thrust axis)")
     print(format_table(fits))

@@ -7,7 +7,7 @@ from the IMU frame S: ``z_B`` opposite the mean specific force (the thrust axis)
 in the lateral plane (the drag model is isotropic there). The accelerometer's lateral white-noise
 density is set from the measured lateral vibration and the gyro's from its residual against the
 mocap body rate (both ~10-20x the datasheet in flight), ``mu/m`` from the rotor-drag fit
-(:mod:`tools.euroc_drag`). Compared: the full filter, the filter without the x/y accelerometer
+(:mod:`tools.euroc_drag`), all over the samples used (the first ``--duration`` seconds). Compared: the full filter, the filter without the x/y accelerometer
 (drag) updates, and both without VO (IMU + sonar only, where the drag model is what bounds the
 body velocity and the roll/pitch). Metrics: RMS body-velocity and roll/pitch errors.
 """
@@ -25,7 +25,7 @@ from shared.datasets import read_euroc_imu, read_tum
 from shared.geometry import R_ENU_NED, quat_from_rot, quat_to_rot
 from shared.messages import ImuSample, SonarSample
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "euroc-v1_01-imu"
+from tools.euroc_drag import DEFAULT_DIR, check_folder  # one default folder, one check
 
 
 def body_frame(accel_S: np.ndarray) -> np.ndarray:
@@ -40,13 +40,22 @@ def body_frame(accel_S: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def load(folder: Path, trim_s: float = 2.0):
-    """IMU in B and truth in W (NED, floor 0.1 m below the lowest truth point)."""
+def load(folder: Path, trim_s: float = 2.0, duration_s: float | None = None):
+    """IMU in B and truth in W (NED, floor 0.1 m below the lowest truth point), over the IMU
+    samples used: ``trim_s`` inside the truth's span, the first ``duration_s`` of them (all: None).
+    Everything (the body frame, the floor) comes from those samples only, so a longer recording of
+    the same flight gives the same answer."""
     t_imu, gyro_S, acc_S = read_euroc_imu(folder / "imu0.csv")
     t_gt, p_E, q_ES = read_tum(folder / "groundtruth-200hz.tum")
-    R_SB = body_frame(acc_S)
     keep = (t_imu > t_gt[0] + trim_s) & (t_imu < t_gt[-1] - trim_s)
+    if duration_s is not None and keep.any():
+        keep &= t_imu < t_imu[keep][0] + duration_s
+    if keep.sum() < 2:
+        raise ValueError(f"{folder}: the IMU and the truth overlap by less than {2 * trim_s:g} s")
+    R_SB = body_frame(acc_S[keep])
     t_imu, gyro_B, acc_B = t_imu[keep], gyro_S[keep] @ R_SB, acc_S[keep] @ R_SB
+    used = (t_gt >= t_imu[0] - trim_s) & (t_gt <= t_imu[-1] + trim_s)
+    t_gt, p_E, q_ES = t_gt[used], p_E[used], q_ES[used]
     floor = p_E[:, 2].min() - 0.1
     p_W = (p_E - [0.0, 0.0, floor]) @ R_ENU_NED.T  # E is z-up: map to a z-down world
     R_WB = np.einsum("ij,kjl,lm->kim", R_ENU_NED, np.array([quat_to_rot(q) for q in q_ES]), R_SB)
@@ -88,11 +97,8 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     from tools.euroc_drag import euroc_drag_table
     from tools.evaluate import errors
 
-    mu = euroc_drag_table(folder, windows_s=(0.5,))[0].mu_over_m
-    t_imu, gyro_B, acc_B, truth = load(folder)
-    if duration_s is not None:
-        keep = t_imu < t_imu[0] + duration_s
-        t_imu, gyro_B, acc_B = t_imu[keep], gyro_B[keep], acc_B[keep]
+    t_imu, gyro_B, acc_B, truth = load(folder, duration_s=duration_s)
+    mu = euroc_drag_table(folder, windows_s=(0.5,), t_range=(t_imu[0], t_imu[-1]))[0].mu_over_m  # same span
     veh = euroc_vehicle(acc_B, 200.0, mu, gyro_vibration_density(t_imu, gyro_B, truth, 200.0))
     rng = np.random.default_rng(seed)
     imu = [ImuSample(t=float(t), gyro=g.tolist(), accel=a.tolist()) for t, g, a in zip(t_imu, gyro_B, acc_B)]
@@ -135,7 +141,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    def error(msg) -> int:
+        print(f"relnav euroc-mekf: error: {msg}", file=sys.stderr)
+        return 2
+
+    if args.seed < 0:
+        return error(f"--seed must be >= 0, got {args.seed}")
+    if args.duration is not None and not args.duration >= 5.0:
+        return error(f"--duration must be at least 5 s, got {args.duration}")
     try:
+        check_folder(Path(args.folder))
         res = run_variants(Path(args.folder), args.seed, args.duration)
     except (OSError, ValueError) as e:
         print(f"relnav euroc-mekf: error: {e}", file=sys.stderr)
