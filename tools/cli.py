@@ -1,12 +1,24 @@
 """The ``relnav`` command line. Each command lives in its own module with two functions,
 ``add_arguments(parser)`` and ``main(args) -> int``, and only wires arguments to library calls.
-Modules are imported when their command runs, so ``relnav --help`` stays fast."""
+Modules are imported when their command runs, so ``relnav --help`` stays fast.
+
+Bad input never ends in a traceback or a hang: before a command runs, the arguments every command
+shares by name are checked here (:func:`check_args`: numbers must be finite, ``--port`` a TCP port,
+``--host`` an address this machine can listen on, ``--connect`` / ``--listen`` zenoh endpoints of
+the form ``tcp/HOST:PORT``, ``--config`` a readable file), and each command checks its own; a known
+bad input is one line on stderr and exit code 2. Anything unexpected is one line and exit code 1
+(the traceback with ``--debug`` anywhere on the command line, or ``RELNAV_DEBUG=1``).
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import math
+import os
+import socket
 import sys
+from pathlib import Path
 
 # (command, module, one-line help). Add a command by adding a line here.
 COMMANDS: list[tuple[str, str, str]] = [
@@ -22,11 +34,121 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("fly", "tools.closed_loop", "closed-loop simulated flight: the controller flies on the front end's estimates (paper Table II)"),
 ]
 
+#: zenoh protocols whose address is HOST:PORT
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+#: Per command: (argument, lowest allowed value or None, highest or None) for the modules whose
+#: own code is elsewhere (the processes): checked here before they start.
+RANGES: dict[str, list[tuple[str, float | None, float | None]]] = {
+    "frontend": [("rate", 0.0, 1000.0), ("state_every", 1, None), ("linger", 0.0, 3600.0)],
+    "optimize": [("max_iterations", 1, 100000)],
+}
+
+
+class ArgumentError(ValueError):
+    """A bad command-line value; the message names the option."""
+
+
+def check_port(port: int, option: str = "--port", allow_zero: bool = False) -> None:
+    lo = 0 if allow_zero else 1
+    if not lo <= int(port) <= 65535:
+        raise ArgumentError(f"{option} {port}: a TCP port is a number in [{lo}, 65535]")
+
+
+def _resolve(host: str, option: str) -> list:
+    try:
+        return socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError, ValueError) as e:
+        raise ArgumentError(f"{option} {host}: not an address or a known host name ({e})") from None
+
+
+def check_host(host: str, option: str = "--host") -> None:
+    """``host`` must be an address of this machine (it can listen there)."""
+    infos = _resolve(host, option)
+    err = None
+    for family, _, _, _, addr in infos:
+        try:
+            with socket.socket(family, socket.SOCK_STREAM) as s:
+                s.bind((addr[0], 0))
+            return
+        except OSError as e:
+            err = e
+    raise ArgumentError(f"{option} {host}: cannot listen on that address ({err.strerror if err else 'no address'})")
+
+
+def check_endpoint(ep: str, option: str, listen: bool = False) -> None:
+    """A zenoh endpoint ``proto/address`` (e.g. ``tcp/127.0.0.1:7447``); for tcp/udp/tls/quic/ws the
+    address is ``HOST:PORT`` with a known host, and a ``--listen`` one must be free to bind."""
+    proto, sep, addr = str(ep).partition("/")
+    if not sep or not proto or not addr:
+        raise ArgumentError(f"{option} {ep!r}: a zenoh endpoint looks like tcp/127.0.0.1:7447")
+    if proto not in _HOST_PORT_PROTOCOLS:
+        return  # unixsock-stream/PATH, serial/..., left to zenoh
+    addr = addr.split("#", 1)[0]  # zenoh endpoint options after '#'
+    host, colon, port = addr.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not colon or not host or not port.isdigit():
+        raise ArgumentError(f"{option} {ep!r}: expected {proto}/HOST:PORT, e.g. {proto}/127.0.0.1:7447")
+    check_port(int(port), f"{option} {ep!r}: port", allow_zero=listen)
+    _resolve(host, f"{option} {ep!r}: host")
+    if listen and proto == "tcp":
+        err = None
+        for family, _, _, _, a in _resolve(host, option):
+            try:
+                with socket.socket(family, socket.SOCK_STREAM) as s:
+                    s.bind((a[0], int(port)))
+                return
+            except OSError as e:
+                err = e
+        raise ArgumentError(f"{option} {ep!r}: cannot listen there ({err.strerror if err else 'no address'})")
+
+
+def check_args(name: str, args: argparse.Namespace) -> None:
+    """The checks shared by name across commands (see the module docstring); raises ArgumentError."""
+    for key, value in vars(args).items():
+        opt = "--" + key.replace("_", "-")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ArgumentError(f"{opt} {value}: must be a finite number")
+    for key, lo, hi in RANGES.get(name, []):
+        v = getattr(args, key, None)
+        if v is not None and ((lo is not None and v < lo) or (hi is not None and v > hi)):
+            opt = "--" + key.replace("_", "-")
+            raise ArgumentError(f"{opt} {v}: must be in [{'-inf' if lo is None else lo}, "
+                                f"{'inf' if hi is None else hi}]")
+    if getattr(args, "port", None) is not None:
+        check_port(args.port)
+    if getattr(args, "host", None) is not None:
+        check_host(args.host)
+    for key, listen in (("connect", False), ("listen", True)):
+        v = getattr(args, key, None)
+        for ep in ([v] if isinstance(v, str) else (v or [])):
+            check_endpoint(ep, "--" + key, listen=listen)
+    cfg = getattr(args, "config", None)
+    if cfg is not None:
+        p = Path(cfg)
+        if not p.is_file():
+            raise ArgumentError(f"--config {cfg}: {'is a directory' if p.is_dir() else 'no such file'}")
+        if not os.access(p, os.R_OK):
+            raise ArgumentError(f"--config {cfg}: not readable")
+    if name == "frontend" and not Path(args.input).exists():
+        raise ArgumentError(f"{args.input}: no such recording directory")
+    if name == "backend":
+        m = Path(args.map)
+        if m.exists() and not m.is_dir():
+            raise ArgumentError(f"--map {m}: exists and is not a directory (a map is a folder)")
+        parent = m if m.exists() else next((q for q in m.absolute().parents if q.exists()), Path("/"))
+        probe = parent / f".relnav-probe-{os.getpid()}"
+        try:
+            probe.mkdir()
+            probe.rmdir()
+        except OSError as e:
+            raise ArgumentError(f"--map {m}: cannot write in {parent} ({e.strerror or e})") from None
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="relnav",
         description="Relative navigation for multirotors without GPS (Leishman & McLain's relative MEKF).",
+        epilog="--debug (anywhere) or RELNAV_DEBUG=1: show the traceback of an unexpected error.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module, help_ in COMMANDS:
@@ -38,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv or os.environ.get("RELNAV_DEBUG", "") not in ("", "0")
+    argv = [a for a in argv if a != "--debug"]
     parser = build_parser()
     if argv and argv[0] in {c for c, _, _ in COMMANDS}:
         name = argv[0]
@@ -48,10 +172,22 @@ def main(argv: list[str] | None = None) -> int:
         module.add_arguments(sub)
         args = sub.parse_args(argv[1:])
         try:
+            check_args(name, args)
+        except ArgumentError as e:
+            print(f"relnav {name}: error: {e}", file=sys.stderr)
+            return 2
+        try:
             return int(module.main(args) or 0)
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
+        except Exception as e:  # the last resort: one line, the traceback only when asked for
+            if debug:
+                raise
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            print(f"relnav {name}: unexpected error: {type(e).__name__}: {msg} "
+                  "(run with --debug or RELNAV_DEBUG=1 for the traceback)", file=sys.stderr)
+            return 1
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

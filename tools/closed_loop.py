@@ -484,7 +484,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=640, metavar="W", help="image width (default 640)")
     parser.add_argument("--height", type=int, default=480, metavar="H", help="image height (default 480)")
     parser.add_argument("--out", default=None, metavar="DIR",
-                        help="output directory for metrics.json and hold.png (default runs/fly-seedN)")
+                        help="output directory for metrics.json and hold.png (default runs/fly-seedN); new or empty")
+    parser.add_argument("--force", action="store_true", help="replace a non-empty --out (as a whole, at the end)")
     parser.add_argument("--takeoff", action="store_true",
                         help="start on the floor (0.15 m) and climb to the goal instead of starting at it")
     parser.add_argument("--settle", type=float, default=None, metavar="S",
@@ -494,31 +495,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from shared.config import ConfigError
+    from tools.outputs import OutputError, check_out_dir, staged_out_dir
 
-    if not args.duration > 0:
-        print(f"relnav fly: --duration must be positive, got {args.duration}", file=sys.stderr)
+    def error(msg) -> int:
+        print(f"relnav fly: {msg}", file=sys.stderr)
         return 2
+
+    if not 0 < args.duration <= 3600:
+        return error(f"--duration must be in (0, 3600] s, got {args.duration}")
     if args.settle is not None and not 0 <= args.settle < args.duration:
-        print(f"relnav fly: --settle must be in [0, --duration), got {args.settle}", file=sys.stderr)
-        return 2
+        return error(f"--settle must be in [0, --duration), got {args.settle}")
     if args.seed < 0:
-        print(f"relnav fly: --seed must be >= 0, got {args.seed}", file=sys.stderr)
-        return 2
+        return error(f"--seed must be >= 0, got {args.seed}")
+    for name in ("width", "height"):
+        if not 16 <= getattr(args, name) <= 4096:
+            return error(f"--{name} must be in [16, 4096] pixels, got {getattr(args, name)}")
     out = Path(args.out if args.out is not None else f"runs/fly-seed{args.seed}")
-    if out.exists() and not out.is_dir():
-        print(f"relnav fly: {out}: exists and is not a directory", file=sys.stderr)
-        return 2
+    force = getattr(args, "force", False)
     try:
+        check_out_dir(out, force)  # before the flight, not after it
         res = fly_closed_loop(args.duration, args.seed, width=args.width, height=args.height,
                               progress=not args.no_progress, takeoff=args.takeoff)
-    except (ValueError, ConfigError) as e:
-        print(f"relnav fly: {e}", file=sys.stderr)
-        return 2
-    m = metrics(res, settle_s=args.settle if args.settle is not None else (5.0 if args.takeoff else 1.0))
-    print(table_md(m))
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(m, indent=2))
-    plot_hold(res, out / "hold.png")
+        m = metrics(res, settle_s=args.settle if args.settle is not None else (5.0 if args.takeoff else 1.0))
+        print(table_md(m))
+        with staged_out_dir(out, force) as stage:
+            (stage / "metrics.json").write_text(json.dumps(m, indent=2))
+            plot_hold(res, stage / "hold.png")
+    except (ValueError, ConfigError, OutputError, OSError) as e:
+        return error(e)
     print(f"metrics: {(out / 'metrics.json').absolute()}")
     print(f"plot: {(out / 'hold.png').absolute()}")
     return 0

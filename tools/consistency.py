@@ -104,7 +104,8 @@ def plot(res: dict, path: str | Path) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, metavar="DIR")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output directory (new or empty)")
+    parser.add_argument("--force", action="store_true", help="replace a non-empty --out (as a whole, at the end)")
     parser.add_argument("--seeds", type=int, default=50, metavar="N", help="number of runs (seeds 1..N)")
     parser.add_argument("--duration", type=float, default=10.0, metavar="S", help="flight length per run")
     parser.add_argument("--config", metavar="FILE", help="run TOML ([filter], [synthetic_vo], ...; see relnav run)")
@@ -113,20 +114,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from shared.config import ConfigError, load
+    from tools.outputs import OutputError, check_out_dir, staged_out_dir
     from tools.replay import RunConfig
 
-    try:
-        cfg = load(args.config, RunConfig) if args.config else RunConfig()
-    except ConfigError as e:
-        print(f"relnav consistency: error: {e}", file=sys.stderr)
+    def error(msg) -> int:
+        print(f"relnav consistency: error: {msg}", file=sys.stderr)
         return 2
+
+    if not 1 <= args.seeds <= 10000:
+        return error(f"--seeds must be in [1, 10000], got {args.seeds}")
+    if not 0 < args.duration <= 3600:
+        return error(f"--duration must be in (0, 3600] s, got {args.duration}")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    res = monte_carlo(range(1, args.seeds + 1), args.duration, cfg, progress=not args.quiet)
-    plot(res, out / "nees.png")
-    np.savez_compressed(out / "nees.npz", t=res["t"], **{b.replace(" ", "_"): v for b, v in res["nees"].items()})
-    summary = {k: res[k] for k in ("n_runs", "mean", "bounds", "inside", "dof")}
-    (out / "consistency.json").write_text(json.dumps(summary, indent=2))
+    force = getattr(args, "force", False)
+    try:
+        check_out_dir(out, force)
+        cfg = load(args.config, RunConfig) if args.config else RunConfig()
+        res = monte_carlo(range(1, args.seeds + 1), args.duration, cfg, progress=not args.quiet)
+        with staged_out_dir(out, force) as stage:
+            plot(res, stage / "nees.png")
+            np.savez_compressed(stage / "nees.npz", t=res["t"],
+                                **{b.replace(" ", "_"): v for b, v in res["nees"].items()})
+            summary = {k: res[k] for k in ("n_runs", "mean", "bounds", "inside", "dof")}
+            (stage / "consistency.json").write_text(json.dumps(summary, indent=2))
+    except (ConfigError, OutputError, ValueError, OSError) as e:
+        return error(e)
     print(f"{'block':>16} {'mean NEES':>10} {'95% interval':>16} {'time inside':>12}")
     for b in BLOCKS:
         lo, hi = res["bounds"][b]

@@ -16,13 +16,65 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from frontend.mekf.state import XBA, XBG, XP, XPC, XQ, XQC, XV
 
-__all__ = ["write_states", "write_edges_csv", "write_outputs"]
+__all__ = ["OutputError", "check_out_dir", "staged_out_dir", "write_states", "write_edges_csv", "write_outputs"]
+
+
+class OutputError(ValueError):
+    """An output directory that cannot be used; the message names it and says what to do."""
+
+
+def check_out_dir(out_dir: Path, force: bool = False) -> None:
+    """Before any work: ``out_dir`` must be new, an empty directory, or (``force``) a directory to
+    replace; and its parent writable (a probe directory is made and removed there)."""
+    out_dir = Path(out_dir)
+    try:
+        if out_dir.exists() or out_dir.is_symlink():
+            if not out_dir.is_dir():
+                raise OutputError(f"{out_dir}: exists and is not a directory; give a new directory for --out")
+            if any(out_dir.iterdir()) and not force:
+                raise OutputError(f"{out_dir}: directory exists and is not empty; nothing was written "
+                                  "(give a new directory, or --force to replace it)")
+        out_dir.absolute().parent.mkdir(parents=True, exist_ok=True)
+        probe = out_dir.absolute().parent / f".{out_dir.name}.probe-{os.getpid()}"
+        probe.mkdir()
+        probe.rmdir()
+    except OSError as e:
+        raise OutputError(f"{out_dir}: cannot write there ({e.strerror or e}); give a writable --out") from None
+
+
+@contextmanager
+def staged_out_dir(out_dir: Path, force: bool = False):
+    """Yield a fresh staging directory beside ``out_dir``; when the block succeeds the staging
+    directory becomes ``out_dir`` (an old one, with ``force``, is moved aside first and removed
+    after), so ``out_dir`` never holds a mix of two runs. On an error nothing is left behind."""
+    out_dir = Path(out_dir).absolute()
+    check_out_dir(out_dir, force)
+    staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
+    old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        staging.mkdir()
+        yield staging
+        if out_dir.exists():
+            out_dir.rename(old)
+        staging.rename(out_dir)
+    except OSError as e:
+        if old.exists() and not out_dir.exists():
+            old.rename(out_dir)  # put the previous run back
+        raise OutputError(f"{out_dir}: writing the outputs failed ({e.strerror or e}); the previous "
+                          "contents are unchanged") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def write_states(path: Path, out, extrinsics: bool) -> None:

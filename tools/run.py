@@ -24,7 +24,9 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", metavar="INPUT",
                         help="a recording directory (bag + vehicle.toml), e.g. from `relnav simulate`")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output directory: new or empty (written beside it, then renamed into place)")
+    parser.add_argument("--force", action="store_true", help="replace a non-empty --out (as a whole, at the end)")
     parser.add_argument("--vo", default="real", choices=["real", "synthetic"],
                         help="VO source: 'real' runs the keyframe VO on the images (default); "
                              "'synthetic' draws VO results from the truth")
@@ -41,19 +43,33 @@ def main(args: argparse.Namespace) -> int:
     from shared.bag import BagError
     from shared.config import ConfigError, load
     from tools.evaluate import table_i_md
-    from tools.outputs import write_outputs
+    from tools.outputs import OutputError, check_out_dir, staged_out_dir, write_outputs
     from tools.replay import RunConfig, run_recording
 
+    def error(msg) -> int:
+        print(f"relnav run: error: {msg}", file=sys.stderr)
+        return 2
+
+    inp = Path(args.input)
+    if not inp.exists():
+        return error(f"{inp}: no such recording directory")
+    if args.seed < 0:
+        return error(f"--seed must be >= 0, got {args.seed}")
+    force = getattr(args, "force", False)
     backend = not getattr(args, "no_backend", False) and args.vo == "real"
     t_wall = time.perf_counter()
     try:
+        check_out_dir(Path(args.out), force)  # before the run, not after it
         cfg = load(args.config, RunConfig) if args.config else RunConfig()
         out, truth, _ = run_recording(args.input, cfg, seed=args.seed, vo=args.vo, progress=not args.quiet,
                                       backend=backend, place_recognition=getattr(args, "place_recognition", False))
-        m = write_outputs(Path(args.out), out, out.config or cfg, truth)
-    except (ConfigError, BagError, ValueError, OSError) as e:
-        print(f"relnav run: error: {e}", file=sys.stderr)
-        return 2
+        lost = lost_imu(out.counts, out.t.size)
+        if lost:
+            return error(lost)
+        with staged_out_dir(Path(args.out), force) as stage:
+            m = write_outputs(stage, out, out.config or cfg, truth)
+    except (ConfigError, BagError, OutputError, ValueError, OSError) as e:
+        return error(e)
     wall = time.perf_counter() - t_wall
     dur = out.t[-1] - out.t[0]
     print(f"{dur:.1f} s of flight in {wall:.1f} s ({dur / max(wall, 1e-9):.1f}x real time), VO {out.vo}, "
@@ -72,3 +88,13 @@ def main(args: argparse.Namespace) -> int:
         print("no truth.csv: no accuracy numbers")
     print(f"report: {(Path(args.out) / 'report.md').resolve()}")
     return 0
+
+
+def lost_imu(counts: dict, n_used: int) -> str | None:
+    """A message when most IMU samples were dropped as not increasing (the first sample, which
+    starts the filter's clock, was stamped ahead of the rest), else None."""
+    dropped = int(counts.get("filter.imu_time_not_increasing", counts.get("imu_time_not_increasing", 0)))
+    if dropped > n_used:
+        return (f"{dropped} of {dropped + n_used} IMU samples were not after the filter's clock and were dropped "
+                "(is the first IMU time stamp wrong?); no outputs written")
+    return None

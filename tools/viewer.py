@@ -89,9 +89,16 @@ def _run_folder_view(folder: Path) -> MapView:
 def _map_folder_view(folder: Path, max_points: int = 200_000) -> MapView:
     """A saved map (``backend.store.save_map``): optimised nodes, odometry and loop-closure edges,
     and a coloured point cloud from the keyframes' depth images."""
-    from backend.store import load_map
+    from backend.store import StoreError, load_map
 
-    pg, keyframes, meta = load_map(folder)
+    try:
+        pg, keyframes, meta = load_map(folder)
+    except StoreError:
+        raise
+    except KeyError as e:  # a metadata entry without a key the map format requires
+        raise ValueError(f"{folder / 'metadata.json'}: corrupt map metadata: an entry has no {e}") from None
+    except (TypeError, ValueError, IndexError, AttributeError) as e:
+        raise ValueError(f"{folder}: corrupt map: {e}") from None
     nodes = sorted(pg.nodes())
     index = {n: k for k, n in enumerate(nodes)}
     T = {n: pg.T_WN(n) for n in nodes}
@@ -262,7 +269,7 @@ def add_arguments(p) -> None:
     p.add_argument("path", nargs="?", default=None,
                    help="run folder, saved map folder or g2o file (optional with --connect: live map only)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--port", type=int, default=8080, help="port to serve on (default 8080; the next free one if taken)")
     p.add_argument("--connect", default=None,
                    help="zenoh endpoint of the back end (e.g. tcp/127.0.0.1:7447): live map and operator goals")
 
@@ -270,24 +277,43 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     import time
 
-    if args.path is None and not args.connect:
-        print("relnav view: give a PATH to show, or --connect ENDPOINT for the live map", file=sys.stderr)
+    from tools.cli import ArgumentError, check_endpoint, check_host, check_port
+
+    def error(msg) -> int:
+        print(f"relnav view: error: {msg}", file=sys.stderr)
         return 2
+
+    if args.path is None and not args.connect:
+        return error("give a PATH to show, or --connect ENDPOINT for the live map")
+    try:  # (also checked by tools.cli; here for callers of main itself) before anything starts
+        check_port(args.port)
+        check_host(args.host)
+        if args.connect:
+            check_endpoint(args.connect, "--connect")
+    except ArgumentError as e:
+        return error(e)
     view = None
     if args.path is not None:
         try:
             view = load_map_view(args.path)
-        except (OSError, ValueError) as e:
-            print(f"relnav view: {e}", file=sys.stderr)
-            return 2
+        except (OSError, ValueError) as e:  # (StoreError and G2oError are ValueErrors)
+            return error(e)
     bus = None
     on_goal = None
     if args.connect:
         from shared.transport import Bus, TransportConfig
 
-        bus = Bus(TransportConfig(listen=[], connect=[args.connect]), name="viewer")
+        try:
+            bus = Bus(TransportConfig(listen=[], connect=[args.connect]), name="viewer")
+        except (ValueError, RuntimeError) as e:
+            return error(f"--connect {args.connect}: {e}")
         on_goal = lambda g: bus.publish("operator/goal", g)  # noqa: E731
-    viewer = Viewer(args.host, args.port, on_goal=on_goal)
+    try:
+        viewer = Viewer(args.host, args.port, on_goal=on_goal)
+    except (OSError, OverflowError) as e:
+        if bus is not None:
+            bus.close()
+        return error(f"cannot serve on {args.host}:{args.port}: {e}")
     if view is not None:
         viewer.show(view)
     if bus is not None:

@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, metavar="W", help="image width in pixels (intrinsics scale to keep the field of view)")
     parser.add_argument("--height", type=int, metavar="H", help="image height in pixels")
     parser.add_argument("--imu-rate", type=float, metavar="HZ", help="IMU rate in Hz (default 100, up to 1000)")
-    parser.add_argument("--threads", type=int, default=1, metavar="N", help="ray-casting threads (default 1)")
+    parser.add_argument("--threads", type=int, default=1, metavar="N", help="ray-casting threads (default 1, 0 = all cores)")
     parser.add_argument("--compress", action="store_true", help="zstd-compress the MCAP chunks (smaller, slower)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -29,6 +29,9 @@ def main(args: argparse.Namespace) -> int:
     from shared.config import ConfigError
     from tools.sim.simulate import SimulationError, simulate
 
+    if args.threads < 0:
+        print(f"relnav simulate: error: --threads must be >= 0 (0 = all cores), got {args.threads}", file=sys.stderr)
+        return 2
     try:
         res = simulate(args.scenario, args.out, duration_s=args.duration, seed=args.seed, width=args.width,
                        height=args.height, imu_rate_hz=args.imu_rate, nthreads=args.threads,

@@ -51,6 +51,7 @@ __all__ = ["SimulationError", "SimulationResult", "simulate", "check_out_dir", "
 
 WORLD_SEED = 0  # the room's textures; fixed so that every flight sees the same room
 MAX_IMU_RATE_HZ = 1000.0  # the rate the vehicle dynamics are integrated at
+MAX_DURATION_S = 3600.0  # longest flight (an hour of 640 x 480 RGB-D is about 80 GB of bag)
 
 
 class SimulationError(ValueError):
@@ -73,13 +74,32 @@ class SimulationResult:
 
 
 def check_out_dir(out_dir: Path) -> None:
-    """The output must be new or an empty directory: never overwrite a user's data."""
-    if out_dir.exists() or out_dir.is_symlink():
-        if not out_dir.is_dir():
-            raise SimulationError(f"{out_dir}: exists and is not a directory; give a new directory for --out")
-        if any(out_dir.iterdir()):
-            raise SimulationError(f"{out_dir}: directory exists and is not empty; nothing was written "
-                                  "(give a new or empty directory for --out)")
+    """The output must be new or an empty directory: never overwrite a user's data; and its parent
+    must be a directory we can write in (checked by creating and removing a probe there)."""
+    try:
+        if out_dir.exists() or out_dir.is_symlink():
+            if not out_dir.is_dir():
+                raise SimulationError(f"{out_dir}: exists and is not a directory; give a new directory for --out")
+            if any(out_dir.iterdir()):
+                raise SimulationError(f"{out_dir}: directory exists and is not empty; nothing was written "
+                                      "(give a new or empty directory for --out)")
+        parent = out_dir.parent
+        parent.mkdir(parents=True, exist_ok=True)
+        probe = parent / f".{out_dir.name}.probe-{os.getpid()}"
+        probe.mkdir()
+        probe.rmdir()
+    except OSError as e:
+        raise SimulationError(f"{out_dir}: cannot write there ({e.strerror or e}); give a writable --out") from None
+
+
+def check_disk_space(out_dir: Path, vehicle: VehicleConfig, duration_s: float, compress: bool) -> None:
+    """Refuse a flight whose bag would not fit: uncompressed RGB + 16-bit depth per frame (+10%)."""
+    c = vehicle.camera
+    need = 1.1 * duration_s * c.rate_hz * c.width * c.height * 5 * (0.5 if compress else 1.0)
+    free = shutil.disk_usage(out_dir.parent).free
+    if need > free:
+        raise SimulationError(f"{out_dir}: the flight needs about {need / 1e9:.1f} GB and "
+                              f"{free / 1e9:.1f} GB are free; shorten --duration or lower --width/--height")
 
 
 def _camera_overrides(base: VehicleConfig, width: int | None, height: int | None) -> dict:
@@ -104,9 +124,12 @@ def prepare(scenario, *, duration_s: float | None = None, seed: int | None = Non
     sc = load_scenario(scenario) if isinstance(scenario, (str, Path)) else scenario
     changes = {}
     if duration_s is not None:
-        if not duration_s > 0:
-            raise SimulationError(f"--duration must be positive, got {duration_s}")
+        if not 0 < duration_s <= MAX_DURATION_S:
+            raise SimulationError(f"--duration must be in (0, {MAX_DURATION_S:g}] s, got {duration_s}")
         changes["duration_s"] = float(duration_s)
+    elif not 0 < sc.duration_s <= MAX_DURATION_S:
+        raise SimulationError(f"scenario {sc.name!r}: duration_s must be in (0, {MAX_DURATION_S:g}] s, "
+                              f"got {sc.duration_s}")
     if seed is not None:
         changes["seed"] = int(seed)
     if int(changes.get("seed", sc.seed)) < 0:
@@ -222,6 +245,7 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
     check_out_dir(out_dir)
     sc, vehicle = prepare(scenario, duration_s=duration_s, seed=seed, width=width, height=height,
                           imu_rate_hz=imu_rate_hz)
+    check_disk_space(out_dir, vehicle, sc.duration_s, compress)
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
 
@@ -308,6 +332,8 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
         if out_dir.exists():
             out_dir.rmdir()  # checked empty above; rmdir refuses if anything appeared since
         bag_dir.rename(out_dir)
+    except OSError as e:  # disk full, a directory that went away, ...: nothing half-written is left
+        raise SimulationError(f"{out_dir}: writing the flight failed ({e.strerror or e}); nothing was kept") from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)  # our own staging directory only
     timings["render"] = t_render
