@@ -79,8 +79,8 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
                 t_data0 = msg.t
             if rate > 0:
                 wait = (msg.t - t_data0) / rate - (time.monotonic() - t_wall0)
-                if wait > 0:
-                    time.sleep(wait)
+                if wait > 0:  # (at most 1 s: a message stamped far ahead must not stall the playback)
+                    time.sleep(min(wait, 1.0))
             publish(fe.handle(msg))
             while not goals_in.empty():
                 g = goals_in.get_nowait()

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import csv
 import heapq
+import logging
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -41,7 +42,7 @@ import msgspec
 import numpy as np
 
 from shared import datasets
-from shared.config import ConfigError, VehicleConfig, load
+from shared.config import ConfigError, VehicleConfig
 from shared.geometry import (
     R_FLU_FRD,
     pose_enu_flu_from_ned_frd,
@@ -52,6 +53,8 @@ from shared.geometry import (
     se3,
 )
 from shared.messages import ImuSample, RgbdFrame, SonarSample
+
+log = logging.getLogger("relnav.bag")
 
 __all__ = [
     "BagError", "TopicMap", "FrameIds", "BagWriter", "ReadStats", "BagReader", "read_bag",
@@ -685,16 +688,23 @@ def read_bag(path: str | Path, vehicle: VehicleConfig | None = None,
 # Files beside the bag
 # ============================================================================================
 def read_vehicle(directory: str | Path) -> VehicleConfig:
-    """``vehicle.toml`` in a recording directory (or the file itself) -> VehicleConfig."""
+    """``vehicle.toml`` in a recording directory (or the file itself) -> VehicleConfig, with the keys
+    of :data:`shared.config.VEHICLE_REQUIRED` required (:func:`shared.config.load_vehicle`); the
+    defaults a file left to relnav are logged (one warning line)."""
+    from shared.config import load_vehicle
+
     p = Path(directory)
     p = p / "vehicle.toml" if p.is_dir() else p
     if not p.exists():
         raise BagError(f"{p}: no vehicle.toml (the sensor configuration this recording needs; for a "
                        "bag from real drivers, start from shared.bag.vehicle_from_bag)")
     try:
-        return load(p, VehicleConfig)
+        cfg, defaults = load_vehicle(p)
     except ConfigError as e:
         raise BagError(str(e)) from None
+    if defaults:
+        log.warning("%s: not given, using the documented defaults: %s", p, ", ".join(defaults))
+    return cfg
 
 
 def vehicle_from_bag(path: str | Path, *, topics: TopicMap | None = None, frames: FrameIds | None = None,
@@ -704,7 +714,8 @@ def vehicle_from_bag(path: str | Path, *, topics: TopicMap | None = None, frames
     /tf_static (base_link -> the colour image's frame, FLU converted to FRD), sonar limits from the
     first Range, and the IMU, sonar and camera rates from their median stamp intervals. Noise
     densities and latencies cannot be read from a bag: they stay ``base``'s. Returns the config
-    and notes on what was assumed."""
+    (complete: ``shared.config.dump`` writes every key, the required ones included) and notes on
+    what was assumed."""
     from shared.config import merge_overrides
 
     tp, fr = topics or TopicMap(), frames or FrameIds()
@@ -758,6 +769,9 @@ def vehicle_from_bag(path: str | Path, *, topics: TopicMap | None = None, frames
     else:
         notes.append(f"camera frame {cam_frame!r} not connected to {fr.base!r} in {tp.tf_static}: "
                      "extrinsics left at the defaults")
+    if base is None:
+        notes.append("imu noise densities and bias walks, sonar.noise_std and airframe.mu_over_m are relnav's "
+                     "simulated vehicle's: replace them with your sensors' values (they cannot be read from a bag)")
     try:
         return merge_overrides(base or VehicleConfig(), over), notes
     except ConfigError as e:

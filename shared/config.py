@@ -8,7 +8,11 @@ is a :class:`ConfigError` whose message names the file and the dotted key, e.g.
 
 ``vehicle.toml`` (written by ``relnav simulate`` beside each flight, read by ``relnav run``) is a
 :class:`VehicleConfig`: the sensors' rates, noise densities, latencies, the camera intrinsics and
-extrinsics, and the airframe's drag coefficient.
+extrinsics, and the airframe's drag coefficient. Read with :func:`load_vehicle`, it must give every
+key of :data:`VEHICLE_REQUIRED` (what describes *this* vehicle: the camera's size, intrinsics and
+mounting, the IMU's rate and noise, the sonar's noise and range, the drag coefficient), since a
+default there would silently be another vehicle's; the other keys have documented defaults (used
+by the simulator, or safe: gravity, latencies 0), and the keys a file leaves to them are reported.
 
 Units: SI throughout. Noise densities are continuous-time: white noise in ``unit/sqrt(Hz)``
 (e.g. gyro ``rad/s/sqrt(Hz)``), bias random walks in ``unit/s/sqrt(Hz)`` (gyro ``rad/s^2/sqrt(Hz)``).
@@ -23,7 +27,7 @@ import msgspec
 
 __all__ = [
     "ConfigError", "ImuConfig", "SonarConfig", "CameraConfig", "MocapConfig", "AirframeConfig",
-    "VehicleConfig", "load", "loads", "dump", "dumps", "save", "merge_overrides",
+    "VehicleConfig", "VEHICLE_REQUIRED", "load", "loads", "load_vehicle", "dump", "dumps", "save", "merge_overrides",
 ]
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
@@ -135,6 +139,42 @@ class VehicleConfig(_Section):
     sonar: SonarConfig = msgspec.field(default_factory=SonarConfig)
     camera: CameraConfig = msgspec.field(default_factory=CameraConfig)
     mocap: MocapConfig = msgspec.field(default_factory=MocapConfig)
+
+
+#: Keys ``vehicle.toml`` must give (see the module docstring), per section. Everything else may be
+#: left out: airframe.gravity 9.80665 m/s^2, airframe.mass_kg (simulator), imu.latency_s 0,
+#: imu.*_bias_init 0 (simulator), sonar.rate_hz 40 and sonar.dropout/outlier_prob (simulator),
+#: sonar.latency_s 0, camera.rate_hz 15, camera.latency_s 0, the camera's depth range, depth noise,
+#: holes, image noise and exposure (simulator), and the whole [mocap] section (simulator).
+VEHICLE_REQUIRED: dict[str, tuple[str, ...]] = {
+    "airframe": ("mu_over_m",),
+    "imu": ("rate_hz", "gyro_noise_density", "gyro_bias_walk", "accel_noise_density", "accel_bias_walk"),
+    "sonar": ("noise_std", "min_range", "max_range"),
+    "camera": ("width", "height", "fx", "fy", "cx", "cy", "p_BC", "q_BC_xyzw"),
+}
+
+
+def load_vehicle(path: str | Path) -> tuple[VehicleConfig, list[str]]:
+    """Read a ``vehicle.toml``: values validated as by :func:`load`, then every key of
+    :data:`VEHICLE_REQUIRED` must be present (a :class:`ConfigError` names the missing ones).
+    Returns the configuration and the defaults it took, as ``"section.key = value"`` strings."""
+    path = Path(path)
+    cfg = load(path, VehicleConfig)
+    raw = msgspec.toml.decode(path.read_bytes())  # (valid TOML: load() decoded it)
+    missing = [f"{sec}.{k}" for sec, keys in VEHICLE_REQUIRED.items() for k in keys
+               if not isinstance(raw.get(sec), dict) or k not in raw[sec]]
+    if missing:
+        raise ConfigError(f"{path}: missing required key{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
+                          "(this vehicle's own values have no default; `relnav simulate` writes complete files "
+                          "and shared.bag.vehicle_from_bag drafts one from a bag)")
+    defaults = []
+    for f in msgspec.structs.fields(VehicleConfig):
+        sec = getattr(cfg, f.name)
+        given = raw.get(f.name) if isinstance(raw.get(f.name), dict) else {}
+        for g in msgspec.structs.fields(type(sec)):
+            if g.name not in given:
+                defaults.append(f"{f.name}.{g.name} = {getattr(sec, g.name)!r}")
+    return cfg, defaults
 
 
 # --------------------------------------------------------------------------------------------

@@ -70,3 +70,57 @@ def test_camera_helpers():
     assert np.allclose(K @ [0, 0, 1], [320, 240, 1])
     assert np.allclose(cam.T_BC[:3, 3], cam.p_BC)
     assert dumps(cam).count("fx") == 1
+
+
+# ------------------------------------------------------------------ vehicle.toml: required keys
+from shared.config import VEHICLE_REQUIRED, load_vehicle  # noqa: E402
+
+REQUIRED = [f"{s}.{k}" for s, keys in VEHICLE_REQUIRED.items() for k in keys]
+
+
+def _toml_without(cfg: VehicleConfig, drop: set[str]) -> str:
+    data = msgspec.to_builtins(cfg)
+    for dotted in drop:
+        sec, key = dotted.split(".")
+        data[sec].pop(key)
+    return msgspec.toml.encode(data).decode()
+
+
+def test_written_vehicle_file_is_complete(tmp_path):
+    cfg = merge_overrides(VehicleConfig(), {"camera.fx": 131.25, "camera.fy": 131.25})
+    back, defaults = load_vehicle(dump(cfg, tmp_path / "vehicle.toml"))
+    assert back == cfg and defaults == []
+
+
+@pytest.mark.parametrize("key", REQUIRED)
+def test_each_required_vehicle_key_is_required(tmp_path, key):
+    """A vehicle.toml without fx/fy ran with 525 px (the true value 131.25): now an error naming the key."""
+    p = tmp_path / "vehicle.toml"
+    p.write_text(_toml_without(VehicleConfig(), {key}))
+    with pytest.raises(ConfigError) as e:
+        load_vehicle(p)
+    msg = str(e.value)
+    assert str(p) in msg and f"missing required key {key} " in msg
+
+
+def test_missing_keys_are_all_named_and_optional_ones_reported(tmp_path):
+    p = tmp_path / "vehicle.toml"
+    p.write_text(_toml_without(VehicleConfig(), {"camera.fx", "camera.fy"}))
+    with pytest.raises(ConfigError, match=r"missing required keys camera\.fx, camera\.fy"):
+        load_vehicle(p)
+    # only the required keys: every other key takes its documented default, and is reported
+    data = {s: {k: msgspec.to_builtins(getattr(VehicleConfig(), s))[k] for k in keys}
+            for s, keys in VEHICLE_REQUIRED.items()}
+    data["camera"].update(fx=131.25, fy=131.25)
+    p.write_text(msgspec.toml.encode(data).decode())
+    cfg, defaults = load_vehicle(p)
+    assert cfg.camera.fx == 131.25 and cfg.airframe.gravity == VehicleConfig().airframe.gravity
+    n_fields = sum(len(msgspec.structs.fields(getattr(VehicleConfig(), f.name)))
+                   for f in msgspec.structs.fields(VehicleConfig))
+    assert len(defaults) == n_fields - len(REQUIRED)
+    assert "airframe.gravity = 9.80665" in defaults and "mocap.rate_hz = 100.0" in defaults
+    assert not any(d.split(" = ")[0] in REQUIRED for d in defaults)
+    # a bad value is still named before anything is said about missing keys
+    p.write_text("[imu]\nrate_hz = -3.0\n")
+    with pytest.raises(ConfigError, match=r"\$\.imu\.rate_hz"):
+        load_vehicle(p)

@@ -63,6 +63,24 @@ def test_files_topics_and_exact_rates(runs):
     assert a.frames == len(msgs["/camera/color/image_raw"]) == 53
 
 
+def test_written_vehicle_toml_is_complete_and_a_bag_draft_is_too(runs, tmp_path):
+    """vehicle.toml has every key (no default taken), and shared.bag.vehicle_from_bag drafts a
+    complete file from the bag alone with the written size, intrinsics, mounting and rates."""
+    from shared.bag import vehicle_from_bag
+    from shared.config import dump, load_vehicle
+
+    a, _, _ = runs
+    v, defaults = load_vehicle(a.out_dir / "vehicle.toml")
+    assert defaults == [] and (v.camera.width, v.camera.fx) == (W, 525.0 * W / 640)
+    draft, notes = vehicle_from_bag(a.out_dir)
+    back, defaults = load_vehicle(dump(draft, tmp_path / "vehicle.toml"))
+    assert defaults == [] and back == draft
+    assert draft.camera.K == pytest.approx(v.camera.K) and np.allclose(draft.camera.T_BC, v.camera.T_BC, atol=1e-12)
+    assert (draft.imu.rate_hz, draft.sonar.rate_hz, draft.camera.rate_hz) == pytest.approx(
+        (v.imu.rate_hz, v.sonar.rate_hz, v.camera.rate_hz))
+    assert any("noise" in n for n in notes)  # what the bag cannot tell is said
+
+
 def test_truth_csv_rows_match_imu_samples(runs):
     a, _, _ = runs
     assert (a.out_dir / "truth.csv").read_text().splitlines()[0].split(",") == TRUTH_COLUMNS
