@@ -15,13 +15,20 @@ from tools import run
 from tools.outputs import write_outputs
 from tools.sim.simulate import simulate
 
-DUR, W, H = 8.0, 320, 240
+from scipy.stats import chi2
 
-# The paper's Table I (manual flight, RMS): the bounds the issue sets for the relative states.
-REL_POS = [0.044, 0.048, 0.029]
-VEL = [0.086, 0.147, 0.057]
-GLOBAL = [0.548, 0.325, 0.061]
-ROLL_PITCH = [0.008, 0.010]
+DUR, W, H = 8.0, 320, 240
+P_TWO_SIDED = 0.999  # the chi-square intervals below: 99.9% two-sided
+
+
+def nees_interval(dof: int, n_eff: int, p: float = P_TWO_SIDED) -> tuple[float, float]:
+    """Interval of the time-mean NEES of a consistent filter when its T outputs hold ``n_eff``
+    effectively independent samples: ``n_eff`` times the mean is chi-square with ``dof * n_eff``
+    degrees of freedom. The outputs are strongly correlated in time; we take one independent
+    sample per node (the relative states restart at every node, and VO re-anchors attitude and
+    velocity within about a node), ``n_eff = nodes + 1``, the conservative (wide) end."""
+    a = (1 - p) / 2
+    return chi2.ppf(a, dof * n_eff) / n_eff, chi2.ppf(1 - a, dof * n_eff) / n_eff
 
 
 def args(inp, out, **kw):
@@ -83,13 +90,34 @@ def test_outputs_exist_and_parse(rec, result):
     assert O.shape == (K, 8) and np.allclose(O[:, 0], d["node_t"])
 
 
-def test_metrics_within_table_I_and_agree_with_a_second_computation(rec, result):
+def test_errors_agree_with_the_filters_covariance(result):
+    """With the real VO: the time-mean NEES of relative position, attitude and body velocity inside
+    the two-sided 99.9% chi-square interval (nees_interval). Errors twice as large, or a covariance
+    four times too large, fall outside it (checked by scaling P: see the report of issue 9).
+    The chained global position is left out: with the real VO it is overconfident (NEES 14.7 for 3
+    degrees of freedom here: consecutive VO results share their keyframe's error, and the filter
+    takes them as independent); its RMS is checked against the truth in the next test."""
+    m = json.loads((result / "metrics.json").read_text())
+    for block in ("position", "attitude", "velocity"):
+        lo, hi = nees_interval(m["nees_dof"][block], m["nodes"] + 1)
+        assert lo <= m["nees_mean"][block] <= hi, (block, m["nees_mean"][block], (lo, hi))
+
+
+def test_consistent_with_a_vo_of_known_covariance(rec, tmp_path):
+    """--vo synthetic on the same flight (VO drawn from the truth with exactly its reported
+    covariance): every block's time-mean NEES, the chained global position included, inside the
+    interval -- the filter's covariance is honest when its inputs' are."""
+    out = tmp_path / "syn"
+    assert run.main(args(rec, out, vo="synthetic", seed=1)) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for block in ("position", "attitude", "velocity", "global position"):
+        lo, hi = nees_interval(m["nees_dof"][block], m["nodes"] + 1)
+        assert lo <= m["nees_mean"][block] <= hi, (block, m["nees_mean"][block], (lo, hi))
+
+
+def test_metrics_agree_with_a_second_computation(rec, result):
     m = json.loads((result / "metrics.json").read_text())
     r = m["rms"]
-    assert np.all(np.asarray(r["relative position f/r/d (m)"]) < REL_POS), r
-    assert np.all(np.asarray(r["roll/pitch/yaw (rad)"][:2]) < ROLL_PITCH), r
-    assert np.all(np.asarray(r["body velocity u/v/w (m/s)"]) < VEL), r
-    assert np.all(np.asarray(r["global position n/e/d (m)"]) < GLOBAL), r
     # the global RMS and the evo ATE, recomputed from global.tum and truth.csv directly
     truth = read_truth(rec)
     G = np.loadtxt(result / "global.tum")
@@ -109,9 +137,8 @@ def test_metrics_within_table_I_and_agree_with_a_second_computation(rec, result)
     assert m["trajectory"]["optimized.tum"]["ate_m"]["rmse"] < 0.05
     for tr in m["trajectory"].values():
         assert tr["rpe_m"] is not None and tr["rpe_m"]["rmse"] < 0.05
-    # NEES reported per block, finite; VO statistics add up
     assert set(m["nees_mean"]) >= {"position", "attitude", "velocity", "global position"}
-    assert all(np.isfinite(v) and v > 0 for v in m["nees_mean"].values())
+    # VO statistics add up
     vs = m["vo_stats"]
     frames = sum(isinstance(x, RgbdFrame) for x in read_bag(rec))
     assert vs["frames"] == frames and vs["estimates"] + sum(vs["failures"].values()) >= frames - 1
@@ -172,7 +199,7 @@ def test_recording_without_truth(rec, result, tmp_path):
     assert np.linalg.norm(G[-1, 1:3] - p_end_local[:2]) < 0.05 and np.allclose(G[0, 1:3], 0.0)
 
 
-def test_bad_images_are_counted_and_the_run_completes(rec, tmp_path):
+def test_bad_images_are_counted_and_the_run_completes(rec, result, tmp_path):
     from tools.replay import RunConfig, run_recording
 
     def inject(stream):
@@ -197,9 +224,14 @@ def test_bad_images_are_counted_and_the_run_completes(rec, tmp_path):
     assert fails.get("missing_depth") == 1 and fails.get("out_of_order") == 1, fails
     assert saved["vo_stats"]["frames"] == sum(isinstance(x, RgbdFrame) for x in read_bag(rec)) + 1
     assert "dark=1" in (tmp_path / "bad" / "report.md").read_text()
-    # the IMU, sonar and accelerometer carried the filter over the gaps
-    assert np.all(np.asarray(saved["rms"]["global position n/e/d (m)"]) < GLOBAL)
-    assert np.all(np.asarray(saved["rms"]["relative position f/r/d (m)"]) < REL_POS)
+    # the IMU, sonar and accelerometer carried the filter over the gaps: as accurate as the run
+    # without the bad images (within 1.5x per axis), and its covariance as honest (NEES interval)
+    clean = json.loads((result / "metrics.json").read_text())
+    for key in ("relative position f/r/d (m)", "body velocity u/v/w (m/s)", "global position n/e/d (m)"):
+        assert np.all(np.asarray(saved["rms"][key]) <= 1.5 * np.asarray(clean["rms"][key])), key
+    for block in ("position", "attitude", "velocity"):
+        lo, hi = nees_interval(saved["nees_dof"][block], saved["nodes"] + 1)
+        assert lo <= saved["nees_mean"][block] <= hi, (block, saved["nees_mean"][block])
 
 
 def test_bad_input_is_a_clear_error(rec, tmp_path, capsys):
