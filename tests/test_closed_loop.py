@@ -3,12 +3,31 @@ against the simulator's truth."""
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from tools.cli import main as cli_main
-from tools.closed_loop import PAPER_TABLE_II, fly_closed_loop, metrics, table_md
-from tools.evaluate import true_node_frames
+from tools.closed_loop import fly_closed_loop, metrics, table_md
+from tools.evaluate import errors, nees_series, true_node_frames
 
 W, H = 320, 240
+
+
+def effective_samples(x: np.ndarray) -> float:
+    """Effective number of independent samples of a time series (x correlated in time):
+    ``n / (1 + 2 sum_k rho_k)``, the autocorrelations summed up to the first non-positive one."""
+    x = np.asarray(x, float) - np.mean(x)
+    n = x.size
+    f = np.fft.rfft(x, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f))[:n]
+    ac = ac / ac[0]
+    stop = np.flatnonzero(ac[1:] <= 0)
+    return n / (1.0 + 2.0 * float(np.sum(ac[1:1 + (stop[0] if stop.size else n - 1)])))
+
+
+def nees_interval(dof: int, n_eff: float, p: float = 0.999) -> tuple[float, float]:
+    """Two-sided interval of the mean of ``n_eff`` independent chi-square(dof) values."""
+    n = max(1, int(n_eff))
+    return chi2.ppf((1 - p) / 2, dof * n) / n, chi2.ppf((1 + p) / 2, dof * n) / n
 
 
 @pytest.fixture(scope="module")
@@ -44,14 +63,29 @@ def test_holds_the_goal_on_estimates(hover):
     assert np.abs(g_true - r.goal_N).max() < 0.01
 
 
-def test_estimate_errors_below_table_ii(hover):
-    m = metrics(hover)
-    for key, paper in PAPER_TABLE_II.items():
-        ours = np.asarray(m["rms"][key])
-        assert ours.shape == (len(paper),)
-        assert np.all(ours < np.asarray(paper)), (key, ours, paper)
-    # the estimate the controller used is the one the evaluation scores
-    np.testing.assert_allclose(hover.p_NB_est, hover.run.x[:, 0:3], atol=1e-12)
+def test_estimate_errors_agree_with_the_filters_covariance(hover):
+    """The errors of the estimate the controller flew on, against the filter's own covariance:
+    the time-mean NEES of relative position, attitude and body velocity (from t = 1 s) inside the
+    two-sided 99.9% chi-square interval for the series' effective number of independent samples.
+    (Errors twice as large, or a covariance four times too large or too small, leave it for at
+    least one block.)"""
+    r = hover
+    sel = r.run.t >= r.run.t[0] + 1.0
+    nees = nees_series(errors(r.run, r.truth), r.run.P)
+    for block in ("position", "attitude", "velocity"):
+        v = nees[block][sel]
+        lo, hi = nees_interval(3, effective_samples(v))
+        assert lo <= v.mean() <= hi, (block, v.mean(), (lo, hi), effective_samples(v))
+    # the estimate the controller used is the one the evaluation scores: its error, computed here
+    # from the truth through the true node frames, has the RMS metrics() reports
+    T_WN = true_node_frames(r.run, r.truth)
+    idx = {int(j): i for i, j in enumerate(r.run.node_id)}
+    p_true = np.array([np.interp(r.t, r.truth["t"], r.truth["p_W"][:, i]) for i in range(3)]).T
+    p_NB_true = np.array([(np.linalg.inv(T_WN[idx[int(n)]]) @ np.r_[p, 1.0])[:3] for n, p in zip(r.node, p_true)])
+    m = metrics(r)
+    keep = r.t >= r.t[0] + 1.0
+    rms = np.sqrt(np.mean((p_NB_true - r.p_NB_est)[keep] ** 2, axis=0))
+    np.testing.assert_allclose(rms, m["rms"]["relative position f/r/d (m)"], rtol=1e-6, atol=1e-9)
     txt = table_md(m)
     assert "paper, Table II" in txt and "0.092" in txt and "hold" in txt
 
@@ -106,6 +140,9 @@ def test_takeoff_climbs_to_the_goal_through_new_nodes():
     idx = {int(j): i for i, j in enumerate(r.run.node_id)}
     g_true = np.array([(np.linalg.inv(T_WN[idx[int(n)]]) @ np.r_[r.goal_W, 1.0])[:3] for n in r.node])
     assert np.abs(g_true - r.goal_N).max() < 0.01
-    m = metrics(r, settle_s=0.0)
-    for key, paper in PAPER_TABLE_II.items():
-        assert np.all(np.asarray(m["rms"][key]) < np.asarray(paper)), key
+    # the loop runs on the estimate: once the vehicle holds, its true offset from the goal is the
+    # estimate's offset from the truth (chained global position error), axis by axis
+    sel = r.run.t >= r.run.t[0] + 5.0
+    est = np.sqrt(np.mean(errors(r.run, r.truth)["global position"][sel] ** 2, axis=0))
+    hold = np.sqrt(np.mean((r.p_W - r.goal_W)[r.t >= 5.0] ** 2, axis=0))
+    assert np.all((0.7 * est < hold) & (hold < 1.4 * est)), (hold, est)
