@@ -173,3 +173,222 @@ def test_propagation_steps_are_bounded_whatever_the_span(monkeypatch):
     monkeypatch.setattr(dynamics, "propagate_step", lambda *a: steps.append(a[-2]) or step(*a))
     dynamics.propagate(x.copy(), np.eye(n) * 1e-4, 0.0, 1e9, 0.0, u, 1e9, u, p)
     assert len(steps) == dynamics.MAX_STEPS and abs(sum(steps) - 1e9) < 1e-3
+
+
+# ============================================================================ through the front end
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    """8 s of the `manual` flight at 160 x 120 (enough for the real VO)."""
+    from tools.sim.simulate import simulate
+
+    d = tmp_path_factory.mktemp("bad") / "rec"
+    simulate("manual", d, duration_s=8.0, seed=4, width=160, height=120, progress=False)
+    return d
+
+
+def replay(rec, edit=None):
+    from tools.replay import RunConfig, run_recording
+
+    out, _, _ = run_recording(rec, RunConfig(), vo="real", progress=False, edit_messages=edit)
+    return out
+
+
+def test_future_imu_stamp_and_future_frame_through_the_front_end(rec):
+    """The probes on a rendered flight through the real VO (`relnav run`'s path): one IMU sample
+    10^6 s ahead is dropped (the run equals the run without it), and one image 100 s ahead is
+    dropped as well instead of becoming a keyframe the filter never reaches."""
+    from shared.messages import RgbdFrame
+
+    def nth(kind, n, change):
+        def edit(stream):
+            k = 0
+            for m in stream:
+                if isinstance(m, kind):
+                    k += 1
+                    if k == n:
+                        m = change(m)
+                        if m is None:
+                            continue
+                yield m
+        return edit
+
+    ahead = replay(rec, nth(ImuSample, 300, lambda m: shifted(m, 1e6)))
+    without = replay(rec, nth(ImuSample, 300, lambda m: None))
+    assert ahead.counts["filter.imu_time_outlier"] == 1 and "filter.imu_time_not_increasing" not in ahead.counts
+    assert np.array_equal(ahead.t, without.t) and np.array_equal(ahead.x, without.x)
+    assert np.array_equal(ahead.P, without.P) and len(ahead.edges) == len(without.edges) >= 5
+
+    late_frame = nth(RgbdFrame, 40, lambda m: msgspec.structs.replace(m, t=m.t + 100.0))
+    drop_frame = nth(RgbdFrame, 40, lambda m: None)
+    a, b = replay(rec, late_frame), replay(rec, drop_frame)
+    assert a.counts["frame_time_bad"] == 1 and a.vo_stats["failures"] == {"frame_time_bad": 1}
+    assert a.vo_stats["accepted"] == b.vo_stats["accepted"] >= 0.8 * (a.vo_stats["frames"] - 1)
+    assert np.array_equal(a.x, b.x)
+
+
+# ============================================================================ every command
+def relnav(*argv, timeout=120, env=None):
+    """`relnav ARGS` in a child process (hangs are caught by the timeout)."""
+    import os
+
+    return subprocess.run([PY, "-m", "tools.cli", *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT), **(env or {})))
+
+
+def one_line_error(err: str, rc: int, expected_rc: int = 2) -> str:
+    lines = [x for x in err.strip().splitlines() if x.strip()]
+    assert rc == expected_rc, (rc, err)
+    assert "Traceback" not in err, err
+    assert lines, "no message"
+    return lines[-1]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, rec):
+    """Bad files of every kind, next to a good recording."""
+    d = tmp_path_factory.mktemp("files")
+    (d / "file.txt").write_text("not a folder\n")
+    (d / "bad.g2o").write_text("VERTEX_SE3:QUAT 0 1 2\n")
+    (d / "bad.toml").write_text("[camera]\nwidth = 160\n")
+    (d / "nonempty").mkdir()
+    (d / "nonempty" / "keep.txt").write_text("precious")
+    nofx = d / "nofx"
+    nofx.mkdir()
+    for f in rec.iterdir():
+        (nofx / f.name).symlink_to(f)
+    (nofx / "vehicle.toml").unlink()
+    (nofx / "vehicle.toml").write_text("".join(line for line in (rec / "vehicle.toml").read_text().splitlines(True)
+                                               if not line.startswith(("fx", "fy"))))
+    m = d / "map"
+    m.mkdir()
+    for f in (ROOT / "tests" / "data" / "relnav_map").iterdir():
+        (m / f.name).write_bytes(f.read_bytes())
+    meta = json.loads((m / "metadata.json").read_text())
+    for e in meta["edges"]:
+        e.pop("kind")
+    (m / "metadata.json").write_text(json.dumps(meta))
+    (d / "empty").mkdir()
+    return d
+
+
+# (command line with {rec} / {d} placeholders, expected text in the one line on stderr)
+CASES = [
+    ("simulate --out /proc/relnav-x --duration 1 --quiet", "cannot write there"),
+    ("simulate --out {d}/s1 --duration 1e9 --quiet", "--duration must be in (0, 3600] s"),
+    ("simulate --out {d}/s2 --duration nan --quiet", "--duration nan: must be a finite number"),
+    ("simulate --out {d}/s3 --threads -3 --quiet", "--threads must be >= 0"),
+    ("simulate --out {d}/nonempty --duration 1 --quiet", "not empty"),
+    ("simulate --out {d}/s4 --scenario {d}/bad.toml --quiet", "unknown field `camera`"),
+    ("run {d}/nope --out {d}/r1 --quiet", "no such recording directory"),
+    ("run {rec} --out /proc/relnav-x --quiet", "cannot write there"),
+    ("run {rec} --out {d}/nonempty --quiet", "not empty; nothing was written (give a new directory, or --force"),
+    ("run {rec} --out {d}/file.txt --quiet", "exists and is not a directory"),
+    ("run {rec} --out {d}/r2 --seed -1 --quiet", "--seed must be >= 0"),
+    ("run {rec} --out {d}/r3 --config {d}/nope.toml --quiet", "--config {d}/nope.toml: no such file"),
+    ("run {d}/nofx --out {d}/r4 --quiet", "missing required keys camera.fx, camera.fy"),
+    ("consistency --out {d}/c1 --seeds 0 --quiet", "--seeds must be in [1, 10000]"),
+    ("consistency --out {d}/c2 --duration -2 --quiet", "--duration must be in (0, 3600] s"),
+    ("consistency --out {d}/nonempty --seeds 1 --quiet", "not empty"),
+    ("optimize {d}/nope.g2o", "no such file"),
+    ("optimize {d}/bad.g2o", "bad.g2o:1: VERTEX_SE3:QUAT needs 8 values"),
+    ("optimize {d}/bad.g2o --max-iterations 0", "--max-iterations 0: must be in [1, 100000]"),
+    ("frontend {d}/nope", "no such recording directory"),
+    ("frontend {rec} --rate -1", "--rate -1.0: must be in [0.0, 1000.0]"),
+    ("frontend {rec} --rate inf", "--rate inf: must be a finite number"),
+    ("frontend {rec} --state-every 0", "--state-every 0: must be in [1, inf]"),
+    ("frontend {rec} --connect garbage", "a zenoh endpoint looks like tcp/127.0.0.1:7447"),
+    ("frontend {rec} --connect tcp/nohost.invalid:7447", "not an address or a known host name"),
+    ("backend --map {d}/bm --listen tcp/127.0.0.1:99999", "port 99999: a TCP port is a number in [0, 65535]"),
+    ("backend --map {d}/bm --listen tcp/999.0.0.1:7447", "not an address or a known host name"),
+    ("backend --map {d}/file.txt --listen tcp/127.0.0.1:0", "exists and is not a directory"),
+    ("backend --map /proc/relnav-x --listen tcp/127.0.0.1:0", "cannot write in /proc"),
+    ("backend --map {d}/bm --config {d}/nope.toml", "no such file"),
+    ("euroc-drag {d}/nope", "no such folder"),
+    ("euroc-drag {d}/empty", "no imu0.csv or groundtruth-200hz.tum"),
+    ("euroc-mekf {d}/empty", "no imu0.csv or groundtruth-200hz.tum"),
+    ("euroc-mekf {d}/empty --duration 1", "--duration must be at least 5 s"),
+    ("euroc-mekf {d}/empty --seed -1", "--seed must be >= 0"),
+    ("view", "give a PATH to show, or --connect ENDPOINT"),
+    ("view {d}/nope", "no such file or folder"),
+    ("view {d}/map", "corrupt map metadata: an entry has no 'kind'"),
+    ("view {d}/bad.g2o", "VERTEX_SE3:QUAT needs 8 values"),
+    ("view --connect garbage", "a zenoh endpoint looks like tcp/127.0.0.1:7447"),
+    ("view {d}/map --port 99999", "--port 99999: a TCP port is a number in [1, 65535]"),
+    ("view {d}/map --port -1", "--port -1: a TCP port is a number in [1, 65535]"),
+    ("view {d}/map --host 999.0.0.1", "--host 999.0.0.1: not an address or a known host name"),
+    ("view {d}/map --host 192.0.2.1", "--host 192.0.2.1: cannot listen on that address"),
+    ("fly --duration 0", "--duration must be in (0, 3600] s"),
+    ("fly --duration 1 --width 8", "--width must be in [16, 4096]"),
+    ("fly --duration 1 --seed -1", "--seed must be >= 0"),
+    ("fly --duration 1 --out {d}/file.txt", "exists and is not a directory"),
+]
+
+
+@pytest.mark.parametrize("cmd, expected", CASES, ids=[c for c, _ in CASES])
+def test_every_bad_argument_is_one_line_and_exit_code_2(files, rec, cmd, expected, capsys):
+    """In this process (`tools.cli.main`, what the `relnav` script calls); the hang-prone viewer
+    cases also run as child processes below."""
+    import shlex
+
+    from tools.cli import main
+
+    argv = [a.format(rec=rec, d=files) for a in shlex.split(cmd)]
+    rc = main(argv)
+    line = one_line_error(capsys.readouterr().err, rc)
+    assert line.startswith(f"relnav {argv[0]}: ") and expected.format(d=files) in line, line
+    assert (files / "nonempty" / "keep.txt").read_text() == "precious"
+    assert sorted(p.name for p in (files / "nonempty").iterdir()) == ["keep.txt"]
+
+
+def test_unexpected_error_is_one_line_unless_debugging(monkeypatch, capsys):
+    """The last resort: an unexpected exception is one line and exit code 1; --debug or
+    RELNAV_DEBUG=1 shows the traceback."""
+    import tools.optimize
+    from tools.cli import main
+
+    def boom(args):
+        raise RuntimeError("something nobody expected\nsecond line")
+
+    monkeypatch.setattr(tools.optimize, "main", boom)
+    assert main(["optimize", "x.g2o"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["relnav optimize: unexpected error: RuntimeError: something nobody expected "
+                   "(run with --debug or RELNAV_DEBUG=1 for the traceback)"]
+    with pytest.raises(RuntimeError):
+        main(["optimize", "x.g2o", "--debug"])
+    monkeypatch.setenv("RELNAV_DEBUG", "1")
+    with pytest.raises(RuntimeError):
+        main(["optimize", "x.g2o"])
+
+
+def test_run_out_is_never_a_mix_of_two_runs(rec, tmp_path, capsys):
+    """`relnav run --out` over an earlier run: refused (untouched) without --force; with --force the
+    folder is the new run's alone (no metrics.json and figures of the old one beside a run without
+    truth)."""
+    import shutil
+
+    from tools.cli import main
+
+    out = tmp_path / "out"
+    assert main(["run", str(rec), "--out", str(out), "--vo", "synthetic", "--quiet"]) == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    assert "metrics.json" in before and any(n.startswith("fig") for n in before)
+    bare = tmp_path / "bare"
+    shutil.copytree(rec, bare)
+    (bare / "truth.csv").unlink()
+    capsys.readouterr()
+    rc = main(["run", str(bare), "--out", str(out), "--no-backend", "--quiet"])
+    assert "not empty" in one_line_error(capsys.readouterr().err, rc)
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    assert main(["run", str(bare), "--out", str(out), "--no-backend", "--quiet", "--force"]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["config.toml", "edges.csv", "global.tum", "report.md", "states.npz"], names
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no staging left
+
+
+@pytest.mark.parametrize("argv", [["--port", "99999"], ["--host", "999.0.0.1"], ["--port", "70000", "--host", "0.0.0.0"]])
+def test_viewer_never_hangs_on_a_bad_port_or_host(files, argv):
+    """On main: an OverflowError traceback in a thread and no exit (port), silence and no exit (host)."""
+    r = relnav("view", files / "map", *argv, timeout=60)
+    line = one_line_error(r.stderr, r.returncode)
+    assert line.startswith("relnav view: error: --")

@@ -34,3 +34,56 @@ def test_each_command_has_help(name):
 def test_unknown_command_is_an_error():
     r = relnav("fly-to-the-moon")
     assert r.returncode == 2 and "invalid choice" in r.stderr
+
+
+@pytest.mark.parametrize("ep, listen, ok", [
+    ("tcp/127.0.0.1:7447", False, True),
+    ("tcp/localhost:7447", False, True),
+    ("tcp/[::1]:7447", False, True),
+    ("tcp/127.0.0.1:0", True, True),
+    ("unixsock-stream//tmp/relnav.sock", False, True),
+    ("garbage", False, False),
+    ("tcp/127.0.0.1", False, False),
+    ("tcp/127.0.0.1:port", False, False),
+    ("tcp/127.0.0.1:0", False, False),
+    ("tcp/127.0.0.1:65536", False, False),
+    ("tcp/999.0.0.1:7447", False, False),
+    ("tcp/192.0.2.1:7447", True, False),  # TEST-NET-1: not an address of this machine
+])
+def test_endpoint_checks(ep, listen, ok):
+    from tools.cli import ArgumentError, check_endpoint
+
+    if ok:
+        check_endpoint(ep, "--connect", listen=listen)
+    else:
+        with pytest.raises(ArgumentError, match=r"^--connect '"):
+            check_endpoint(ep, "--connect", listen=listen)
+
+
+def test_listen_endpoint_in_use_is_named(free_port):
+    import socket
+
+    from tools.cli import ArgumentError, check_endpoint
+
+    port = free_port()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+        s.listen()
+        with pytest.raises(ArgumentError, match="Address already in use"):
+            check_endpoint(f"tcp/127.0.0.1:{port}", "--listen", listen=True)
+
+
+def test_port_and_host_checks():
+    from tools.cli import ArgumentError, check_host, check_port
+
+    check_port(1)
+    check_port(65535)
+    for bad in (0, -1, 65536, 99999):
+        with pytest.raises(ArgumentError, match=f"--port {bad}: a TCP port"):
+            check_port(bad)
+    check_host("127.0.0.1")
+    check_host("localhost")
+    with pytest.raises(ArgumentError, match="not an address"):
+        check_host("999.0.0.1")
+    with pytest.raises(ArgumentError, match="cannot listen"):
+        check_host("192.0.2.1")

@@ -116,3 +116,34 @@ def test_live_map_update_to_view():
     v = map_view_from_update(u)
     assert np.allclose(v.node_p_W[1], [1, 0, -1]) and np.allclose(v.node_yaw, [0, 0.5, 1.0])
     assert v.edges.tolist() == [[0, 1], [1, 2]] and v.loops.tolist() == [[2, 0]]
+
+
+def test_bad_maps_and_arguments_are_one_line_errors(tmp_path, capsys):
+    """A saved map whose metadata edges lack `kind`, a bad port or host, a bad endpoint: the
+    viewer says what is wrong and exits with code 2 before serving anything."""
+    import argparse
+    import json
+    import shutil
+
+    from tools import viewer
+
+    src = __import__("conftest").DATA / "relnav_map"
+    m = tmp_path / "map"
+    shutil.copytree(src, m)
+    meta = json.loads((m / "metadata.json").read_text())
+    del meta["edges"][3]["kind"]
+    (m / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"metadata.json: corrupt map metadata: an entry has no 'kind'"):
+        load_map_view(m)
+
+    def run(**kw):
+        a = dict(path=str(m), host="127.0.0.1", port=8080, connect=None)
+        a.update(kw)
+        rc = viewer.main(argparse.Namespace(**a))
+        return rc, capsys.readouterr().err.strip()
+
+    for kw, msg in ((dict(path=str(m)), "no 'kind'"), (dict(port=99999), "--port 99999"),
+                    (dict(host="999.0.0.1"), "--host 999.0.0.1"), (dict(connect="garbage"), "--connect 'garbage'"),
+                    (dict(path=None), "give a PATH")):
+        rc, err = run(**kw)
+        assert rc == 2 and err.startswith("relnav view: error: ") and msg in err and "\n" not in err, (kw, err)
