@@ -37,7 +37,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"relnav: reusing the finished run in {run_dir}", file=sys.stderr)
         print(f"report: {(run_dir / 'report.md').resolve()}")
         return 0
-    return relnav(["run", str(sim_dir), "--out", str(run_dir), "--seed", str(args.seed)])
+    force = ["--force"] if run_dir.exists() else []  # an unfinished run (no report.md) is replaced
+    return relnav(["run", str(sim_dir), "--out", str(run_dir), "--seed", str(args.seed), *force])
 
 
 if __name__ == "__main__":
