@@ -95,6 +95,9 @@ def check_endpoint(ep: str, option: str, listen: bool = False) -> None:
         for family, _, _, _, a in _resolve(host, option):
             try:
                 with socket.socket(family, socket.SOCK_STREAM) as s:
+                    # as servers bind (zenoh too): a port whose old connections linger in TIME_WAIT
+                    # is free; one another process listens on is not
+                    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                     s.bind((a[0], int(port)))
                 return
             except OSError as e:
