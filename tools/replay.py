@@ -209,7 +209,7 @@ def replay_frontend(messages, vehicle: VehicleConfig, cfg: FrontendConfig, *, T_
             n_frames += 1
         take(fe.handle(msg))
         if progress is not None and isinstance(msg, ImuSample):
-            progress(msg.t)
+            progress(fe.mekf.t)  # the filter's clock (an outlier stamp is not progress)
     take(fe.finish())
     counts = fe.all_counts()
     return collect_output(recorder.arrays(), fe.mekf, edges, T_WN0, counts, cfg, "real",
@@ -242,7 +242,7 @@ def replay_filter(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_even
         if isinstance(msg, ImuSample):
             f.on_imu(msg)
             if progress is not None:
-                progress(t)
+                progress(f.t)
         elif isinstance(msg, SonarSample):
             f.on_sonar(msg)
     f.flush()
