@@ -498,7 +498,7 @@ def main(args: argparse.Namespace) -> int:
     from tools.outputs import OutputError, check_out_dir, staged_out_dir
 
     def error(msg) -> int:
-        print(f"relnav fly: {msg}", file=sys.stderr)
+        print(f"relnav fly: error: {msg}", file=sys.stderr)
         return 2
 
     if not 0 < args.duration <= 3600:
