@@ -171,7 +171,8 @@ def test_propagation_steps_are_bounded_whatever_the_span(monkeypatch):
     steps = []
     step = dynamics.propagate_step
     monkeypatch.setattr(dynamics, "propagate_step", lambda *a: steps.append(a[-2]) or step(*a))
-    dynamics.propagate(x.copy(), np.eye(n) * 1e-4, 0.0, 1e9, 0.0, u, 1e9, u, p)
+    with np.errstate(over="ignore", invalid="ignore"):  # 10^5 s steps: the numbers overflow, the loop ends
+        dynamics.propagate(x.copy(), np.eye(n) * 1e-4, 0.0, 1e9, 0.0, u, 1e9, u, p)
     assert len(steps) == dynamics.MAX_STEPS and abs(sum(steps) - 1e9) < 1e-3
 
 
