@@ -22,7 +22,8 @@ import numpy as np
 
 __all__ = [
     "MessageError", "ImuSample", "SonarSample", "RgbdFrame", "FilterState", "Edge", "Keyframe",
-    "LoopClosure", "Goal", "Ack", "MapUpdate", "Message", "encode", "decode", "decode_as",
+    "LoopClosure", "Goal", "Ack", "MapUpdate", "CameraInfo", "BodyRateCommand", "GoalReached", "VehicleStatus",
+    "Message", "encode", "decode", "decode_as",
 ]
 
 F3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
@@ -284,7 +285,80 @@ class MapUpdate(_Msg):
             raise ValueError("an edge refers to a node that is not in the map")
 
 
-Message = Union[ImuSample, SonarSample, RgbdFrame, FilterState, Edge, Keyframe, LoopClosure, Goal, Ack, MapUpdate]
+class CameraInfo(_Msg):
+    """What a camera driver says about its images (published about once a second, like ROS's
+    ``camera_info``): pinhole intrinsics (px) of ``width`` x ``height`` images and the mounting
+    ``T_BC`` (4x4 row-major, C = OpenCV optical in B = FRD, m)."""
+
+    t: float
+    width: Annotated[int, msgspec.Meta(ge=1)]
+    height: Annotated[int, msgspec.Meta(ge=1)]
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    T_BC: F16
+    rate_hz: float = 0.0  # frame rate (0 = unknown)
+
+    def __post_init__(self) -> None:
+        for name in ("t", "fx", "fy", "cx", "cy", "rate_hz"):
+            _finite(name, getattr(self, name))
+        _finite("T_BC", self.T_BC)
+        if not (self.fx > 0 and self.fy > 0):
+            raise ValueError("fx and fy must be positive")
+
+
+class BodyRateCommand(_Msg):
+    """A flight-controller set point: body rates ``omega_B`` (rad/s, FRD) and collective specific
+    thrust ``thrust`` (m/s^2 along body -z; ``g`` at hover), as ``frontend.controller.Controller``
+    produces. ``t``: the time (s, sensor clock) of the state estimate it was computed from;
+    ``seq`` grows by one per command."""
+
+    t: float
+    omega_B: F3
+    thrust: Annotated[float, msgspec.Meta(ge=0.0)]
+    seq: int = 0
+
+    def __post_init__(self) -> None:
+        _finite("t", self.t)
+        _finite("omega_B", self.omega_B)
+        _finite("thrust", self.thrust)
+
+
+class GoalReached(_Msg):
+    """The vehicle has reached goal ``goal_id``: at time ``t`` (s) its estimated position
+    ``position`` (m, in node ``node``'s frame) was ``distance`` m from the goal, and it was slow."""
+
+    goal_id: int
+    t: float
+    node: NodeId
+    position: F3
+    distance: Annotated[float, msgspec.Meta(ge=0.0)]
+
+    def __post_init__(self) -> None:
+        _finite("t", self.t)
+        _finite("position", self.position)
+        _finite("distance", self.distance)
+
+
+class VehicleStatus(_Msg):
+    """What the (simulated) vehicle's flight controller reports, about twice a second: its mode
+    (``waiting`` for the first command, ``offboard`` following commands, ``failsafe`` braking and
+    holding height after commands stopped, ``landing``, ``landed``), the age (s) of the last
+    command, and the collisions counted so far (the simulator checks them against the true room)."""
+
+    t: float
+    mode: Literal["waiting", "offboard", "failsafe", "landing", "landed"]
+    command_age_s: float
+    collisions: Annotated[int, msgspec.Meta(ge=0)] = 0
+    commands: Annotated[int, msgspec.Meta(ge=0)] = 0
+
+    def __post_init__(self) -> None:
+        _finite("t", self.t)
+
+
+Message = Union[ImuSample, SonarSample, RgbdFrame, FilterState, Edge, Keyframe, LoopClosure, Goal, Ack, MapUpdate,
+                CameraInfo, BodyRateCommand, GoalReached, VehicleStatus]
 
 def _enc_hook(obj):
     # Structs built from numpy values (``list(arr)``, ``float(np.float64)`` forgotten) still encode.
