@@ -1,14 +1,23 @@
-"""The front-end process: ``relnav frontend INPUT [--connect ENDPOINT] [--rate R]``.
+"""The front-end process: ``relnav frontend INPUT [--connect ENDPOINT] [--rate R]`` or, on a live
+vehicle, ``relnav frontend --live --vehicle FILE --connect VEHICLE --connect BACKEND``.
 
-Plays a recording (a bag written by ``relnav simulate`` or any bag with the same message types
-and a ``vehicle.toml``) through a :class:`frontend.frontend.FrontEnd` as a sensor driver would
-deliver it -- at real time by default (``--rate 1``), faster with ``--rate 4``, or as fast as
-possible with ``--rate 0`` (then the VO runs inline and the run is deterministic) -- and speaks
-to the back end over zenoh:
+Takes its sensors from one :class:`frontend.sources.SensorSource`: a recording (a bag written by
+``relnav simulate`` or any bag with the same message types and a ``vehicle.toml``) played as a
+sensor driver would deliver it -- at real time by default (``--rate 1``), faster with
+``--rate 4``, or as fast as possible with ``--rate 0`` (then the VO runs inline and the run is
+deterministic) -- or, with ``--live``, a vehicle's sensor topics over zenoh
+(:class:`frontend.sources.ZenohSource`). It runs them through a :class:`frontend.frontend.FrontEnd`
+and speaks to the back end (and the onboard autopilot) over zenoh:
 
 - out: ``frontend/state`` (every ``--state-every`` IMU samples), ``frontend/edge`` and
-  ``frontend/keyframe`` (kept and re-sent until the back end acknowledges them);
+  ``frontend/keyframe`` (kept and re-sent until the back end acknowledges them),
+  ``frontend/goal`` (the goals it holds, in its current node, whenever they change and every
+  second);
 - in: ``backend/ack``, ``backend/goal`` (goals in current-node coordinates).
+
+``--record FILE`` saves what the filter produced (every state, the nodes and edges) as an npz at
+the end (``tools.demo`` turns it into ``states.npz``). In live mode SIGINT / SIGTERM end the
+stream cleanly (the last edges still go out and are waited for).
 
 The front end never needs the back end to fly: if it is not there, or dies, edges wait in the
 re-send queue and go out when it comes back; the process says so on stderr.
@@ -25,22 +34,63 @@ from pathlib import Path
 from shared.messages import Ack, Edge, FilterState, Goal, Keyframe
 from shared.transport import Bus, ReliableSender, TransportConfig
 
-__all__ = ["play_recording", "add_arguments", "main"]
+__all__ = ["play_recording", "run_frontend", "write_record", "add_arguments", "main"]
 
 log = logging.getLogger("relnav.frontend")
 
 
 def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float = 1.0, state_every: int = 10,
-                 linger_s: float = 10.0, config_path: Path | None = None, echo=print) -> dict:
+                 linger_s: float = 10.0, config_path: Path | None = None, echo=print,
+                 record_path: Path | None = None) -> dict:
     """Play ``input_dir`` through the front end on the bus; returns a summary dict."""
-    from shared.bag import read_bag, read_vehicle
+    from shared.bag import read_vehicle
+    from frontend.sources import BagSource
+
+    vehicle = read_vehicle(input_dir)
+    return run_frontend(vehicle, lambda bus: BagSource(input_dir, vehicle, rate=rate), transport,
+                        threaded=rate > 0, state_every=state_every, linger_s=linger_s, config_path=config_path,
+                        echo=echo, record_path=record_path)
+
+
+def write_record(path: Path, record, edges: list, cfg) -> None:
+    """``--record`` npz: the filter's outputs (:class:`frontend.mekf.recorder.FilterRecord`: ``t``,
+    ``node``, ``x``, ``P`` with all the filter's states, ``node_id``, ``node_t``, ``node_roll``,
+    ``node_pitch``), the edges (``edge_from``, ``edge_to``, ``edge_t``, ``edge_xyz``, ``edge_yaw``,
+    ``edge_cov`` (E, 4, 4)) and the configuration (``config_toml``). Written to a temporary name
+    and renamed."""
+    import numpy as np
+
+    from shared.config import dumps
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez(tmp, t=record.t, node=record.node, x=record.x, P=record.P, node_id=record.node_id,
+             node_t=record.node_t, node_roll=np.array([n.roll for n in record.nodes]),
+             node_pitch=np.array([n.pitch for n in record.nodes]),
+             edge_from=np.array([e.from_node for e in edges], np.int64), edge_to=np.array([e.to_node for e in edges], np.int64),
+             edge_t=np.array([e.t for e in edges]), edge_xyz=np.array([e.translation for e in edges]).reshape(-1, 3),
+             edge_yaw=np.array([e.yaw for e in edges]), edge_cov=np.array([e.matrix() for e in edges]).reshape(-1, 4, 4),
+             config_toml=np.array(dumps(cfg)))
+    tmp.replace(path)
+
+
+def run_frontend(vehicle, open_source, transport: TransportConfig, *, threaded: bool = True, state_every: int = 10,
+                 linger_s: float = 10.0, config_path: Path | None = None, echo=print, record_path: Path | None = None,
+                 on_source=None) -> dict:
+    """The front end on the bus over the sensor source ``open_source(bus)`` (a
+    :class:`frontend.sources.SensorSource`); returns a summary dict. ``on_source(source)`` is
+    called once it is open (signal handlers close it). ``record_path``: see :func:`write_record`."""
     from shared.config import load
     from frontend.config import FrontendConfig
     from frontend.frontend import FrontEnd
+    from frontend.mekf.recorder import FilterRecorder
 
-    vehicle = read_vehicle(input_dir)
     cfg = load(config_path, FrontendConfig) if config_path else FrontendConfig()
-    fe = FrontEnd(vehicle, cfg, threaded=rate > 0, state_every=1)
+    recorder = FilterRecorder() if record_path is not None else None
+    fe = FrontEnd(vehicle, cfg, threaded=threaded, state_every=1, recorder=recorder)
+    all_edges: list[Edge] = []
+    cpu0, wall0 = time.process_time(), time.monotonic()
     goals_in: queue.Queue = queue.Queue()
     summary = {"edges": 0, "keyframes": 0, "states": 0, "goals": 0, "backend_seen": False}
     with Bus(transport, name="frontend") as bus:
@@ -53,8 +103,6 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
             echo(f"relnav frontend: back end {'connected' if alive else 'gone (edges are kept until it returns)'}")
 
         bus.watch_peer("backend", on_backend)
-        t_wall0 = time.monotonic()
-        t_data0 = None
         next_resend = time.monotonic()
         imu_n = 0
 
@@ -69,19 +117,19 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
                 elif isinstance(o, Edge):
                     sender.send("frontend/edge", o)
                     summary["edges"] += 1
+                    all_edges.append(o)
                 elif isinstance(o, Keyframe):
                     sender.send("frontend/keyframe", o)
                     summary["keyframes"] += 1
 
-        reader = read_bag(input_dir, vehicle)
+        reader = open_source(bus)
+        if on_source is not None:
+            on_source(reader)
+        goals_sent = (None, None)  # (node, goals) last published on frontend/goal
+        next_goals = time.monotonic()
         for msg in reader:
-            if t_data0 is None:
-                t_data0 = msg.t
-            if rate > 0:
-                wait = (msg.t - t_data0) / rate - (time.monotonic() - t_wall0)
-                if wait > 0:
-                    time.sleep(wait)
-            publish(fe.handle(msg))
+            if msg is not None:
+                publish(fe.handle(msg))
             while not goals_in.empty():
                 g = goals_in.get_nowait()
                 fe.handle(g)
@@ -89,6 +137,12 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
             if time.monotonic() >= next_resend:
                 sender.resend_due()
                 next_resend = time.monotonic() + 0.25
+            held = fe.goals()
+            if held and ((fe.node, sorted(held)) != goals_sent or time.monotonic() >= next_goals):
+                for gid, (p, yaw) in sorted(held.items()):  # for the onboard autopilot
+                    bus.publish("frontend/goal", Goal(goal_id=gid, frame="node", node=fe.node,
+                                                      position=[float(v) for v in p], yaw=float(yaw)))
+                goals_sent, next_goals = (fe.node, sorted(held)), time.monotonic() + 1.0
         publish(fe.finish())
         # Give the back end time to acknowledge the last edges (and re-send what it missed).
         end = time.monotonic() + linger_s
@@ -103,12 +157,25 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
         summary["counts"] = fe.all_counts()
         summary["goals_held"] = {k: (p.tolist(), y) for k, (p, y) in fe.goals().items()}
         summary["final_node"] = fe.node
-        summary["reader"] = reader.stats.summary() if hasattr(reader, "stats") else ""
+        summary["reader"] = reader.stats()
+        summary["dropped_frames"] = int(fe.counts.get("vo_busy_dropped", 0))
+        summary["cpu_s"], summary["wall_s"] = round(time.process_time() - cpu0, 2), round(time.monotonic() - wall0, 2)
+    if record_path is not None and len(recorder):
+        write_record(record_path, recorder.arrays(), all_edges, cfg)
+        summary["record"] = str(record_path)
     return summary
 
 
 def add_arguments(p) -> None:
-    p.add_argument("input", type=Path, help="recording folder (ROS 2 bag + vehicle.toml)")
+    p.add_argument("input", type=Path, nargs="?", default=None,
+                   help="recording folder (ROS 2 bag + vehicle.toml); not with --live")
+    p.add_argument("--live", action="store_true",
+                   help="take the sensors of a live vehicle over zenoh (vehicle/imu, vehicle/sonar, vehicle/rgbd, "
+                        "vehicle/camera_info; reach it with --connect) instead of a recording")
+    p.add_argument("--vehicle", type=Path, default=None,
+                   help="with --live: the vehicle's vehicle.toml (sensor rates, noise, camera)")
+    p.add_argument("--record", type=Path, default=None,
+                   help="save the filter's states, nodes and edges to this .npz at the end")
     p.add_argument("--connect", action="append", default=None,
                    help="zenoh endpoint of the back end (default tcp/127.0.0.1:7447); repeatable")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on; repeatable")
@@ -123,18 +190,51 @@ def main(args) -> int:
     import json
 
     logging.basicConfig(level=logging.WARNING, format="relnav frontend: %(message)s")
+    if args.live == (args.input is not None):
+        print("relnav frontend: give a recording folder INPUT, or --live (with --vehicle) for a live vehicle",
+              file=sys.stderr)
+        return 2
+    if args.live and args.vehicle is None:
+        print("relnav frontend: --live needs --vehicle FILE (the vehicle's vehicle.toml)", file=sys.stderr)
+        return 2
     try:
         cfg = TransportConfig(listen=args.listen, connect=args.connect or ["tcp/127.0.0.1:7447"])
-        s = play_recording(args.input, cfg, rate=args.rate, state_every=max(1, args.state_every),
-                         linger_s=args.linger, config_path=args.config,
-                         echo=lambda m: print(m, file=sys.stderr, flush=True))
+        echo = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+        if args.live:
+            s = _run_live(args, cfg, echo)
+        else:
+            s = play_recording(args.input, cfg, rate=args.rate, state_every=max(1, args.state_every),
+                               linger_s=args.linger, config_path=args.config, echo=echo, record_path=args.record)
     except (ValueError, OSError, RuntimeError) as e:
         print(f"relnav frontend: {e}", file=sys.stderr)
         return 2
     print(json.dumps({k: s[k] for k in ("edges", "keyframes", "states", "goals", "unacknowledged", "resent",
-                                         "final_node", "goals_held", "counts")}, default=str), flush=True)
+                                         "final_node", "goals_held", "counts", "dropped_frames", "reader", "cpu_s", "wall_s")
+                      if k in s}, default=str), flush=True)
     if s["unacknowledged"]:
         print(f"relnav frontend: {s['unacknowledged']} edges/keyframes were never acknowledged "
               f"(is the back end running on {cfg.connect}?)", file=sys.stderr)
         return 3
     return 0
+
+
+def _run_live(args, transport: TransportConfig, echo) -> dict:
+    """``--live``: the vehicle's sensor topics through the front end until SIGINT / SIGTERM."""
+    import signal
+
+    from shared.config import VehicleConfig, load
+    from frontend.sources import ZenohSource
+
+    vehicle = load(args.vehicle, VehicleConfig)
+    sources = []
+
+    def stop(*_):
+        for src in sources:
+            src.close()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, stop)
+    echo(f"relnav frontend: live, sensors from {', '.join(transport.connect)}")
+    return run_frontend(vehicle, lambda bus: ZenohSource(bus, vehicle), transport, threaded=True,
+                        state_every=max(1, args.state_every), linger_s=args.linger, config_path=args.config,
+                        echo=echo, record_path=args.record, on_source=sources.append)

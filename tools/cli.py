@@ -20,6 +20,9 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("euroc-mekf", "tools.euroc_mekf", "run the relative MEKF on the EuRoC V1_01 IMU (sonar, VO synthesised from mocap), drag vs no drag"),
     ("view", "tools.viewer", "serve a map or run in the browser (viser) and send operator goals"),
     ("fly", "tools.closed_loop", "closed-loop simulated flight: the controller flies on the front end's estimates (paper Table II)"),
+    ("vehicle", "tools.sim.live", "the simulator as a live vehicle: real-time physics, sensors over zenoh, commands in, truth out"),
+    ("autopilot", "frontend.planning.process", "the onboard autopilot: obstacle map, path planner and controller on the front end's estimates"),
+    ("demo", "tools.demo", "the paper's waypoint flight live: back end, vehicle, front end, autopilot and viewer as processes, operator goals, report"),
 ]
 
 

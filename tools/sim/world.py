@@ -286,6 +286,41 @@ class World:
         out = [np.stack([np.min(np.concatenate(c), 0), np.max(np.concatenate(c), 0)]) for c in groups.values()]
         return np.array(out).reshape(-1, 2, 3)
 
+    @functools.cached_property
+    def object_names(self) -> list[str]:
+        """The surface group of each of :attr:`object_boxes` (``"box:table"``, ``"decor:..."``)."""
+        shell = set(self.shell_ids.ravel().tolist())
+        names: dict[str, None] = {}
+        for i, s in enumerate(self.surfaces):
+            if i not in shell:
+                names.setdefault(s.group, None)
+        return list(names)
+
+    def clearance(self, p_W, floor: bool = False) -> tuple[np.ndarray, list[str]]:
+        """Distance (m) from each point of ``p_W`` ((N, 3) or (3,), W NED) to the nearest solid
+        thing of the room, and its name: the walls (``"wall-north"`` ...), the ceiling, every object
+        (:attr:`object_boxes`: furniture and wall decorations, ``"box:NAME"`` / ``"decor:..."``) and,
+        with ``floor=True``, the floor. Exact for the axis-aligned geometry: the Euclidean distance
+        to a box, 0 inside it; to the shell, the distance to the nearest wall plane (negative
+        outside the room). Returns ``(d (N,), names (N,))``."""
+        P = np.asarray(p_W, np.float64).reshape(-1, 3)
+        lo, hi = self.shell_bounds
+        shell = np.stack([P[:, 0] - lo[0], hi[0] - P[:, 0], P[:, 1] - lo[1], hi[1] - P[:, 1], P[:, 2] - lo[2],
+                          hi[2] - P[:, 2]], axis=1)  # south, north, west, east, ceiling, floor
+        shell_names = ["wall-south", "wall-north", "wall-west", "wall-east", "ceiling", "floor"]
+        if not floor:
+            shell = shell[:, :5]
+        B = self.object_boxes  # (G, 2, 3)
+        if len(B):
+            gap = np.maximum(np.maximum(B[None, :, 0, :] - P[:, None, :], 0.0), P[:, None, :] - B[None, :, 1, :])
+            d_obj = np.linalg.norm(gap, axis=2)  # (N, G)
+            D = np.concatenate([shell, d_obj], axis=1)
+        else:
+            D = shell
+        names = shell_names[:shell.shape[1]] + self.object_names
+        k = np.argmin(D, axis=1)
+        return D[np.arange(len(P)), k], [names[i] for i in k]
+
     def raycast(self, origins, directions, nthreads: int = 0):
         """First hits of rays ``origins + t * directions`` (both (N, 3) in W).
 
