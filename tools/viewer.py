@@ -11,8 +11,13 @@ trajectory (and truth when known), optional point clouds. PATH is
 The scene is drawn z-up in ENU (viser's convention); numbers shown to the operator are in W
 (north, east, down), like everything else in relnav. The "Send goal" button turns the entered
 position into a :class:`shared.messages.Goal` in global coordinates and hands it to ``on_goal``;
-with ``--connect`` it is published on ``operator/goal`` for the back end, which re-expresses it in
-current-node coordinates for the front end.
+with ``--connect`` (an :class:`OperatorLink`) it is published on ``operator/goal`` for the back end,
+which re-expresses it in current-node coordinates for the front end, and re-sent until the back
+end acknowledges it (a goal given while the back end restarts is not lost). Goal ids are the
+sending time in milliseconds (:func:`new_goal_id`), so they stay unique across viewer restarts
+and a newer goal has the larger id (the onboard autopilot flies to the newest). Reached goals
+(``autopilot/goal_reached``) are shown under the form; connect to the autopilot's endpoint too
+(``--connect`` is repeatable) to hear them.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from shared.datasets import read_tum
 from shared.geometry import R_ENU_NED, rot_z, se3
 from shared.messages import Goal
 
-__all__ = ["MapView", "load_map_view", "map_view_from_update", "Viewer"]
+__all__ = ["MapView", "load_map_view", "map_view_from_update", "Viewer", "OperatorLink", "new_goal_id"]
 
 
 @dataclass
@@ -180,6 +185,72 @@ def _enu(p_W: np.ndarray) -> np.ndarray:
     return (np.asarray(p_W, float).reshape(-1, 3) @ R_ENU_NED.T).astype(np.float32)
 
 
+_last_goal_id = [0]
+_goal_id_lock = threading.Lock()
+
+
+def new_goal_id() -> int:
+    """A goal id: the wall-clock time in milliseconds, strictly increasing within the process."""
+    import time
+
+    with _goal_id_lock:
+        _last_goal_id[0] = max(_last_goal_id[0] + 1, int(time.time() * 1000))
+        return _last_goal_id[0]
+
+
+class OperatorLink:
+    """The operator's side of the bus (the viewer's ``--connect``, the demo's scripted operator):
+    goals out on ``operator/goal``, kept and re-sent (:meth:`tick`) until the back end acknowledges
+    them (``backend/ack``); reached goals in (``autopilot/goal_reached``, :attr:`reached`)."""
+
+    def __init__(self, endpoints, name: str = "viewer"):
+        from shared.messages import Ack, GoalReached
+        from shared.transport import Bus, ReliableSender, TransportConfig
+
+        self.bus = Bus(TransportConfig(listen=[], connect=list(endpoints)), name=name)
+        self.sender = ReliableSender(self.bus.publish)
+        self.acked: set[int] = set()
+        self.reached: dict = {}  # goal id -> the first GoalReached
+        self._on_reached: list[Callable] = []
+        self._lock = threading.Lock()
+        self.bus.subscribe("backend/ack", self._ack, kind=Ack)
+        self.bus.subscribe("autopilot/goal_reached", self._reached, kind=GoalReached)
+
+    def _ack(self, a) -> None:
+        self.sender.on_ack(a)
+        if a.kind == "goal":
+            with self._lock:
+                self.acked.add(a.key)
+
+    def _reached(self, r) -> None:
+        with self._lock:
+            if r.goal_id in self.reached:
+                return
+            self.reached[r.goal_id] = r
+        for cb in self._on_reached:
+            cb(r)
+
+    def send_goal(self, goal: Goal) -> None:
+        self.sender.send("operator/goal", goal)
+
+    def on_reached(self, cb: Callable) -> None:
+        self._on_reached.append(cb)
+
+    def tick(self) -> None:
+        """Re-send the goals the back end has not acknowledged (call about once a second)."""
+        self.sender.resend_due()
+
+    def attach(self, viewer: "Viewer") -> None:
+        """Show the back end's live map and the reached goals in ``viewer``."""
+        from shared.messages import MapUpdate
+
+        self.bus.subscribe("backend/map", lambda u: viewer.show(map_view_from_update(u)), kind=MapUpdate)
+        self.on_reached(viewer.goal_reached)
+
+    def close(self) -> None:
+        self.bus.close()
+
+
 class Viewer:
     """A viser server showing one :class:`MapView`, with a goal form for the operator."""
 
@@ -197,6 +268,8 @@ class Viewer:
         self._goal_in = gui.add_vector3("Goal N/E/D (m)", initial_value=(1.0, 0.0, -1.0), step=0.1)
         self._send = gui.add_button("Send goal")
         self._status = gui.add_markdown("")
+        self._reached_md = gui.add_markdown("")
+        self._sent: dict[int, int] = {}  # goal id -> the number shown ("goal 1", "goal 2", ...)
         self._send.on_click(lambda _event: self._send_goal())
         # Ceilings hide the map from above: points higher than this (m above the floor) are hidden.
         self._max_h = gui.add_slider("Hide points above (m)", min=0.5, max=5.0, step=0.1, initial_value=2.3)
@@ -208,13 +281,22 @@ class Viewer:
         with self._lock:
             self._goal_id += 1
             n, e, d = (float(v) for v in self._goal_in.value)
-            goal = Goal(goal_id=self._goal_id, frame="global", position=[n, e, d])
-        self._status.content = f"goal {goal.goal_id} sent: N {n:.2f} E {e:.2f} D {d:.2f}"
+            goal = Goal(goal_id=new_goal_id(), frame="global", position=[n, e, d])
+            self._sent[goal.goal_id] = self._goal_id
+        self._status.content = (f"goal {self._goal_id} sent: N {n:.2f} E {e:.2f} D {d:.2f} "
+                                f"(id {goal.goal_id})")
         self.server.scene.add_icosphere("/goal", radius=0.12, color=(230, 60, 60),
                                         position=tuple(_enu([n, e, d])[0]))
         if self.on_goal is not None:
             self.on_goal(goal)
         return goal
+
+    def goal_reached(self, r) -> None:
+        """Say under the form that goal ``r.goal_id`` (a :class:`shared.messages.GoalReached`) was reached."""
+        with self._lock:
+            n = self._sent.get(r.goal_id)
+        name = f"goal {n}" if n is not None else f"goal id {r.goal_id}"
+        self._reached_md.content = f"{name} reached at t = {r.t:.1f} s ({r.distance:.2f} m from it)"
 
     def show(self, view: MapView) -> None:
         with self._lock:
@@ -263,8 +345,9 @@ def add_arguments(p) -> None:
                    help="run folder, saved map folder or g2o file (optional with --connect: live map only)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--connect", default=None,
-                   help="zenoh endpoint of the back end (e.g. tcp/127.0.0.1:7447): live map and operator goals")
+    p.add_argument("--connect", action="append", default=None,
+                   help="zenoh endpoint of the back end (e.g. tcp/127.0.0.1:7447): live map and operator goals; "
+                        "repeatable (add the autopilot's to see reached goals)")
 
 
 def main(args) -> int:
@@ -280,28 +363,22 @@ def main(args) -> int:
         except (OSError, ValueError) as e:
             print(f"relnav view: {e}", file=sys.stderr)
             return 2
-    bus = None
-    on_goal = None
-    if args.connect:
-        from shared.transport import Bus, TransportConfig
-
-        bus = Bus(TransportConfig(listen=[], connect=[args.connect]), name="viewer")
-        on_goal = lambda g: bus.publish("operator/goal", g)  # noqa: E731
-    viewer = Viewer(args.host, args.port, on_goal=on_goal)
+    link = OperatorLink(args.connect) if args.connect else None
+    viewer = Viewer(args.host, args.port, on_goal=link.send_goal if link is not None else None)
     if view is not None:
         viewer.show(view)
-    if bus is not None:
-        from shared.messages import MapUpdate
-
-        bus.subscribe("backend/map", lambda u: viewer.show(map_view_from_update(u)), kind=MapUpdate)
+    if link is not None:
+        link.attach(viewer)
     print(f"relnav view: http://{args.host}:{viewer.port}  (Ctrl-C to stop)", flush=True)
     try:
         while True:
             time.sleep(1.0)
+            if link is not None:
+                link.tick()
     except KeyboardInterrupt:
         pass
     finally:
         viewer.close()
-        if bus is not None:
-            bus.close()
+        if link is not None:
+            link.close()
     return 0

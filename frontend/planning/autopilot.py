@@ -8,8 +8,9 @@ Messages in, messages out, no I/O (the process around it is :mod:`frontend.plann
   when the vehicle is within ``reach_radius_m`` of the current goal and slower than
   ``reach_speed_mps`` it also returns a :class:`~shared.messages.GoalReached`. No state, no
   command: when the front end stops, the vehicle's own failsafe takes over. Live (``t_wall``
-  given, s of a monotonic clock) it takes control only once the estimates keep pace with the
-  wall clock (``ready_s``, ``pace_tol_s``); how late a command may be is the vehicle's judgement.
+  given, s of a monotonic clock) it starts commanding once the estimates flow steadily and the VO
+  has made a node (``ready_s``, ``max_gap_s``); how late a command may be is the vehicle's
+  judgement.
 - ``on_goal(Goal)`` (``frame="node"``, from the front end, re-expressed by it at every node): the
   goal with the largest id is the current one (an operator's newer goal replaces an older one);
   once reached, the vehicle holds it.
@@ -76,13 +77,11 @@ class AutopilotConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     replan_period_s: Pos = 0.5
     max_speed_z_mps: Pos = 0.3
     max_tilt_deg: Pos = 15.0
-    # Taking control (live, with wall-clock times): only after ready_s of states that keep pace
-    # with the wall clock (their lag varies by less than pace_tol_s: the front end has caught up
-    # and runs in real time) and at least one keyframe node (the VO runs). Afterwards states more
-    # than stale_s later than the least-late one of the last 10 s are counted (late_state).
+    # Live start-up (with arrival times): commands only after ready_s of states without a gap
+    # longer than max_gap_s and at least one keyframe node (the VO runs). Whether they are fresh
+    # enough to fly on is the vehicle's judgement (it takes them only when they are).
     ready_s: Pos = 3.0
-    pace_tol_s: Pos = 0.15
-    stale_s: Pos = 0.5
+    max_gap_s: Pos = 0.3
 
     # Controller gains (frontend.controller.ControllerGains), softer than the simulator's: this loop
     # runs through processes (sensors -> front end -> autopilot -> vehicle), 30-80 ms end to end,
@@ -155,7 +154,7 @@ class Autopilot:
         self._plan_now = threading.Event()
         self._seq = 0
         self.engaged_at: float | None = None  # state time when it took control
-        self._lags: collections.deque = collections.deque()  # (t_wall, t_wall - state time)
+        self._arrivals: collections.deque = collections.deque()  # arrival times (monotonic s) at start-up
 
     # ------------------------------------------------------------------ inputs
     def on_edge(self, e: Edge) -> None:
@@ -215,29 +214,23 @@ class Autopilot:
         return True
 
     # ------------------------------------------------------------------ control
-    def _fresh(self, s: FilterState, t_wall: float | None) -> bool:
-        """Live pacing (module docstring): may the state ``s`` that arrived at ``t_wall`` be used?"""
-        if t_wall is None:
+    def _ready(self, s: FilterState, t_wall: float | None) -> bool:
+        """Live start-up (module docstring): may the state ``s`` that arrived at ``t_wall`` be used?"""
+        if t_wall is None or self.engaged_at is not None:
             return True
         c = self.cfg
-        lag = t_wall - s.t
-        q = self._lags
-        q.append((t_wall, lag))
-        while q and q[0][0] < t_wall - max(10.0, c.ready_s):
+        q = self._arrivals
+        if q and t_wall - q[-1] > c.max_gap_s:
+            q.clear()  # a stall: start counting again
+        q.append(t_wall)
+        while q and q[0] < t_wall - c.ready_s - 0.1:
             q.popleft()
-        best = min(x for _, x in q)
-        if self.engaged_at is None:
-            recent = [x for tw, x in q if tw >= t_wall - c.ready_s]
-            if (q[0][0] <= t_wall - c.ready_s + 0.05 and max(recent) - min(recent) < c.pace_tol_s
-                    and s.node >= 1):
-                self.engaged_at = float(s.t)
-                log.warning("taking control at t = %.2f s (the estimates keep pace with the clock)", s.t)
-                return True
-            self.counts["not_engaged_yet"] += 1
-            return False
-        if lag - best > c.stale_s:
-            self.counts["late_state"] += 1  # (flown on anyway: the vehicle judges lateness)
-        return True
+        if q[-1] - q[0] >= c.ready_s and s.node >= 1:
+            self.engaged_at = float(s.t)
+            log.warning("commanding from t = %.2f s (the estimates flow, the VO runs)", s.t)
+            return True
+        self.counts["not_ready_yet"] += 1
+        return False
 
     def on_state(self, s: FilterState, t_wall: float | None = None) -> tuple[BodyRateCommand | None,
                                                                                GoalReached | None]:
@@ -246,7 +239,7 @@ class Autopilot:
         c = self.cfg
         reached = None
         with self._lock:
-            if not self._fresh(s, t_wall):
+            if not self._ready(s, t_wall):
                 return None, None
             if self.node is None:
                 self.node = int(s.node)

@@ -20,8 +20,10 @@ behaves like a real vehicle's drivers and flight controller:
 Physics: :func:`tools.sim.vehicle.integrate` (RK4 at 1 kHz), the command held over each 5 ms
 control period. The flight controller's modes (:class:`~shared.messages.VehicleStatus`):
 
-- ``waiting``: before the first command it holds the start (as a pilot or a position-hold mode
-  would);
+- ``waiting``: it holds the start (as a pilot or a position-hold mode would) until commands
+  come that are fresh: ``takeover_count`` (10) in a row computed from states at most
+  ``max_takeover_latency_s`` (0.1 s) before they arrived (a front end still catching up after its
+  start does not get control);
 - ``offboard``: it flies the commands; a command older than ``rate_hold_s`` (0.1 s: the
   autopilot or the machine stalled) is not held any longer: the flight controller levels the
   vehicle on its own attitude (keeping the yaw, thrust for the height) until the next one comes;
@@ -144,7 +146,8 @@ class LiveVehicle:
 
     def __init__(self, scenario, vehicle: VehicleConfig, seed: int = 0, *, radius_m: float = 0.25,
                  command_timeout_s: float = 1.0, failsafe_hover_s: float = 3.0, land_speed_mps: float = 0.3,
-                 rate_hold_s: float = 0.1, world=None, render: bool = True):
+                 rate_hold_s: float = 0.1, takeover_count: int = 10, max_takeover_latency_s: float = 0.1,
+                 world=None, render: bool = True):
         from frontend.controller import Controller, ControllerGains
         from tools.sim.render import Renderer
         from tools.sim.scenarios import build_plan
@@ -164,6 +167,9 @@ class LiveVehicle:
         self.radius_m = float(radius_m)
         self.command_timeout_s = float(command_timeout_s)
         self.rate_hold_s = float(rate_hold_s)
+        self.takeover_count = int(takeover_count)
+        self.max_takeover_latency_s = float(max_takeover_latency_s)
+        self._fresh_in_a_row = 0
         self.failsafe_hover_s = float(failsafe_hover_s)
         self.land_speed_mps = float(land_speed_mps)
         self.ground_height_m = float(scenario.ground_height_m)
@@ -225,6 +231,8 @@ class LiveVehicle:
             self.cmd, self.cmd_t = cmd, t_rx
             self.commands += 1
             self.latency.append(t_rx - cmd.t)
+            fresh = t_rx - cmd.t <= self.max_takeover_latency_s
+            self._fresh_in_a_row = self._fresh_in_a_row + 1 if fresh else 0
 
     # ------------------------------------------------------------------ flight controller
     def _set_mode(self, mode: str, t: float) -> None:
@@ -254,7 +262,7 @@ class LiveVehicle:
 
         self._take_commands(t)
         age = t - self.cmd_t
-        if self.mode == "waiting" and self.cmd is not None and age <= self.command_timeout_s:
+        if self.mode == "waiting" and self._fresh_in_a_row >= self.takeover_count and age <= self.rate_hold_s:
             self._set_mode("offboard", t)
         elif self.mode == "offboard" and age > self.command_timeout_s:
             self._set_mode("failsafe", t)
