@@ -94,11 +94,12 @@ OFFICE = Layout(
     ),
 )
 
-#: Two rooms joined by a doorway, with columns, tables, boxes and a cabinet: the obstacle course of
-#: the live waypoint flight (``relnav demo``, the paper's section IV.C). A 0.2 m partition wall at
-#: north 0.9-1.1 m spans the hall from wall to wall except for a door 1.3 m wide (east 1.0-2.3 m)
-#: and 2.1 m high (a lintel above it). The vehicle starts in the southern room; a straight line from
-#: the start to most places in the northern room runs into the partition, a column or a table.
+#: Two rooms joined by a doorway, with columns, tables, boxes, a crate and a cabinet: the obstacle
+#: course of the live waypoint flight (``relnav demo``, the paper's section IV.C). A 0.2 m partition
+#: wall at north 0.9-1.1 m spans the hall from wall to wall except for a door 1.3 m wide (east
+#: 1.0-2.3 m) and 2.1 m high (a lintel above it). The vehicle starts in the southern room; a straight
+#: line from the start to most places in the northern room runs into the partition, a column, the
+#: crate or a table, and every way around is at least 1.3 m wide.
 HALL = Layout(
     name="hall",
     x_range=(-5.0, 5.0),
@@ -108,12 +109,12 @@ HALL = Layout(
         Box("partition-west", "concrete", (0.9, -3.5, -3.0), (1.1, 1.0, 0.0)),
         Box("partition-east", "concrete", (0.9, 2.3, -3.0), (1.1, 3.5, 0.0)),
         Box("lintel", "concrete", (0.9, 1.0, -3.0), (1.1, 2.3, -2.1)),
-        Box("column-south", "concrete", (-1.2, -0.4, -3.0), (-0.8, 0.0, 0.0)),
+        Box("column-south", "concrete", (-1.6, -0.6, -3.0), (-1.2, -0.2, 0.0)),
         Box("table-south", "wood", (-2.0, 1.3, -0.75), (-0.8, 2.3, 0.0)),
         Box("boxes-south", "paper", (-4.0, 2.0, -0.9), (-3.2, 2.8, 0.0)),
         Box("column-north", "concrete", (2.6, 1.0, -3.0), (3.0, 1.4, 0.0)),
-        Box("table-north", "wood", (3.2, -2.2, -0.75), (4.4, -1.0, 0.0)),
-        Box("crate-north", "plastic", (2.0, -1.0, -1.0), (2.6, -0.4, 0.0)),
+        Box("crate-north", "plastic", (2.7, -1.4, -1.0), (3.3, -0.8, 0.0)),
+        Box("table-north", "wood", (4.0, -3.5, -0.75), (5.0, -2.3, 0.0)),
         Box("cabinet-north", "metal", (4.4, 2.2, -1.8), (5.0, 3.5, 0.0)),
     ),
 )

@@ -42,8 +42,8 @@ collision, counted once with its time, place and what was hit, until it is clear
 Clock: the simulation time runs with the wall clock, and the simulated world must not be slowed
 by the simulator's own computer. So on a machine too busy to keep up:
 
-- when the vehicle process itself falls behind the clock (rendering took too long, the process
-  was not scheduled), the clock waits for it: sensors are never late because the simulator was;
+- when the vehicle process itself falls more than 50 ms behind the clock (the process was not
+  scheduled in time), the clock waits for it: sensors are never late because the simulator was;
 - in ``offboard`` the physics does not run more than ``max_loop_s`` (0.08 s) past the state the
   newest command was computed from: it waits for a starved control loop (front end + autopilot), at
   most ``max_wait_s`` (0.5 s) of wall time per stall (a dead autopilot or front end is no stall:
@@ -79,6 +79,9 @@ LIVE_SCENARIO_DIR = Path(__file__).with_name("scenarios") / "live"
 PHYSICS_HZ = 1000.0
 CONTROL_HZ = 200.0
 MODES = ("waiting", "offboard", "failsafe", "landing", "landed")
+#: the simulator may fall this far behind the clock (rendering a frame, scheduling) before the
+#: clock waits for it (s)
+SELF_LAG_S = 0.05
 
 
 def load_live_scenario(name_or_path: str):
@@ -530,8 +533,8 @@ def run_vehicle(veh: LiveVehicle, transport, out_dir: Path, *, duration_s: float
             for topic, msg in veh.advance(target, frame_deadline if max_loop_s is None else None):
                 bus.publish(topic, msg)
             behind = clock() - veh.t
-            if max_loop_s is not None and behind > 2.0 / CONTROL_HZ:
-                clock.waited += behind - 1.0 / CONTROL_HZ  # the simulator was late: the world waits for it
+            if max_loop_s is not None and behind > SELF_LAG_S:
+                clock.waited += behind - SELF_LAG_S  # the simulator was late: the world waits for it
                 waits["self"] += 1
             lag["max_s"] = max(lag["max_s"], behind)
             if not lag_series or veh.t >= lag_series[-1][0] + 0.5:
