@@ -782,10 +782,18 @@ def main(args) -> int:
         if v is not None and not (v > 0 and math.isfinite(v)):
             print(f"relnav demo: --{name.replace('_', '-')} must be positive, got {v}", file=sys.stderr)
             return 2
+    from tools.sim.live import load_live_scenario
+    from tools.sim.simulate import check_out_dir
+
     out = args.out if args.out is not None else Path(f"runs/demo-seed{args.seed}")
+    try:
+        check_out_dir(Path(out).absolute())
+        load_live_scenario(args.scenario)
+    except (ConfigError, SimulationError) as e:
+        print(f"relnav demo: {e}", file=sys.stderr)
+        return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     echo = lambda m: print(m, flush=True)  # noqa: E731
     try:
         m = run_demo(out, operator=args.operator, seed=args.seed, scenario=args.scenario, port=args.port,
@@ -794,6 +802,9 @@ def main(args) -> int:
     except (DemoError, ConfigError, SimulationError) as e:
         print(f"relnav demo: {e}", file=sys.stderr)
         return 2
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
     if "error" in m:
         return 1
     print("\n".join(table_ii_md(m)))
