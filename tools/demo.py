@@ -447,7 +447,7 @@ def demo_metrics(info: dict, run, truth: dict, out: Path) -> dict:
     from shared import pose4
     from shared.geometry import yaw_of
     from tools.closed_loop import PAPER_TABLE_II
-    from tools.evaluate import errors, rms_table
+    from tools.evaluate import DOF, errors, nees_series, rms_table
 
     veh = json.loads((out / "vehicle" / "vehicle.json").read_text()) if (out / "vehicle" / "vehicle.json").exists() else {}
     T_WN0 = run.T_WN0
@@ -471,6 +471,7 @@ def demo_metrics(info: dict, run, truth: dict, out: Path) -> dict:
     err = errors(run, truth)
     sel = run.t >= run.t[0] + 1.0
     table = rms_table(err, sel)
+    nees = nees_series(err, run.P)
     fe = info.get("frontend") or {}
     recv = ((fe.get("reader") or {}).get("received") or {})
     frames_sent = int((veh.get("counts") or {}).get("frames", 0))
@@ -493,6 +494,8 @@ def demo_metrics(info: dict, run, truth: dict, out: Path) -> dict:
         "rms": {k: table[k] for k in ("relative position f/r/d (m)", "quaternion x/y/z/w", "roll/pitch/yaw (rad)",
                                       "body velocity u/v/w (m/s)", "global position n/e/d (m)")},
         "paper_table_II": PAPER_TABLE_II,
+        "nees": {k: {"mean": round(float(np.mean(v[sel])), 3), "median": round(float(np.median(v[sel])), 3),
+                     "dof": DOF[k]} for k, v in nees.items()},
         "realtime": veh.get("realtime"), "command_latency_s": veh.get("command_latency_s"),
         "vehicle_modes": veh.get("modes"), "cpu_s": info["cpu_s"],
         "cpu_fraction": {k: round(v / max(info["wall_s"], 1e-9), 3) for k, v in info["cpu_s"].items()},
@@ -732,8 +735,13 @@ def finish(out: Path, info: dict, echo=print) -> dict:
     try:
         run, truth, _ = collect_run(out)
     except (DemoError, OSError, ValueError) as e:
-        echo(f"relnav demo: no report: {e}")
-        m = {"error": str(e), **{k: info[k] for k in ("events", "exit_codes", "died", "wall_s")}}
+        echo(f"relnav demo: no accuracy report: {e}")
+        veh = json.loads((out / "vehicle" / "vehicle.json").read_text()) if (out / "vehicle" / "vehicle.json").exists() else {}
+        m = {"error": str(e), "collisions": veh.get("collisions"), "collision_list": veh.get("collision_list"),
+             "vehicle_modes": veh.get("modes"), "min_clearance_m": veh.get("min_clearance_m"),
+             "loop_closures": _loop_closures(out), "journal": _journal_summary(out),
+             "goals_given": info.get("goals_given"), "goals_reached_msgs": info.get("goals_reached_msgs"),
+             **{k: info[k] for k in ("events", "exit_codes", "died", "wall_s", "restarts", "cpu_s")}}
         (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str))
         return m
     outputs.write_states(out / "states.npz", run, run.config.filter.use_extrinsics)
