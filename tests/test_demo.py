@@ -96,9 +96,8 @@ def test_waypoint_flight_with_a_back_end_killed_mid_flight(tmp_path, demo_runs):
             assert np.linalg.norm(np.subtract(g["true_goal_room_W"], g["room_W"])) < 0.05  # the map is where the room is
     assert m["collisions"] == 0, m["collision_list"]
     assert m["min_clearance_m"]["m"] > 0.25
-    # the vehicle never left offboard control until the demo ended it
-    modes = [mode for _, mode in m["vehicle_modes"]]
-    assert modes[:2] == ["waiting", "offboard"] and "landing" not in modes
+    # the vehicle never left offboard control (no failsafe: the commands never stopped)
+    assert [mode for _, mode in m["vehicle_modes"]] == ["waiting", "offboard"]
     # nothing acknowledged was lost: the journal holds every edge once, 1..n, as the front end made them
     j = m["journal"]
     assert j["edges_are_1_to_n"] and j["distinct_edges"] == m["frontend_edges"] == m["nodes"]

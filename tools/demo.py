@@ -14,8 +14,9 @@ prints the viewer's address, and then either lets a scripted operator give the s
 one after the other (``--operator scripted``: each goal sent once the previous one is reached) or
 waits for the user's goals from the viewer (``--operator user``) until Ctrl-C. A back end that dies
 is restarted on its journal; any other process that dies ends the demo (the vehicle's failsafe
-lands it first). Ctrl-C (or SIGTERM) shuts every process down cleanly in order: front end (its last
-edges still reach the back end), autopilot, vehicle, viewer, back end (which saves the map).
+lands it first). Ctrl-C (or SIGTERM) shuts every process down cleanly in order: the vehicle (the
+simulated world stops, truth written), the front end (its last edges still reach the back end),
+autopilot, viewer, back end (which saves the map).
 
 ``DIR`` (``--out``) then holds ``truth.csv`` (the vehicle's truth, the format of ``relnav
 simulate``), ``states.npz`` and ``edges.csv`` (the front end's, as ``relnav run`` writes them,
@@ -50,7 +51,7 @@ __all__ = ["DemoError", "ProcessSet", "ScriptedOperator", "run_demo", "collect_r
            "report_md", "add_arguments", "main"]
 
 ROOT = Path(__file__).resolve().parents[1]
-ORDER_STOP = ("frontend", "autopilot", "vehicle", "viewer", "backend")
+ORDER_STOP = ("vehicle", "frontend", "autopilot", "viewer", "backend")
 
 
 class DemoError(RuntimeError):
