@@ -635,6 +635,8 @@ def demo_plots(run, truth: dict, out: Path, layout=None, goals=()) -> list[tuple
 
     q_est = np.array([quat_from_rot(R) for R in T_glob[:, :3, :3]])
     q_tru = np.array([quat_from_rot(R) for R in tru["T_WB"][:, :3, :3]])
+    flips = np.cumprod(np.r_[1.0, np.sign(np.sum(q_tru[1:] * q_tru[:-1], axis=1) + 1e-12)])
+    q_tru *= flips[:, None]  # continuous in time (q and -q are the same attitude)
     q_est *= np.sign(np.sum(q_est * q_tru, axis=1, keepdims=True))
     fig, ax = plt.subplots(figsize=(9, 3.5))
     ax.plot(t, q_tru[:, 2], "k-", lw=1.0, label="truth")

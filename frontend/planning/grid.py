@@ -262,16 +262,16 @@ def _nearest_free(blocked: np.ndarray, cell: tuple[int, int], max_cells: float) 
     nx, ny = blocked.shape
     r = int(math.ceil(max_cells))
     i0, j0 = cell
-    I, J = np.meshgrid(np.arange(max(0, i0 - r), min(nx, i0 + r + 1)), np.arange(max(0, j0 - r), min(ny, j0 + r + 1)),
-                       indexing="ij")
-    if I.size == 0:
+    ci, cj = np.meshgrid(np.arange(max(0, i0 - r), min(nx, i0 + r + 1)), np.arange(max(0, j0 - r), min(ny, j0 + r + 1)),
+                         indexing="ij")
+    if ci.size == 0:
         return None
-    d = np.hypot(I - i0, J - j0)
-    ok = ~blocked[I, J] & (d <= max_cells)
+    d = np.hypot(ci - i0, cj - j0)
+    ok = ~blocked[ci, cj] & (d <= max_cells)
     if not ok.any():
         return None
     k = np.argmin(np.where(ok, d, np.inf))
-    return int(I.ravel()[k]), int(J.ravel()[k])
+    return int(ci.ravel()[k]), int(cj.ravel()[k])
 
 
 def plan_path(points_N, start_N, goal_N, clearance_m: float, *, res: float = 0.1, margins_m=(3.0, 6.0),
