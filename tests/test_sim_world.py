@@ -225,7 +225,7 @@ def test_custom_layout_and_bad_input():
     w = build_world(lay, seed=0, decorations=False)
     t, _, sid = w.raycast([[0.0, 0.0, -0.2]], [[1.0, 0.0, 0.0]])
     assert t[0] == pytest.approx(0.2, abs=1e-12) and w.surfaces[sid[0]].name == "box:cube:south"
-    with pytest.raises(ValueError, match="unknown layout 'nowhere'.*known: lab, office, room"):
+    with pytest.raises(ValueError, match="unknown layout 'nowhere'.*known: hall, lab, office, room"):
         build_world("nowhere")
     with pytest.raises(ValueError, match="box 'out' is not inside the room"):
         out = Box("out", "wood", (0.5, 0.5, -1.0), (1.5, 0.8, 0.0))
