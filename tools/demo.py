@@ -726,9 +726,30 @@ def report_md(m: dict, figs: list[tuple[str, str]]) -> str:
     return "\n".join(lines)
 
 
+def _write_nodes_csv(out: Path, run) -> str:
+    """``nodes.csv`` as ``relnav run`` writes it (the saved map's nodes with their marginal
+    covariances, in W), where :mod:`tools.outputs` has its writer; returns what happened."""
+    from backend.service import BackEnd
+    from tools import outputs
+
+    if not hasattr(outputs, "write_nodes_csv") or not hasattr(BackEnd, "node_marginals"):
+        return "not written: tools/outputs.py has no write_nodes_csv yet"
+    try:
+        from backend.store import load_map
+
+        pg, _, _ = load_map(out / "map" / "map")
+        pg.optimize()
+        t_of = {int(n): float(t) for n, t in zip(run.node_id, run.node_t)}
+        outputs.write_nodes_csv(out / "nodes.csv", BackEnd(), pg, run.T_WN0, t_of)
+    except (OSError, ValueError, TypeError, RuntimeError) as e:
+        return f"not written: {e}"
+    return "written"
+
+
 def finish(out: Path, info: dict, echo=print) -> dict:
     """Write ``truth.csv``, ``states.npz``, ``edges.csv`` (and ``nodes.csv`` where
-    :mod:`tools.outputs` has a writer for it), ``metrics.json``, ``report.md`` and the figures."""
+    :mod:`tools.outputs` has a writer for it: ``metrics.json`` says, ``nodes_csv``), ``metrics.json``,
+    ``report.md`` and the figures."""
     from tools import outputs
     from tools.sim.layouts import get_layout
 
@@ -749,9 +770,9 @@ def finish(out: Path, info: dict, echo=print) -> dict:
         return m
     outputs.write_states(out / "states.npz", run, run.config.filter.use_extrinsics)
     outputs.write_edges_csv(out / "edges.csv", run.edges)
-    if hasattr(outputs, "write_nodes_csv"):
-        outputs.write_nodes_csv(out / "nodes.csv", run)
+    nodes_csv = _write_nodes_csv(out, run)
     m = demo_metrics(info, run, truth, out)
+    m["nodes_csv"] = nodes_csv
     from tools.sim.live import load_live_scenario
 
     layout = get_layout(load_live_scenario(info["scenario"]).layout)
