@@ -454,7 +454,7 @@ def demo_metrics(info: dict, run, truth: dict, out: Path) -> dict:
     T_WN0 = run.T_WN0
     a0 = np.array([*T_WN0[:3, 3], yaw_of(T_WN0[:3, :3])])
     tol = info["reach_tolerance_m"]
-    reached_msgs = info["goals_reached_msgs"]
+    reached_msgs = {int(k): v for k, v in info["goals_reached_msgs"].items()}  # (str keys after JSON)
     goals = []
     for g in _journal_goals(out, info):
         gid = g["goal_id"]
