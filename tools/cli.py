@@ -135,8 +135,8 @@ def check_args(name: str, args: argparse.Namespace) -> None:
             raise ArgumentError(f"--config {cfg}: {'is a directory' if p.is_dir() else 'no such file'}")
         if not os.access(p, os.R_OK):
             raise ArgumentError(f"--config {cfg}: not readable")
-    if name == "frontend" and not Path(args.input).exists():
-        raise ArgumentError(f"{args.input}: no such recording directory")
+    if name == "frontend" and args.input is not None and not Path(args.input).exists():
+        raise ArgumentError(f"{args.input}: no such recording directory")  # (no INPUT: --live, checked by main)
     if name == "backend":
         m = Path(args.map)
         if m.exists() and not m.is_dir():

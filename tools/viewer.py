@@ -226,8 +226,7 @@ class OperatorLink:
         self.bus.subscribe("autopilot/goal_reached", self._reached, kind=GoalReached)
 
     def _ack(self, a) -> None:
-        self.sender.on_ack(a)
-        if a.kind == "goal":
+        if self.sender.on_ack(a) and a.kind == "goal":  # (only the live back end's acks count)
             with self._lock:
                 self.acked.add(a.key)
 
@@ -368,6 +367,8 @@ def main(args) -> int:
         print(f"relnav view: error: {msg}", file=sys.stderr)
         return 2
 
+    if isinstance(args.connect, str):  # (callers of main may give one endpoint as a string)
+        args.connect = [args.connect]
     if args.path is None and not args.connect:
         return error("give a PATH to show, or --connect ENDPOINT for the live map")
     try:  # (also checked by tools.cli; here for callers of main itself) before anything starts
