@@ -59,7 +59,8 @@ def test_browser_shows_map_and_sends_goal(tmp_path, free_port):
             deadline = time.monotonic() + 10
             while not goals and time.monotonic() < deadline:
                 time.sleep(0.05)
-            page.get_by_text("goal 1 sent").wait_for(timeout=10000)
+            # (software WebGL on a loaded 2-core machine can take over 10 s to draw the next frame)
+            page.get_by_text("goal 1 sent").wait_for(timeout=45000)
             shot = tmp_path / "viewer.png"
             time.sleep(1.0)
             page.screenshot(path=str(shot))
