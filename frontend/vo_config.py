@@ -11,7 +11,7 @@ from typing import Annotated
 
 import msgspec
 
-__all__ = ["VoConfig"]
+__all__ = ["VoConfig", "kinect_profile"]
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -44,6 +44,10 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     klt_max_shift_px: Pos = 4.0  # px, an LK result farther than this from the prediction is dropped
     klt_pixel_sigma: Pos = 0.25  # px, 1-sigma LK localisation
 
+    # --- camera timing (used when the caller passes the camera's twist) ---
+    rolling_shutter_s: NonNeg = 0.0  # s, colour image readout time top to bottom row (0: global shutter)
+    motion_from_estimates: bool = False  # re-refine each image with the twist of its own last two estimates (no gyro)
+
     # --- depth of keyframe features ---
     depth_min: NonNeg = 0.3  # m
     depth_max: Pos = 6.0  # m
@@ -68,6 +72,7 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     depth_sigma_b: NonNeg = 0.0019  # 1/m
     depth_sigma_rel: NonNeg = 0.0  # extra relative depth error (e.g. a real sensor's bias), sigma += rel * z
     estimate_pixel_noise: bool = True  # fit the feature noise to the residuals (see refine.py)
+    estimate_depth_noise: bool = False  # also fit a depth-noise factor (two variance components, refine.py)
     scale_by_residuals: bool = True  # multiply the covariance by max(1, residual variance factor)
     cov_inflation: Pos = 2.0  # constant factor on the covariance, calibrated on rendered pairs (refine.py)
     max_position_sigma: Pos = 0.2  # m, an estimate less certain than this is rejected as "degenerate"
@@ -95,3 +100,8 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
             raise ValueError("vo.bright_mean must exceed vo.dark_mean")
         if self.min_inliers < 6:
             raise ValueError("vo.min_inliers must be at least 6 (a pose has 6 degrees of freedom)")
+
+
+def kinect_profile() -> VoConfig:
+    """The settings for real Kinect v1 (TUM RGB-D) data; see the comments for what each is fitted on."""
+    return VoConfig()

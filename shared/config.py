@@ -16,6 +16,7 @@ Units: SI throughout. Noise densities are continuous-time: white noise in ``unit
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
@@ -31,6 +32,7 @@ NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
 Prob = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 Quat = Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)]
+Vec5 = Annotated[list[float], msgspec.Meta(min_length=5, max_length=5)]
 
 T = TypeVar("T")
 
@@ -82,6 +84,9 @@ class CameraConfig(_Section):
     fy: Pos = 525.0
     cx: float = 319.5
     cy: float = 239.5
+    # OpenCV radial-tangential distortion [k1, k2, p1, p2, k3] of the colour image (zeros: pinhole);
+    # the depth image is registered to the raw (distorted) colour pixels.
+    distortion: Vec5 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0])
     depth_min: NonNeg = 0.4  # m, nearer returns are holes
     depth_max: Pos = 6.0  # m, farther returns are holes
     depth_noise_a: NonNeg = 0.0012  # m, Kinect-like sigma(z) = a + b (z - 0.4)^2
@@ -97,6 +102,8 @@ class CameraConfig(_Section):
     def __post_init__(self) -> None:
         if self.depth_max <= self.depth_min:
             raise ValueError("camera.depth_max must exceed camera.depth_min")
+        if not all(math.isfinite(c) for c in self.distortion):
+            raise ValueError("camera.distortion must be 5 finite numbers [k1, k2, p1, p2, k3]")
         n = sum(c * c for c in self.q_BC_xyzw) ** 0.5
         if abs(n - 1.0) > 1e-6:
             raise ValueError(f"camera.q_BC_xyzw must be a unit quaternion (norm {n:.6g})")
@@ -106,6 +113,13 @@ class CameraConfig(_Section):
         import numpy as np
 
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def D(self):
+        """The distortion coefficients as a (5,) float array (OpenCV order k1, k2, p1, p2, k3)."""
+        import numpy as np
+
+        return np.asarray(self.distortion, dtype=float)
 
     @property
     def T_BC(self):

@@ -21,14 +21,22 @@ _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 0.03
 class Features:
     """N features of one image.
 
-    uv: (N, 2) float32 pixels; desc: (N, 32) uint8 ORB descriptors; scale: (N,) float32 pyramid
-    scale of each keypoint (1 at full resolution, ``scale_factor**octave`` above), which sets
-    its localisation uncertainty.
+    uv: (N, 2) float32 raw pixels (where the detector found them in the image); desc: (N, 32) uint8
+    ORB descriptors; scale: (N,) float32 pyramid scale of each keypoint (1 at full resolution,
+    ``scale_factor**octave`` above), which sets its localisation uncertainty. uv_ideal: (N, 2)
+    the same features in ideal (undistorted pinhole) pixels (:mod:`.camera`), or None when the
+    camera has no distortion (then :attr:`ideal` is ``uv``).
     """
 
     uv: np.ndarray
     desc: np.ndarray
     scale: np.ndarray
+    uv_ideal: np.ndarray | None = None
+
+    @property
+    def ideal(self) -> np.ndarray:
+        """(N, 2) float64 ideal pixels."""
+        return np.asarray(self.uv if self.uv_ideal is None else self.uv_ideal, np.float64)
 
     def __len__(self) -> int:
         return int(self.uv.shape[0])

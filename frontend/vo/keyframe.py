@@ -14,7 +14,7 @@ import numpy as np
 from frontend.vo.features import Features
 from frontend.vo_config import VoConfig
 
-__all__ = ["VoKeyframe", "depth_sigma", "sample_depth", "back_project", "make_keyframe"]
+__all__ = ["VoKeyframe", "depth_sigma", "sample_depth", "sample_depth_moved", "back_project", "make_keyframe"]
 
 _NEIGHBOURS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
 
@@ -23,7 +23,8 @@ _NEIGHBOURS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
 class VoKeyframe:
     """A keyframe image's features with depth (N of them), all in the keyframe camera Cr.
 
-    t: image time (s). feats: the features (uv, desc, scale), only those with good depth.
+    t: image time (s). feats: the features (raw uv, ideal uv, desc, scale), only those with good
+    depth (P_Cr is the back-projection of their ideal pixels).
     P_Cr: (N, 3) points (m). Sigma_P: (N, 3, 3) their covariances (m^2) from the feature's pixel
     noise and the depth noise; Sigma_P_depth: the depth part alone, for tracks that follow the
     keyframe patch itself (Lucas-Kanade), whose pixel is exact by definition.
@@ -116,17 +117,51 @@ def back_project(uv: np.ndarray, z: np.ndarray, sigma_uv: np.ndarray, sigma_z: n
     return P, J @ D @ np.transpose(J, (0, 2, 1))
 
 
+def sample_depth_moved(depth_m: np.ndarray, uv_raw: np.ndarray, uv_ideal: np.ndarray, cam, cfg: VoConfig,
+                       T_CD: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Depth z (m) in the colour camera C of the points seen at colour pixels ``uv`` (raw and
+    ideal, (N, 2)), from a depth image taken when the camera was at ``T_CD`` (the depth
+    exposure's camera pose in C; None: the same instant, plain :func:`sample_depth` at the raw
+    pixels). Returns ``(z (N,), variance factor (N,))`` as :func:`sample_depth`.
+
+    The depth image is registered to the colour camera's raw pixel grid but taken at another
+    instant: a point ``X_C = z ray(uv)`` appears in it at the raw pixel of ``X_D = T_CD^-1 X_C``,
+    where its depth ``z_D`` is read; ``X_C = T_CD (z_D ray_D)``. The pixel depends on ``z`` only
+    through the translation (millimetres over the 20 ms the exposures are apart), so two
+    fixed-point steps from the uncorrected depth converge. A point whose moved pixel falls on a
+    hole or an edge has no depth (NaN).
+    """
+    z, vf = sample_depth(depth_m, uv_raw, cfg)
+    if T_CD is None or uv_raw.shape[0] == 0:
+        return z, vf
+    ray_C = cam.ray(np.asarray(uv_ideal, float))
+    R_CD, t_CD = T_CD[:3, :3], T_CD[:3, 3]
+    zc = np.where(np.isfinite(z), z, np.nanmedian(z) if np.any(np.isfinite(z)) else 2.0)
+    for _ in range(2):
+        X_D = (ray_C * zc[:, None] - t_CD) @ R_CD  # rows: R_CD^T (X_C - t_CD)
+        uv_i_D, uv_r_D = cam.project(X_D)
+        with np.errstate(invalid="ignore"):
+            zD, vf = sample_depth(depth_m, np.nan_to_num(uv_r_D, nan=-10.0), cfg)
+        X_D = cam.ray(np.nan_to_num(uv_i_D)) * zD[:, None]
+        zc = (X_D @ R_CD.T + t_CD)[:, 2]
+    return zc, vf
+
+
 def make_keyframe(t: float, seq: int, feats: Features, rgb: np.ndarray, depth_m: np.ndarray,
-                  gray: np.ndarray, K: np.ndarray, cfg: VoConfig) -> VoKeyframe | None:
+                  gray: np.ndarray, K: np.ndarray, cfg: VoConfig, z: np.ndarray | None = None,
+                  var_factor: np.ndarray | None = None) -> VoKeyframe | None:
     """The keyframe made of the features with valid depth, or None if fewer than
-    ``kf_min_features`` have it."""
-    z, vf = sample_depth(depth_m, feats.uv, cfg)
+    ``kf_min_features`` have it. ``z``, ``var_factor``: the features' depths in this camera
+    (:func:`sample_depth_moved`); default: :func:`sample_depth` at their pixels."""
+    if z is None:
+        z, var_factor = sample_depth(depth_m, feats.uv, cfg)
     ok = np.isfinite(z)
     if np.count_nonzero(ok) < cfg.kf_min_features:
         return None
-    f = Features(uv=feats.uv[ok], desc=feats.desc[ok], scale=feats.scale[ok])
-    sz = depth_sigma(z[ok], cfg) * np.sqrt(vf[ok])
-    P, S = back_project(f.uv, z[ok], cfg.pixel_sigma * f.scale, sz, K)
-    _, S_depth = back_project(f.uv, z[ok], np.zeros(len(f)), sz, K)
+    f = Features(uv=feats.uv[ok], desc=feats.desc[ok], scale=feats.scale[ok],
+                 uv_ideal=None if feats.uv_ideal is None else feats.uv_ideal[ok])
+    sz = depth_sigma(z[ok], cfg) * np.sqrt(var_factor[ok])
+    P, S = back_project(f.ideal, z[ok], cfg.pixel_sigma * f.scale, sz, K)
+    _, S_depth = back_project(f.ideal, z[ok], np.zeros(len(f)), sz, K)
     return VoKeyframe(t=float(t), seq=seq, feats=f, P_Cr=P, Sigma_P=S, Sigma_P_depth=S_depth,
-                    rgb=rgb, depth_m=depth_m, gray=gray)
+                      rgb=rgb, depth_m=depth_m, gray=gray)

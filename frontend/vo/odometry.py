@@ -31,11 +31,12 @@ import cv2
 import numpy as np
 
 from shared.config import CameraConfig
-from shared.geometry import se3_inv, so3_log
+from shared.geometry import se3_exp, se3_inv, se3_log, so3_log
 from shared.messages import RgbdFrame
 from frontend.vo import quality
+from frontend.vo.camera import CameraModel
 from frontend.vo.features import Features, detect, make_detector, match, track_klt
-from frontend.vo.keyframe import VoKeyframe, depth_sigma, make_keyframe, sample_depth
+from frontend.vo.keyframe import VoKeyframe, depth_sigma, make_keyframe, sample_depth_moved
 from frontend.vo.pnp import pnp_ransac
 from frontend.vo.refine import refine_pose
 from frontend.vo_config import VoConfig
@@ -82,6 +83,12 @@ class KeyframeVO:
         self.camera = camera
         self.cfg = config if config is not None else VoConfig()
         self.K = camera.K
+        self.cam = CameraModel(camera)
+        self._T_CD: np.ndarray | None = None  # this image's depth-exposure pose in C (None: same instant)
+        self._twist: np.ndarray | None = None  # this image's camera twist [omega, v] (None: unknown)
+        self._depth_dt = 0.0
+        self._tracks = None  # the last refinement's LK tracks (keyframe indices, raw uv, sigmas)
+        self._motion_prev = None  # (t, T_CrC, keyframe seq) of the last estimate, for the own twist
         self._orb = make_detector(self.cfg)
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self.keyframe: VoKeyframe | None = None
@@ -94,17 +101,29 @@ class KeyframeVO:
         """Forget the keyframe (the next usable image becomes a new keyframe)."""
         self.keyframe = None
         self._t_last = None
+        self._motion_prev = None
 
-    def process(self, frame: RgbdFrame, T_CrC_prior: np.ndarray | None = None) -> VoResult:
-        """One :class:`shared.messages.RgbdFrame` (rgb8 + uint16 mm depth)."""
-        return self.process_arrays(frame.t, frame.color_array(), frame.depth_m(), T_CrC_prior)
+    def process(self, frame: RgbdFrame, T_CrC_prior: np.ndarray | None = None, depth_dt: float = 0.0,
+                twist_C: np.ndarray | None = None) -> VoResult:
+        """One :class:`shared.messages.RgbdFrame` (rgb8 + uint16 mm depth); see :meth:`process_arrays`."""
+        return self.process_arrays(frame.t, frame.color_array(), frame.depth_m(), T_CrC_prior, depth_dt, twist_C)
 
     def process_arrays(self, t: float, rgb: np.ndarray, depth_m: np.ndarray,
-                       T_CrC_prior: np.ndarray | None = None) -> VoResult:
+                       T_CrC_prior: np.ndarray | None = None, depth_dt: float = 0.0,
+                       twist_C: np.ndarray | None = None) -> VoResult:
         """One image: rgb (H, W, 3) uint8, depth_m (H, W) float32 metres with NaN holes, time t (s);
-        T_CrC_prior optional 4x4 predicted pose in the current keyframe camera."""
+        T_CrC_prior optional 4x4 predicted pose in the current keyframe camera.
+
+        depth_dt (s): the depth image's time minus the colour image's (a Kinect's two cameras are
+        not synchronised); twist_C (6,): the camera's velocity ``[omega rad/s, v m/s]`` in its own
+        frame (right-multiplied: ``T_WC(t + s) = T_WC(t) Exp(s twist_C)``), e.g. from the filter
+        or a constant-velocity model. With both, depth is looked up where the moving camera saw
+        each point at the depth instant (:func:`~frontend.vo.keyframe.sample_depth_moved`)."""
         self._check_input(rgb, depth_m, T_CrC_prior)
         t = float(t)
+        self._depth_dt = float(depth_dt) if np.isfinite(depth_dt) else 0.0
+        self._set_twist(twist_C)
+        self._tracks = None
         if self._t_last is not None and not t > self._t_last:
             return self._fail(t, quality.OUT_OF_ORDER)
         self._t_last = t
@@ -113,7 +132,7 @@ class KeyframeVO:
         if reason is not None:
             return self._fail(t, reason)
         if self.keyframe is None:
-            feats = detect(gray, self._orb, self.cfg)
+            feats = self._detect(gray)
             if len(feats) < self.cfg.min_matches:
                 return self._fail(t, quality.FEW_FEATURES)
             return self._start_keyframe(t, feats, rgb, depth_m, gray, None)
@@ -127,14 +146,20 @@ class KeyframeVO:
             if est is not None:
                 info["path"] = "prior"
         if est is None:
-            feats = detect(gray, self._orb, self.cfg)
+            feats = self._detect(gray)
             if len(feats) < self.cfg.min_matches:
                 return self._fail(t, quality.FEW_FEATURES)
             est, reason, info = self._estimate(kf, feats, gray, depth_m, T_CrC_prior)
             info["path"] = "orb"
         if est is None:
             # lost: this (good) image becomes the new keyframe so tracking resumes from it
-            return self._start_keyframe(t, feats, rgb, depth_m, gray, reason, info)
+            self._motion_prev = None
+            res = self._start_keyframe(t, feats, rgb, depth_m, gray, reason, info)
+            if res.new_keyframe:
+                self._motion_prev = (t, np.eye(4), self.keyframe.seq)
+            return res
+        if self.cfg.motion_from_estimates:
+            est = self._second_pass(t, kf, est, depth_m, info)
         T_CrC, cov, n_inl, overlap = est
         angle = float(np.linalg.norm(so3_log(T_CrC[:3, :3])))
         dist = float(np.linalg.norm(T_CrC[:3, 3]))
@@ -143,30 +168,63 @@ class KeyframeVO:
         new_kf = False
         if want_kf:
             if feats is None:
-                feats = detect(gray, self._orb, self.cfg)
-            nk = make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg)
+                feats = self._detect(gray)
+            nk = self._make_keyframe(t, feats, rgb, depth_m, gray)
             if nk is not None:
                 self.keyframe, new_kf = nk, True
                 self._n_keyframes += 1
                 self.counts["keyframe"] += 1
+        self._motion_prev = (t, np.eye(4), self.keyframe.seq) if new_kf else (t, T_CrC, kf.seq)
         self.counts["ok"] += 1
         info.update(overlap=overlap, distance=dist, angle=angle)
         return VoResult(t_img=t, T_CrC=T_CrC, cov=cov, n_inliers=n_inl, new_keyframe=new_kf,
                         failure=None, keyframe_seq=kf.seq, info=info)
 
     # ------------------------------------------------------------------------------------
+    def _set_twist(self, twist_C) -> None:
+        """This image's twist (None: unknown) and the depth exposure's pose T_CD it implies."""
+        self._T_CD = None
+        self._twist = None
+        if twist_C is not None:
+            twist_C = np.asarray(twist_C, float).reshape(6)
+            if np.all(np.isfinite(twist_C)):
+                self._twist = twist_C
+                if self._depth_dt != 0.0:
+                    self._T_CD = se3_exp(twist_C * self._depth_dt)
+
+    def _second_pass(self, t, kf: VoKeyframe, est, depth_m, info):
+        """With ``motion_from_estimates``: the twist over the last interval from this estimate
+        and the previous one (``Log(T_CrCprev^-1 T_CrC) / dt``, the backward difference), then
+        the refinement again on the same tracks with the rolling-shutter and depth-time
+        corrections of that twist. Keeps the first estimate if there is no previous estimate in
+        this keyframe, no tracks, or the second refinement fails its checks."""
+        prev = self._motion_prev
+        if prev is None or prev[2] != kf.seq or self._tracks is None or not 0.0 < t - prev[0] <= 0.25:
+            return est
+        twist = se3_log(se3_inv(prev[1]) @ est[0]) / (t - prev[0])
+        self._set_twist(twist)
+        idx, uv_raw, sig = self._tracks
+        res = self._refine(est[0], kf, idx, uv_raw, self._ideal(uv_raw), sig, depth_m, True)
+        if res is None:
+            return est
+        est2, _, info2 = self._check_estimate(kf, res, {})
+        if est2 is None:
+            return est
+        info.update(info2, second_pass=True)
+        return est2
+
     def _estimate(self, kf: VoKeyframe, feats: Features, gray: np.ndarray, depth_m: np.ndarray, T_prior):
         """(T_CrC, cov, n_inliers, overlap) or None, with a failure reason and diagnostics."""
         cfg = self.cfg
         uv_pred = None
         if T_prior is not None:
-            uv_pred = _project_points(kf.P_Cr, se3_inv(T_prior), self.K)
+            uv_pred = self._project(kf.P_Cr, se3_inv(T_prior))[1]
         pairs = match(kf.feats.desc, feats.desc, cfg, self._matcher, uv_pred, feats.uv)
         info = {"n_matches": int(pairs.shape[0])}
         if pairs.shape[0] < cfg.min_matches:
             return None, quality.FEW_MATCHES, info
         P = kf.P_Cr[pairs[:, 0]]
-        uv = feats.uv[pairs[:, 1]].astype(np.float64)
+        uv = feats.ideal[pairs[:, 1]]
         T0, mask = pnp_ransac(P, uv, self.K, cfg, T_prior)
         info["n_ransac"] = int(mask.sum())
         if T0 is None or mask.sum() < cfg.min_inliers or mask.sum() < cfg.min_inlier_ratio * pairs.shape[0]:
@@ -176,7 +234,7 @@ class KeyframeVO:
         res = self._track_klt(T0, kf, gray, depth_m, info) if cfg.klt_refine else None
         if res is None:  # no sub-pixel tracking: refine on the ORB matches themselves
             sig_uv = cfg.pixel_sigma * feats.scale[pairs[:, 1]].astype(np.float64)
-            res = self._refine(T0, kf, pairs[:, 0], uv, sig_uv, depth_m)
+            res = self._refine(T0, kf, pairs[:, 0], feats.uv[pairs[:, 1]].astype(np.float64), uv, sig_uv, depth_m)
         if res is None:
             return None, quality.DEGENERATE, info
         return self._check_estimate(kf, res, info)
@@ -185,7 +243,7 @@ class KeyframeVO:
         """Sanity checks of a refined pose: enough inliers, a usable covariance, a plausible jump."""
         cfg = self.cfg
         n_inl = int(res.inliers.sum())
-        info.update(s2=res.s2, k_pixel=res.k_pixel)
+        info.update(s2=res.s2, k_pixel=res.k_pixel, k_depth=res.k_depth)
         if n_inl < cfg.min_inliers:
             return None, quality.FEW_INLIERS, info
         pos_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(res.cov[3:, 3:]))))
@@ -213,7 +271,7 @@ class KeyframeVO:
         """Every keyframe feature tracked (LK) from its keyframe patch to the pixel that the pose
         T0 predicts, then the pose refined on these tracks; None if too few tracks."""
         cfg = self.cfg
-        uv_pred = _project_points(kf.P_Cr, se3_inv(T0), self.K)
+        uv_pred = self._project(kf.P_Cr, se3_inv(T0))[1]  # raw pixels: LK works on the image
         h, w = gray.shape
         m = cfg.klt_window // 2 + 2
         with np.errstate(invalid="ignore"):
@@ -224,31 +282,76 @@ class KeyframeVO:
         info["n_klt"] = int(idx.size)
         if idx.size < cfg.min_inliers:
             return None
+        uv_i = self._ideal(uv_k)
         if ransac:  # tracks started far from the truth may have slipped: keep a consistent set
-            T0, mask = pnp_ransac(kf.P_Cr[idx], uv_k, self.K, cfg, T0)
+            T0, mask = pnp_ransac(kf.P_Cr[idx], uv_i, self.K, cfg, T0)
             if T0 is None or mask.sum() < cfg.min_inliers or mask.sum() < cfg.min_inlier_ratio * idx.size:
                 return None
-            idx, uv_k = idx[mask], uv_k[mask]
-        res = self._refine(T0, kf, idx, uv_k, np.full(idx.size, cfg.klt_pixel_sigma), depth_m, True)
+            idx, uv_k, uv_i = idx[mask], uv_k[mask], uv_i[mask]
+        sig = np.full(idx.size, cfg.klt_pixel_sigma)
+        res = self._refine(T0, kf, idx, uv_k, uv_i, sig, depth_m, True)
         if res is None or res.inliers.sum() < cfg.min_inliers:
             return None
+        self._tracks = (idx, uv_k, sig)
         return res
 
-    def _refine(self, T0, kf: VoKeyframe, i_kf: np.ndarray, uv: np.ndarray, sig_uv: np.ndarray, depth_m,
-                patch_track: bool = False):
-        """Gauss-Newton on keyframe features ``i_kf`` observed at ``uv`` (with current depth);
-        ``patch_track``: uv tracks the keyframe patch itself (no keyframe pixel noise)."""
+    def _refine(self, T0, kf: VoKeyframe, i_kf: np.ndarray, uv_raw: np.ndarray, uv: np.ndarray,
+                sig_uv: np.ndarray, depth_m, patch_track: bool = False):
+        """Gauss-Newton on keyframe features ``i_kf`` observed at ideal pixels ``uv`` (raw
+        ``uv_raw``, where the current depth is read); ``patch_track``: uv tracks the keyframe
+        patch itself (no keyframe pixel noise)."""
         z_c = sz = None
         if self.cfg.use_depth_residual:
-            z_c, vf = sample_depth(depth_m, uv, self.cfg)
+            z_c, vf = sample_depth_moved(depth_m, uv_raw, uv, self.cam, self.cfg, self._T_CD)
             sz = depth_sigma(np.nan_to_num(z_c, nan=1.0), self.cfg) * np.sqrt(vf)
         Sigma_P = (kf.Sigma_P_depth if patch_track else kf.Sigma_P)[i_kf]
-        return refine_pose(T0, kf.P_Cr[i_kf], Sigma_P, uv, sig_uv, self.K, self.cfg, z_c, sz)
+        return refine_pose(T0, kf.P_Cr[i_kf], Sigma_P, uv, sig_uv, self.K, self.cfg, z_c, sz,
+                           kf.Sigma_P_depth[i_kf])
+
+    def _detect(self, gray) -> Features:
+        """ORB features of the image, with their ideal pixels when the camera has distortion."""
+        f = detect(gray, self._orb, self.cfg)
+        if (self.cam.distorted or self._rs_active()) and len(f):
+            f = Features(uv=f.uv, desc=f.desc, scale=f.scale, uv_ideal=self._ideal(f.uv))
+        return f
+
+    def _rs_active(self) -> bool:
+        return self.cfg.rolling_shutter_s > 0.0 and self._twist is not None
+
+    def _ideal(self, uv_raw: np.ndarray) -> np.ndarray:
+        """Ideal pixels of raw pixels, moved to the image's reference instant (its middle row)
+        when the camera has a rolling shutter and the twist is known: the row ``v`` is read
+        ``s = (v / H - 1/2) rolling_shutter_s`` after the middle row, when the camera had turned
+        by ``R(s) = Exp(omega s)``; its ray is ``R(s) ray`` in the reference camera (the
+        translation over s, millimetres, is neglected)."""
+        uv_i = self.cam.undistort(uv_raw)
+        if not self._rs_active() or uv_i.shape[0] == 0:
+            return uv_i
+        s = (np.asarray(uv_raw, float)[:, 1] / self.camera.height - 0.5) * self.cfg.rolling_shutter_s
+        phi = s[:, None] * self._twist[None, :3]  # (N, 3) rotation vectors
+        ray = self.cam.ray(uv_i)
+        # Rodrigues, batched: R ray = ray cos a + (k x ray) sin a + k (k . ray)(1 - cos a)
+        a = np.linalg.norm(phi, axis=1)
+        k = phi / np.maximum(a, 1e-12)[:, None]
+        c, sn = np.cos(a)[:, None], np.sin(a)[:, None]
+        r = ray * c + np.cross(k, ray) * sn + k * np.sum(k * ray, axis=1, keepdims=True) * (1 - c)
+        K = self.K
+        return np.stack([K[0, 0] * r[:, 0] / r[:, 2] + K[0, 2], K[1, 1] * r[:, 1] / r[:, 2] + K[1, 2]], axis=1)
+
+    def _make_keyframe(self, t, feats: Features, rgb, depth_m, gray) -> VoKeyframe | None:
+        if self.cam.distorted or self._rs_active():  # ideal pixels with this image's final twist
+            feats = Features(uv=feats.uv, desc=feats.desc, scale=feats.scale, uv_ideal=self._ideal(feats.uv))
+        z, vf = sample_depth_moved(depth_m, feats.uv.astype(np.float64), feats.ideal, self.cam, self.cfg, self._T_CD)
+        return make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg, z, vf)
+
+    def _project(self, P_Cr: np.ndarray, T_CCr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(ideal, raw) pixels (N, 2) of keyframe points P_Cr seen from C (T_CCr); NaN behind."""
+        return self.cam.project(P_Cr @ T_CCr[:3, :3].T + T_CCr[:3, 3])
 
     def _start_keyframe(self, t, feats, rgb, depth_m, gray, reason, info=None) -> VoResult:
         if feats is None:
-            feats = detect(gray, self._orb, self.cfg)
-        nk = make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg)
+            feats = self._detect(gray)
+        nk = self._make_keyframe(t, feats, rgb, depth_m, gray)
         if reason is not None:
             self.counts[reason] += 1
         if nk is None:
@@ -286,11 +389,3 @@ class KeyframeVO:
             if T_prior.shape != (4, 4) or not np.all(np.isfinite(T_prior)):
                 raise ValueError("VO: T_CrC_prior must be a finite 4x4 transform or None")
 
-
-def _project_points(P_Cr: np.ndarray, T_CCr: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) of keyframe points P_Cr seen from C (T_CCr); NaN behind the camera."""
-    p = P_Cr @ T_CCr[:3, :3].T + T_CCr[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], axis=1)
-    uv[p[:, 2] <= 0.05] = np.nan
-    return uv

@@ -48,6 +48,7 @@ from frontend.vo_config import VoConfig
 __all__ = ["RefineResult", "refine_pose", "point_jacobians"]
 
 _K_MIN, _K_MAX = 0.05, 20.0  # bounds of the pixel-noise factor k
+_D_MIN, _D_MAX = 0.3, 10.0  # bounds of the depth-noise factor d (two-component estimation)
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,7 @@ class RefineResult:
     s2: float
     k_pixel: float
     chi2: np.ndarray
+    k_depth: float = 1.0
 
 
 def point_jacobians(p_C: np.ndarray, K: np.ndarray, with_depth: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -88,8 +90,9 @@ def point_jacobians(p_C: np.ndarray, K: np.ndarray, with_depth: bool) -> tuple[n
 class _Problem:
     """The least-squares problem of :func:`refine_pose` (arrays fixed, pose and weights vary)."""
 
-    def __init__(self, P_Cr, Sigma_P, uv_C, sigma_uv, K, z_C, sigma_z):
+    def __init__(self, P_Cr, Sigma_P, uv_C, sigma_uv, K, z_C, sigma_z, Sigma_P_depth=None):
         self.P, self.Sigma_P, self.uv, self.K = P_Cr, Sigma_P, uv_C, K
+        self.Sigma_P_depth = Sigma_P_depth  # with it: the depth noise is a second variance component
         self.n = P_Cr.shape[0]
         self.with_depth = z_C is not None
         self.m = 3 if self.with_depth else 2
@@ -124,6 +127,20 @@ class _Problem:
         if self.with_depth:
             B[:, 2, 2] += self.sz2
         return A, B
+
+    def parts3(self, GR):
+        """With ``Sigma_P_depth``: pixel part A (per unit k^2: the current pixel noise), the
+        keyframe pixel part B (fixed), the depth part D (per unit d^2: the current depth noise
+        and the keyframe point's depth part), each (N, m, m); ``C = k^2 A + B + d^2 D``."""
+        A = np.zeros((self.n, self.m, self.m))
+        A[:, 0, 0] = A[:, 1, 1] = self.s2_uv
+        GRt = np.transpose(GR, (0, 2, 1))
+        D = GR @ self.Sigma_P_depth @ GRt
+        B = GR @ (self.Sigma_P - self.Sigma_P_depth) @ GRt
+        if self.with_depth:
+            D[:, 2, 2] += np.where(self.z_ok, self.sz2, 0.0)
+            B[:, 2, 2] += np.where(self.z_ok, 0.0, self.sz2)  # no current depth: a fixed huge variance
+        return A, B, D
 
     @staticmethod
     def whitener(A, B, k2):
@@ -189,29 +206,79 @@ def _fit_pixel_factor(prob: _Problem, r, A, B, active) -> float:
     return float(np.exp(s))
 
 
+def _fit_two_factors(prob: _Problem, r, J, A, B, D, active, iters: int = 12) -> tuple[float, float]:
+    """(k^2, d^2) of ``C_i = k^2 A_i + B_i + d^2 D_i`` from the residuals of the ``active``
+    points: Foerstner's variance-component estimation (the REML fixed point). Each component
+    ``g`` (``V_g = k^2 A`` or ``d^2 D``) is rescaled by ``r^T C^-1 V_g C^-1 r / tr(W V_g)``, its
+    whitened residual energy over its share of the redundancy, with ``W = C^-1 - C^-1 J H^-1
+    J^T C^-1`` (H the Gauss-Newton Hessian); ``sum_g tr(W V_g) = dof``. Clamped to the bounds
+    (pixel ``_K_MIN.._K_MAX``, depth ``_D_MIN.._D_MAX``)."""
+    ra, Ja, Aa, Ba, Da = r[active], J[active], A[active], B[active], D[active]
+    th = np.array([1.0, 1.0])
+    lo = np.log(np.array([_K_MIN ** 2, _D_MIN ** 2]))
+    hi = np.log(np.array([_K_MAX ** 2, _D_MAX ** 2]))
+    for _ in range(iters):
+        Ci = np.linalg.inv(th[0] * Aa + Ba + th[1] * Da)
+        y = np.einsum("nij,nj->ni", Ci, ra)
+        CiJ = Ci @ Ja
+        H = np.einsum("nki,nkj->ij", Ja, CiJ)
+        try:
+            Hi = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            break
+        new = th.copy()
+        for g, V in ((0, th[0] * Aa), (1, th[1] * Da)):
+            q = float(np.einsum("ni,nij,nj->", y, V, y))
+            red = float(np.einsum("nij,nji->", Ci, V)) - float(np.sum(Hi * np.einsum("nki,nkl,nlj->ij", CiJ, V, CiJ)))
+            if red > 1e-6 and q > 0:
+                new[g] = th[g] * q / red
+        new = np.exp(np.clip(np.log(np.maximum(new, 1e-30)), lo, hi))
+        done = np.all(np.abs(np.log(new / th)) < 0.005)
+        th = new
+        if done:
+            break
+    return float(th[0]), float(th[1])
+
+
 def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C: np.ndarray,
                 sigma_uv: np.ndarray, K: np.ndarray, cfg: VoConfig,
-                z_C: np.ndarray | None = None, sigma_z: np.ndarray | None = None) -> RefineResult | None:
+                z_C: np.ndarray | None = None, sigma_z: np.ndarray | None = None,
+                Sigma_P_depth: np.ndarray | None = None) -> RefineResult | None:
     """Robust Gauss-Newton from T0_CrC, outlier rejection, pixel-noise estimation, covariance.
 
     P_Cr (N, 3) m, Sigma_P (N, 3, 3) m^2, uv_C (N, 2) px, sigma_uv (N,) px (prior pixel sigmas,
     rescaled by the estimated factor k), K 3x3; z_C (N,) m current depth at uv_C (NaN where
-    unknown) and sigma_z (N,) m. Returns None if the problem is singular or diverges.
+    unknown) and sigma_z (N,) m. Sigma_P_depth (N, 3, 3): the depth part of Sigma_P; with it and
+    ``cfg.estimate_depth_noise`` the depth noise is scaled by a second factor d estimated with k
+    (:func:`_fit_two_factors`). Returns None if the problem is singular or diverges.
     """
-    prob = _Problem(P_Cr, Sigma_P, uv_C, sigma_uv, K, z_C, sigma_z)
+    prob = _Problem(P_Cr, Sigma_P, uv_C, sigma_uv, K, z_C, sigma_z, Sigma_P_depth)
+    two = bool(cfg.estimate_depth_noise and prob.with_depth and Sigma_P_depth is not None)
     m = prob.m
     thresh = cfg.outlier_sigmas ** 2 * m
     T = np.array(T0_CrC, dtype=float)
     active = np.ones(prob.n, bool)
-    k2 = 1.0
+    k2, d2 = 1.0, 1.0
+
+    def parts(GR):
+        """(A, B, D) with the residual covariance k^2 A + B + d^2 D (D None: one component)."""
+        if two:
+            return prob.parts3(GR)
+        return (*prob.parts(GR), None)
+
+    def total(B, D):
+        return B if D is None else B + d2 * D
+
     for stage in range(2):
         lin = prob.residuals(T)
         if lin is None:
             return None
-        A, B = prob.parts(lin[2])
-        if stage == 1 and cfg.estimate_pixel_noise:
+        A, B, D = parts(lin[2])
+        if stage == 1 and two:
+            k2, d2 = _fit_two_factors(prob, lin[0], lin[1], A, B, D, active)
+        elif stage == 1 and cfg.estimate_pixel_noise:
             k2 = _fit_pixel_factor(prob, lin[0], A, B, active)
-        Li = prob.whitener(A, B, k2)
+        Li = prob.whitener(A, total(B, D), k2)
         T = prob.gauss_newton(T, Li, active, cfg.refine_iterations, cfg.huber_k)
         if T is None:
             return None
@@ -222,8 +289,8 @@ def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C:
         if prob.dof(active) < 6:
             return None
     r, J, GR = lin
-    A, B = prob.parts(GR)
-    Li = prob.whitener(A, B, k2)
+    A, B, D = parts(GR)
+    Li = prob.whitener(A, total(B, D), k2)
     chi2 = _chi2(Li, r)
     active = chi2 < thresh
     if prob.dof(active) < 6:
@@ -240,4 +307,5 @@ def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C:
     cov = 0.5 * (cov + cov.T) * cfg.cov_inflation
     if not np.all(np.isfinite(cov)) or not np.all(np.isfinite(T)):
         return None
-    return RefineResult(T_CrC=T, cov=cov, inliers=active, s2=s2, k_pixel=float(np.sqrt(k2)), chi2=chi2)
+    return RefineResult(T_CrC=T, cov=cov, inliers=active, s2=s2, k_pixel=float(np.sqrt(k2)), chi2=chi2,
+                        k_depth=float(np.sqrt(d2)))
