@@ -75,6 +75,8 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     estimate_depth_noise: bool = False  # also fit a depth-noise factor (two variance components, refine.py)
     scale_by_residuals: bool = True  # multiply the covariance by max(1, residual variance factor)
     cov_inflation: Pos = 2.0  # constant factor on the covariance, calibrated on rendered pairs (refine.py)
+    image_sigma_rot: NonNeg = 0.0  # rad per axis, each image's own pose error the residuals cannot show (odometry.py)
+    image_sigma_trans: NonNeg = 0.0  # m per axis, likewise
     max_position_sigma: Pos = 0.2  # m, an estimate less certain than this is rejected as "degenerate"
 
     # --- keyframe policy (paper's code: 0.25 m or 0.15 rad) ---
@@ -103,5 +105,25 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 def kinect_profile() -> VoConfig:
-    """The settings for real Kinect v1 (TUM RGB-D) data; see the comments for what each is fitted on."""
-    return VoConfig()
+    """The settings for real Kinect v1 data (TUM RGB-D), ``relnav vo``'s profile for TUM folders.
+
+    Everything else is the default. The constants marked "fitted" come from
+    ``python -m tools.bench.vo_real DATA --calibrate`` on the FIRST half (frame time before the
+    median) of tum-rgbd-fr1-rpy-15hz (TUM freiburg1_rpy, every other frame) and are checked on its
+    second half (numbers in the report / README).
+
+    - ``estimate_depth_noise``: real Kinect depth is 2-4x noisier than the simulator's model at
+      feature pixels (edges, quantisation, colour-depth misregistration); with the depth noise
+      held at the model the pixel-noise factor k ran into its bound (20) on every frame and the
+      fit was left to the depth residuals.
+    - ``motion_from_estimates``: the camera turns at up to 190 deg/s (median 67) with no gyro; the
+      twist of the image's own last two estimates is twice as accurate as a constant-velocity
+      prediction (18 vs 33 deg/s RMS against the motion capture's) and drives the two corrections.
+    - ``rolling_shutter_s`` = 0.015 (fitted): the colour camera's readout time.
+    - ``cov_inflation``, ``image_sigma_rot``, ``image_sigma_trans`` (fitted): the errors against
+      the motion capture are ~10x what the residuals explain, mostly shared by all images of one
+      keyframe and the same for the estimate and its reverse, i.e. errors common to an image
+      (timing, shutter model, and the ground truth's own error, which these data cannot separate).
+    """
+    return VoConfig(estimate_depth_noise=True, motion_from_estimates=True, rolling_shutter_s=0.015,
+                    cov_inflation=66.9, image_sigma_rot=2.41e-3, image_sigma_trans=1.07e-3)

@@ -44,6 +44,11 @@ __all__ = ["Recording", "FrameRecord", "MotionModel", "open_recording", "run_rel
            "truth_at", "evaluate", "write_vo_csv", "write_trajectory", "report_md", "main"]
 
 CHI2_6_95 = (1.2373442457, 14.4493753760)  # chi-square 6 dof, 2.5% and 97.5% quantiles
+#: Offset of the TUM freiburg1_rpy ground truth's clock from its colour image stamps: the camera pose
+#: at image stamp t is the motion capture's at t - 0.010 s. Fitted (5 ms grid, the smallest RMS
+#: rotation error of relnav's estimates) on the first half of tum-rgbd-fr1-rpy-15hz, the same
+#: minimum on the second half (``python -m tools.bench.vo_real DATA --calibrate``).
+FR1_RPY_TRUTH_OFFSET_S = -0.010
 GROSS_FACTOR = 10.0  # a frame whose error exceeds 10x the median error is a gross failure
 
 
@@ -176,7 +181,7 @@ class MotionModel:
         return self.T @ se3_exp(self.xi * (t - self.t))
 
 
-def run_relnav(frames: Iterable, camera, config=None, motion_prior: bool = True,
+def run_relnav(frames: Iterable, camera, config=None, motion_prior: bool = False,
                compensate_depth_time: bool = True, progress=None) -> list[FrameRecord]:
     """The keyframe VO over ``(RgbdFrame, depth_dt)`` pairs, chained; see the module docstring.
     ``motion_prior``: seed each frame with the constant-velocity prediction (else no prior);
@@ -263,6 +268,12 @@ def run_open3d(frames: Iterable, camera, method: str, depth_max: float = 3.0) ->
 # ============================================================================================
 # Evaluation
 # ============================================================================================
+def shift_truth(truth: tuple[np.ndarray, np.ndarray], offset_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The truth ``(t, T_WC)`` re-stamped so that the pose at image stamp t is the recorded pose at
+    ``t + offset_s`` (a clock offset between the camera and the ground truth)."""
+    return truth[0] - float(offset_s), truth[1]
+
+
 def truth_at(t: np.ndarray, truth: tuple[np.ndarray, np.ndarray], max_gap: float = 0.025
              ) -> tuple[np.ndarray, np.ndarray]:
     """True camera poses T_WC (N, 4, 4) at times ``t`` (linear position, slerp rotation between

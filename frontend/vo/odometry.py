@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from shared.config import CameraConfig
-from shared.geometry import se3_exp, se3_inv, se3_log, so3_log
+from shared.geometry import se3_adjoint, se3_exp, se3_inv, se3_log, so3_log
 from shared.messages import RgbdFrame
 from frontend.vo import quality
 from frontend.vo.camera import CameraModel
@@ -161,6 +161,7 @@ class KeyframeVO:
         if self.cfg.motion_from_estimates:
             est = self._second_pass(t, kf, est, depth_m, info)
         T_CrC, cov, n_inl, overlap = est
+        cov = self._add_image_floor(T_CrC, cov)
         angle = float(np.linalg.norm(so3_log(T_CrC[:3, :3])))
         dist = float(np.linalg.norm(T_CrC[:3, 3]))
         want_kf = (dist > self.cfg.kf_translation or angle > self.cfg.kf_rotation
@@ -177,10 +178,26 @@ class KeyframeVO:
         self._motion_prev = (t, np.eye(4), self.keyframe.seq) if new_kf else (t, T_CrC, kf.seq)
         self.counts["ok"] += 1
         info.update(overlap=overlap, distance=dist, angle=angle)
+        if self._twist is not None:
+            info["twist"] = self._twist.copy()
         return VoResult(t_img=t, T_CrC=T_CrC, cov=cov, n_inliers=n_inl, new_keyframe=new_kf,
                         failure=None, keyframe_seq=kf.seq, info=info)
 
     # ------------------------------------------------------------------------------------
+    def _add_image_floor(self, T_CrC: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """The covariance plus each image's own pose error, which the residuals cannot reveal
+        (``image_sigma_rot`` rad and ``image_sigma_trans`` m per axis, isotropic): with the
+        keyframe camera's error ``a`` and the current camera's ``b`` (right perturbations of their
+        poses), ``T_CrC`` is off by ``Exp(b - Ad(T_CrC^-1) a)``, so the covariance gains
+        ``F + Ad F Ad^T``, ``F = diag(s_rot^2 I, s_trans^2 I)``."""
+        sr, st = self.cfg.image_sigma_rot, self.cfg.image_sigma_trans
+        if sr == 0.0 and st == 0.0:
+            return cov
+        F = np.diag([sr * sr] * 3 + [st * st] * 3)
+        Ad = se3_adjoint(se3_inv(T_CrC))
+        out = cov + F + Ad @ F @ Ad.T
+        return 0.5 * (out + out.T)
+
     def _set_twist(self, twist_C) -> None:
         """This image's twist (None: unknown) and the depth exposure's pose T_CD it implies."""
         self._T_CD = None
@@ -293,6 +310,7 @@ class KeyframeVO:
         if res is None or res.inliers.sum() < cfg.min_inliers:
             return None
         self._tracks = (idx, uv_k, sig)
+        info["z_median"] = float(np.median(kf.P_Cr[idx[res.inliers], 2]))
         return res
 
     def _refine(self, T0, kf: VoKeyframe, i_kf: np.ndarray, uv_raw: np.ndarray, uv: np.ndarray,

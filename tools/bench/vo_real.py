@@ -1,0 +1,194 @@
+"""Benchmark: relnav's keyframe VO on a real RGB-D recording beside Open3D's RGB-D odometry.
+
+    python -m tools.bench.vo_real DATA [--truth-offset S] [--no-open3d] [--ablation]
+    python -m tools.bench.vo_real DATA --calibrate
+
+DATA: a TUM RGB-D folder with ground truth (e.g. the benchmark's freiburg1_rpy). All methods run
+on the same frames in one process, one core (OMP_NUM_THREADS=1, cv2.setNumThreads(1)), so their
+ms per frame compare side by side. Rows: relnav with the Kinect profile
+(:func:`frontend.vo_config.kinect_profile`), Open3D Intensity and Hybrid (frame to frame, its
+default pyramid and criteria, :func:`tools.vo.run_open3d`); ``--ablation`` adds relnav with the
+simulator defaults and with parts of the profile switched off. Metrics: :func:`tools.vo.evaluate`
+(RPE over 1 s, ATE after SE(3) alignment, NEES of the covariance against the true T_KC, failures,
+gross errors, ms per frame), the NEES also for the first and second half of the frames.
+
+``--calibrate`` fits the profile's data-derived constants on the FIRST half of the frames only
+(frame time before the median) and reports them on the second half:
+1. the colour camera's rolling-shutter readout time (grid 10-25 ms) and the offset between the
+   image stamps and the ground-truth clock (grid -30..+15 ms): the pair with the smallest RMS
+   rotation error of the estimates;
+2. the covariance model ``c cov_res + F + Ad F Ad^T`` (:meth:`KeyframeVO._add_image_floor`):
+   the inflation ``c`` of the residual covariance and the per-image floors ``image_sigma_rot``,
+   ``image_sigma_trans`` by maximum likelihood of the errors (Gaussian, each estimate
+   independent), from a run with ``c = 1`` and no floor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+if __name__ == "__main__":  # one core: before numpy / OpenCV / Open3D load their thread pools
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+import msgspec  # noqa: E402
+import numpy as np  # noqa: E402
+
+from frontend.vo_config import VoConfig, kinect_profile  # noqa: E402
+from tools import vo as V  # noqa: E402
+from tools.vo import FR1_RPY_TRUTH_OFFSET_S  # noqa: E402
+
+__all__ = ["fit_covariance", "covariance_model", "nees_stats", "main"]
+
+
+def covariance_model(params, C: np.ndarray, T_KC: np.ndarray) -> np.ndarray:
+    """``c C + F + Ad(T_KC^-1) F Ad^T`` per estimate, params = (c, sigma_rot rad, sigma_trans m)."""
+    from shared.geometry import se3_adjoint, se3_inv
+
+    c, sr, st = params
+    F = np.diag([sr * sr] * 3 + [st * st] * 3)
+    Ad = np.array([se3_adjoint(se3_inv(T)) for T in T_KC])
+    return c * C + F + Ad @ F @ np.transpose(Ad, (0, 2, 1))
+
+
+def nees_stats(E: np.ndarray, S: np.ndarray) -> dict:
+    """Mean NEES per dof, share inside the chi-square 6-dof 95% interval, per-axis ratios."""
+    q = np.einsum("ni,ni->n", E, np.linalg.solve(S, E[..., None])[..., 0])
+    lo, hi = V.CHI2_6_95
+    return {"n": int(q.size), "per_dof": float(q.mean() / 6), "in95": float(np.mean((q >= lo) & (q <= hi))),
+            "low": float(np.mean(q < lo)), "high": float(np.mean(q > hi)),
+            "per_axis": np.mean(E ** 2 / np.diagonal(S, axis1=1, axis2=2), axis=0).round(2).tolist()}
+
+
+def fit_covariance(E: np.ndarray, C: np.ndarray, T_KC: np.ndarray) -> tuple[float, float, float]:
+    """Maximum-likelihood (c, sigma_rot, sigma_trans) of :func:`covariance_model` for errors E."""
+    from scipy.optimize import minimize
+
+    def nll(p):
+        S = covariance_model(np.exp(p), C, T_KC)
+        _, ld = np.linalg.slogdet(S)
+        q = np.einsum("ni,ni->n", E, np.linalg.solve(S, E[..., None])[..., 0])
+        return 0.5 * float(np.sum(ld + q))
+
+    r = minimize(nll, np.log([10.0, 0.003, 0.003]), method="Nelder-Mead",
+                 options={"maxiter": 20000, "xatol": 1e-6, "fatol": 1e-6})
+    return tuple(float(x) for x in np.exp(r.x))
+
+
+def _halves(fe):
+    t = fe["t"]
+    first = t < np.median(t)
+    return first, ~first
+
+
+def calibrate(rec, frames) -> int:
+    """See the module docstring (``--calibrate``)."""
+    base = kinect_profile()
+    print("1. rolling-shutter readout and truth clock offset (fit: first half; rms rotation error, deg)")
+    best = None
+    offsets = np.round(np.arange(-0.030, 0.0151, 0.005), 3)
+    runs = {}
+    for tau in (0.010, 0.015, 0.020, 0.025):
+        cfg = msgspec.structs.replace(base, rolling_shutter_s=tau, cov_inflation=1.0, image_sigma_rot=0.0,
+                                      image_sigma_trans=0.0)
+        recs = V.run_relnav(frames, rec.camera, cfg)
+        runs[tau] = recs
+        row = []
+        for off in offsets:
+            fe = V.frame_errors(recs, V.shift_truth(rec.truth, off))
+            first, second = _halves(fe)
+            r1 = float(np.degrees(np.sqrt(np.mean(np.sum(fe["e"][first, :3] ** 2, axis=1)))))
+            r2 = float(np.degrees(np.sqrt(np.mean(np.sum(fe["e"][second, :3] ** 2, axis=1)))))
+            row.append(f"{1e3 * off:+.0f}ms {r1:.3f}/{r2:.3f}")
+            if best is None or r1 < best[0]:
+                best = (r1, tau, off, r2)
+        print(f"  tau {1e3 * tau:4.1f} ms: " + "  ".join(row))
+    _, tau, off, r2 = best
+    print(f"  -> rolling_shutter_s = {tau:g}, truth offset = {off:+.3f} s (first half {best[0]:.3f} deg, "
+          f"second half {r2:.3f} deg)")
+    recs = runs[tau]
+    fe = V.frame_errors(recs, V.shift_truth(rec.truth, off))
+    first, second = _halves(fe)
+    C = np.array([recs[i].cov for i in fe["idx"]])
+    T = np.array([recs[i].T_KC for i in fe["idx"]])
+    p = fit_covariance(fe["e"][first], C[first], T[first])
+    print(f"2. covariance (fit: first half, {int(first.sum())} estimates): cov_inflation = {p[0]:.1f}, "
+          f"image_sigma_rot = {p[1]:.2e} rad ({np.degrees(p[1]):.3f} deg), image_sigma_trans = {p[2]:.2e} m")
+    for name, sel in (("first half (fit)", first), ("second half (check)", second)):
+        s = nees_stats(fe["e"][sel], covariance_model(p, C[sel], T[sel]))
+        print(f"   {name:20s} n {s['n']}: NEES per dof {s['per_dof']:.2f}, in 95% {100 * s['in95']:.1f}% "
+              f"(below {100 * s['low']:.1f}%, above {100 * s['high']:.1f}%), per axis {s['per_axis']}")
+    return 0
+
+
+def _half_nees(records, truth, offset) -> str:
+    fe = V.frame_errors(records, V.shift_truth(truth, offset))
+    out = []
+    for name, sel in zip(("first", "second"), _halves(fe)):
+        q = fe["nees"][sel]
+        lo, hi = V.CHI2_6_95
+        out.append(f"{name} half NEES/dof {np.mean(q) / 6:.2f}, in 95% {100 * np.mean((q >= lo) & (q <= hi)):.1f}%")
+    return "; ".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.bench.vo_real", description=__doc__.split("\n\n")[0])
+    ap.add_argument("data", help="a TUM RGB-D folder with groundtruth.txt")
+    ap.add_argument("--truth-offset", type=float, default=FR1_RPY_TRUTH_OFFSET_S, metavar="S",
+                    help=f"ground-truth time = image stamp + S (default {FR1_RPY_TRUTH_OFFSET_S:g}, fitted by --calibrate)")
+    ap.add_argument("--no-open3d", action="store_true", help="only relnav")
+    ap.add_argument("--ablation", action="store_true", help="also relnav with parts of the Kinect profile off")
+    ap.add_argument("--calibrate", action="store_true", help="fit the profile's constants on the first half")
+    args = ap.parse_args(argv)
+    import cv2
+
+    cv2.setNumThreads(1)
+    try:
+        rec = V.open_recording(args.data)
+    except (ValueError, OSError) as e:
+        print(f"vo_real: error: {e}", file=sys.stderr)
+        return 2
+    if rec.truth is None:
+        print(f"vo_real: error: {args.data}: no ground truth", file=sys.stderr)
+        return 2
+    frames = list(rec.frames())
+    print(f"{rec.path}: {len(frames)} frames; " + "; ".join(rec.notes), file=sys.stderr)
+    if args.calibrate:
+        return calibrate(rec, frames)
+    truth = V.shift_truth(rec.truth, args.truth_offset)
+    prof = kinect_profile()
+    methods = {"relnav (Kinect profile)": lambda: V.run_relnav(frames, rec.camera, prof)}
+    if args.ablation:
+        methods["relnav (simulator defaults)"] = lambda: V.run_relnav(frames, rec.camera, VoConfig())
+        methods["relnav, no rolling shutter"] = lambda: V.run_relnav(
+            frames, rec.camera, msgspec.structs.replace(prof, rolling_shutter_s=0.0))
+        methods["relnav, no own-twist pass"] = lambda: V.run_relnav(
+            frames, rec.camera, msgspec.structs.replace(prof, motion_from_estimates=False))
+        methods["relnav, no depth-time comp."] = lambda: V.run_relnav(
+            frames, rec.camera, prof, compensate_depth_time=False)
+        methods["relnav + CV prior"] = lambda: V.run_relnav(frames, rec.camera, prof, motion_prior=True)
+    if not args.no_open3d:
+        methods["open3d Intensity"] = lambda: V.run_open3d(frames, rec.camera, "Intensity")
+        methods["open3d Hybrid"] = lambda: V.run_open3d(frames, rec.camera, "Hybrid")
+    results, halves = {}, {}
+    for name, fn in methods.items():
+        recs = fn()
+        results[name] = V.evaluate(recs, truth, with_nees=name.startswith("relnav"))
+        if name.startswith("relnav"):
+            halves[name] = _half_nees(recs, rec.truth, args.truth_offset)
+        print(f"  {name} done", file=sys.stderr)
+    print(f"\n{rec.path.name}: {len(frames)} frames, ground truth at image stamp {args.truth_offset:+.3f} s, one core\n")
+    print("\n".join(V.table_md(results)))
+    print()
+    for name, h in halves.items():
+        print(f"{name}: {h}")
+    for name, m in results.items():
+        if m["failures"]:
+            print(f"{name} failures: " + ", ".join(f"{k} {v}" for k, v in sorted(m["failures"].items())))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
