@@ -19,6 +19,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("euroc-drag", "tools.euroc_drag", "fit the rotor-drag coefficient mu/m on EuRoC IMU + motion-capture data"),
     ("euroc-mekf", "tools.euroc_mekf", "run the relative MEKF on the EuRoC V1_01 IMU (sonar, VO synthesised from mocap), drag vs no drag"),
     ("view", "tools.viewer", "serve a map or run in the browser (viser) and send operator goals"),
+    ("vo", "tools.vo", "the keyframe VO alone over a TUM RGB-D folder or a recording: trajectory, per-frame covariance, accuracy against the truth (--compare open3d)"),
     ("fly", "tools.closed_loop", "closed-loop simulated flight: the controller flies on the front end's estimates (paper Table II)"),
 ]
 

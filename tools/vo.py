@@ -312,22 +312,27 @@ def rpe_ate(t: np.ndarray, T_est: np.ndarray, T_ref: np.ndarray, delta_s: float 
     from evo.core.units import Unit
 
     ref, est = _evo(t, T_ref), _evo(t, T_est)
-    n = max(1, int(round(delta_s / float(np.median(np.diff(t))))))
-    out = {"poses": int(len(t)), "rpe_delta_frames": n}
-    errs = {}
-    for name, rel in (("t", em.PoseRelation.translation_part), ("r", em.PoseRelation.rotation_angle_deg)):
-        rpe = em.RPE(rel, delta=n, delta_unit=Unit.frames, all_pairs=True)
-        rpe.process_data((ref, est))
-        j = np.asarray(rpe.delta_ids)
-        span = t[j] - t[j - n]
-        errs[name] = np.asarray(rpe.error) / span
-    out["rpe_trans_m_s"] = float(np.sqrt(np.mean(errs["t"] ** 2)))
-    out["rpe_rot_deg_s"] = float(np.sqrt(np.mean(errs["r"] ** 2)))
-    est_al = copy.deepcopy(est)
-    est_al.align(ref, correct_scale=False)
-    ape = em.APE(em.PoseRelation.translation_part)
-    ape.process_data((ref, est_al))
-    out["ate_m"] = float(ape.get_statistic(em.StatisticsType.rmse))
+    n = max(1, int(round(delta_s / float(np.median(np.diff(t)))))) if len(t) > 1 else 1
+    out: dict = {"poses": int(len(t)), "rpe_delta_frames": n, "rpe_trans_m_s": None, "rpe_rot_deg_s": None,
+                 "ate_m": None}
+    if len(t) <= n:
+        out.setdefault("notes", []).append(f"RPE: {len(t)} poses, fewer than {n + 1} (1 s)")
+    else:
+        for key, rel in (("rpe_trans_m_s", em.PoseRelation.translation_part),
+                         ("rpe_rot_deg_s", em.PoseRelation.rotation_angle_deg)):
+            rpe = em.RPE(rel, delta=n, delta_unit=Unit.frames, all_pairs=True)
+            rpe.process_data((ref, est))
+            j = np.asarray(rpe.delta_ids)
+            err = np.asarray(rpe.error) / (t[j] - t[j - n])
+            out[key] = float(np.sqrt(np.mean(err ** 2)))
+    try:
+        est_al = copy.deepcopy(est)
+        est_al.align(ref, correct_scale=False)
+        ape = em.APE(em.PoseRelation.translation_part)
+        ape.process_data((ref, est_al))
+        out["ate_m"] = float(ape.get_statistic(em.StatisticsType.rmse))
+    except Exception as e:  # evo: "Degenerate covariance rank" when the truth hardly moves
+        out.setdefault("notes", []).append(f"ATE: {e}")
     return out
 
 
@@ -443,7 +448,8 @@ def table_md(results: dict[str, dict]) -> list[str]:
         nees = f"{ne['mean']:.2f} ({ne['per_dof']:.2f})" if ne else "-"
         in95 = f"{100 * ne['in95']:.1f}%" if ne else "-"
         fails = sum(m["failures"].values())
-        lines.append(f"| {name} | {m['rpe_trans_m_s']:.4f} | {m['rpe_rot_deg_s']:.3f} | {m['ate_m']:.4f} | {nees} | "
+        f = lambda x, d: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
+        lines.append(f"| {name} | {f(m['rpe_trans_m_s'], 4)} | {f(m['rpe_rot_deg_s'], 3)} | {f(m['ate_m'], 4)} | {nees} | "
                      f"{in95} | {fails} | {m['gross']} | {m['ms_per_frame']:.1f} |")
     return lines
 
@@ -468,10 +474,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", metavar="INPUT", help="a TUM RGB-D folder or a relnav recording (bag + vehicle.toml)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
     parser.add_argument("--compare", choices=["open3d"], help="also run Open3D's RGB-D odometry (Intensity, Hybrid)")
-    parser.add_argument("--config", metavar="FILE", help="TOML with VoConfig keys (default: the profile for the input)")
-    parser.add_argument("--no-prior", action="store_true", help="no constant-velocity prior (each frame from scratch)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="TOML with VoConfig keys (default: the Kinect profile for TUM folders, else the defaults)")
+    parser.add_argument("--prior", choices=["none", "cv"], default="none",
+                        help="seed each image with a constant-velocity prediction ('cv'; default none)")
+    parser.add_argument("--truth-offset", type=float, default=0.0, metavar="S",
+                        help="evaluate against the ground truth at image stamp + S seconds (a clock offset; "
+                             f"{FR1_RPY_TRUTH_OFFSET_S:g} for TUM freiburg1_rpy, see tools/bench/vo_real.py)")
     parser.add_argument("--max-frames", type=int, metavar="N", help="only the first N frames")
-    parser.add_argument("--quiet", action="store_true", help="no progress output")
 
 
 def vo_config_for(rec: Recording, path: str | None = None):
@@ -499,43 +509,50 @@ def main(args: argparse.Namespace) -> int:
     if args.max_frames is not None and args.max_frames < 2:
         print("relnav vo: error: --max-frames must be at least 2", file=sys.stderr)
         return 2
+    if not math.isfinite(args.truth_offset) or abs(args.truth_offset) > 1.0:
+        print("relnav vo: error: --truth-offset must be a number of seconds in [-1, 1]", file=sys.stderr)
+        return 2
     try:
         rec = open_recording(args.input)
         cfg = vo_config_for(rec, args.config)
+        frames = list(_limited(rec.frames(), args.max_frames))
+        if len(frames) < 2:
+            raise ValueError(f"{args.input}: fewer than 2 readable RGB-D frames"
+                             + (f" ({rec.stats.summary()})" if hasattr(rec.stats, "summary") else ""))
         out_dir.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        recs = run_relnav(_limited(rec.frames(), args.max_frames), rec.camera, cfg, motion_prior=not args.no_prior)
+        recs = run_relnav(frames, rec.camera, cfg, motion_prior=args.prior == "cv")
         wall = time.perf_counter() - t0
     except (ConfigError, ValueError, OSError) as e:
         print(f"relnav vo: error: {e}", file=sys.stderr)
         return 2
-    if len(recs) == 0:
-        print(f"relnav vo: error: {args.input}: no readable RGB-D frames"
-              + (f" ({rec.stats.summary()})" if hasattr(rec.stats, "summary") else ""), file=sys.stderr)
-        return 2
     write_trajectory(out_dir / "trajectory.tum", recs)
     write_vo_csv(out_dir / "vo.csv", recs)
     n_ok = sum(r.status == "ok" for r in recs)
-    fails = Counter(r.status for r in recs if r.status not in ("ok",))
+    fails = Counter(r.status for r in recs if r.status not in ("ok", "first"))
     notes = list(rec.notes)
     if hasattr(rec.stats, "summary"):
         notes.append("input: " + rec.stats.summary())
+    notes.append(f"VO: {'Kinect profile' if rec.kind == 'tum' and not args.config else (args.config or 'defaults')}, "
+                 f"prior {args.prior}")
     print(f"relnav vo: {len(recs)} frames in {wall:.1f} s, {n_ok} estimates, "
           f"{sum(r.new_keyframe for r in recs)} keyframes; no estimate: "
           + (", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "none"))
     for n in notes:
         print(n)
+    title = f"relnav vo {rec.path.name}"
     if rec.truth is None:
-        (out_dir / "report.md").write_text(report_md(f"relnav vo {rec.path.name}", {}, notes + ["no ground truth"]))
+        (out_dir / "report.md").write_text(report_md(title, {}, notes + ["no ground truth: no accuracy numbers"]))
         print(f"no ground truth: no accuracy numbers -> {out_dir}")
         return 0
-    results = {"relnav": evaluate(recs, rec.truth)}
+    truth = shift_truth(rec.truth, args.truth_offset)
+    notes.append(f"ground truth at image stamp {args.truth_offset:+.3f} s")
+    results = {"relnav": evaluate(recs, truth)}
     if args.compare == "open3d":
         for method in ("Intensity", "Hybrid"):
-            o3 = run_open3d(_limited(rec.frames(), args.max_frames), rec.camera, method)
-            results[f"open3d {method}"] = evaluate(o3, rec.truth, with_nees=False)
-    (out_dir / "metrics.json").write_text(json.dumps(results, indent=2))
-    (out_dir / "report.md").write_text(report_md(f"relnav vo {rec.path.name}", results, notes))
+            results[f"open3d {method}"] = evaluate(run_open3d(frames, rec.camera, method), truth, with_nees=False)
+    (out_dir / "metrics.json").write_text(json.dumps({"truth_offset_s": args.truth_offset, "methods": results}, indent=2))
+    (out_dir / "report.md").write_text(report_md(title, results, notes))
     print("\n".join(table_md(results)))
     print(f"report: {(out_dir / 'report.md').resolve()}")
     return 0
