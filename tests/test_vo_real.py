@@ -241,7 +241,8 @@ def test_relnav_vo_end_to_end_on_the_fixture(tmp_path, capsys):
     assert set(m) == {"relnav", "open3d Intensity", "open3d Hybrid"}
     best_o3d = min(m["open3d Intensity"]["rpe_rot_deg_s"], m["open3d Hybrid"]["rpe_rot_deg_s"])
     assert m["relnav"]["rpe_rot_deg_s"] < best_o3d
-    assert m["relnav"]["rpe_trans_m_s"] < min(m["open3d Intensity"]["rpe_trans_m_s"], m["open3d Hybrid"]["rpe_trans_m_s"])
+    best_o3d_t = min(m["open3d Intensity"]["rpe_trans_m_s"], m["open3d Hybrid"]["rpe_trans_m_s"])
+    assert m["relnav"]["rpe_trans_m_s"] < best_o3d_t
     assert 0.5 < m["relnav"]["nees"]["per_dof"] < 2.0
 
 
@@ -273,34 +274,54 @@ def test_relnav_vo_reads_a_bag_recording(tmp_path):
     assert (out / "metrics.json").is_file()
 
 
-def _relnav(*args):
-    return subprocess.run([sys.executable, "-m", "tools.cli", "vo", *args], capture_output=True, text=True,
-                          timeout=120, cwd=Path(__file__).parent.parent)
+def _relnav(capsys, *args) -> tuple[int, str]:
+    """``relnav vo ARGS`` through the command line's entry point, in this process: (exit code,
+    stderr). An exception escaping would fail the test (a traceback for the user)."""
+    from tools.cli import main
+
+    capsys.readouterr()
+    try:
+        code = main(["vo", *args])
+    except SystemExit as e:  # argparse
+        code = e.code
+    return code, capsys.readouterr().err
 
 
-@pytest.mark.parametrize("case", ["missing", "not_tum", "bad_rgb_txt", "bad_config", "bad_offset"])
-def test_relnav_vo_bad_input_is_exit_2_and_one_line(tmp_path, case):
+@pytest.mark.parametrize("case", ["missing", "not_tum", "bad_rgb_txt", "bad_config", "bad_offset", "no_out"])
+def test_relnav_vo_bad_input_is_exit_2_and_one_line(tmp_path, capsys, case):
     out = str(tmp_path / "out")
     if case == "missing":
-        r = _relnav(str(tmp_path / "nope"), "--out", out)
+        code, err = _relnav(capsys, str(tmp_path / "nope"), "--out", out)
     elif case == "not_tum":
         (tmp_path / "empty").mkdir()
-        r = _relnav(str(tmp_path / "empty"), "--out", out)
+        code, err = _relnav(capsys, str(tmp_path / "empty"), "--out", out)
     elif case == "bad_rgb_txt":
         d = tmp_path / "fr1_bad"
         shutil.copytree(FIXTURE, d)
         (d / "rgb.txt").write_text("# x\n1305031241.661658\n")
-        r = _relnav(str(d), "--out", out)
+        code, err = _relnav(capsys, str(d), "--out", out)
     elif case == "bad_config":
         (tmp_path / "vo.toml").write_text("no_such_key = 1\n")
-        r = _relnav(str(FIXTURE), "--out", out, "--config", str(tmp_path / "vo.toml"), "--max-frames", "3")
+        code, err = _relnav(capsys, str(FIXTURE), "--out", out, "--config", str(tmp_path / "vo.toml"),
+                            "--max-frames", "3")
+    elif case == "bad_offset":
+        code, err = _relnav(capsys, str(FIXTURE), "--out", out, "--truth-offset", "nan")
     else:
-        r = _relnav(str(FIXTURE), "--out", out, "--truth-offset", "nan")
-    assert r.returncode == 2, r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("relnav vo: error:") and "Traceback" not in r.stderr
+        code, err = _relnav(capsys, str(FIXTURE))
+    assert code == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("relnav vo: error:"), err
     if case == "bad_rgb_txt":
         assert "rgb.txt:2" in lines[0]
+    if case == "bad_config":
+        assert "no_such_key" in lines[0]
+
+
+def test_relnav_vo_command_line_prints_no_traceback(tmp_path):
+    """The same through a real process once (the entry point a user runs)."""
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "vo", str(tmp_path / "nope"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120, cwd=Path(__file__).parent.parent)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_relnav_vo_on_broken_images_completes_and_counts(tmp_path):

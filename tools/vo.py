@@ -4,14 +4,22 @@
 ``camera.toml``; :mod:`shared.tum_rgbd`) or a relnav recording (bag + ``vehicle.toml``, optional
 ``truth.csv``; only its RGB-D frames are used).
 
-The VO (:class:`frontend.vo.KeyframeVO`) runs without an IMU. Its only prior is a constant-velocity
-model of its own estimates (:class:`MotionModel`): the twist of the last two frames predicts the
-next frame's pose in the keyframe (a seed for the correspondence search, never a measurement) and
-the camera's motion between the colour and the depth exposure (``depth_dt`` from the pairing; the
-VO moves the depth to the colour instant). Each frame's camera pose is chained through the
-keyframes: ``T_WC = T_WK T_KC`` with the first camera at the identity. A frame without an estimate
-gets the motion model's prediction in ``trajectory.tum`` (and an empty pose in ``vo.csv``); when
-tracking is lost the new keyframe is placed at that prediction.
+The VO (:class:`frontend.vo.KeyframeVO`) runs without an IMU, with the Kinect profile
+(:func:`frontend.vo_config.kinect_profile`) for TUM folders and the defaults otherwise (``--config``
+overrides). A constant-velocity model of its own chained estimates (:class:`MotionModel`) gives each
+image a first twist for the rolling-shutter and colour-to-depth time corrections (the profile's VO
+then re-estimates the twist from the image's own estimate); with ``--prior cv`` it also predicts
+the pose in the keyframe (a seed for the correspondence search, never a measurement; measured
+worse on fr1_rpy, so off by default). Each frame's camera pose is chained through the keyframes:
+``T_WC = T_WK T_KC`` with the first camera at the identity. A frame without an estimate gets the
+motion model's prediction in ``trajectory.tum`` (and an empty pose in ``vo.csv``); when tracking is
+lost the new keyframe is placed at that prediction.
+
+Status values in ``vo.csv``: ``ok``; ``first`` (the first image: it becomes keyframe 0); a reason of
+:data:`frontend.vo.REASONS` (``dark``, ``overexposed``, ``blank``, ``textureless``, ``blurred``,
+``missing_depth``, ``few_features``, ``few_matches``, ``few_inliers``, ``degenerate``,
+``implausible``, ``out_of_order``). Images the reader could not use (missing, corrupt, wrong size)
+have no row; the report lists them by reason.
 
 Writes into DIR:
 - ``trajectory.tum``: ``t x y z qx qy qz qw``, every frame's camera pose T_WC (OpenCV optical axes);
@@ -98,9 +106,10 @@ def open_recording(path: str | Path, warn: bool = True) -> Recording:
         dts = np.array([pr.dt for pr in tum.pairs])
         if dts.size > 1:
             tum.camera.rate_hz = float(1.0 / np.median(np.diff([pr.t for pr in tum.pairs])))
+        adt = 1e3 * np.abs(dts) if dts.size else np.zeros(1)
         rec = Recording("tum", p, tum.camera, truth, frames, tum.stats,
-                        [f"camera: {tum.camera_source}", f"depth - colour time: median |dt| "
-                         f"{1e3 * np.median(np.abs(dts)) if dts.size else 0:.1f} ms, max {1e3 * np.abs(dts).max() if dts.size else 0:.1f} ms"])
+                        [f"camera: {tum.camera_source}",
+                         f"depth - colour time: median |dt| {np.median(adt):.1f} ms, max {adt.max():.1f} ms"])
         return rec
     if p.is_dir() and ((p / "metadata.yaml").exists() or any(p.glob("*.mcap"))):
         from shared.bag import BagError, read_bag, read_truth, read_vehicle
@@ -385,7 +394,9 @@ def evaluate(records: list[FrameRecord], truth, with_nees: bool = True) -> dict:
                         "rot_median_deg": float(np.degrees(np.median(re))) if re.size else math.nan,
                         "trans_max_m": float(te.max()) if te.size else math.nan,
                         "rot_max_deg": float(np.degrees(re.max())) if re.size else math.nan}
-    gross = ((te > GROSS_FACTOR * np.median(te)) | (re > GROSS_FACTOR * np.median(re))) if te.size else np.zeros(0, bool)
+    gross = np.zeros(0, bool)
+    if te.size:
+        gross = (te > GROSS_FACTOR * np.median(te)) | (re > GROSS_FACTOR * np.median(re))
     m["gross"] = int(np.count_nonzero(gross))
     m["gross_t"] = [float(x) for x in fe["t"][gross]]
     ms = [r.ms for r in records if r.status != "first"]
@@ -442,15 +453,16 @@ def write_vo_csv(path: Path, records: list[FrameRecord]) -> None:
 def table_md(results: dict[str, dict]) -> list[str]:
     """The comparison table (one row per method)."""
     lines = ["| method | RPE trans (m/s) | RPE rot (deg/s) | ATE (m) | NEES mean (per dof) | in 95% | "
-             "failures | gross | ms/frame |", "|---|---|---|---|---|---|---|---|---|"]
+             "failures | gross | ms/frame | cpu ms/frame |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, m in results.items():
         ne = m.get("nees")
         nees = f"{ne['mean']:.2f} ({ne['per_dof']:.2f})" if ne else "-"
         in95 = f"{100 * ne['in95']:.1f}%" if ne else "-"
         fails = sum(m["failures"].values())
         f = lambda x, d: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
-        lines.append(f"| {name} | {f(m['rpe_trans_m_s'], 4)} | {f(m['rpe_rot_deg_s'], 3)} | {f(m['ate_m'], 4)} | {nees} | "
-                     f"{in95} | {fails} | {m['gross']} | {m['ms_per_frame']:.1f} |")
+        lines.append(f"| {name} | {f(m['rpe_trans_m_s'], 4)} | {f(m['rpe_rot_deg_s'], 3)} | {f(m['ate_m'], 4)} | "
+                     f"{nees} | "
+                     f"{in95} | {fails} | {m['gross']} | {m['ms_per_frame']:.1f} | {m['cpu_ms_mean']:.1f} |")
     return lines
 
 
@@ -460,7 +472,9 @@ def report_md(title: str, results: dict[str, dict], notes: list[str]) -> str:
               "without scale, RMSE. NEES: e^T cov^-1 e of each estimate against the true T_KC (6 dof; mean 6, "
               "per dof 1 when honest), in 95% = share inside the chi-square 6-dof [2.5%, 97.5%] interval "
               f"[{CHI2_6_95[0]:.2f}, {CHI2_6_95[1]:.2f}]. Gross: frames whose error exceeds "
-              f"{GROSS_FACTOR:g}x the median. ms/frame: median wall time of the call per frame.", ""]
+              f"{GROSS_FACTOR:g}x the median. ms/frame: median wall time of the call per frame; cpu ms/frame: mean "
+              "CPU time of the process per frame (fairer on a shared machine; above the wall time if a library "
+              "uses several threads).", ""]
     for name, m in results.items():
         if m["failures"]:
             lines.append(f"- {name} failures: " + ", ".join(f"{k} {v}" for k, v in sorted(m["failures"].items())))
@@ -471,6 +485,11 @@ def report_md(title: str, results: dict[str, dict], notes: list[str]) -> str:
 # Command
 # ============================================================================================
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    def one_line_error(message: str):  # argparse prints the usage too; one line is the contract
+        print(f"{parser.prog}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+    parser.error = one_line_error
     parser.add_argument("input", metavar="INPUT", help="a TUM RGB-D folder or a relnav recording (bag + vehicle.toml)")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
     parser.add_argument("--compare", choices=["open3d"], help="also run Open3D's RGB-D odometry (Intensity, Hybrid)")
@@ -551,7 +570,8 @@ def main(args: argparse.Namespace) -> int:
     if args.compare == "open3d":
         for method in ("Intensity", "Hybrid"):
             results[f"open3d {method}"] = evaluate(run_open3d(frames, rec.camera, method), truth, with_nees=False)
-    (out_dir / "metrics.json").write_text(json.dumps({"truth_offset_s": args.truth_offset, "methods": results}, indent=2))
+    (out_dir / "metrics.json").write_text(json.dumps({"truth_offset_s": args.truth_offset, "methods": results},
+                                                     indent=2))
     (out_dir / "report.md").write_text(report_md(title, results, notes))
     print("\n".join(table_md(results)))
     print(f"report: {(out_dir / 'report.md').resolve()}")

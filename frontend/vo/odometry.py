@@ -20,6 +20,19 @@ Recipe for one image (:meth:`KeyframeVO.process_arrays`):
 
 The prior is used only to find correspondences and seed the pose search, never as a
 measurement, so the filter can fuse the VO result without counting its own prediction twice.
+
+Real cameras (all off by default, on in :func:`frontend.vo_config.kinect_profile`):
+- distortion (``CameraConfig.distortion``): features are detected and tracked in the raw image
+  and depth is read at the raw pixel (a registered depth image is on the raw pixel grid); the
+  geometry uses their ideal (undistorted) pixels (:mod:`.camera`);
+- the caller's ``twist_C`` (a gyro, or a motion model) and ``depth_dt`` (depth time minus colour
+  time): depth is read where each point was at the depth instant
+  (:func:`~frontend.vo.keyframe.sample_depth_moved`) and, with ``rolling_shutter_s``, each row's
+  ray is moved to the middle row's instant (:meth:`KeyframeVO._ideal`);
+- ``motion_from_estimates``: without a gyro, the twist of the image's own estimate and the
+  previous one, then the refinement again with it (:meth:`KeyframeVO._second_pass`);
+- ``image_sigma_rot`` / ``image_sigma_trans``: a per-image pose error added to the covariance
+  (:meth:`KeyframeVO._add_image_floor`).
 """
 
 from __future__ import annotations

@@ -24,6 +24,13 @@ instead would also shrink the depth-noise part whenever the tracker is more prec
 assumed, and the covariance would be overconfident. If ``k`` hits its bounds, the covariance is
 still multiplied by ``max(1, s^2)`` (never shrunk).
 
+Two components (``VoConfig.estimate_depth_noise``, the Kinect profile): real depth is not the
+sensor model (edges, quantisation, colour-to-depth misregistration), and with the depth noise held
+fixed the single factor k absorbs the depth misfit (on TUM fr1 it ran into its bound on every
+image, leaving the fit to the depth residuals). Then the depth part (the current depth and the
+keyframe point's depth error) gets its own factor d, and (k, d) are estimated together by
+Foerstner's variance-component estimation (:func:`_fit_two_factors`).
+
 Calibration (``VoConfig.cov_inflation``, default 2): on data drawn from this noise model the
 covariance is exact (NEES 6.0-6.2, ``tests/test_vo.py``), but on rendered images the mean NEES
 without inflation is about 12 at every gap size. Residuals only reveal errors that are

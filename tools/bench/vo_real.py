@@ -137,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench.vo_real", description=__doc__.split("\n\n")[0])
     ap.add_argument("data", help="a TUM RGB-D folder with groundtruth.txt")
     ap.add_argument("--truth-offset", type=float, default=FR1_RPY_TRUTH_OFFSET_S, metavar="S",
-                    help=f"ground-truth time = image stamp + S (default {FR1_RPY_TRUTH_OFFSET_S:g}, fitted by --calibrate)")
+                    help=f"ground-truth time = image stamp + S (default {FR1_RPY_TRUTH_OFFSET_S:g}, "
+                         "fitted by --calibrate)")
     ap.add_argument("--no-open3d", action="store_true", help="only relnav")
     ap.add_argument("--ablation", action="store_true", help="also relnav with parts of the Kinect profile off")
     ap.add_argument("--calibrate", action="store_true", help="fit the profile's constants on the first half")
@@ -179,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         if name.startswith("relnav"):
             halves[name] = _half_nees(recs, rec.truth, args.truth_offset)
         print(f"  {name} done", file=sys.stderr)
-    print(f"\n{rec.path.name}: {len(frames)} frames, ground truth at image stamp {args.truth_offset:+.3f} s, one core\n")
+    print(f"\n{rec.path.name}: {len(frames)} frames, ground truth at image stamp {args.truth_offset:+.3f} s, "
+          "one core\n")
     print("\n".join(V.table_md(results)))
     print()
     for name, h in halves.items():
