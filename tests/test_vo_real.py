@@ -287,7 +287,8 @@ def _relnav(capsys, *args) -> tuple[int, str]:
     return code, capsys.readouterr().err
 
 
-@pytest.mark.parametrize("case", ["missing", "not_tum", "bad_rgb_txt", "bad_config", "bad_offset", "no_out"])
+@pytest.mark.parametrize("case", ["missing", "not_tum", "no_depth_txt", "bad_rgb_txt", "bad_config", "bad_offset",
+                                  "no_out"])
 def test_relnav_vo_bad_input_is_exit_2_and_one_line(tmp_path, capsys, case):
     out = str(tmp_path / "out")
     if case == "missing":
@@ -295,6 +296,12 @@ def test_relnav_vo_bad_input_is_exit_2_and_one_line(tmp_path, capsys, case):
     elif case == "not_tum":
         (tmp_path / "empty").mkdir()
         code, err = _relnav(capsys, str(tmp_path / "empty"), "--out", out)
+    elif case == "no_depth_txt":
+        d = tmp_path / "fr1_no_depth"
+        shutil.copytree(FIXTURE, d)
+        (d / "depth.txt").unlink()
+        code, err = _relnav(capsys, str(d), "--out", out)
+        assert "depth.txt" in err
     elif case == "bad_rgb_txt":
         d = tmp_path / "fr1_bad"
         shutil.copytree(FIXTURE, d)

@@ -87,8 +87,8 @@ def open_recording(path: str | Path, warn: bool = True) -> Recording:
     p = Path(path)
     if not p.exists():
         raise ValueError(f"{p}: no such file or directory")
-    if is_tum_rgbd(p):
-        tum = open_tum_rgbd(p, warn=warn)
+    if is_tum_rgbd(p) or (p.is_dir() and ((p / "rgb.txt").exists() or (p / "depth.txt").exists())):
+        tum = open_tum_rgbd(p, warn=warn)  # names the missing list if only one is there
         truth = None
         if tum.truth is not None and tum.truth[0].size >= 2:
             from shared.geometry import quat_to_rot_batch
