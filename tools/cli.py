@@ -31,6 +31,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("euroc-drag", "tools.euroc_drag", "fit the rotor-drag coefficient mu/m on EuRoC IMU + motion-capture data"),
     ("euroc-mekf", "tools.euroc_mekf", "run the relative MEKF on the EuRoC V1_01 IMU (sonar, VO synthesised from mocap), drag vs no drag"),
     ("view", "tools.viewer", "serve a map or run in the browser (viser) and send operator goals"),
+    ("vo", "tools.vo", "the keyframe VO alone over a TUM RGB-D folder or a recording: trajectory, per-frame covariance, accuracy against the truth (--compare open3d)"),
     ("fly", "tools.closed_loop", "closed-loop simulated flight: the controller flies on the front end's estimates (paper Table II)"),
     ("vehicle", "tools.sim.live", "the simulator as a live vehicle: real-time physics, sensors over zenoh, commands in, truth out"),
     ("autopilot", "frontend.planning.process", "the onboard autopilot: obstacle map, path planner and controller on the front end's estimates"),
