@@ -1,6 +1,6 @@
 """The coloured-noise model of the drag measurement (tools/euroc_drag.py, [filter] drag_decimation /
 drag_noise_std): block statistics against analytic values of known processes, the fit on a slice
-of real EuRoC V1_01 data (tests/data/euroc_v1_01_slice), and the decimated update in the filter
+of real EuRoC V1_01 data (tests/data/euroc-v1_01-imu), and the decimated update in the filter
 (numba kernels against the numpy reference)."""
 
 from pathlib import Path
@@ -9,7 +9,7 @@ import numpy as np
 
 from tools.euroc_drag import euroc_drag_table, noise_fits, recommended_noise, vibration_noise_table
 
-SLICE = Path(__file__).parent / "data" / "euroc_v1_01_slice"
+SLICE = Path(__file__).parent / "data" / "euroc-v1_01-imu"  # 70 s slice (tests/data/README.md)
 RATE = 200.0
 
 

@@ -9,7 +9,7 @@ import pytest
 from shared.config import VehicleConfig, merge_overrides
 from shared.geometry import euler_zyx_from_rot, quat_from_rot, rot_from_euler_zyx, so3_exp, so3_log
 from frontend.config import FilterConfig
-from frontend.mekf.filter import KEEP_NODES, RelativeMekf, VoMeasurement
+from frontend.mekf.filter import KEEP_NODES, RelativeMekf
 from frontend.mekf.recorder import FilterRecorder
 from frontend.mekf.state import make_state
 from tools.synthetic import modelsim

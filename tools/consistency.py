@@ -194,7 +194,8 @@ def final_calibration(res: dict, last_s: float = 10.0) -> dict:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, metavar="DIR")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output directory (new or empty)")
+    parser.add_argument("--force", action="store_true", help="replace a non-empty --out (as a whole, at the end)")
     parser.add_argument("--seeds", type=int, default=50, metavar="N", help="number of runs (seeds 1..N)")
     parser.add_argument("--duration", type=float, default=10.0, metavar="S", help="flight length per run")
     parser.add_argument("--scenario", default="manual", metavar="NAME",
@@ -214,9 +215,22 @@ def main(args: argparse.Namespace) -> int:
     import msgspec
 
     from shared.config import ConfigError, load
+    from tools.outputs import OutputError, check_out_dir, staged_out_dir
     from tools.replay import RunConfig
 
+    def error(msg) -> int:
+        print(f"relnav consistency: error: {msg}", file=sys.stderr)
+        return 2
+
+    if not 1 <= args.seeds <= 10000:
+        return error(f"--seeds must be in [1, 10000], got {args.seeds}")
+    if not 0 < args.duration <= 3600:
+        return error(f"--duration must be in (0, 3600] s, got {args.duration}")
+    out = Path(args.out)
+    force = getattr(args, "force", False)
+    size = (args.width, args.height) if args.width and args.height else None
     try:
+        check_out_dir(out, force)
         cfg = load(args.config, RunConfig) if args.config else RunConfig()
         if args.calibration:
             cfg = msgspec.structs.replace(cfg, filter=msgspec.structs.replace(
@@ -224,24 +238,19 @@ def main(args: argparse.Namespace) -> int:
         from tools.sim.scenarios import load_scenario
 
         load_scenario(args.scenario)
-    except (ConfigError, ValueError, OSError) as e:
-        print(f"relnav consistency: error: {e}", file=sys.stderr)
-        return 2
-    if args.seeds < 1 or not args.duration > 0:
-        print("relnav consistency: error: --seeds must be >= 1 and --duration > 0", file=sys.stderr)
-        return 2
-    size = (args.width, args.height) if args.width and args.height else None
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    res = monte_carlo(range(1, args.seeds + 1), args.duration, cfg, progress=not args.quiet,
-                      scenario=args.scenario, vo=args.vo, size=size)
-    plot(res, out / "nees.png")
-    cal_png = plot_calibration(res, out / "calibration.png")
-    np.savez_compressed(out / "nees.npz", t=res["t"], **{b.replace(" ", "_"): v for b, v in res["nees"].items()},
-                        **{"cal_" + k.split(" (")[0].replace(" ", "_"): v for k, v in res["calibration"].items()})
-    summary = {k: res[k] for k in ("n_runs", "mean", "bounds", "inside", "dof", "scenario", "vo", "duration_s")}
-    summary["calibration_last_10s"] = final_calibration(res)
-    (out / "consistency.json").write_text(json.dumps(summary, indent=2))
+        res = monte_carlo(range(1, args.seeds + 1), args.duration, cfg, progress=not args.quiet,
+                          scenario=args.scenario, vo=args.vo, size=size)
+        with staged_out_dir(out, force) as stage:
+            plot(res, stage / "nees.png")
+            cal_png = plot_calibration(res, stage / "calibration.png")
+            np.savez_compressed(stage / "nees.npz", t=res["t"],
+                                **{b.replace(" ", "_"): v for b, v in res["nees"].items()},
+                                **{"cal_" + k.split(" (")[0].replace(" ", "_"): v for k, v in res["calibration"].items()})
+            summary = {k: res[k] for k in ("n_runs", "mean", "bounds", "inside", "dof", "scenario", "vo", "duration_s")}
+            summary["calibration_last_10s"] = final_calibration(res)
+            (stage / "consistency.json").write_text(json.dumps(summary, indent=2))
+    except (ConfigError, OutputError, ValueError, OSError) as e:
+        return error(e)
     print(f"{args.scenario}, {args.vo} VO, {res['n_runs']} runs of {args.duration:.0f} s")
     print(f"{'block':>20} {'dof':>4} {'mean NEES':>10} {'95% interval':>16} {'time inside':>12}")
     for b in res["nees"]:
@@ -250,5 +259,5 @@ def main(args: argparse.Namespace) -> int:
               f"{100 * res['inside'][b]:11.0f}%")
     for name, v in summary["calibration_last_10s"].items():
         print(f"{name} over the last 10 s: median over runs {v['median']:.3f}, worst run {v['max']:.3f}")
-    print(f"plot: {out / 'nees.png'}" + (f", {cal_png}" if cal_png else ""))
+    print(f"plot: {out / 'nees.png'}" + (f", {out / 'calibration.png'}" if cal_png else ""))
     return 0

@@ -19,6 +19,8 @@ import math
 import numpy as np
 from numba import njit
 
+from frontend.mekf.dynamics import MAX_STEPS  # noqa: F401  (a compile-time constant of propagate)
+
 (MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC, NCONS, EXT, XBAZ, EBAZ,
  XTD, ETD, ECLONE, DRAGM) = range(19)
 NPRM = 19
@@ -214,7 +216,7 @@ def propagate(x, P, t0, t1, ta, ua, tb, ub, prm, Qd, Gd):
     span = t1 - t0
     if span <= 0.0:
         return
-    m = int(math.ceil(span / prm[DTMAX] - 1e-9))
+    m = int(math.ceil(min(span / prm[DTMAX], MAX_STEPS) - 1e-9))  # bounded whatever the gap
     if m < 1:
         m = 1
     h = span / m
