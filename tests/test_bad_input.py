@@ -159,20 +159,19 @@ def test_propagation_steps_are_bounded_whatever_the_span(monkeypatch):
     (10^11 steps of max_step_s without the bound)."""
     from frontend.mekf import dynamics, fast
     from frontend.mekf.filter import build_params
-    from frontend.mekf.state import make_state, sizes
+    from frontend.mekf.state import Layout, make_state
 
-    nx, n = sizes(False, True, False)
-    p, prm = build_params(FilterConfig(), VEH, n)
-    x = make_state()
-    x = np.concatenate([x, np.zeros(nx - x.size)])
-    x[nx - 2] = 1.0  # the clone's quaternion w
+    L = Layout()  # the default filter's states (shared/MODEL.md's, b_az, keyframe clone)
+    n = L.n
+    p, prm = build_params(FilterConfig(), VEH, L)
+    x = L.complete_x(make_state())
     u = np.array([0.0, 0.0, 0.0, -VEH.airframe.gravity])
     fast.propagate(x.copy(), np.eye(n) * 1e-4, 0.0, 1e9, 0.0, u, 1e9, u, prm, p.Q_diag, p.G_diag)  # returns
     steps = []
     step = dynamics.propagate_step
-    monkeypatch.setattr(dynamics, "propagate_step", lambda *a: steps.append(a[-2]) or step(*a))
+    monkeypatch.setattr(dynamics, "propagate_step", lambda *a: steps.append(a[5]) or step(*a))  # a[5]: dt
     with np.errstate(over="ignore", invalid="ignore"):  # 10^5 s steps: the numbers overflow, the loop ends
-        dynamics.propagate(x.copy(), np.eye(n) * 1e-4, 0.0, 1e9, 0.0, u, 1e9, u, p)
+        dynamics.propagate(x.copy(), np.eye(n) * 1e-4, 0.0, 1e9, 0.0, u, 1e9, u, p, L)
     assert len(steps) == dynamics.MAX_STEPS and abs(sum(steps) - 1e9) < 1e-3
 
 

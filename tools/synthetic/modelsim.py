@@ -67,7 +67,10 @@ def simulate_flight(vehicle: VehicleConfig, duration: float, rng: np.random.Gene
     # y = [p (3), q (4), v (3), w (3), a_z (1)]
     y = np.concatenate([[0.0, 0.0, -altitude], quat_from_rot(R0), np.zeros(3), np.zeros(3), [-g]])
     bg = np.asarray(imu_c.gyro_bias_init, float) + rng.normal(size=3) * 0.002
-    ba = np.asarray(imu_c.accel_bias_init, float) + rng.normal(size=3) * 0.02
+    # the z accelerometer bias from an independent stream (rng jumped, not consumed), so that every
+    # other draw, and the caller's draws after this flight, are those of the flights without it
+    rng_z = np.random.Generator(rng.bit_generator.jumped())
+    ba = np.asarray(imu_c.accel_bias_init, float) + np.r_[rng.normal(size=2), rng_z.normal()] * 0.02
     yaw0 = np.arctan2(R0[1, 0], R0[0, 0])
     out_p, out_R, out_v, out_bg, out_ba = (np.zeros((T, 3)), np.zeros((T, 3, 3)), np.zeros((T, 3)),
                                            np.zeros((T, 3)), np.zeros((T, 3)))
@@ -108,7 +111,7 @@ def simulate_flight(vehicle: VehicleConfig, duration: float, rng: np.random.Gene
         y = y + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         y[3:7] /= np.linalg.norm(y[3:7])
         bg = bg + rng.normal(size=3) * imu_c.gyro_bias_walk * np.sqrt(dt)
-        ba = ba + rng.normal(size=3) * imu_c.accel_bias_walk * np.sqrt(dt)
+        ba = ba + np.r_[rng.normal(size=2), rng_z.normal()] * imu_c.accel_bias_walk * np.sqrt(dt)
 
     t = np.arange(T) * dt
     imu_idx = np.arange(0, T, m)
