@@ -38,7 +38,7 @@ PAPER_TABLE_I = {
     "body velocity u/v/w (m/s)": [0.086, 0.147, 0.057],
     "global position n/e/d (m)": [0.548, 0.325, 0.061],
 }
-DOF = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 3, "global position": 3}
+DOF = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 2, "global position": 3}  # nees_series without `out`; dof_of(out) for a run
 
 
 def dof_of(out: RunOutput) -> dict[str, int]:
