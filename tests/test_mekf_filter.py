@@ -269,7 +269,10 @@ def test_monte_carlo_consistency_on_simulated_flights(tmp_path):
     res = monte_carlo(range(1, 51), 10.0, workdir=tmp_path / "mc", progress=False)
     plot(res, tmp_path / "nees.png")
     assert (tmp_path / "nees.png").stat().st_size > 10_000
-    for b in BLOCKS:
+    # the default filter's blocks (the time offset and the extrinsics are states only when configured)
+    assert list(res["bounds"]) == [b for b in BLOCKS if b not in ("time offset", "extrinsic rotation",
+                                                                  "extrinsic position")], list(res["bounds"])
+    for b in res["bounds"]:
         lo, hi = res["bounds"][b]
         assert lo <= res["mean"][b] <= hi, (b, res["mean"][b], (lo, hi))
         assert res["inside"][b] > 0.6, (b, res["inside"][b])

@@ -222,7 +222,10 @@ class _Flight:
         self.yaw_W0 = math.atan2(self.T_WN0[1, 0], self.T_WN0[0, 0])
 
         cfg = msgspec.structs.replace(frontend_cfg or FrontendConfig(), vo_delay_s=float(vo_delay_s))
-        self.fe = FrontEnd(veh, cfg, threaded=False, keyframe_images=False, T_WN0=self.T_WN0)
+        from frontend.mekf.recorder import FilterRecorder
+
+        self.recorder = FilterRecorder()  # every node (the front end itself keeps only the recent ones)
+        self.fe = FrontEnd(veh, cfg, threaded=False, keyframe_images=False, T_WN0=self.T_WN0, recorder=self.recorder)
         self.edges: list = []
         self.states: list = []  # the FilterState emitted at every IMU sample: what the controller flew on
         self.rec: dict[str, list] = {k: [] for k in ("t", "p", "q", "v", "pe", "qe", "ve", "node", "gN", "gy")}
@@ -345,7 +348,7 @@ class _Flight:
         counts = fe.all_counts()
         record = FilterRecord(t=np.array([o.t for o in states]), node=np.array([o.node for o in states], np.int64),
                               x=np.array([[*o.p_NB, *o.q_NB_xyzw, *o.v_B, *o.b_g, *o.b_a] for o in states]),
-                              P=np.array([o.matrix() for o in states]), nodes=tuple(fe.nodes))
+                              P=np.array([o.matrix() for o in states]), nodes=self.recorder.arrays().nodes)
         run = collect_output(record, fe.mekf, self.edges, self.T_WN0, counts, fe.cfg, "real",
                              int(counts.get("vo.ok", 0)))
         t_phys = np.arange(self.K_phys + 1) / PHYSICS_HZ
