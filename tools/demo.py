@@ -448,7 +448,7 @@ def demo_metrics(info: dict, run, truth: dict, out: Path) -> dict:
     from shared import pose4
     from shared.geometry import yaw_of
     from tools.closed_loop import PAPER_TABLE_II
-    from tools.evaluate import DOF, errors, nees_series, rms_table
+    from tools.evaluate import dof_of, errors, nees_series, rms_table
 
     veh = json.loads((out / "vehicle" / "vehicle.json").read_text()) if (out / "vehicle" / "vehicle.json").exists() else {}
     T_WN0 = run.T_WN0
@@ -472,7 +472,8 @@ def demo_metrics(info: dict, run, truth: dict, out: Path) -> dict:
     err = errors(run, truth)
     sel = run.t >= run.t[0] + 1.0
     table = rms_table(err, sel)
-    nees = nees_series(err, run.P)
+    nees = nees_series(err, run.P, run)
+    dof = dof_of(run)
     fe = info.get("frontend") or {}
     recv = ((fe.get("reader") or {}).get("received") or {})
     frames_sent = int((veh.get("counts") or {}).get("frames", 0))
@@ -496,7 +497,7 @@ def demo_metrics(info: dict, run, truth: dict, out: Path) -> dict:
                                       "body velocity u/v/w (m/s)", "global position n/e/d (m)")},
         "paper_table_II": PAPER_TABLE_II,
         "nees": {k: {"mean": round(float(np.mean(v[sel])), 3), "median": round(float(np.median(v[sel])), 3),
-                     "dof": DOF[k]} for k, v in nees.items()},
+                     "dof": dof[k]} for k, v in nees.items()},
         "realtime": veh.get("realtime"), "command_latency_s": veh.get("command_latency_s"),
         "vehicle_modes": veh.get("modes"), "cpu_s": info["cpu_s"],
         "cpu_fraction": {k: round(v / max(info["wall_s"], 1e-9), 3) for k, v in info["cpu_s"].items()},

@@ -103,7 +103,7 @@ class RunOutput:
 def _global_position_covs(f: RelativeMekf, rec: FilterRecord, edges: list[Edge], yaw0: float) -> np.ndarray | None:
     """(T, 3, 3) covariances of the chained global position from the filter's consider states
     (None without them, or when the record holds only shared/MODEL.md's block); ``yaw0``: node 0's global yaw."""
-    if not f.n_consider or rec.P.shape[1] != f.n:
+    if not f.L.glob or rec.P.shape[1] != f.n:  # (the edge-clone consider states alone hold no global pose)
         return None
     yaw = {0: yaw0}
     for e in edges:
