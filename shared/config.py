@@ -93,6 +93,25 @@ class CameraConfig(_Section):
     p_BC: Vec3 = msgspec.field(default_factory=lambda: [0.1, 0.0, 0.05])  # m, in B (FRD)
     # Looking forward: optical z = body x, optical x = body y, optical y = body z.
     q_BC_xyzw: Quat = msgspec.field(default_factory=lambda: [0.5, 0.5, 0.5, 0.5])
+    # --- camera profile (tools.sim.render.CAMERA_PROFILES; shared/MODEL.md "Simulated camera").
+    # Every default is the ideal camera: a file without these keys means exactly what it did before.
+    profile: str = "ideal"  # the simulator's camera profile these values came from (information)
+    distortion: Annotated[list[float], msgspec.Meta(min_length=5, max_length=5)] = msgspec.field(
+        default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0])  # plumb_bob k1 k2 p1 p2 k3 of the colour camera
+    rolling_shutter_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.2)] = 0.0  # row read-out, top to bottom row (s)
+    depth_time_offset_s: Annotated[float, msgspec.Meta(ge=-0.1, le=0.1)] = 0.0  # depth exposure - colour stamp (s)
+    depth_noise_z2: NonNeg = 0.0  # 1/m: > 0 = disparity noise, sigma(1/z) constant, sigma(z) = this * z^2
+    depth_disparity_step: NonNeg = 0.0  # 1/m: 1/z quantised in these steps (Kinect 1/(8 f b)); 0 = off
+    depth_noise_corr: Prob = 0.0  # share of the depth noise variance that is spatially correlated (4x4 px box)
+    depth_border_frac: Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(
+        default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # no depth in this share of the width/height: left right top bottom
+    depth_shadow_baseline_m: NonNeg = 0.0  # IR projector at +x_C this far: background it cannot light is a hole
+    depth_edge_hole_prob: Prob = 0.0  # a pixel beside a depth jump (> 8 %) is a hole with this probability
+    depth_flying_prob: Prob = 0.0  # ... else a flying pixel (depth between the two sides) with this one
+    depth_grazing_deg: Annotated[float, msgspec.Meta(ge=0.0, le=45.0)] = 12.0  # rays closer to the surface plane: holes
+    image_noise_rgb_scale: Vec3 = msgspec.field(default_factory=lambda: [1.0, 1.0, 1.0])  # per channel x image_noise_std
+    gain_std: Annotated[float, msgspec.Meta(ge=0.0, le=2.0)] = 0.0  # auto-exposure: std of the log gain
+    gain_tau_s: Pos = 1.0  # auto-exposure: time constant of the log gain (s)
 
     def __post_init__(self) -> None:
         if self.depth_max <= self.depth_min:
@@ -100,6 +119,12 @@ class CameraConfig(_Section):
         n = sum(c * c for c in self.q_BC_xyzw) ** 0.5
         if abs(n - 1.0) > 1e-6:
             raise ValueError(f"camera.q_BC_xyzw must be a unit quaternion (norm {n:.6g})")
+        if not all(abs(v) < 100.0 for v in self.distortion):
+            raise ValueError("camera.distortion: coefficients must be finite and below 100 in magnitude")
+        if not all(0.0 <= v < 0.5 for v in self.depth_border_frac):
+            raise ValueError("camera.depth_border_frac: each share must be in [0, 0.5)")
+        if not all(0.0 <= v <= 10.0 for v in self.image_noise_rgb_scale):
+            raise ValueError("camera.image_noise_rgb_scale: each scale must be in [0, 10]")
 
     @property
     def K(self):
