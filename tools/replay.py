@@ -166,7 +166,8 @@ def vo_statistics(counts: dict, n_frames: int, n_nodes: int) -> dict:
     from frontend.vo.quality import REASONS
 
     failures = {r: int(counts[f"vo.{r}"]) for r in REASONS if counts.get(f"vo.{r}", 0)}
-    for k in ("vo_bad_frame", "vo_exception", "vo_busy_dropped", "vo_keyframe_unknown", "vo_keyframe_rejected"):
+    for k in ("vo_bad_frame", "frame_time_bad", "vo_exception", "vo_busy_dropped", "vo_keyframe_unknown",
+              "vo_keyframe_rejected"):
         if counts.get(k, 0):
             failures[k] = int(counts[k])
     return {"frames": int(n_frames), "estimates": int(counts.get("vo.ok", 0)),
@@ -208,7 +209,7 @@ def replay_frontend(messages, vehicle: VehicleConfig, cfg: FrontendConfig, *, T_
             n_frames += 1
         take(fe.handle(msg))
         if progress is not None and isinstance(msg, ImuSample):
-            progress(msg.t)
+            progress(fe.mekf.t)  # the filter's clock (an outlier stamp is not progress)
     take(fe.finish())
     counts = fe.all_counts()
     return collect_output(recorder.arrays(), fe.mekf, edges, T_WN0, counts, cfg, "real",
@@ -241,7 +242,7 @@ def replay_filter(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_even
         if isinstance(msg, ImuSample):
             f.on_imu(msg)
             if progress is not None:
-                progress(t)
+                progress(f.t)
         elif isinstance(msg, SonarSample):
             f.on_sonar(msg)
     f.flush()
