@@ -105,8 +105,6 @@ class CameraConfig(_Section):
     # --- camera profile (tools.sim.render.CAMERA_PROFILES; shared/MODEL.md "Simulated camera").
     # Every default is the ideal camera: a file without these keys means exactly what it did before.
     profile: str = "ideal"  # the simulator's camera profile these values came from (information)
-    distortion: Annotated[list[float], msgspec.Meta(min_length=5, max_length=5)] = msgspec.field(
-        default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0])  # plumb_bob k1 k2 p1 p2 k3 of the colour camera
     rolling_shutter_s: Annotated[float, msgspec.Meta(ge=0.0, le=0.2)] = 0.0  # row read-out, top to bottom row (s)
     depth_time_offset_s: Annotated[float, msgspec.Meta(ge=-0.1, le=0.1)] = 0.0  # depth exposure - colour stamp (s)
     depth_noise_z2: NonNeg = 0.0  # 1/m: > 0 = disparity noise, sigma(1/z) constant, sigma(z) = this * z^2
@@ -130,8 +128,6 @@ class CameraConfig(_Section):
         n = sum(c * c for c in self.q_BC_xyzw) ** 0.5
         if abs(n - 1.0) > 1e-6:
             raise ValueError(f"camera.q_BC_xyzw must be a unit quaternion (norm {n:.6g})")
-        if not all(abs(v) < 100.0 for v in self.distortion):
-            raise ValueError("camera.distortion: coefficients must be finite and below 100 in magnitude")
         if not all(0.0 <= v < 0.5 for v in self.depth_border_frac):
             raise ValueError("camera.depth_border_frac: each share must be in [0, 0.5)")
         if not all(0.0 <= v <= 10.0 for v in self.image_noise_rgb_scale):

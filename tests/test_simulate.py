@@ -222,7 +222,7 @@ def test_cli_writes_into_empty_dir_and_prints_where(tmp_path, capsys):
     out = tmp_path / "empty"
     out.mkdir()
     rc = cli_main(["simulate", "--scenario", "hover", "--duration", "0.3", "--width", "32", "--height", "24",
-                   "--imu-rate", "200", "--out", str(out), "--quiet"])
+                   "--imu-rate", "200", "--out", str(out), "--quiet", "--camera-profile", "ideal"])
     assert rc == 0
     text = capsys.readouterr().out
     assert str(out) in text and "truth.csv" in text

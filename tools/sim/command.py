@@ -22,6 +22,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, metavar="N", help="ray-casting threads (default 1, 0 = all cores)")
     parser.add_argument("--compress", action="store_true", help="zstd-compress the MCAP chunks (smaller, slower)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--camera-profile", metavar="NAME",
+                        help="camera profile: kinect (a real Kinect v1's noise, holes, blur, rolling shutter, "
+                             "distortion, exposure; the default) or ideal (noise-free geometry, the old camera); "
+                             "default: the scenario's, else kinect")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -35,7 +39,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         res = simulate(args.scenario, args.out, duration_s=args.duration, seed=args.seed, width=args.width,
                        height=args.height, imu_rate_hz=args.imu_rate, nthreads=args.threads,
-                       progress=not args.quiet, compress=args.compress)
+                       progress=not args.quiet, compress=args.compress,
+                       camera_profile=args.camera_profile, default_camera_profile="kinect")
     except (SimulationError, ConfigError, BagError) as e:
         print(f"relnav simulate: error: {e}", file=sys.stderr)
         return 2

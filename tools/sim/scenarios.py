@@ -153,6 +153,9 @@ class Scenario(_Strict):
     obstacle_margin_m: NonNeg = 0.7
     vehicle_overrides: dict[str, OverrideValue] = msgspec.field(default_factory=dict)
     realism: Realism = msgspec.field(default_factory=Realism)  # optional sensor imperfections, off
+    # camera profile (tools.sim.render.CAMERA_PROFILES: "ideal", "kinect"); "" = the caller's
+    # default (simulate(): "ideal"; `relnav simulate`: "kinect"). vehicle_overrides apply after it.
+    camera_profile: str = ""
 
     def __post_init__(self) -> None:
         if self.kind in ("waypoints", "loop") and not self.waypoints:
@@ -164,6 +167,11 @@ class Scenario(_Strict):
                 raise ValueError(f"waypoints[{i}] needs a yaw (4th value) when yaw = 'waypoints'")
         if self.speed_mps > self.max_speed_mps:
             raise ValueError("speed_mps must be <= max_speed_mps")
+        if self.camera_profile:
+            from tools.sim.render import CAMERA_PROFILES
+
+            if self.camera_profile not in CAMERA_PROFILES:
+                raise ValueError(f"unknown camera_profile {self.camera_profile!r}; known: {', '.join(CAMERA_PROFILES)}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -206,8 +214,14 @@ def load_scenario(name_or_path: str) -> Scenario:
 
 
 def effective_vehicle(scenario: Scenario, base: VehicleConfig | None = None) -> VehicleConfig:
-    """``base`` (default: the defaults) with the scenario's ``vehicle_overrides`` applied."""
-    return merge_overrides(base if base is not None else VehicleConfig(), scenario.vehicle_overrides)
+    """``base`` (default: the defaults) with the scenario's camera profile (if it names one) and
+    then its ``vehicle_overrides`` applied."""
+    base = base if base is not None else VehicleConfig()
+    if scenario.camera_profile:
+        from tools.sim.render import camera_profile
+
+        base = msgspec.structs.replace(base, camera=camera_profile(scenario.camera_profile, base.camera))
+    return merge_overrides(base, scenario.vehicle_overrides)
 
 
 # --------------------------------------------------------------------------------------------

@@ -47,7 +47,7 @@ from shared.bag import BagWriter, stamp_ns, write_truth, write_tum
 from shared.config import VehicleConfig, dump
 
 __all__ = ["SimulationError", "SimulationResult", "simulate", "check_out_dir", "prepare", "WORLD_SEED",
-           "true_T_BC", "gain_step", "apply_gain", "calibration_truth", "scenario_toml"]
+           "true_T_BC", "gain_step", "apply_gain", "calibration_truth", "scenario_toml", "needs_motion"]
 
 WORLD_SEED = 0  # the room's textures; fixed so that every flight sees the same room
 MAX_IMU_RATE_HZ = 1000.0  # the rate the vehicle dynamics are integrated at
@@ -116,13 +116,23 @@ def _camera_overrides(base: VehicleConfig, width: int | None, height: int | None
 
 
 def prepare(scenario, *, duration_s: float | None = None, seed: int | None = None, width: int | None = None,
-            height: int | None = None, imu_rate_hz: float | None = None):
+            height: int | None = None, imu_rate_hz: float | None = None, camera_profile: str | None = None,
+            default_camera_profile: str = "ideal"):
     """The effective (Scenario, VehicleConfig): command-line values folded into the scenario (its
-    ``vehicle_overrides`` gain the camera size and IMU rate), so ``scenario.toml`` reproduces the run."""
+    ``vehicle_overrides`` gain the camera size and IMU rate, ``camera_profile`` the profile: the
+    one given, else the scenario's, else ``default_camera_profile``), so ``scenario.toml``
+    reproduces the run."""
+    from tools.sim.render import CAMERA_PROFILES
     from tools.sim.scenarios import effective_vehicle, load_scenario
 
     sc = load_scenario(scenario) if isinstance(scenario, (str, Path)) else scenario
     changes = {}
+    profile = camera_profile or sc.camera_profile or default_camera_profile
+    if profile not in CAMERA_PROFILES:
+        raise SimulationError(f"unknown camera profile {profile!r}; known: {', '.join(CAMERA_PROFILES)}")
+    if profile != sc.camera_profile:
+        changes["camera_profile"] = profile
+        sc = msgspec.structs.replace(sc, camera_profile=profile)
     if duration_s is not None:
         if not 0 < duration_s <= MAX_DURATION_S:
             raise SimulationError(f"--duration must be in (0, {MAX_DURATION_S:g}] s, got {duration_s}")
@@ -194,23 +204,53 @@ def _log_gains(realism, n: int, dt: float, ss_cam: np.random.SeedSequence) -> np
     return x
 
 
+def needs_motion(camera) -> bool:
+    """True when frames must be rendered from the motion (``Renderer.render_sensor_at``): a rolling
+    shutter, a colour-depth time offset or a named non-ideal profile."""
+    return bool(camera.rolling_shutter_s > 0 or camera.depth_time_offset_s != 0 or camera.profile != "ideal")
+
+
+def _camera_log_gains(camera, n: int, ss_gain: np.random.SeedSequence) -> np.ndarray | None:
+    """The camera profile's auto-exposure log gain of ``n`` frames (:func:`gain_step` with
+    ``camera.gain_std``, ``camera.gain_tau_s``), from its own seed sequence; None when off."""
+    if not camera.gain_std > 0:
+        return None
+    z = np.random.default_rng(ss_gain).standard_normal(n)
+    x = np.empty(n)
+    prev = None
+    for k in range(n):
+        prev = x[k] = gain_step(prev, 1.0 / camera.rate_hz, camera.gain_std, camera.gain_tau_s, float(z[k]))
+    return x
+
+
 def calibration_truth(vehicle: VehicleConfig, realism) -> dict:
     """The true camera calibration of a flight (what ``calibration_truth.toml`` holds):
     ``camera`` = the true ``p_BC`` (m, B FRD), ``q_BC_xyzw`` and ``time_offset_s`` (camera stamp
     minus true exposure time, s); ``declared`` = the ``vehicle.toml`` values; ``realism`` = the knobs."""
     from shared.geometry import quat_from_rot
 
+    from tools.sim.render import true_camera
+
     c = vehicle.camera
     T = true_T_BC(c.T_BC, realism)
     q = quat_from_rot(T[:3, :3])
     q = q if q[3] >= 0 else -q
-    return {
+    out = {
         "camera": {"p_BC": [float(v) for v in T[:3, 3]], "q_BC_xyzw": [float(v) for v in q],
                    "time_offset_s": float(realism.camera_time_offset_s)},
         "declared": {"p_BC": [float(v) for v in c.p_BC], "q_BC_xyzw": [float(v) for v in c.q_BC_xyzw],
                      "time_offset_s": 0.0},
         "realism": msgspec.to_builtins(realism),
     }
+    ct = true_camera(c)
+    if ct != c:  # the camera profile's calibration error: the intrinsics the images were rendered with
+        def intr(x):
+            return {"fx": float(x.fx), "fy": float(x.fy), "cx": float(x.cx), "cy": float(x.cy),
+                    "distortion": [float(v) for v in x.distortion]}
+
+        out["camera"].update(intr(ct))
+        out["declared"].update(intr(c))
+    return out
 
 
 def scenario_toml(sc) -> bytes:
@@ -230,21 +270,26 @@ def _stream(kind: str, prio: int, t: np.ndarray, latency_s: float):
 
 def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | None = None,
              width: int | None = None, height: int | None = None, imu_rate_hz: float | None = None,
-             nthreads: int = 1, progress: bool = True, compress: bool = False) -> SimulationResult:
+             nthreads: int = 1, progress: bool = True, compress: bool = False, camera_profile: str | None = None,
+             default_camera_profile: str = "ideal") -> SimulationResult:
     """Simulate ``scenario`` (a name, a TOML path, or a Scenario) and write ``out_dir`` (see module doc).
 
-    ``duration_s``, ``seed``, ``width``/``height`` (intrinsics scaled to keep the field of view) and
-    ``imu_rate_hz`` override the scenario. ``nthreads``: ray-casting threads. ``progress``: a tqdm
-    bar on stderr. ``compress``: zstd chunk compression of the MCAP file (smaller, slower)."""
-    from tools.sim.render import Renderer
+    ``duration_s``, ``seed``, ``width``/``height`` (intrinsics scaled to keep the field of view),
+    ``imu_rate_hz`` and ``camera_profile`` override the scenario; a scenario without a camera
+    profile gets ``default_camera_profile`` (``relnav simulate``: ``kinect``). ``nthreads``:
+    ray-casting threads. ``progress``: a tqdm bar on stderr. ``compress``: zstd chunk compression
+    of the MCAP file (smaller, slower)."""
+    from tools.sim.render import Renderer, true_camera
     from tools.sim.scenarios import fly
+    from tools.sim.vehicle import quat_to_rot_batch
     from tools.sim.sensors import sample_times, simulate_imu, simulate_mocap, simulate_sonar
     from tools.sim.world import build_world
 
     out_dir = Path(out_dir).absolute()
     check_out_dir(out_dir)
     sc, vehicle = prepare(scenario, duration_s=duration_s, seed=seed, width=width, height=height,
-                          imu_rate_hz=imu_rate_hz)
+                          imu_rate_hz=imu_rate_hz, camera_profile=camera_profile,
+                          default_camera_profile=default_camera_profile)
     check_disk_space(out_dir, vehicle, sc.duration_s, compress)
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
@@ -261,7 +306,8 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
     timings["world"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    ss_imu, ss_sonar, ss_mocap, ss_cam = np.random.SeedSequence(sc.seed).spawn(4)
+    # spawn(5)'s first four children are spawn(4)'s: the fifth (camera auto-exposure) changes nothing else
+    ss_imu, ss_sonar, ss_mocap, ss_cam, ss_gain = np.random.SeedSequence(sc.seed).spawn(5)
     imu = simulate_imu(traj, vehicle.imu, np.random.default_rng(ss_imu))
     sonar = simulate_sonar(traj, vehicle.sonar, np.random.default_rng(ss_sonar), raycast=world.raycast)
     mocap = simulate_mocap(traj, vehicle.mocap, np.random.default_rng(ss_mocap))
@@ -276,10 +322,28 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
     truth = traj.sample(imu.t)
     timings["sensors"] = time.perf_counter() - t0
 
-    renderer = Renderer(world, vehicle.camera, nthreads=nthreads)
+    cam_true = true_camera(vehicle.camera)  # the profile's calibration error (ideal: the declared camera)
+    renderer = Renderer(world, cam_true, nthreads=nthreads)
     rng_cam = np.random.default_rng(ss_cam)
     T_BC = true_T_BC(vehicle.camera.T_BC, real) if real.enabled else vehicle.camera.T_BC
     log_gain = _log_gains(real, len(t_cam), 1.0 / vehicle.camera.rate_hz, ss_cam)
+    # the camera's own auto-exposure (profile), independent of realism's gain: the two multiply
+    cam_gain = _camera_log_gains(cam_true, len(t_cam), ss_gain)
+    if cam_gain is not None:
+        log_gain = cam_gain if log_gain is None else log_gain + cam_gain
+    # the ideal camera is rendered as before (bit for bit); a profile with a rolling shutter or a
+    # colour-depth offset renders each frame from the motion (stamp = middle row, mid-exposure)
+    moving = needs_motion(cam_true)
+
+    def poses_at(ts, T_BC=T_BC):
+        """T_WC (N, 4, 4) of the true camera at true times ``ts`` (clipped to the flight)."""
+        u, inv = np.unique(np.clip(np.asarray(ts, float).ravel(), traj.t[0], traj.t[-1]), return_inverse=True)
+        tr = traj.sample(u)  # (Trajectory wants increasing times)
+        T = np.zeros((len(u), 4, 4))
+        T[:, :3, :3] = quat_to_rot_batch(tr.q_WB_xyzw)
+        T[:, :3, 3] = tr.p_W
+        T[:, 3, 3] = 1.0
+        return (T @ T_BC)[inv]
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
@@ -301,9 +365,12 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
             for _, _, k, kind in heapq.merge(*streams):
                 if kind == "camera":
                     ta = time.perf_counter()
-                    T_WC = cam.pose(k) @ T_BC
-                    T_WC_end = cam_end.pose(k) @ T_BC if cam_end is not None else None
-                    rgb, depth = renderer.render_sensor(T_WC, rng_cam, T_WC_end=T_WC_end)
+                    if moving:
+                        rgb, depth = renderer.render_sensor_at(poses_at, float(t_cam[k]), rng_cam)
+                    else:
+                        T_WC = cam.pose(k) @ T_BC
+                        T_WC_end = cam_end.pose(k) @ T_BC if cam_end is not None else None
+                        rgb, depth = renderer.render_sensor(T_WC, rng_cam, T_WC_end=T_WC_end)
                     if log_gain is not None:
                         rgb = apply_gain(rgb, float(log_gain[k]))
                     tb = time.perf_counter()
@@ -326,7 +393,7 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
         write_tum(bag_dir / "mocap.tum", mocap.t, mocap.p_W, mocap.q_WB_xyzw)
         dump(vehicle, bag_dir / "vehicle.toml")
         (bag_dir / "scenario.toml").write_bytes(scenario_toml(sc))
-        if real.enabled:
+        if real.enabled or cam_true != vehicle.camera:
             (bag_dir / "calibration_truth.toml").write_bytes(msgspec.toml.encode(calibration_truth(vehicle, real)))
         t_write += time.perf_counter() - ta
         if out_dir.exists():
