@@ -41,10 +41,10 @@ from shared.config import ConfigError, VehicleConfig, merge_overrides
 from shared.pose4 import wrap
 from tools.sim.controller import Controller, ControllerGains, MinJerkSegment, ReferencePlan, SplineSegment, min_jerk_duration
 from tools.sim.layouts import Layout, get_layout
-from tools.sim.vehicle import DynamicsParams, Trajectory, fly_plan, state_from
+from tools.sim.vehicle import DynamicsParams, Trajectory, fly_plan, state_from, time_grid
 
 __all__ = [
-    "Scenario", "Wander", "Realism", "load_scenario", "builtin_names", "SCENARIO_DIR", "build_plan",
+    "Scenario", "Wander", "Handheld", "Realism", "handheld_trajectory", "load_scenario", "builtin_names", "SCENARIO_DIR", "build_plan",
     "effective_vehicle", "fly", "reference_clear", "ALT_MIN_M", "ALT_MAX_M",
 ]
 
@@ -84,6 +84,28 @@ class Wander(_Strict):
 
 
 Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+
+
+class Handheld(_Strict):
+    """Motion of ``kind = "handheld"``: a camera held in the hand near one spot and turned about
+    its roll, pitch and yaw axes (like TUM RGB-D freiburg1_rpy), not flown. Attitude (ZYX Euler:
+    roll, pitch, yaw) = the start attitude (``start_yaw_deg``, ``pitch0_deg``, level) plus, per
+    angle, a sum of ``components`` sinusoids of random frequency in ``[freq_min_hz, freq_max_hz]``
+    and phase, scaled so that each Euler rate has the standard deviation ``rate_std_dps``; the
+    position the start point plus the same kind of sum with velocity std ``speed_std_mps`` per axis.
+    The defaults match fr1_rpy's ground truth (angular rate median 65 deg/s, 90th percentile
+    107 deg/s; speed median 0.09 m/s)."""
+
+    rate_std_dps: Annotated[float, msgspec.Meta(gt=0.0, le=300.0)] = 42.0
+    speed_std_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.06
+    pitch0_deg: Annotated[float, msgspec.Meta(ge=-60.0, le=60.0)] = -25.0  # look down at the scene
+    freq_min_hz: Pos = 0.2
+    freq_max_hz: Pos = 1.0
+    components: Annotated[int, msgspec.Meta(ge=1, le=32)] = 5
+
+    def __post_init__(self) -> None:
+        if self.freq_max_hz < self.freq_min_hz:
+            raise ValueError("handheld.freq_max_hz must be >= handheld.freq_min_hz")
 
 
 class Realism(_Strict):
@@ -129,7 +151,7 @@ class Scenario(_Strict):
     """One flight. Units: metres, seconds, degrees (``*_deg``); positions in W NED except altitudes."""
 
     name: str = ""  # defaults to the file's stem
-    kind: Literal["hover", "waypoints", "loop", "wander"] = "hover"
+    kind: Literal["hover", "waypoints", "loop", "wander", "handheld"] = "hover"
     description: str = ""
     layout: str = "room"
     duration_s: Pos = 30.0
@@ -149,6 +171,7 @@ class Scenario(_Strict):
     hold_s: NonNeg = 1.0  # pause after take-off and at each stop-and-go waypoint
     waypoints: list[Waypoint] = msgspec.field(default_factory=list)
     wander: Wander = msgspec.field(default_factory=Wander)
+    handheld: "Handheld" = msgspec.field(default_factory=lambda: Handheld())
     wall_margin_m: NonNeg = 0.9
     obstacle_margin_m: NonNeg = 0.7
     vehicle_overrides: dict[str, OverrideValue] = msgspec.field(default_factory=dict)
@@ -417,13 +440,74 @@ def _quat_yaw(yaw: float) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Flight
 # --------------------------------------------------------------------------------------------
+def _sines(rng: np.random.Generator, t: np.ndarray, std_rate: float, h: Handheld):
+    """A zero-mean sum of ``h.components`` sinusoids (value, first and second derivative at ``t``)
+    whose derivative has standard deviation ``std_rate`` (over a long time)."""
+    f = rng.uniform(h.freq_min_hz, h.freq_max_hz, h.components)
+    ph = rng.uniform(0.0, 2 * math.pi, h.components)
+    w = 2 * math.pi * f
+    a = std_rate / math.sqrt(0.5 * float(np.sum(w ** 2)))  # var of sum a w cos(.) = a^2 sum w^2 / 2
+    arg = w[None, :] * t[:, None] + ph[None, :]
+    x = (a * np.sin(arg)).sum(1)
+    dx = (a * w * np.cos(arg)).sum(1)
+    ddx = (-a * w * w * np.sin(arg)).sum(1)
+    return x, dx, ddx
+
+
+def handheld_trajectory(sc: Scenario, vehicle: VehicleConfig, seed: int | None = None,
+                        rate_hz: float = 1000.0) -> Trajectory:
+    """The prescribed motion of ``kind = "handheld"`` (:class:`Handheld`) on the grid ``k / rate_hz``:
+    kinematics only (no dynamics, no controller). ``omega_B`` from the ZYX Euler rates,
+    ``omega_B = [dphi - dpsi s_th, dth c_phi + dpsi s_phi c_th, -dth s_phi + dpsi c_phi c_th]``;
+    ``a_B = R_WB^T (a_W - [0, 0, g])`` (specific force, NED)."""
+    from shared.geometry import quat_from_euler_zyx
+
+    h = sc.handheld
+    rng = np.random.default_rng(sc.seed if seed is None else seed)
+    t = time_grid(rate_hz, sc.duration_s)
+    r = math.radians(h.rate_std_dps)
+    roll, droll, _ = _sines(rng, t, r, h)
+    pitch, dpitch, _ = _sines(rng, t, r, h)
+    yaw, dyaw, _ = _sines(rng, t, r, h)
+    pitch = pitch + math.radians(h.pitch0_deg)
+    yaw = yaw + math.radians(sc.start_yaw_deg)
+    p0 = np.array([sc.start[0], sc.start[1], -sc.altitude_m])
+    P, V, A = [], [], []
+    for _ in range(3):
+        x, dx, ddx = _sines(rng, t, h.speed_std_mps, h)
+        P.append(x), V.append(dx), A.append(ddx)
+    p_W = p0[None, :] + np.stack(P, 1)
+    v_W = np.stack(V, 1)
+    a_W = np.stack(A, 1)
+    sp, cp = np.sin(roll), np.cos(roll)
+    st, ct = np.sin(pitch), np.cos(pitch)
+    omega_B = np.stack([droll - dyaw * st, dpitch * cp + dyaw * sp * ct, -dpitch * sp + dyaw * cp * ct], 1)
+    q = np.stack([quat_from_euler_zyx(a, b, c) for a, b, c in zip(roll, pitch, yaw)])
+    q = q * np.where(q[:, 3:4] < 0, -1.0, 1.0)
+    from tools.sim.vehicle import quat_to_rot_batch
+
+    R = quat_to_rot_batch(q)
+    g = np.array([0.0, 0.0, vehicle.airframe.gravity])
+    v_B = np.einsum("kji,kj->ki", R, v_W)
+    a_B = np.einsum("kji,kj->ki", R, a_W - g[None, :])
+    layout = get_layout(sc.layout)
+    bad = ~reference_clear(layout, p_W[::50], sc.wall_margin_m, sc.obstacle_margin_m)
+    if bad.any():
+        raise ValueError(f"scenario {sc.name!r}: the hand-held camera comes closer than wall_margin_m / "
+                         f"obstacle_margin_m to the room at p_W = {p_W[::50][bad][0].round(2).tolist()}")
+    return Trajectory(t=t, p_W=p_W, q_WB_xyzw=q, v_B=v_B, omega_B=omega_B, a_B=a_B)
+
+
 def fly(scenario: Scenario, vehicle: VehicleConfig, seed: int | None = None, rate_hz: float = 1000.0,
         *, control_rate_hz: float = 200.0, gains: ControllerGains | None = None,
         dynamics: DynamicsParams | None = None) -> Trajectory:
     """Fly ``scenario`` closed-loop on truth; returns the true trajectory on the grid ``k / rate_hz``
     (s) for ``scenario.duration_s``. ``vehicle`` supplies the airframe (gravity, mu/m); apply the
     scenario's ``vehicle_overrides`` first with :func:`effective_vehicle`. ``seed`` overrides
-    ``scenario.seed``. The flight is deterministic: same inputs, identical arrays."""
+    ``scenario.seed``. The flight is deterministic: same inputs, identical arrays. A ``handheld``
+    scenario is not flown: its prescribed motion (:func:`handheld_trajectory`)."""
+    if scenario.kind == "handheld":
+        return handheld_trajectory(scenario, vehicle, seed, rate_hz)
     plan, x0 = build_plan(scenario, seed)
     params = dynamics or DynamicsParams.from_airframe(vehicle.airframe)
     controller = Controller(gains, mu_over_m=vehicle.airframe.mu_over_m, gravity=vehicle.airframe.gravity)
