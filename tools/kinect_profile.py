@@ -65,7 +65,10 @@ PATCH = 12
 
 
 class TumSequence:
-    """Stamps, file names and the ground truth of a TUM RGB-D folder."""
+    """Stamps, file names and the ground truth of a TUM RGB-D folder (camera: fr1's calibration)."""
+
+    K = FR1_K
+    dist = FR1_DIST
 
     def __init__(self, folder: Path):
         self.folder = Path(folder)
@@ -139,8 +142,72 @@ class TumSequence:
         return T0[:3, :3].T @ (T1[:3, 3] - T0[:3, 3]) / (2 * h)
 
 
+class BagSequence(TumSequence):
+    """The same interface over a relnav recording (bag + vehicle.toml + truth.csv), e.g. a flight
+    of ``relnav simulate --camera-profile kinect``: the declared camera's K and distortion, the
+    colour camera's true pose ``T_WB T_BC`` (the true mounting from calibration_truth.toml when
+    there is one), depth paired with its colour image (one stamp)."""
+
+    def __init__(self, folder: Path):
+        import tomllib
+
+        from shared.bag import read_bag, read_truth, read_vehicle
+        from shared.geometry import pose_from_quat, quat_to_rot_batch
+        from shared.messages import RgbdFrame
+
+        self.folder = Path(folder)
+        if not (self.folder / "truth.csv").is_file():
+            raise ValueError(f"{self.folder}: no truth.csv (needs a simulated recording)")
+        v = read_vehicle(self.folder)
+        c = v.camera
+        self.K = c.K
+        self.dist = np.asarray(c.distortion, float)
+        T_BC = c.T_BC
+        cal = self.folder / "calibration_truth.toml"
+        if cal.is_file():
+            ct = tomllib.loads(cal.read_text())["camera"]
+            T_BC = pose_from_quat(ct["p_BC"], ct["q_BC_xyzw"])
+        self._rgb, self._depth, t = [], [], []
+        for m in read_bag(self.folder, v):
+            if isinstance(m, RgbdFrame):
+                t.append(m.t)
+                self._rgb.append(np.frombuffer(m.color, np.uint8).reshape(m.height, m.width, 3))
+                self._depth.append(np.frombuffer(m.depth, "<u2").reshape(m.height, m.width))
+        if len(t) < 10:
+            raise ValueError(f"{self.folder}: fewer than 10 RGB-D frames")
+        self.t_rgb = self.t_depth = np.array(t)
+        self.pair = np.arange(len(t))
+        self.pair_dt = np.zeros(len(t))
+        tr = read_truth(self.folder)
+        T = np.tile(np.eye(4), (len(tr["t"]), 1, 1))
+        T[:, :3, :3] = quat_to_rot_batch(tr["q_WB_xyzw"])
+        T[:, :3, 3] = tr["p_W"]
+        T = T @ T_BC
+        q = np.array([_quat_xyzw(R) for R in T[:, :3, :3]])
+        self.gt = np.concatenate([tr["t"][:, None], T[:, :3, 3], q], 1)
+
+    def rgb(self, i: int) -> np.ndarray:
+        return self._rgb[i]
+
+    def depth(self, i: int) -> np.ndarray:
+        return self._depth[i].astype(np.float64) / 1000.0
+
+
+def _quat_xyzw(R):
+    from shared.geometry import quat_from_rot
+
+    return quat_from_rot(R)
+
+
 def load(folder) -> TumSequence:
-    return TumSequence(Path(folder))
+    """A TUM RGB-D folder, or a relnav recording with truth (:class:`BagSequence`)."""
+    p = Path(folder)
+    if (p / "rgb.txt").is_file():
+        return TumSequence(p)
+    if (p / "truth.csv").is_file() and (p / "vehicle.toml").is_file():
+        return BagSequence(p)
+    raise ValueError(f"{p}: neither a TUM RGB-D folder (rgb.txt, depth.txt, groundtruth.txt) nor a relnav "
+                     "recording with truth.csv")
 
 
 def _se(x) -> float:
@@ -342,13 +409,13 @@ def _fit_shot(rows):
 def _undistort_grey(seq: TumSequence, i: int, scale: float = 0.5):
     import cv2
 
-    K = FR1_K.copy()
+    K = seq.K.copy()
     g = cv2.cvtColor(seq.rgb(i), cv2.COLOR_RGB2GRAY).astype(np.float32)
     Ks = K.copy()
     Ks[:2] *= scale
     Ks[0, 2] = (K[0, 2] + 0.5) * scale - 0.5
     Ks[1, 2] = (K[1, 2] + 0.5) * scale - 0.5
-    u = cv2.undistort(g, K, FR1_DIST, newCameraMatrix=K)
+    u = cv2.undistort(g, K, seq.dist, newCameraMatrix=K)
     u = cv2.resize(u, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     return u, Ks
 
@@ -479,7 +546,7 @@ def depth_colour_offset(seq: TumSequence, max_frames: int = 200):
 
     xs, ys, nominal = [], [], []
     idx = np.linspace(0, len(seq.t_rgb) - 1, min(max_frames, len(seq.t_rgb))).astype(int)
-    f = FR1_K[0, 0]
+    f = seq.K[0, 0]
     for i in idx:
         rgb = seq.rgb(i)
         d = seq.depth(i)
@@ -490,13 +557,15 @@ def depth_colour_offset(seq: TumSequence, max_frames: int = 200):
         dz = cv2.GaussianBlur(np.nan_to_num(np.log(np.where(d > 0, d, 1.0))).astype(np.float32), (5, 5), 1.5)
         dx = cv2.Sobel(dz, cv2.CV_32F, 1, 0)
         dy = cv2.Sobel(dz, cv2.CV_32F, 0, 1)
-        valid = cv2.erode((d > 0).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+        valid = cv2.erode((d > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         w = seq.angular_rate(seq.t_rgb[i])
         # image velocity of the centre pixel for a rotation: u' = -f w_y , v' = f w_x (approx)
         vel = np.array([-f * w[1], f * w[0]])
         for axis, (ge, de) in enumerate(((gx, dx), (gy, dy))):
-            A = np.abs(ge) * valid
-            B = np.abs(de) * valid
+            # colour edges everywhere, depth edges where the depth is valid (a mask on both would
+            # make the masks' own overlap peak at zero shift)
+            A = np.abs(ge)
+            B = ((np.abs(de) > 0.3) & valid).astype(np.float32)  # depth jumps only (> ~8 %), not its noise
             if B.sum() < 1e-3 or np.nanmax(dd) is np.nan:
                 continue
             best, bs = None, None
@@ -518,11 +587,16 @@ def depth_colour_offset(seq: TumSequence, max_frames: int = 200):
     m = np.abs(xs) > 100
     # shift / velocity = a * (t_depth - t_rgb from the pairing) + c: a = 1 when the depth belongs to
     # its own stamp, a = 0 when it belongs to the colour image's; c = a constant offset (s)
-    A = np.stack([xs[m] * nominal[m], xs[m], np.ones(m.sum())], 1)
+    if np.ptp(nominal[m]) > 1e-4:
+        A = np.stack([xs[m] * nominal[m], xs[m], np.ones(m.sum())], 1)
+    else:  # one stamp for both images (a relnav recording): only the constant offset
+        A = np.stack([np.zeros(m.sum()), xs[m], np.ones(m.sum())], 1)
     c, res, *_ = np.linalg.lstsq(A, ys[m], rcond=None)
     r = ys[m] - A @ c
-    cov = np.linalg.inv(A.T @ A) * (r @ r) / max(1, m.sum() - 3)
-    return (float(c[0]), float(math.sqrt(cov[0, 0])), float(c[1]), float(math.sqrt(cov[1, 1])), int(m.sum()))
+    cov = np.linalg.pinv(A.T @ A) * (r @ r) / max(1, m.sum() - 3)
+    a_se = float(math.sqrt(cov[0, 0])) if np.any(A[:, 0]) else float("nan")
+    return (float(c[0]) if np.any(A[:, 0]) else float("nan"), a_se, float(c[1]), float(math.sqrt(cov[1, 1])),
+            int(m.sum()))
 
 
 # --------------------------------------------------------------------------------------------
@@ -538,7 +612,7 @@ def analyse(folder, frames: int = 60, pairs: int = 16, verbose: bool = False) ->
     Z, S, HOL, COS, AC = [], [], [], [], []
     per_frame_s2 = []
     for d in depths:
-        z, s, h, c, ac = depth_patches(d, FR1_K)
+        z, s, h, c, ac = depth_patches(d, seq.K)
         Z.append(z), S.append(s), HOL.append(h), COS.append(c), AC.append(ac)
         rows = fit_depth_noise(z, s, q, pct=20.0)
         rows = [r for r in rows if r[2] >= 30]

@@ -83,18 +83,21 @@ CAMERA_PROFILES: dict[str, dict] = {
         "fx": 517.3, "fy": 516.5, "cx": 318.6, "cy": 255.3,
         "distortion": [0.2624, -0.9531, -0.0054, 0.0026, 1.1633],
         # depth: 1/z quantised in steps of q = 2.873e-3 1/m (measured 2.8728e-3 +- 5e-7; = 1/(8 f b),
-        # f b = 43.5 px m: 580 px x 7.5 cm at 1/8 px), noise sigma(1/z) = 0.90e-3 1/m (measured
-        # sigma / z^2 = 1.22e-3 in total, 0.90e-3 without the quantisation)
+        # f b = 43.5 px m: 580 px x 7.5 cm at 1/8 px); noise in 1/z, spatially correlated (4 x 4 px:
+        # plane-fit residuals correlate 0.47 / 0.27 at 1 / 2 px), sigma(1/z) = 1.2e-3 1/m: the value
+        # for which the same patch estimator on rendered frames gives the measured sigma / z^2 =
+        # 1.22e-3 (the plane fit absorbs part of a correlated error)
         "depth_noise_a": 0.0, "depth_noise_b": 0.0,
-        "depth_noise_z2": 0.9e-3, "depth_disparity_step": 2.873e-3, "depth_noise_corr": 0.0,
+        "depth_noise_z2": 1.2e-3, "depth_disparity_step": 2.873e-3, "depth_noise_corr": 1.0,
         # nearest return: the Kinect's 0.5 m (the recording has nothing nearer than 0.63 m);
         # farthest reported 9.8 m
         "depth_min": 0.5, "depth_max": 9.8,
         # holes: 2-4 % inside valid surfaces at any range, a registration border (left 4 px,
         # right 39 px, top 34 px, bottom 0 of 640 x 480), the projector's shadow (7.5 cm), the
-        # far side of depth jumps (holes 0.35 / flying pixels 0.14 at 1 px), grazing beyond 85 deg
+        # far side of depth jumps (holes 0.35 / flying pixels 0.14 at 1 px: 0.3 / 0.07 here give
+        # those on rendered frames), grazing beyond 85 deg
         "depth_hole_prob": 0.02, "depth_border_frac": [4 / 640, 39 / 640, 34 / 480, 0.0],
-        "depth_shadow_baseline_m": 0.075, "depth_edge_hole_prob": 0.3, "depth_flying_prob": 0.2,
+        "depth_shadow_baseline_m": 0.075, "depth_edge_hole_prob": 0.3, "depth_flying_prob": 0.07,
         "depth_grazing_deg": 5.0,
         # colour: noise 1.58 / 1.52 / 2.66 grey levels (R / G / B), flat in brightness
         "image_noise_std": 1.55, "image_noise_rgb_scale": [1.02, 0.98, 1.72],

@@ -91,12 +91,15 @@ class Handheld(_Strict):
     its roll, pitch and yaw axes (like TUM RGB-D freiburg1_rpy), not flown. Attitude (ZYX Euler:
     roll, pitch, yaw) = the start attitude (``start_yaw_deg``, ``pitch0_deg``, level) plus, per
     angle, a sum of ``components`` sinusoids of random frequency in ``[freq_min_hz, freq_max_hz]``
-    and phase, scaled so that each Euler rate has the standard deviation ``rate_std_dps``; the
-    position the start point plus the same kind of sum with velocity std ``speed_std_mps`` per axis.
-    The defaults match fr1_rpy's ground truth (angular rate median 65 deg/s, 90th percentile
-    107 deg/s; speed median 0.09 m/s)."""
+    and phase, scaled so that the Euler rates have the standard deviations ``rate_std_dps``
+    (roll, pitch, yaw; roll turns about the camera's optical axis, pitch and yaw blur the image);
+    the position the start point plus the same kind of sum with velocity std ``speed_std_mps`` per
+    axis. The defaults match fr1_rpy's ground truth (RMS rate about the optical axis 57 deg/s,
+    about the two others 32 and 33 deg/s; speed median 0.09 m/s)."""
 
-    rate_std_dps: Annotated[float, msgspec.Meta(gt=0.0, le=300.0)] = 42.0
+    rate_std_dps: Annotated[list[Annotated[float, msgspec.Meta(gt=0.0, le=300.0)]],
+                            msgspec.Meta(min_length=3, max_length=3)] = msgspec.field(
+        default_factory=lambda: [57.0, 32.0, 33.0])
     speed_std_mps: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.06
     pitch0_deg: Annotated[float, msgspec.Meta(ge=-60.0, le=60.0)] = -25.0  # look down at the scene
     freq_min_hz: Pos = 0.2
@@ -465,10 +468,10 @@ def handheld_trajectory(sc: Scenario, vehicle: VehicleConfig, seed: int | None =
     h = sc.handheld
     rng = np.random.default_rng(sc.seed if seed is None else seed)
     t = time_grid(rate_hz, sc.duration_s)
-    r = math.radians(h.rate_std_dps)
-    roll, droll, _ = _sines(rng, t, r, h)
-    pitch, dpitch, _ = _sines(rng, t, r, h)
-    yaw, dyaw, _ = _sines(rng, t, r, h)
+    rr, rp, ry = (math.radians(v) for v in h.rate_std_dps)
+    roll, droll, _ = _sines(rng, t, rr, h)
+    pitch, dpitch, _ = _sines(rng, t, rp, h)
+    yaw, dyaw, _ = _sines(rng, t, ry, h)
     pitch = pitch + math.radians(h.pitch0_deg)
     yaw = yaw + math.radians(sc.start_yaw_deg)
     p0 = np.array([sc.start[0], sc.start[1], -sc.altitude_m])
