@@ -55,9 +55,14 @@ log = logging.getLogger(__name__)
 
 def keyframe_message(node: int, kf, roll: float, pitch: float, vehicle: VehicleConfig,
                      images: bool = True) -> Keyframe:
-    """A :class:`shared.messages.Keyframe` from a VO keyframe (features with depth, and images)."""
+    """A :class:`shared.messages.Keyframe` from a VO keyframe (features with depth, and images).
+
+    The keypoints are ``(u, v, z)`` in *ideal* pixels (``kf.feats.ideal``: undistorted, the
+    pinhole ``fx, fy, cx, cy`` the message carries; the raw pixels for a camera without
+    distortion), with ``z`` the depth of the keyframe point ``P_Cr``, so that
+    ``z [(u - cx) / fx, (v - cy) / fy, 1] = P_Cr``. The images are the raw ones, as recorded."""
     cam = vehicle.camera
-    uv = np.asarray(kf.feats.uv, float).reshape(-1, 2)
+    uv = np.asarray(kf.feats.ideal, float).reshape(-1, 2)
     z = np.asarray(kf.P_Cr, float).reshape(-1, 3)[:, 2]
     kps = np.column_stack([uv, z]).ravel().tolist()
     desc = np.ascontiguousarray(kf.feats.desc, dtype=np.uint8).tobytes()

@@ -57,8 +57,9 @@ def play_recording(input_dir: Path, transport: TransportConfig, *, rate: float =
     """Play ``input_dir`` through the front end on the bus; returns a summary dict (see
     :func:`run_frontend` for ``session``, ``secret`` and ``record_path``)."""
     from shared.bag import read_vehicle
-    from frontend.sources import BagSource
+    from frontend.sources import BagSource, require_imu
 
+    require_imu(input_dir)  # no gyro, no filter: one line that points to `relnav run` / `relnav vo`
     vehicle = read_vehicle(input_dir)
     return run_frontend(vehicle, lambda bus: BagSource(input_dir, vehicle, rate=rate), transport,
                         threaded=rate > 0, state_every=state_every, linger_s=linger_s, config_path=config_path,

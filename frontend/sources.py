@@ -36,7 +36,8 @@ import numpy as np
 from shared.config import VehicleConfig
 from shared.messages import CameraInfo, ImuSample, RgbdFrame, SonarSample
 
-__all__ = ["SensorSource", "SourceError", "BagSource", "ZenohSource", "SENSOR_TOPICS", "camera_info_of"]
+__all__ = ["SensorSource", "SourceError", "BagSource", "ZenohSource", "SENSOR_TOPICS", "camera_info_of",
+           "recording_has_imu", "require_imu"]
 
 SensorMessage = ImuSample | SonarSample | RgbdFrame
 
@@ -82,6 +83,39 @@ def _camera_mismatch(info: CameraInfo, vehicle: VehicleConfig) -> str | None:
     if np.abs(np.asarray(info.T_BC).reshape(4, 4) - c.T_BC).max() > 1e-6:
         return "a camera mounting T_BC that differs from vehicle.toml's"
     return None
+
+
+def recording_has_imu(input_dir: str | Path, imu_topic: str | None = None) -> bool | None:
+    """Whether a recording has IMU samples: False for a TUM RGB-D folder (no gyro) and for a bag
+    whose IMU topic (``TopicMap().imu`` by default) has no messages, True if it has some, None
+    when the folder is not a readable bag (the reader then says what is wrong)."""
+    from shared.tum_rgbd import is_tum_rgbd
+
+    p = Path(input_dir)
+    if is_tum_rgbd(p):
+        return False
+    if not (p.is_dir() and ((p / "metadata.yaml").exists() or any(p.glob("*.mcap")))):
+        return None
+    try:
+        from rosbags.highlevel import AnyReader
+
+        from shared.bag import TopicMap
+
+        topic = imu_topic or TopicMap().imu
+        with AnyReader([p]) as reader:
+            return any(name == topic and info.msgcount > 0 for name, info in reader.topics.items())
+    except Exception:  # corrupt or unreadable: left to the bag reader's own error
+        return None
+
+
+def require_imu(input_dir: str | Path) -> None:
+    """Raise :class:`SourceError` (one line) when the recording has no IMU: the front end's filter
+    needs a gyro; a VO-only run is ``relnav run`` and the VO alone ``relnav vo``."""
+    if recording_has_imu(input_dir) is False:
+        what = "a TUM RGB-D folder" if (Path(input_dir) / "rgb.txt").exists() else "a recording"
+        raise SourceError(f"{input_dir}: {what} without IMU samples: the front end needs a gyro; for a VO-only run "
+                          f"with loop closures use `relnav run {input_dir} --out DIR`, for the VO alone "
+                          f"`relnav vo {input_dir} --out DIR`")
 
 
 class BagSource:

@@ -25,7 +25,8 @@ import numpy as np
 
 from frontend.mekf.state import XBA, XBG, XP, XPC, XQ, XQC, XV
 
-__all__ = ["OutputError", "check_out_dir", "staged_out_dir", "write_states", "write_edges_csv", "write_outputs"]
+__all__ = ["OutputError", "check_out_dir", "staged_out_dir", "write_states", "write_edges_csv", "write_outputs",
+           "write_vo_only_outputs"]
 
 
 class OutputError(ValueError):
@@ -137,3 +138,92 @@ def write_outputs(out_dir: Path, out, cfg, truth, title: str = "relnav run") -> 
     figs = plots(out, truth, out_dir, optimized)
     (out_dir / "report.md").write_text(report_md(m, figs, title))
     return m
+
+
+# ---------------------------------------------------------------------------------------------
+# VO-only runs (tools/vo_only.py: a recording without IMU)
+# ---------------------------------------------------------------------------------------------
+def _write_T_tum(path: Path, t, T, header: str) -> None:
+    from shared.datasets import write_tum
+    from shared.geometry import quat_from_rot
+
+    T = np.asarray(T, float).reshape(-1, 4, 4)
+    write_tum(path, t, T[:, :3, 3], np.array([quat_from_rot(R) for R in T[:, :3, :3]]).reshape(-1, 4), header=header)
+
+
+def _pose_fields(T) -> list[str]:
+    from shared.geometry import quat_from_rot
+
+    return [f"{v:.9g}" for v in (*np.asarray(T)[:3, 3], *quat_from_rot(np.asarray(T)[:3, :3]))]
+
+
+def write_vo_only_outputs(out_dir: Path, out, metrics: dict | None, report: str) -> None:
+    """The files of a VO-only run (:class:`tools.vo_only.VoOnlyOutput`) into ``out_dir``:
+
+    - ``keyframes_vo.tum`` / ``keyframes_optimized.tum``: ``t x y z qx qy qz qw`` keyframe camera
+      poses T_WC before (chained VO) and after optimisation; W = the first keyframe's camera (OpenCV
+      optical axes), which is the identity;
+    - ``trajectory_vo.tum`` / ``trajectory_optimized.tum``: every frame (each frame's VO pose in its
+      keyframe, re-anchored at the keyframe's optimised pose);
+    - ``vo.csv``: the VO per frame (:func:`tools.vo.write_vo_csv`);
+    - ``edges6.csv``: the graph's edges ``kind, from, to, source, x, y, z, qx, qy, qz, qw`` (T_CiCj) and
+      ``c00 .. c55`` (6x6 covariance, ``[omega, v]``, right perturbation, row-major): odometry and
+      the accepted loop closures;
+    - ``loop_closures.csv``: every candidate ``id, from, to, sources, status, d2, bow``, the VO's
+      measurement (empty if none) and, with truth, ``err_trans_m, err_rot_deg, nees``;
+    - ``map/``: :func:`backend.graph6.save_map6` (``relnav view DIR`` shows it);
+    - ``config.toml``, ``report.md`` and with truth ``metrics.json``."""
+    import json
+
+    from backend.graph6 import save_map6
+    from frontend.frontend import keyframe_message
+    from shared.config import VehicleConfig, dump
+    from tools.vo import write_vo_csv
+    import msgspec
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    hdr = "t x y z qx qy qz qw: camera pose T_WC (OpenCV optical axes), W = the first keyframe's camera"
+    for opt, name in ((False, "vo"), (True, "optimized")):
+        _write_T_tum(out_dir / f"keyframes_{name}.tum", *out.keyframe_poses(opt), header=f"keyframes, {name}: {hdr}")
+        _write_T_tum(out_dir / f"trajectory_{name}.tum", *out.frame_poses(opt), header=f"every frame, {name}: {hdr}")
+    write_vo_csv(out_dir / "vo.csv", out.records)
+    cov_cols = [f"c{i}{j}" for i in range(6) for j in range(6)]
+    with open(out_dir / "edges6.csv", "w") as f:
+        f.write(",".join(["kind", "from", "to", "source", "x", "y", "z", "qx", "qy", "qz", "qw"] + cov_cols) + "\n")
+        edge_of = {n.node: n.edge for n in out.nodes}
+        for r in out.graph.records:
+            if r is None:
+                continue
+            src = edge_of.get(r.j, "") if r.kind == "odometry" else r.source
+            f.write(",".join([r.kind, str(r.i), str(r.j), src] + _pose_fields(r.T)
+                             + [f"{v:.9g}" for v in np.asarray(r.cov).ravel()]) + "\n")
+    errs = {d["id"]: d for d in (metrics or {}).get("loop_closure_errors", [])}
+    with open(out_dir / "loop_closures.csv", "w") as f:
+        f.write("id,from,to,sources,status,d2,bow,x,y,z,qx,qy,qz,qw,err_trans_m,err_rot_deg,nees\n")
+        for r in out.loops:
+            pose = _pose_fields(r.T) if r.T is not None else [""] * 7
+            e = errs.get(r.lc_id, {})
+            f.write(",".join([str(r.lc_id), str(r.i), str(r.j), "+".join(r.sources), r.status, f"{r.d2:.6g}",
+                              f"{r.bow:.4f}"] + pose + [f"{e[k]:.6g}" if k in e else ""
+                                                         for k in ("err_trans_m", "err_rot_deg", "nees")]) + "\n")
+    cam = msgspec.structs.replace(out.camera, p_BC=[0.0, 0.0, 0.0], q_BC_xyzw=[0.0, 0.0, 0.0, 1.0])
+    vehicle = VehicleConfig(camera=cam)  # body = camera: T_BC = identity, roll = pitch = 0
+    kfs = {}
+    for n in out.nodes:
+        import dataclasses
+
+        kf = dataclasses.replace(n.vo_kf, rgb=n.rgbd.color_array(), depth_m=n.rgbd.depth_m())
+        kfs[n.node] = keyframe_message(n.node, kf, 0.0, 0.0, vehicle, images=True)
+    acc = sum(r.kind == "loop_closure" for r in out.graph.records if r is not None)
+    save_map6(out_dir / "map", out.graph, kfs,
+              extra={"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
+                                "height": cam.height, "distortion": list(cam.distortion)},
+                     "loop_closures": acc, "source": str(out.path)})
+    dump(out.config, out_dir / "config.toml")
+    (out_dir / "report.md").write_text(report)
+    if metrics is not None:
+        from tools.vo_only import counts
+
+        (out_dir / "metrics.json").write_text(json.dumps({**metrics, "counts": counts(out), "timing": out.timing},
+                                                         indent=2, default=float))

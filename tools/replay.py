@@ -274,9 +274,20 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     ``init="accel"``: the filter starts as it would in flight (level from the first accelerometer
     sample, at rest, zero biases). ``init="truth-sampled"`` (Monte Carlo consistency): the truth at
     the first sample perturbed by a draw from the filter's initial covariance, as the NEES test
-    assumes."""
+    assumes.
+
+    A recording without IMU (:func:`tools.vo_only.is_vo_only_input`) is a VO-only run instead:
+    returns ``(tools.vo_only.VoOnlyOutput, None, None)`` (its truth is ``output.truth``; ``cfg``
+    a :class:`tools.vo_only.VoOnlyConfig`, anything else takes its defaults)."""
     from shared.bag import read_bag, read_truth, read_vehicle
 
+    from tools.vo_only import is_vo_only_input
+
+    if is_vo_only_input(input_dir):  # no IMU (a TUM folder, a bag without /imu): tools/vo_only.py
+        from tools.vo_only import VoOnlyConfig, run_vo_only
+
+        out = run_vo_only(input_dir, cfg if isinstance(cfg, VoOnlyConfig) else None, progress=progress)
+        return out, None, None
     if vo not in ("real", "synthetic"):
         raise ValueError(f"--vo {vo}: expected 'real' or 'synthetic'")
     if init not in ("accel", "truth-sampled"):

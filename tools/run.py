@@ -11,6 +11,11 @@ results from the truth instead (images unused; no back end).
 
 Writes into DIR the files of :mod:`tools.outputs` (states, edges, global trajectory, configuration,
 the map and report; with truth also metrics and figures).
+
+An INPUT without IMU (a TUM RGB-D folder, or a bag whose IMU topic is empty) is a **VO-only run**
+(:mod:`tools.vo_only`): the keyframe VO and a 6-DoF pose graph of the keyframes with loop closures;
+``--config`` then takes ``[vo]`` and ``[loops]``, ``--no-backend`` turns the loop closures off and
+``--truth-offset S`` evaluates against the ground truth at image stamp + S.
 """
 
 from __future__ import annotations
@@ -37,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--place-recognition", action="store_true",
                         help="back end searches keyframes for loop closures (~0.2 s per keyframe)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--truth-offset", type=float, default=0.0, metavar="S",
+                        help="VO-only runs: evaluate against the ground truth at image stamp + S seconds "
+                             "(-0.01 for TUM freiburg1_rpy, see relnav vo)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -53,6 +61,12 @@ def main(args: argparse.Namespace) -> int:
     inp = Path(args.input)
     if not inp.exists():
         return error(f"{inp}: no such recording directory")
+    from tools.vo_only import is_vo_only_input
+
+    if is_vo_only_input(inp):  # no IMU: the VO and a 6-DoF pose graph with loop closures
+        from tools.vo_only import run_command
+
+        return run_command(args)
     if args.seed < 0:
         return error(f"--seed must be >= 0, got {args.seed}")
     force = getattr(args, "force", False)

@@ -94,8 +94,11 @@ def _run_folder_view(folder: Path) -> MapView:
 def _map_folder_view(folder: Path, max_points: int = 200_000) -> MapView:
     """A saved map (``backend.store.save_map``): optimised nodes, odometry and loop-closure edges,
     and a coloured point cloud from the keyframes' depth images."""
+    from backend.graph6 import is_map6
     from backend.store import StoreError, load_map
 
+    if is_map6(folder):  # a VO-only run's map (6-DoF camera poses)
+        return _vo_map_view(folder, max_points)
     try:
         pg, keyframes, meta = load_map(folder)
     except StoreError:
@@ -142,6 +145,59 @@ def _keyframe_points(kf, T_WN: np.ndarray, n_max: int) -> tuple[np.ndarray, np.n
     T_NB = se3(rot_from_euler_zyx(kf.roll, kf.pitch, 0.0), np.zeros(3))
     T_WC = T_WN @ T_NB @ np.asarray(kf.T_BC, float).reshape(4, 4)
     return P_C @ T_WC[:3, :3].T + T_WC[:3, 3], rgb[v, u]
+
+
+#: A VO-only map's W is the first camera's optical frame (x right, y down, z forward); shown as if
+#: it were NED with the first camera looking north: north = forward, east = right, down = down.
+R_VIEW_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def _vo_map_view(folder: Path, max_points: int = 200_000) -> MapView:
+    """A VO-only map (:func:`backend.graph6.save_map6`): keyframe camera poses T_WC, odometry and
+    loop closures, and the keyframes' depth as a point cloud (pixels undistorted with the map's
+    camera distortion), drawn in :data:`R_VIEW_OPTICAL`."""
+    import cv2
+
+    from backend.graph6 import load_map6
+
+    pg, keyframes, meta = load_map6(folder)
+    nodes = pg.nodes()
+    index = {n: k for k, n in enumerate(nodes)}
+    T = {}
+    for n in nodes:
+        T[n] = pg.T_WC(n).copy()
+        T[n][:3] = R_VIEW_OPTICAL @ T[n][:3]
+    odo, loops = [], []
+    for r in pg.records:
+        if r is not None:
+            (odo if r.kind == "odometry" else loops).append((index[r.i], index[r.j]))
+    D = np.asarray(meta.get("camera", {}).get("distortion", [0.0] * 5), float)
+    pts, cols = [], []
+    per_kf = max(200, max_points // max(1, len(keyframes)))
+    for n, kf in sorted(keyframes.items()):
+        if not kf.depth or not kf.color or n not in T:
+            continue
+        d = np.frombuffer(kf.depth, dtype="<u2").reshape(kf.height, kf.width).astype(float) * 1e-3
+        rgb = np.frombuffer(kf.color, dtype=np.uint8).reshape(kf.height, kf.width, 3)
+        v, u = np.nonzero(d > 0)
+        if len(u) > per_kf:
+            keep = np.linspace(0, len(u) - 1, per_kf).astype(int)
+            u, v = u[keep], v[keep]
+        uv = np.stack([u, v], axis=1).astype(np.float64)
+        K = np.array([[kf.fx, 0.0, kf.cx], [0.0, kf.fy, kf.cy], [0.0, 0.0, 1.0]])
+        xn = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, D).reshape(-1, 2) if np.any(D) and len(uv) else \
+            (uv - [kf.cx, kf.cy]) / [kf.fx, kf.fy]
+        z = d[v, u]
+        P_C = np.column_stack([xn * z[:, None], z])
+        pts.append(P_C @ T[n][:3, :3].T + T[n][:3, 3])
+        cols.append(rgb[v, u])
+    P = np.array([T[n][:3, 3] for n in nodes]).reshape(-1, 3)
+    fwd = np.array([T[n][:3, 2] for n in nodes]).reshape(-1, 3)  # the camera's optical axis
+    return MapView(P, np.arctan2(fwd[:, 1], fwd[:, 0]), np.array(odo, int).reshape(-1, 2),
+                   loops=np.array(loops, int).reshape(-1, 2), trajectory_p_W=P,
+                   points_W=np.concatenate(pts) if pts else np.zeros((0, 3)),
+                   point_colors=np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8),
+                   title=f"relnav VO-only map {folder.name}")
 
 
 def _g2o_view(path: Path) -> MapView:

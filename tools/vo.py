@@ -191,10 +191,13 @@ class MotionModel:
 
 
 def run_relnav(frames: Iterable, camera, config=None, motion_prior: bool = False,
-               compensate_depth_time: bool = True, progress=None) -> list[FrameRecord]:
+               compensate_depth_time: bool = True, progress=None, on_frame=None) -> list[FrameRecord]:
     """The keyframe VO over ``(RgbdFrame, depth_dt)`` pairs, chained; see the module docstring.
     ``motion_prior``: seed each frame with the constant-velocity prediction (else no prior);
-    ``compensate_depth_time``: pass the predicted colour-to-depth motion to the VO."""
+    ``compensate_depth_time``: pass the predicted colour-to-depth motion to the VO.
+    ``on_frame(record, vo)``: called after each frame with its :class:`FrameRecord` and the
+    :class:`frontend.vo.KeyframeVO` (whose ``keyframe`` is this image's when
+    ``record.new_keyframe``), e.g. to keep the keyframes for a pose graph."""
     import cv2
 
     from shared.geometry import se3_inv
@@ -229,6 +232,8 @@ def run_relnav(frames: Iterable, camera, config=None, motion_prior: bool = False
                                depth_dt=dt, info=res.info))
         if T_WK is not None:
             mm.update(frame.t, T_WC, measured=res.ok)
+        if on_frame is not None:
+            on_frame(out[-1], vo)
         if progress is not None:
             progress(len(out))
     return out
