@@ -1,43 +1,143 @@
-"""Place recognition over keyframes, offline: ORB bag of words, then geometric verification with depth.
+"""Place recognition over keyframes: ORB bag of words, then a geometric verification whose
+covariance comes from the registration itself.
 
 1. Appearance. ORB features (OpenCV) of each keyframe's colour image are quantised against a binary
    vocabulary that relnav trains and ships (``backend/data/orb_vocab.npz``, see
    :func:`train_vocabulary`: k-majority clustering of ORB descriptors under the Hamming distance,
    Grana et al. 2013) into a tf-idf bag-of-words vector; candidates are the earlier keyframes with
    the highest cosine similarity.
-2. Geometry. Descriptor matches (ratio test) between the two keyframes; 3D points of the candidate
-   from its depth image; PnP with RANSAC (OpenCV) gives ``T_CiCj``; point-to-plane ICP (Open3D) on
-   the two depth point clouds refines it.
-3. Covariance. The Gauss-Newton information of the point-to-plane residuals at the ICP solution,
-   ``sum J^T J / sigma^2`` with ``J = n^T R [-[p]x, I]`` (right perturbation, ``[omega, v]``),
-   multiplied by :data:`COV_INFLATION` (depth errors are correlated across pixels; the factor is
-   calibrated on the simulator so that the normalised error squared averages its 6 dof, see the
-   test), then mapped to the 4-DoF node frames.
+2. Geometry. Descriptor matches (ratio test) between candidate keyframe i and current keyframe j;
+   3-D points of i's keypoints from its depth image; PnP with RANSAC (OpenCV EPnP) gives a first
+   ``T_CiCj`` (pose of camera j in camera i) and the feature inliers. Then three robust
+   Gauss-Newton problems over the same residuals (:func:`refine`): the features alone (F), the
+   dense point-to-plane residuals alone (D, started from F), and both jointly (J, the estimate).
+3. Covariance: the inverse Gauss-Newton information of J, every residual weighted by its own
+   noise model (below); then mapped to the 4-DoF node frames together with the two keyframes'
+   roll/pitch uncertainty (:func:`loop_closure_from_camera`).
+4. Rejections (reason counted in ``PlaceRecognizer.counts``): too few matches or PnP inliers,
+   too small a dense overlap, F and D disagreeing beyond their joint covariance (chi-square), a
+   problem too degenerate for a useful closure (4-DoF sigma above :class:`VerifyConfig`'s
+   bounds), and a closure whose roll/pitch (zero for gravity-aligned nodes) is not zero within
+   its covariance.
 
-Frames: camera C (OpenCV optical), body B, gravity-aligned node N with ``T_NB = (R(roll, pitch, 0), 0)``
-(shared/MODEL.md). The loop closure is ``T_{N_i N_j} = T_{N_i B_i} T_BC T_{C_i C_j} T_CB T_{B_j N_j}``.
+Frames and conventions (shared/MODEL.md): cameras C are OpenCV optical (x right, y down, z
+forward), body B FRD, node frames N gravity-aligned with ``T_NB = (R(roll, pitch, 0), 0)``. The
+unknown is ``T = T_CiCj``, right-perturbed in GTSAM's Pose3 tangent order:
+``T = T^ Exp(xi)``, ``xi = [omega (rad), v (m)]``. Pixels ``u = [col, row]``; depths z (m) along
+the optical axis; a pixel's ray ``d = K^-1 [u, 1]`` has unit z, so ``X = z d``.
+
+Noise models (every sigma 1-sigma)
+----------------------------------
+- Depth (Kinect-like, :class:`DepthNoise`): ``sigma_z(z) = a + b (z - z0)^2``, independent per
+  pixel, the vehicle's camera model (``shared.config.CameraConfig.depth_noise_a/b``: 1.2 mm and
+  1.9 mm/m^2 about 0.4 m). It is a floor: residuals may show more, never less.
+- Keypoints: ``sigma_u = kappa s`` px per axis, ``s = 1.2^octave`` the ORB pyramid scale; the
+  factor ``kappa`` (about 0.3-1 px) is estimated from the reprojection residuals (below).
+
+Feature residuals (match k: keypoint ``u_i`` with depth ``z_i`` in i, keypoint ``u_j`` in j)
+--------------------------------------------------------------------------------------------
+``X = z_i K_i^-1 [u_i, 1]`` (in Ci; ``z_i`` bilinear in i's depth image at ``u_i``, variance
+factor ``sum w^2`` of the bilinear weights), ``p = T^-1 X = R^T (X - t)`` (in Cj),
+``r_k = u_j - pi(p)`` with ``pi(p) = [fx p_x / p_z + cx, fy p_y / p_z + cy]``. Since
+``Exp(-xi) p = p + [p]x omega - v`` to first order,
+
+    dr_k / dxi = -P_k [[p]x, -I],    P_k = d pi / dp = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]].
+
+Its covariance (first order; the point X is a measurement, eliminated):
+``C_k = sigma_u,j^2 I + P_k R^T S_X R P_k^T``, ``S_X = B diag(sigma_u,i^2, sigma_u,i^2, sigma_z^2) B^T``,
+``B = dX / d(u, v, z) = [[z/fx, 0, (u - cx)/fx], [0, z/fy, (v - cy)/fy], [0, 0, 1]]``.
+``kappa`` solves ``sum_k r_k^T C_k(kappa)^-1 r_k = 2 m - 6`` (variance-component estimation with
+the depth part held at the sensor model, as the front end's VO: ``frontend/vo/refine.py``); at
+its bounds the feature information is divided by ``max(1, s^2)``.
+
+Dense point-to-plane residuals
+------------------------------
+Source points ``P_m = z_m d_m`` on a pixel grid of j's depth image (every ``grid_step`` pixels:
+independent pixels); target planes from i's depth image: at each pixel of a 2-pixel grid, the
+centroid ``c`` and normal ``n`` (smallest principal axis) of the points in a
+``plane_window`` x ``plane_window`` window, kept where the window is planar (rms off-plane distance
+``sqrt(lambda_min) < 2 sigma_z + 1 mm``, at least 60% of it with depth). Projective association
+(KinectFusion): ``y = T P_m`` is projected into i and paired with the plane of the nearest grid
+pixel. ``r_m = n^T (y - c)``, and since ``T^ Exp(xi) P = T^ (P + omega x P + v)``,
+
+    dr_m / dxi = [ (P_m x R^T n)^T, (R^T n)^T ].
+
+Variance: ``sigma_m^2 = (n^T R d_m)^2 sigma_z(z_m)^2 + lambda_min / N_w + (lambda_min / (N_w lambda_mid)) |y - c|_t^2``
+(source depth along its ray; the plane's offset and tilt fitted from ``N_w`` points; ``|.|_t``
+the offset within the plane). Then two factors from the residuals themselves, both floored at 1
+so the covariance is never below the sensor model:
+
+- ``s_D^2``, the mean of ``(r_m / sigma_m)^2`` over the inliers (what the model misses:
+  normals at edges, sampling, mixed pixels);
+- ``f_D``, correlation between residuals of neighbouring source points (a real sensor's depth
+  errors are correlated over tens of pixels; normals and planes shared by neighbours): the
+  effective number of independent residuals is ``M / f_D``. It is estimated from block sums of
+  the normalised residuals ``e_m`` on the source grid,
+  ``f_D = sum_b (sum_{m in b} e_m)^2 / sum_m e_m^2`` over blocks of ``corr_block`` x ``corr_block``
+  grid points (1 for independent residuals, the block size for fully correlated ones).
+
+Each dense residual gets the weight ``1 / (s_D^2 f_D sigma_m^2)``.
+
+Estimate, covariance, checks
+----------------------------
+J minimises ``sum_k rho(r_k^T C_k^-1 r_k) + sum_m rho(r_m^2 / (s_D^2 f_D sigma_m^2))`` (Huber IRLS,
+outliers beyond ``outlier_sigma`` dropped; association and the noise factors recomputed each
+iteration) from the PnP pose. ``cov6 = H_J^-1``, ``H_J = H_F + H_D`` at the solution: the
+features constrain what the depth cannot (a wall-only view constrains 3 dof: the translation
+along its normal and the two rotations about axes in it) and vice versa.
+
+F and D are independent measurements of T (disjoint pixels), so their difference
+``d = Log(T_F^-1 T_D)`` has covariance ``H_F^-1 + H_D^-1`` and
+``chi2 = d^T (H_F^-1 + H_D^-1)^-1 d = d^T H_F (H_F + H_D)^-1 H_D d`` (no inverse of the possibly
+singular ``H_D``: degenerate directions of the depth are not tested); above
+``chi2_6(agreement_probability)`` the pair is rejected (a wrong place, or a registration in the
+wrong basin).
+
+Loop closure (:func:`loop_closure_from_camera`): ``T_NiNj = A T Bm`` with
+``A = T_NiBi T_BC``, ``Bm = T_CB T_BjNj``. With ``eta`` the right tangent of ``T_NiNj`` (so
+``eta = Ad(Bm^-1) xi`` for the registration error), ``[x, y, z] = t`` moves by ``R_N v_eta`` and
+yaw by ``e_psi^T omega_eta``, ``e_psi = [0, sin(phi)/cos(theta), cos(phi)/cos(theta)]`` (ZYX,
+body-side perturbation; ``phi, theta`` the roll and pitch of ``T_NiNj``, near 0). A keyframe's
+roll/pitch error ``(dphi, dtheta)`` perturbs ``R_NB = Ry(theta) Rx(phi)`` on the right by
+``omega_B = e_x dphi + Rx(phi)^T e_y dtheta``, hence ``eta = Ad(C^-1) [omega_Bi; 0]`` with
+``C = T_BC T Bm`` for keyframe i, and ``eta = -Ad(T_NjBj) [omega_Bj; 0]`` for keyframe j. Each
+keyframe's roll and pitch get the 1-sigma :data:`ROLL_PITCH_SIGMA` (the filter's estimate, which
+``Keyframe`` does not carry). The 4x4 covariance is the sum of the three congruences. The roll
+and pitch of ``T_NiNj`` (zero for the truth) must be zero within their own covariance
+(chi-square, 2 dof); the closure is rejected otherwise, and when its position or yaw sigma is
+above :class:`VerifyConfig`'s ``max_position_sigma`` / ``max_yaw_sigma`` (too degenerate).
+
+Checked in tests/test_loop_closure_covariance.py: every Jacobian against finite differences of
+independently written functions, the covariance by Monte Carlo on data drawn from the model, and
+the NEES over many rendered keyframe pairs against the simulator's truth
+(``python -m tools.bench.loop_closure_nees`` prints the table).
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from shared.geometry import rot_from_euler_zyx, se3, se3_exp, se3_inv, yaw_of
+from shared.geometry import rot_from_euler_zyx, rot_x, se3, se3_adjoint, se3_exp, se3_inv, skew, yaw_of
 from shared.messages import Keyframe, LoopClosure
 
-__all__ = ["VOCAB_PATH", "COV_INFLATION", "PlaceFeatures", "Vocabulary", "train_vocabulary", "keyframe_features",
-           "PlaceDatabase", "verify_pair", "loop_closure_from_camera", "PlaceRecognizer", "hamming"]
+__all__ = ["VOCAB_PATH", "ROLL_PITCH_SIGMA", "DepthNoise", "VerifyConfig", "PlaceFeatures", "Vocabulary",
+           "train_vocabulary", "keyframe_features", "PlaceDatabase", "verify_pair", "loop_closure_from_camera",
+           "closure_from_pair", "PlaceRecognizer", "hamming", "refine", "DensePlanes", "FeatureMatches",
+           "DenseSource", "feature_residuals", "dense_residuals", "node_relative", "closure_jacobians"]
 
 VOCAB_PATH = Path(__file__).with_name("data") / "orb_vocab.npz"
-#: Covariance inflation of the ICP information. Calibrated on simulated room flights (noisy depth):
-#: mean NEES 3.8 for 4 dof (1.0 median, 7% beyond the 99% chi-square bound: the errors are
-#: heavy-tailed), checked in tests/test_backend_place_recognition.py.
-COV_INFLATION = 40.0
+#: 1-sigma error (rad) of a keyframe's roll and of its pitch (``Keyframe.roll/pitch``, the front
+#: end's filter estimate at the keyframe). The filter reports 0.15 mrad on the simulated flights
+#: and errs 0.25 mrad rms there (1.8 mrad at worst); 0.5 mrad covers that. A real flight's filter
+#: is worse: set it from the filter's covariance (``PlaceRecognizer(roll_pitch_sigma=...)``).
+ROLL_PITCH_SIGMA = 5e-4
 _POP = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
+_ORB_SCALE = 1.2
 
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -49,22 +149,74 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class DepthNoise:
+    """Kinect-like depth noise: ``sigma(z) = a + b (z - z0)^2`` (m), independent per pixel.
+    Defaults: the camera model's (``shared.config.CameraConfig``)."""
+
+    a: float = 0.0012
+    b: float = 0.0019
+    z0: float = 0.4
+
+    def sigma(self, z):
+        return self.a + self.b * (np.asarray(z, float) - self.z0) ** 2
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Thresholds and model constants of :func:`verify_pair` (units in the names)."""
+
+    min_inliers: int = 25  # PnP inliers (and matches) needed
+    ratio: float = 0.8  # Lowe's ratio test on Hamming distances
+    ransac_px: float = 3.0  # PnP-RANSAC reprojection threshold (px)
+    grid_step: int = 4  # source pixel grid of the dense residuals (px at 320 x 240; scaled with the width)
+    plane_window: int = 7  # target plane window (px at 320 x 240; scaled with the width)
+    max_depth_m: float = 5.0  # dense points farther than this are not used
+    icp_max_dist: float = 0.08  # first association gate (m); then outlier_sigma of the residual model
+    min_overlap: float = 0.3  # fraction of the source points with an associated plane
+    outlier_sigma: float = 4.0  # residuals beyond this many (robust) sigma are outliers
+    huber: float = 2.0  # Huber threshold on normalised residuals
+    common_px: float = 0.05  # px, 1-sigma keypoint error common to all features of a pair (module docstring)
+    corr_block: int = 4  # block (grid points) for the correlation factor f_D
+    agreement_probability: float = 0.999  # chi-square test of F against D
+    tilt_probability: float = 0.999  # chi-square test of the closure's roll/pitch
+    max_tilt_deg: float = 5.0
+    max_position_sigma: float = 0.1  # m, largest position 1-sigma of a closure (else too degenerate)
+    max_yaw_sigma: float = np.radians(2.0)  # rad
+    depth: DepthNoise = field(default_factory=DepthNoise)
+    iterations: int = 25
+
+
 @dataclass
 class PlaceFeatures:
-    """ORB keypoints ``uv`` (n, 2) px, descriptors (n, 32) uint8, z-depth at each keypoint (m, NaN if none)."""
+    """ORB keypoints ``uv`` (n, 2) px, descriptors (n, 32) uint8, z-depth at each keypoint (m,
+    bilinear, NaN if none), its variance factor (sum of squared bilinear weights) and the
+    keypoint's pyramid scale ``1.2^octave``."""
 
     uv: np.ndarray
     desc: np.ndarray
     depth: np.ndarray
     bow: np.ndarray | None = None
+    depth_var_factor: np.ndarray | None = None
+    scale: np.ndarray | None = None
+    planes: "DensePlanes | None" = None  # target planes of this keyframe, made on first use
 
 
-def orb(gray: np.ndarray, n_features: int = 800) -> tuple[np.ndarray, np.ndarray]:
-    det = cv2.ORB_create(nfeatures=n_features, scaleFactor=1.2, nlevels=8, fastThreshold=10)
+def orb(gray: np.ndarray, n_features: int = 800, with_scale: bool = False):
+    """ORB keypoints (n, 2) px and descriptors (n, 32) uint8 (and the keypoints' pyramid scales)."""
+    det = cv2.ORB_create(nfeatures=n_features, scaleFactor=_ORB_SCALE, nlevels=8, fastThreshold=10)
     kps, desc = det.detectAndCompute(gray, None)
     if desc is None:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
-    return np.array([k.pt for k in kps], np.float32), desc
+        out = np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+        return (*out, np.zeros(0)) if with_scale else out
+    scale = _ORB_SCALE ** np.array([k.octave for k in kps], float)
+    # OpenCV reports a level-L keypoint at ``s x_L`` (s = 1.2^L), but the centre of pixel x_L of the
+    # resized level is at ``s (x_L + 0.5) - 0.5`` in the full image: a shift of (s - 1) / 2 px that
+    # does not cancel between matched keypoints of different levels (measured: 0.1 px per level)
+    uv = (np.array([k.pt for k in kps], float) + 0.5 * (scale[:, None] - 1.0)).astype(np.float32)
+    if with_scale:
+        return uv, desc, scale
+    return uv, desc
 
 
 def keyframe_images(kf: Keyframe) -> tuple[np.ndarray, np.ndarray]:
@@ -77,12 +229,32 @@ def keyframe_images(kf: Keyframe) -> tuple[np.ndarray, np.ndarray]:
     return rgb, d
 
 
+def bilinear_depth(depth: np.ndarray, uv: np.ndarray, max_step: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (m) at sub-pixel positions ``uv`` (n, 2) by bilinear interpolation of the four
+    neighbouring pixels (NaN if one is a hole or they differ by more than ``max_step`` m: an edge),
+    and the factor ``sum w^2`` by which it scales the variance of independent per-pixel noise."""
+    h, w = depth.shape
+    x, y = uv[:, 0].astype(float), uv[:, 1].astype(float)
+    x0 = np.clip(np.floor(x).astype(int), 0, w - 2)
+    y0 = np.clip(np.floor(y).astype(int), 0, h - 2)
+    ax, ay = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
+    z = np.stack([depth[y0, x0], depth[y0, x0 + 1], depth[y0 + 1, x0], depth[y0 + 1, x0 + 1]], axis=1).astype(float)
+    wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
+    ok = np.all(np.isfinite(z), axis=1)
+    zz = np.where(np.isfinite(z), z, 0.0)
+    ok &= (np.nanmax(np.where(np.isfinite(z), z, -np.inf), axis=1) - np.nanmin(np.where(np.isfinite(z), z, np.inf), axis=1)) < max_step
+    out = np.where(ok, np.sum(wts * zz, axis=1), np.nan)
+    return out, np.sum(wts ** 2, axis=1)
+
+
 def keyframe_features(kf: Keyframe, vocab: "Vocabulary | None" = None) -> PlaceFeatures:
     rgb, depth = keyframe_images(kf)
-    uv, desc = orb(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
-    r = np.clip(np.round(uv[:, 1]).astype(int), 0, kf.height - 1)
-    c = np.clip(np.round(uv[:, 0]).astype(int), 0, kf.width - 1)
-    f = PlaceFeatures(uv, desc, depth[r, c] if len(uv) else np.zeros(0, np.float32))
+    uv, desc, scale = orb(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), with_scale=True)
+    if len(uv):
+        z, vf = bilinear_depth(depth, uv)
+    else:
+        z, vf = np.zeros(0), np.zeros(0)
+    f = PlaceFeatures(uv, desc, z, depth_var_factor=vf, scale=scale)
     if vocab is not None:
         f.bow = vocab.bow(desc)
     return f
@@ -166,7 +338,7 @@ class PlaceDatabase:
 
 
 # ---------------------------------------------------------------------------------------------
-# Geometric verification
+# Residuals and their Jacobians (derivations in the module docstring)
 # ---------------------------------------------------------------------------------------------
 def _K(kf: Keyframe) -> np.ndarray:
     return np.array([[kf.fx, 0.0, kf.cx], [0.0, kf.fy, kf.cy], [0.0, 0.0, 1.0]])
@@ -178,143 +350,681 @@ def _backproject(uv, z, K) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def _cloud(depth: np.ndarray, K: np.ndarray, step: int = 4, zmax: float = 4.0) -> np.ndarray:
-    r, c = np.mgrid[0:depth.shape[0]:step, 0:depth.shape[1]:step]
-    z = depth[r, c]
-    ok = np.isfinite(z) & (z < zmax)
-    uv = np.column_stack([c[ok], r[ok]]).astype(float)
-    return _backproject(uv, z[ok], K)
+@dataclass
+class FeatureMatches:
+    """Matched keypoints: ``X`` (m, 3) points in Ci with covariances ``S_X`` (m, 3, 3) split into a
+    pixel part per unit ``kappa^2`` (``S_X_px``) and a depth part (``S_X_z``); ``uv_j`` (m, 2) px in
+    image j with per-unit-kappa sigmas ``s_j`` (m,); ``K_j`` 3x3."""
+
+    X: np.ndarray
+    S_X_px: np.ndarray
+    S_X_z: np.ndarray
+    uv_j: np.ndarray
+    s_j: np.ndarray
+    K_j: np.ndarray
+
+    @classmethod
+    def from_keypoints(cls, uv_i, z_i, s_i, sz_i, K_i, uv_j, s_j, K_j) -> "FeatureMatches":
+        """Back-projection ``X = z K_i^-1 [u, 1]`` with ``S_X = B diag(s_i^2, s_i^2, sz_i^2) B^T``."""
+        uv_i, z_i = np.asarray(uv_i, float), np.asarray(z_i, float)
+        X = _backproject(uv_i, z_i, K_i)
+        B = np.zeros((len(X), 3, 3))
+        B[:, 0, 0] = z_i / K_i[0, 0]
+        B[:, 0, 2] = (uv_i[:, 0] - K_i[0, 2]) / K_i[0, 0]
+        B[:, 1, 1] = z_i / K_i[1, 1]
+        B[:, 1, 2] = (uv_i[:, 1] - K_i[1, 2]) / K_i[1, 1]
+        B[:, 2, 2] = 1.0
+        s2 = np.asarray(s_i, float) ** 2
+        S_px = s2[:, None, None] * np.einsum("nij,nkj->nik", B[:, :, :2], B[:, :, :2])
+        S_z = (np.asarray(sz_i, float) ** 2)[:, None, None] * np.einsum("ni,nk->nik", B[:, :, 2], B[:, :, 2])
+        return cls(X, S_px, S_z, np.asarray(uv_j, float), np.asarray(s_j, float), np.asarray(K_j, float))
+
+    def subset(self, idx) -> "FeatureMatches":
+        return FeatureMatches(self.X[idx], self.S_X_px[idx], self.S_X_z[idx], self.uv_j[idx], self.s_j[idx], self.K_j)
 
 
-def _icp_information(P_src: np.ndarray, Q: np.ndarray, N: np.ndarray, T: np.ndarray, max_dist: float):
-    """Point-to-plane residuals of source points ``P_src`` mapped by ``T`` (source -> target) against
-    target points ``Q`` with normals ``N``; returns (information 6x6 in [omega, v] right-perturbed,
-    residual sigma, number of correspondences)."""
-    from scipy.spatial import cKDTree
-
+def feature_residuals(T: np.ndarray, fm: FeatureMatches):
+    """Reprojection residuals ``r = u_j - pi(T^-1 X)`` (m, 2) px, their Jacobians (m, 2, 6) with
+    respect to ``xi`` (``T Exp(xi)``), and the residual covariance parts (m, 2, 2): per unit
+    ``kappa^2`` (pixel noise of both keypoints) and the depth part. Points behind camera j get NaN."""
     R, t = T[:3, :3], T[:3, 3]
-    Pw = P_src @ R.T + t
-    d, idx = cKDTree(Q).query(Pw, distance_upper_bound=max_dist)
-    ok = np.isfinite(d)
-    if ok.sum() < 50:
-        return None, np.inf, int(ok.sum())
-    p, q, n = P_src[ok], Q[idx[ok]], N[idx[ok]]
-    r = np.einsum("ij,ij->i", n, Pw[ok] - q)
-    nR = n @ R  # n^T R
-    J = np.column_stack([np.cross(p, nR), nR])  # d r / d[omega, v]: n^T R (-[p]x omega + v)
-    sigma2 = float(np.mean(r**2))
-    return J.T @ J / max(sigma2, 1e-8), np.sqrt(sigma2), int(ok.sum())
+    p = (fm.X - t) @ R  # R^T (X - t)
+    K = fm.K_j
+    z = p[:, 2]
+    ok = z > 1e-6
+    zs = np.where(ok, z, 1.0)
+    P = np.zeros((len(p), 2, 3))
+    P[:, 0, 0] = K[0, 0] / zs
+    P[:, 0, 2] = -K[0, 0] * p[:, 0] / zs ** 2
+    P[:, 1, 1] = K[1, 1] / zs
+    P[:, 1, 2] = -K[1, 1] * p[:, 1] / zs ** 2
+    proj = np.column_stack([K[0, 0] * p[:, 0] / zs + K[0, 2], K[1, 1] * p[:, 1] / zs + K[1, 2]])
+    r = fm.uv_j - proj
+    dp = np.zeros((len(p), 3, 6))
+    dp[:, :, :3] = _skew_batch(p)
+    dp[:, :, 3:] = -np.eye(3)
+    J = -np.einsum("nij,njk->nik", P, dp)
+    PR = np.einsum("nij,kj->nik", P, R)  # P R^T
+    C_px = np.einsum("nij,njk,nlk->nil", PR, fm.S_X_px, PR) + (fm.s_j ** 2)[:, None, None] * np.eye(2)
+    C_z = np.einsum("nij,njk,nlk->nil", PR, fm.S_X_z, PR)
+    r[~ok] = np.nan
+    return r, J, C_px, C_z
 
 
+def _skew_batch(p: np.ndarray) -> np.ndarray:
+    S = np.zeros((len(p), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -p[:, 2], p[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = p[:, 2], -p[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -p[:, 1], p[:, 0]
+    return S
+
+
+@dataclass
+class DenseSource:
+    """Source points of keyframe j on a pixel grid: ``P`` (n, 3) in Cj (m), their depth sigmas
+    ``sz`` (n,) m and grid coordinates ``gr, gc`` (n,) (for the correlation factor)."""
+
+    P: np.ndarray
+    sz: np.ndarray
+    gr: np.ndarray
+    gc: np.ndarray
+
+    @classmethod
+    def from_depth(cls, depth: np.ndarray, K: np.ndarray, step: int, max_depth: float, noise: DepthNoise):
+        r, c = np.mgrid[step // 2:depth.shape[0]:step, step // 2:depth.shape[1]:step]
+        z = depth[r, c].astype(float)
+        ok = np.isfinite(z) & (z < max_depth)
+        uv = np.column_stack([c[ok], r[ok]]).astype(float)
+        return cls(_backproject(uv, z[ok], K), noise.sigma(z[ok]), r[ok] // step, c[ok] // step)
+
+
+@dataclass
+class DensePlanes:
+    """Local planes of keyframe i's depth image on a grid of ``step`` pixels, fitted in inverse
+    depth: a plane ``theta^T X = 1`` (Ci, m) has ``1/z = theta^T [xn, yn, 1]`` at every pixel, so
+    ``theta`` is an ordinary least-squares fit of the measured ``w = 1/z`` on the exact
+    normalised pixel coordinates of a ``window`` x ``window`` window. Depth noise lies along the
+    rays, i.e. in w alone, so the fit is unbiased (a principal-axis fit of the 3-D points is not:
+    on a wall seen obliquely its normal tilts by ~ sigma_z^2 / spread^2). ``theta`` (H', W', 3)
+    1/m, its covariance ``cov`` (H', W', 3, 3) = ``sigma_w^2 (A^T A)^-1`` with ``sigma_w`` the
+    larger of the depth model's ``sigma_z / z^2`` and the window's residual rms, and ``ok``:
+    well-supported, planar (residual rms below twice the model) and interior (the planes half a
+    window away on all four sides are the same plane within their uncertainty: no edge, step or
+    depth discontinuity in or next to the window)."""
+
+    theta: np.ndarray
+    cov: np.ndarray
+    ok: np.ndarray
+    step: int
+    K: np.ndarray
+    shape: tuple[int, int]
+
+    @classmethod
+    def from_depth(cls, depth: np.ndarray, K: np.ndarray, window: int, noise: DepthNoise, step: int = 2,
+                   max_depth: float = 5.0, min_fill: float = 0.6) -> "DensePlanes":
+        h, w = depth.shape
+        vv, uu = np.mgrid[0:h, 0:w].astype(float)
+        xn, yn = (uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1]
+        z = depth.astype(float)
+        valid = np.isfinite(z) & (z > 0)
+        m = valid.astype(float)
+        wz = np.where(valid, 1.0 / np.where(valid, z, 1.0), 0.0)
+        k = (window, window)
+
+        def box(a):
+            return cv2.boxFilter(a, cv2.CV_64F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+        sl = (slice(step // 2, h, step), slice(step // 2, w, step))
+        xc, yc = xn[sl], yn[sl]  # window centres
+        # sums over the valid pixels of the window, in coordinates centred on the window's centre
+        cnt = box(m)[sl]
+        Sx, Sy = box(m * xn)[sl], box(m * yn)[sl]
+        Sxx, Sxy, Syy = box(m * xn * xn)[sl], box(m * xn * yn)[sl], box(m * yn * yn)[sl]
+        Sw, Swx, Swy, Sww = box(wz)[sl], box(wz * xn)[sl], box(wz * yn)[sl], box(wz * wz)[sl]
+        dx, dy = Sx - cnt * xc, Sy - cnt * yc
+        A = np.empty(cnt.shape + (3, 3))
+        A[..., 0, 0] = Sxx - 2 * xc * Sx + cnt * xc * xc
+        A[..., 0, 1] = A[..., 1, 0] = Sxy - xc * Sy - yc * Sx + cnt * xc * yc
+        A[..., 1, 1] = Syy - 2 * yc * Sy + cnt * yc * yc
+        A[..., 0, 2] = A[..., 2, 0] = dx
+        A[..., 1, 2] = A[..., 2, 1] = dy
+        A[..., 2, 2] = cnt
+        bvec = np.stack([Swx - xc * Sw, Swy - yc * Sw, Sw], axis=-1)
+        good = (cnt >= min_fill * window * window) & valid[sl]
+        A = np.where(good[..., None, None], A, np.eye(3))
+        bvec = np.where(good[..., None], bvec, 0.0)
+        Ainv = np.linalg.inv(A)
+        phi = np.einsum("...ij,...j->...i", Ainv, bvec)  # w = phi0 (xn - xc) + phi1 (yn - yc) + phi2
+        rss = np.maximum(Sww - np.einsum("...i,...i->...", phi, bvec), 0.0)
+        w_c = phi[..., 2]
+        z_c = np.where(w_c > 1e-6, 1.0 / np.where(w_c > 1e-6, w_c, 1.0), np.inf)
+        s2_model = (noise.sigma(np.minimum(z_c, 1e3)) * w_c ** 2) ** 2 + (2.9e-4 * w_c ** 2) ** 2  # + mm quantisation
+        s2_fit = rss / np.maximum(cnt - 3.0, 1.0)
+        good &= (w_c > 1.0 / max_depth) & (s2_fit < 4.0 * s2_model)
+        s2 = np.maximum(s2_model, s2_fit)
+        # back to theta^T [xn, yn, 1]: theta = [phi0, phi1, phi2 - phi0 xc - phi1 yc]
+        G = np.zeros(cnt.shape + (3, 3))
+        G[..., 0, 0] = G[..., 1, 1] = G[..., 2, 2] = 1.0
+        G[..., 2, 0], G[..., 2, 1] = -xc, -yc
+        theta = np.einsum("...ij,...j->...i", G, phi)
+        cov = s2[..., None, None] * np.einsum("...ij,...jk,...lk->...il", G, Ainv, G)
+        # interior: the neighbouring planes half a window away predict this window's centre
+        o = max(1, (window // 2 + 1) // step)
+        Hg, Wg = good.shape
+        mc = np.stack([xc, yc, np.ones_like(xc)], axis=-1)
+        w_own = np.einsum("...i,...i->...", theta, mc)
+        v_own = np.einsum("...i,...ij,...j->...", mc, cov, mc)
+        interior = good.copy()
+        for dr, dc in ((0, o), (0, -o), (o, 0), (-o, 0)):
+            rs, rd_ = slice(max(0, -dr), Hg - max(0, dr)), slice(max(0, dr), Hg - max(0, -dr))
+            cs, cd = slice(max(0, -dc), Wg - max(0, dc)), slice(max(0, dc), Wg - max(0, -dc))
+            nb_ok = np.zeros_like(good)
+            nb_th = np.zeros_like(theta)
+            nb_cov = np.zeros_like(cov)
+            nb_ok[rs, cs] = good[rd_, cd]
+            nb_th[rs, cs] = theta[rd_, cd]
+            nb_cov[rs, cs] = cov[rd_, cd]
+            diff = np.einsum("...i,...i->...", nb_th, mc) - w_own
+            var = np.einsum("...i,...ij,...j->...", mc, nb_cov, mc) + v_own
+            interior &= nb_ok & (diff * diff < 9.0 * var)
+        return cls(theta, cov, interior, step, np.asarray(K, float), (h, w))
+
+    def associate(self, Y: np.ndarray):
+        """Projective association of points ``Y`` (n, 3) in Ci: the four grid planes around each
+        projection ``u = pi_i(Y)`` (flat indices (n, 4)), their bilinear weights (n, 4) and the
+        weights' derivatives with respect to ``u`` (n, 4, 2); a point has planes (``has``, (n,))
+        when all four exist and are interior."""
+        K = self.K
+        z = Y[:, 2]
+        zs = np.where(z > 1e-6, z, 1.0)
+        u = K[0, 0] * Y[:, 0] / zs + K[0, 2]
+        v = K[1, 1] * Y[:, 1] / zs + K[1, 2]
+        gx = (u - self.step // 2) / self.step
+        gy = (v - self.step // 2) / self.step
+        H, W = self.ok.shape
+        x0 = np.floor(gx).astype(int)
+        y0 = np.floor(gy).astype(int)
+        inside = (z > 1e-6) & (x0 >= 0) & (x0 < W - 1) & (y0 >= 0) & (y0 < H - 1)
+        x0 = np.where(inside, x0, 0)
+        y0 = np.where(inside, y0, 0)
+        ax, ay = gx - x0, gy - y0
+        idx = np.stack([y0 * W + x0, y0 * W + x0 + 1, (y0 + 1) * W + x0, (y0 + 1) * W + x0 + 1], axis=1)
+        w = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
+        s = 1.0 / self.step
+        dw = np.zeros((len(Y), 4, 2))
+        dw[:, 0] = np.column_stack([-(1 - ay), -(1 - ax)]) * s
+        dw[:, 1] = np.column_stack([(1 - ay), -ax]) * s
+        dw[:, 2] = np.column_stack([-ay, (1 - ax)]) * s
+        dw[:, 3] = np.column_stack([ay, ax]) * s
+        has = inside & np.all(self.ok.reshape(-1)[idx], axis=1)
+        return idx, w, dw, has
+
+
+def dense_residuals(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc=None):
+    """Point-to-plane residuals of the source points mapped by ``T``, ``y = T P``:
+    ``r = sum_k w_k (theta_k^T y - 1) / |theta_k|`` (n,) m, the bilinearly weighted distances to
+    the four grid planes around the projection of y in i (a continuous function of T), their
+    Jacobians (n, 6) with respect to ``xi`` (``T Exp(xi)``; the weights' dependence on the
+    projection included), variances (n,) m^2 (source depth along its ray, and the planes' fit)
+    and the association (``has`` (n,) marks the points with planes; r, J, var are NaN elsewhere)."""
+    R, t = T[:3, :3], T[:3, 3]
+    Y = src.P @ R.T + t
+    idx, w, dw, has = planes.associate(Y) if assoc is None else assoc
+    th = planes.theta.reshape(-1, 3)[idx]  # (n, 4, 3)
+    nt = np.linalg.norm(th, axis=2)
+    nk = th / nt[..., None]  # unit normals (away from the camera)
+    rk = (np.einsum("nki,ni->nk", th, Y) - 1.0) / nt
+    r = np.einsum("nk,nk->n", w, rk)
+    dY = np.zeros((len(Y), 3, 6))  # dY / dxi = R [-[P]x, I]
+    dY[:, :, :3] = -np.einsum("ij,njk->nik", R, _skew_batch(src.P))
+    dY[:, :, 3:] = R
+    K = planes.K
+    zs = np.where(Y[:, 2] > 1e-6, Y[:, 2], 1.0)
+    Pi = np.zeros((len(Y), 2, 3))
+    Pi[:, 0, 0] = K[0, 0] / zs
+    Pi[:, 0, 2] = -K[0, 0] * Y[:, 0] / zs ** 2
+    Pi[:, 1, 1] = K[1, 1] / zs
+    Pi[:, 1, 2] = -K[1, 1] * Y[:, 1] / zs ** 2
+    nbar = np.einsum("nk,nki->ni", w, nk)
+    # dr = sum_k w_k n_k^T dY + sum_k r_k (dw_k/du) (du/dY) dY
+    g = nbar + np.einsum("nk,nkj,nji->ni", rk, dw, Pi)
+    J = np.einsum("ni,nij->nj", g, dY)
+    ray = src.P / src.P[:, 2:3]
+    # plane part: d r_k / d theta_k = y / |theta| (at r = 0): var = y^T cov y / |theta|^2
+    cov = planes.cov.reshape(-1, 3, 3)[idx]
+    var_t = np.einsum("nk,nki,nkij,nj->n", w / nt ** 2, np.broadcast_to(Y[:, None, :], th.shape), cov, Y)
+    var = (np.einsum("ni,ij,nj->n", nbar, R, ray) * src.sz) ** 2 + var_t
+    r, var = np.where(has, r, np.nan), np.where(has, var, np.nan)
+    J[~has] = np.nan
+    return r, J, var, (idx, w, dw, has)
+
+
+def dense_normal_noise_information(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc, weights: np.ndarray,
+                                   sel: np.ndarray) -> np.ndarray:
+    """The part of the dense Gauss-Newton information ``sum_m W_m J_m^T J_m`` that comes from the
+    noise of the fitted normals, not from the geometry: ``J_m = n^_m^T L_m`` with
+    ``L_m = R [-[P_m]x, I]`` and ``E[n^ n^T] = n n^T + S_n``, so it is ``sum_m W_m L_m^T S_n,m L_m``
+    with ``S_n = (I - n n^T) cov(theta) (I - n n^T) / |theta|^2`` (averaged over the four planes
+    with the bilinear weights: the windows overlap, so their errors are treated as shared). Over
+    ``sel`` (the residuals used), ``weights`` their weights ``W_m``."""
+    idx, w, _, _ = assoc
+    idx, w = idx[sel], w[sel]
+    R = T[:3, :3]
+    th = planes.theta.reshape(-1, 3)[idx]
+    nt2 = np.einsum("nki,nki->nk", th, th)
+    n = th / np.sqrt(nt2)[..., None]
+    Pp = np.eye(3) - np.einsum("nki,nkj->nkij", n, n)
+    cov = planes.cov.reshape(-1, 3, 3)[idx]
+    Sn = np.einsum("nk,nkij,nkjl,nkml->nim", w / nt2, Pp, cov, Pp)
+    L = np.zeros((len(idx), 3, 6))
+    L[:, :, :3] = -np.einsum("ij,njk->nik", R, _skew_batch(src.P[sel]))
+    L[:, :, 3:] = R
+    return np.einsum("n,nia,nij,njb->ab", weights, L, Sn, L)
+
+
+def _sandwich(H: np.ndarray, B: np.ndarray, sigma_c: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """(covariance ``H^-1 (H + sigma_c^2 B B^T) H^-1``, its inverse) of an estimate with
+    information ``H`` whose keypoints share an unmodelled common shift of sigma ``sigma_c`` px
+    (``B`` = d gradient / d shift); (None, H) if H is singular."""
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None, H
+    if not np.all(np.isfinite(Hi)):
+        return None, H
+    C = Hi + sigma_c ** 2 * Hi @ B @ B.T @ Hi
+    C = 0.5 * (C + C.T)
+    try:
+        Hc = np.linalg.inv(C)
+    except np.linalg.LinAlgError:
+        return None, H
+    return C, 0.5 * (Hc + Hc.T)
+
+
+def _psd_part(H: np.ndarray) -> np.ndarray:
+    ev, V = np.linalg.eigh(0.5 * (H + H.T))
+    return (V * np.maximum(ev, 0.0)) @ V.T
+
+
+# ---------------------------------------------------------------------------------------------
+# Robust Gauss-Newton over features and/or dense residuals
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class RefineResult:
+    """``T`` (T_CiCj), information ``H`` (6x6) of the residuals used, and the noise factors:
+    ``kappa`` (px per unit scale), ``s2_feat`` (feature variance factor, 1 unless kappa hit a
+    bound), ``s2_dense`` / ``f_dense`` (dense variance and correlation factors, floored at 1),
+    ``n_feat`` / ``n_dense`` inliers, ``overlap`` (fraction of source points with a plane),
+    ``H_feat`` / ``H_dense`` (the two parts of the information), ``B_feat`` (6x2, the features'
+    gradient per pixel of common keypoint shift) and ``cov`` (6x6: the estimate's covariance,
+    ``H^-1 (H + sigma_c^2 B B^T) H^-1``, with ``H = H_feat + H_dense``); ``H`` is its inverse."""
+
+    T: np.ndarray
+    H: np.ndarray
+    H_feat: np.ndarray
+    H_dense: np.ndarray
+    B_feat: np.ndarray = field(default_factory=lambda: np.zeros((6, 2)))
+    cov: np.ndarray | None = None
+    kappa: float = np.nan
+    s2_feat: float = 1.0
+    s2_dense: float = 1.0
+    f_dense: float = 1.0
+    n_feat: int = 0
+    n_dense: int = 0
+    overlap: float = 0.0
+    rms_dense: float = np.nan
+    converged: bool = False
+
+
+_KAPPA = (0.05, 20.0)
+
+
+def _solve_kappa(r, C_px, C_z, dof_pose: int = 6) -> tuple[float, float]:
+    """``kappa`` with ``sum r^T (kappa^2 C_px + C_z)^-1 r = 2 m - dof`` (bisection in log kappa) and
+    the remaining variance factor (1 unless kappa is at a bound)."""
+    m = len(r)
+    dof = max(2 * m - dof_pose, 1)
+
+    def s2(k):
+        C = k * k * C_px + C_z
+        return float(np.sum(_quad2(C, r))) / dof
+
+    lo, hi = np.log(_KAPPA[0]), np.log(_KAPPA[1])
+    if s2(np.exp(hi)) > 1.0:
+        return float(np.exp(hi)), s2(np.exp(hi))
+    if s2(np.exp(lo)) < 1.0:
+        return float(np.exp(lo)), 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if s2(np.exp(mid)) > 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp(0.5 * (lo + hi))), 1.0
+
+
+def _inv2(C: np.ndarray) -> np.ndarray:
+    a, b, c, d = C[:, 0, 0], C[:, 0, 1], C[:, 1, 0], C[:, 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(C)
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
+
+
+def _quad2(C: np.ndarray, r: np.ndarray) -> np.ndarray:
+    return np.einsum("ni,nij,nj->n", r, _inv2(C), r)
+
+
+def _huber_weight(e: np.ndarray, k: float) -> np.ndarray:
+    a = np.abs(e)
+    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+
+
+def correlation_factor(e: np.ndarray, gr: np.ndarray, gc: np.ndarray, block: int) -> float:
+    """``sum_b (sum_{m in b} e_m)^2 / sum_m e_m^2`` over blocks of ``block`` x ``block`` grid cells:
+    the variance inflation of sums of the normalised residuals ``e`` by their correlation (1 when
+    independent); floored at 1."""
+    if len(e) < 2:
+        return 1.0
+    b = (gr // block) * 100003 + (gc // block)
+    _, inv = np.unique(b, return_inverse=True)
+    sums = np.bincount(inv, weights=e)
+    return float(max(1.0, np.sum(sums ** 2) / max(np.sum(e ** 2), 1e-300)))
+
+
+def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, planes: DensePlanes | None,
+           cfg: VerifyConfig, feat_noise: tuple[float, float] | None = None,
+           dense_noise: tuple[float, float] | None = None) -> RefineResult | None:
+    """Robust Gauss-Newton for ``T = T_CiCj`` from ``T0`` over the feature residuals (``fm``), the
+    dense residuals (``src`` against ``planes``) or both. Noise factors are estimated from the
+    residuals unless given: ``feat_noise = (kappa, s2)``, ``dense_noise = (s2, f)``."""
+    T = np.array(T0, float)
+    use_f, use_d = fm is not None and len(fm.X) > 0, src is not None and planes is not None and len(src.P) > 0
+    if not (use_f or use_d):
+        return None
+    kappa, s2f = feat_noise if feat_noise is not None else (1.0, 1.0)
+    s2d, fd = dense_noise if dense_noise is not None else (1.0, 1.0)
+    scale_d = 1.0  # robust residual scale of the dense part (for the gates)
+    res = RefineResult(T, np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6)))
+    for it in range(cfg.iterations + 1):
+        H_f, g_f, H_d, g_d = np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6)), np.zeros(6)
+        H_d_step = H_d
+        B_f = np.zeros((6, 2))
+        n_f = n_d = 0
+        if use_f:
+            r, J, C_px, C_z = feature_residuals(T, fm)
+            okf = np.all(np.isfinite(r), axis=1)
+            if feat_noise is None and okf.sum() > 3:
+                # kappa from the current inliers (features beyond outlier_sigma at the current kappa dropped)
+                q = _quad2(kappa ** 2 * C_px[okf] + C_z[okf], r[okf])
+                inl = q < cfg.outlier_sigma ** 2 * 2 if it > 0 else np.ones(len(q), bool)
+                if inl.sum() > 3:
+                    kappa, s2f = _solve_kappa(r[okf][inl], C_px[okf][inl], C_z[okf][inl])
+            C = kappa ** 2 * C_px + C_z
+            q = np.full(len(r), np.inf)
+            q[okf] = _quad2(C[okf], r[okf]) / s2f
+            sel = q < cfg.outlier_sigma ** 2 * 2
+            w = _huber_weight(np.sqrt(q[sel]), cfg.huber)
+            Ci = _inv2(C[sel]) / s2f
+            H_f = np.einsum("n,nki,nkl,nlj->ij", w, J[sel], Ci, J[sel])
+            g_f = np.einsum("n,nki,nkl,nl->i", w, J[sel], Ci, r[sel])
+            # d g_f / d c for a shift c common to every keypoint in j (r_k -> r_k + c)
+            B_f = np.einsum("n,nki,nkl->il", w, J[sel], Ci)
+            n_f = int(sel.sum())
+        if use_d:
+            rd, Jd, var, assoc = dense_residuals(T, src, planes)
+            has = assoc[3]
+            res.overlap = float(has.mean())
+            gate = np.zeros(len(rd), bool)
+            if it == 0 or not np.isfinite(scale_d):
+                gate[has] = np.abs(rd[has]) < cfg.icp_max_dist
+            else:
+                gate[has] = np.abs(rd[has]) < cfg.outlier_sigma * scale_d * np.sqrt(var[has])
+            gate[has] &= np.abs(rd[has]) < cfg.icp_max_dist
+            if gate.sum() < 20:
+                return None
+            e = rd[gate] / np.sqrt(var[gate])
+            scale_d = max(1.4826 * float(np.median(np.abs(e))), 1e-3)
+            if dense_noise is None:
+                s2d = max(1.0, float(np.mean(e ** 2)))
+                fd = correlation_factor(e / np.sqrt(s2d), src.gr[gate], src.gc[gate], cfg.corr_block)
+            wd = _huber_weight(e / max(scale_d, 1.0), cfg.huber) / (var[gate] * s2d * fd)
+            H_d_step = np.einsum("n,ni,nj->ij", wd, Jd[gate], Jd[gate])
+            g_d = np.einsum("n,ni,n->i", wd, Jd[gate], rd[gate])
+            H_d = _psd_part(H_d_step - dense_normal_noise_information(T, src, planes, assoc, wd, gate))
+            n_d = int(gate.sum())
+            res.rms_dense = float(np.sqrt(np.mean(rd[gate] ** 2)))
+        H, g = H_f + H_d_step, g_f + g_d
+        res.H_feat, res.H_dense, res.B_feat = H_f, H_d, B_f
+        res.cov, res.H = _sandwich(H_f + H_d, B_f, cfg.common_px)
+        res.kappa, res.s2_feat, res.s2_dense, res.f_dense, res.n_feat, res.n_dense = kappa, s2f, s2d, fd, n_f, n_d
+        res.T = T
+        if res.converged or it == cfg.iterations:
+            break  # H and the noise factors are those at the final T
+        # LM-style damping keeps unconstrained directions (a wall seen by the depth alone) in place
+        lam = 1e-9 * max(np.trace(H), 1e-12)
+        try:
+            dx = -np.linalg.solve(H + lam * np.eye(6) + 1e-6 * np.diag(np.diag(H)), g)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(dx)) or np.linalg.norm(dx) > 1.0:
+            return None
+        T = T @ se3_exp(dx)
+        res.converged = bool(np.linalg.norm(dx[:3]) < 1e-7 and np.linalg.norm(dx[3:]) < 1e-6 and it >= 2)
+    return res
+
+
+# ---------------------------------------------------------------------------------------------
+# Verification of a pair
+# ---------------------------------------------------------------------------------------------
 @dataclass
 class Verification:
     T_CiCj: np.ndarray  # pose of the current camera (j) in the candidate camera (i)
     cov6: np.ndarray  # [omega, v], right-perturbed
     n_pnp_inliers: int
-    icp_fitness: float
-    icp_rmse: float
+    icp_fitness: float  # fraction of j's dense points associated with a plane of i
+    icp_rmse: float  # rms point-to-plane residual (m) of the dense inliers
     notes: list[str] = field(default_factory=list)
+    agreement_chi2: float = np.nan  # features vs depth (6 dof)
+    kappa: float = np.nan  # keypoint noise (px per unit pyramid scale)
+    dense_s2: float = 1.0  # dense residual variance factor over the depth model (>= 1)
+    dense_f: float = 1.0  # dense correlation factor (>= 1)
 
 
-def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFeatures, min_inliers: int = 25,
-                ratio: float = 0.8, icp_max_dist: float = 0.08) -> Verification | None:
-    """Geometric check of candidate keyframe i against current keyframe j. None when it fails."""
-    import open3d as o3d
+def _reject(reasons: Counter | None, why: str):
+    if reasons is not None:
+        reasons[why] += 1
+    return None
 
-    if len(f_i.desc) < min_inliers or len(f_j.desc) < min_inliers:
-        return None
+
+def agreement_chi2(T_F: np.ndarray, H_F: np.ndarray, T_D: np.ndarray, H_D: np.ndarray) -> float:
+    """``d^T H_F (H_F + H_D)^-1 H_D d`` with ``d = Log(T_F^-1 T_D)``: the squared Mahalanobis
+    distance between two independent estimates with informations ``H_F``, ``H_D`` (either may be
+    singular; their sum may not)."""
+    from shared.geometry import se3_log
+
+    d = se3_log(se3_inv(T_F) @ T_D)
+    M = H_F @ np.linalg.solve(H_F + H_D, H_D)
+    return float(d @ (0.5 * (M + M.T)) @ d)
+
+
+def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFeatures,
+                cfg: VerifyConfig | None = None, reasons: Counter | None = None) -> Verification | None:
+    """Geometric check of candidate keyframe i against current keyframe j, with the covariance of
+    ``T_CiCj`` (module docstring). None when it fails; the reason is counted in ``reasons``."""
+    from scipy.stats import chi2
+
+    cfg = cfg or VerifyConfig()
+    if len(f_i.desc) < cfg.min_inliers or len(f_j.desc) < cfg.min_inliers:
+        return _reject(reasons, "few_features")
     m = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(f_j.desc, f_i.desc, k=2)
-    pairs = [(a.queryIdx, a.trainIdx) for a, *b in m if b and a.distance < ratio * b[0].distance]
+    pairs = [(a.queryIdx, a.trainIdx) for a, *b in m if b and a.distance < cfg.ratio * b[0].distance]
     pairs = [(qj, ti) for qj, ti in pairs if np.isfinite(f_i.depth[ti])]
-    if len(pairs) < min_inliers:
-        return None
+    if len(pairs) < cfg.min_inliers:
+        return _reject(reasons, "few_matches")
     qj, ti = np.array(pairs).T
     K_i, K_j = _K(kf_i), _K(kf_j)
     X_i = _backproject(f_i.uv[ti], f_i.depth[ti], K_i)
     ok, rvec, tvec, inl = cv2.solvePnPRansac(X_i, f_j.uv[qj].astype(np.float64), K_j, None, iterationsCount=300,
-                                            reprojectionError=3.0, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-    if not ok or inl is None or len(inl) < min_inliers:
-        return None
+                                            reprojectionError=cfg.ransac_px, confidence=0.999,
+                                            flags=cv2.SOLVEPNP_EPNP)
+    if not ok or inl is None or len(inl) < cfg.min_inliers:
+        return _reject(reasons, "pnp")
     inl = inl.ravel()
     rvec, tvec = cv2.solvePnPRefineLM(X_i[inl], f_j.uv[qj][inl].astype(np.float64), K_j, None, rvec, tvec)
-    T_CjCi = se3(cv2.Rodrigues(rvec)[0], tvec.ravel())
-    T = se3_inv(T_CjCi)  # T_CiCj: maps points of camera j into camera i
-    # ICP (point to plane): source = cloud of j, target = cloud of i.
+    T0 = se3_inv(se3(cv2.Rodrigues(rvec)[0], tvec.ravel()))  # T_CiCj
+    noise = cfg.depth
+    s_i = f_i.scale[ti] if f_i.scale is not None else np.ones(len(ti))
+    s_j = f_j.scale[qj] if f_j.scale is not None else np.ones(len(qj))
+    vf = f_i.depth_var_factor[ti] if f_i.depth_var_factor is not None else np.ones(len(ti))
+    fm = FeatureMatches.from_keypoints(f_i.uv[ti], f_i.depth[ti], s_i, noise.sigma(f_i.depth[ti]) * np.sqrt(vf), K_i,
+                                       f_j.uv[qj], s_j, K_j).subset(inl)
+    # Dense data: source grid of j, target planes of i (cached on the features of i).
+    scale = max(1.0, kf_j.width / 320.0)
     _, d_i = keyframe_images(kf_i)
     _, d_j = keyframe_images(kf_j)
-    P_j, P_i = _cloud(d_j, K_j), _cloud(d_i, K_i)
-    if len(P_j) < 100 or len(P_i) < 100:
-        return None
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P_j))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P_i))
-    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
-    reg = o3d.pipelines.registration.registration_icp(
-        src, tgt, icp_max_dist, T, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=30))
+    step = max(2, int(round(cfg.grid_step * scale)))
+    src = DenseSource.from_depth(d_j, K_j, step, cfg.max_depth_m, noise)
+    if f_i.planes is None:
+        win = int(round(cfg.plane_window * max(1.0, kf_i.width / 320.0))) | 1
+        f_i.planes = DensePlanes.from_depth(d_i, K_i, win, noise, step=max(2, int(round(2 * scale))),
+                                            max_depth=cfg.max_depth_m)
+    planes = f_i.planes
+    if len(src.P) < 100 or planes.ok.sum() < 100:
+        return _reject(reasons, "no_depth")
+    F = refine(T0, fm, None, None, cfg)
+    if F is None or F.n_feat < cfg.min_inliers:
+        return _reject(reasons, "pnp")
+    D = refine(F.T, None, src, planes, cfg)
+    if D is None or D.overlap < cfg.min_overlap:
+        return _reject(reasons, "small_overlap")
+    J = refine(F.T, fm, src, planes, cfg)
+    if J is None or J.overlap < cfg.min_overlap:
+        return _reject(reasons, "small_overlap")
+    chi2_fd = agreement_chi2(F.T, F.H, D.T, D.H)
+    if not np.isfinite(chi2_fd) or chi2_fd > chi2.ppf(cfg.agreement_probability, 6):
+        return _reject(reasons, "disagree")
+    cov = J.cov
+    if cov is None:
+        return _reject(reasons, "degenerate")
+    if not np.all(np.isfinite(cov)) or np.any(np.linalg.eigvalsh(0.5 * (cov + cov.T)) <= 0):
+        return _reject(reasons, "degenerate")
     notes = []
-    if reg.fitness < 0.3:
-        return None
-    T_icp = np.asarray(reg.transformation)
-    # The ICP correction should be small: PnP and ICP must agree.
-    d = se3_inv(T) @ T_icp
-    if np.linalg.norm(d[:3, 3]) > 0.15 or np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))) > 5:
-        return None
-    info, sig, n_corr = _icp_information(P_j, P_i, np.asarray(tgt.normals), T_icp, icp_max_dist)
-    if info is None:
-        return None
-    try:
-        cov = np.linalg.inv(info) * COV_INFLATION
-    except np.linalg.LinAlgError:
-        return None
-    if np.linalg.cond(info) > 1e10:
-        notes.append("ICP degenerate in some direction (covariance large there)")
-    return Verification(T_icp, 0.5 * (cov + cov.T), len(inl), float(reg.fitness), float(reg.inlier_rmse), notes)
+    ev = np.linalg.eigvalsh(D.H)
+    if ev[0] < 1e-6 * ev[-1]:
+        notes.append("depth degenerate in some direction (the features constrain it)")
+    return Verification(J.T, 0.5 * (cov + cov.T), int(J.n_feat), float(J.overlap), float(J.rms_dense), notes,
+                        agreement_chi2=chi2_fd, kappa=float(J.kappa), dense_s2=float(J.s2_dense),
+                        dense_f=float(J.f_dense))
 
 
+# ---------------------------------------------------------------------------------------------
+# 4-DoF loop closure
+# ---------------------------------------------------------------------------------------------
 def _T_NB(roll: float, pitch: float) -> np.ndarray:
     return se3(rot_from_euler_zyx(roll, pitch, 0.0), np.zeros(3))
 
 
-def _node_relative4(T_CiCj, kf_i: Keyframe, kf_j: Keyframe) -> tuple[np.ndarray, np.ndarray]:
-    T_BC = np.asarray(kf_i.T_BC, float).reshape(4, 4)
-    T = _T_NB(kf_i.roll, kf_i.pitch) @ T_BC @ T_CiCj @ se3_inv(T_BC) @ se3_inv(_T_NB(kf_j.roll, kf_j.pitch))
-    return np.array([*T[:3, 3], yaw_of(T[:3, :3])]), T
+def node_relative(T_CiCj: np.ndarray, roll_i: float, pitch_i: float, roll_j: float, pitch_j: float,
+                  T_BC: np.ndarray) -> np.ndarray:
+    """``T_NiNj = T_NiBi T_BC T_CiCj T_CB T_BjNj`` (4x4)."""
+    return _T_NB(roll_i, pitch_i) @ T_BC @ T_CiCj @ se3_inv(T_BC) @ se3_inv(_T_NB(roll_j, pitch_j))
+
+
+def _euler_rows(R: np.ndarray) -> np.ndarray:
+    """Rows (3, 3) mapping a right (body-side) rotation perturbation to ZYX Euler [roll, pitch, yaw]."""
+    from shared.geometry import euler_zyx_from_rot
+
+    phi, theta, _ = euler_zyx_from_rot(R)
+    sp, cp, ct, tt = np.sin(phi), np.cos(phi), np.cos(theta), np.tan(theta)
+    return np.array([[1.0, sp * tt, cp * tt], [0.0, cp, -sp], [0.0, sp / ct, cp / ct]])
+
+
+def closure_jacobians(T_CiCj: np.ndarray, roll_i: float, pitch_i: float, roll_j: float, pitch_j: float,
+                      T_BC: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Jacobians of ``z = [x, y, z, yaw, roll, pitch]`` of ``T_NiNj`` (6, ...) with respect to the
+    registration ``xi`` (``T_CiCj Exp(xi)``: 6x6), keyframe i's ``[roll, pitch]`` (6x2) and
+    keyframe j's (6x2); also ``T_NiNj``. Rows 0-3 are the 4-DoF closure, 4-5 its tilt."""
+    T_CB = se3_inv(T_BC)
+    T_Ni = _T_NB(roll_i, pitch_i)
+    T_Nj = _T_NB(roll_j, pitch_j)
+    Bm = T_CB @ se3_inv(T_Nj)
+    TN = T_Ni @ T_BC @ T_CiCj @ Bm
+    E = _euler_rows(TN[:3, :3])
+    M = np.zeros((6, 6))  # right tangent eta of T_NiNj -> [x, y, z, yaw, roll, pitch]
+    M[:3, 3:] = TN[:3, :3]
+    M[3, :3] = E[2]
+    M[4, :3] = E[0]
+    M[5, :3] = E[1]
+
+    def S(roll):  # [d roll, d pitch] -> right rotation perturbation of R_NB = Ry(pitch) Rx(roll)
+        out = np.zeros((6, 2))
+        out[:3, 0] = [1.0, 0.0, 0.0]
+        out[:3, 1] = rot_x(roll).T @ np.array([0.0, 1.0, 0.0])
+        return out
+
+    C = T_BC @ T_CiCj @ Bm
+    J_xi = M @ se3_adjoint(se3_inv(Bm))
+    J_i = M @ se3_adjoint(se3_inv(C)) @ S(roll_i)
+    J_j = -M @ se3_adjoint(T_Nj) @ S(roll_j)
+    return J_xi, J_i, J_j, TN
 
 
 def loop_closure_from_camera(v: Verification, kf_i: Keyframe, kf_j: Keyframe, lc_id: int,
-                             max_tilt_deg: float = 5.0) -> LoopClosure | None:
-    """The 4-DoF loop closure ``i -> j`` from a verified camera pose, with its covariance mapped by
-    a numerical Jacobian of the 6-DoF camera tangent to ``[x, y, z, yaw]``. None if the relative
-    pose has roll or pitch (gravity-aligned nodes cannot)."""
-    p4, T = _node_relative4(v.T_CiCj, kf_i, kf_j)
-    Rz = T[:3, :3]
-    tilt = np.degrees(np.arccos(np.clip(Rz[2, 2], -1, 1)))
-    if tilt > max_tilt_deg:
-        return None
-    J = np.zeros((4, 6))
-    h = 1e-6
-    for k in range(6):
-        xi = np.zeros(6)
-        xi[k] = h
-        p, _ = _node_relative4(v.T_CiCj @ se3_exp(xi), kf_i, kf_j)
-        d = p - p4
-        d[3] = (d[3] + np.pi) % (2 * np.pi) - np.pi
-        J[:, k] = d / h
-    C4 = J @ v.cov6 @ J.T
-    C4 = 0.5 * (C4 + C4.T) + np.eye(4) * 1e-10
-    return LoopClosure(from_node=kf_i.node, to_node=kf_j.node, translation=p4[:3].tolist(), yaw=float(p4[3]),
+                             roll_pitch_sigma: float = ROLL_PITCH_SIGMA, cfg: VerifyConfig | None = None,
+                             reasons: Counter | None = None) -> LoopClosure | None:
+    """The 4-DoF loop closure ``i -> j`` from a verified camera pose, its covariance from the
+    registration's and the keyframes' roll/pitch uncertainty (module docstring). None if its roll
+    or pitch is not zero within its covariance, or its covariance is too large to be useful."""
+    from scipy.stats import chi2
+
+    cfg = cfg or VerifyConfig()
+    T_BC = np.asarray(kf_i.T_BC, float).reshape(4, 4)
+    J_xi, J_i, J_j, TN = closure_jacobians(v.T_CiCj, kf_i.roll, kf_i.pitch, kf_j.roll, kf_j.pitch, T_BC)
+    C = J_xi @ v.cov6 @ J_xi.T + roll_pitch_sigma ** 2 * (J_i @ J_i.T + J_j @ J_j.T)
+    C = 0.5 * (C + C.T)
+    from shared.geometry import euler_zyx_from_rot
+
+    roll, pitch, yaw = euler_zyx_from_rot(TN[:3, :3])
+    tilt = np.array([roll, pitch])
+    if np.degrees(np.arccos(np.clip(TN[2, 2], -1, 1))) > cfg.max_tilt_deg:
+        return _reject(reasons, "tilted")
+    if float(tilt @ np.linalg.solve(C[4:, 4:], tilt)) > chi2.ppf(cfg.tilt_probability, 2):
+        return _reject(reasons, "tilted")
+    C4 = C[:4, :4] + np.eye(4) * 1e-12
+    if np.sqrt(np.linalg.eigvalsh(C4[:3, :3])[-1]) > cfg.max_position_sigma or np.sqrt(C4[3, 3]) > cfg.max_yaw_sigma:
+        return _reject(reasons, "degenerate")
+    return LoopClosure(from_node=kf_i.node, to_node=kf_j.node, translation=TN[:3, 3].tolist(), yaw=float(yaw),
                        covariance=C4.ravel().tolist(), source="place-recognition", id=int(lc_id))
 
 
-class PlaceRecognizer:
-    """Keyframes in, loop closures out: ``add(kf)`` returns verified loop closures to earlier nodes."""
+def closure_from_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFeatures, lc_id: int,
+                      roll_pitch_sigma: float = ROLL_PITCH_SIGMA, cfg: VerifyConfig | None = None,
+                      reasons: Counter | None = None) -> LoopClosure | None:
+    """:func:`verify_pair` then :func:`loop_closure_from_camera`; the reason of a rejection in ``reasons``."""
+    v = verify_pair(kf_i, f_i, kf_j, f_j, cfg, reasons)
+    if v is None:
+        return None
+    lc = loop_closure_from_camera(v, kf_i, kf_j, lc_id, roll_pitch_sigma, cfg, reasons)
+    if lc is not None and reasons is not None:
+        reasons["accepted"] += 1
+    return lc
 
-    def __init__(self, vocab: Vocabulary | None = None, min_gap: int = 20, top_k: int = 3, min_score: float = 0.1):
+
+class PlaceRecognizer:
+    """Keyframes in, loop closures out: ``add(kf)`` returns verified loop closures to earlier nodes.
+    ``counts``: how each verified candidate ended (``accepted`` or the reason it was rejected)."""
+
+    def __init__(self, vocab: Vocabulary | None = None, min_gap: int = 20, top_k: int = 3, min_score: float = 0.1,
+                 roll_pitch_sigma: float = ROLL_PITCH_SIGMA, cfg: VerifyConfig | None = None):
         self.vocab = vocab if vocab is not None else Vocabulary.load()
         self.db = PlaceDatabase()
         self.kfs: dict[int, Keyframe] = {}
         self.feats: dict[int, PlaceFeatures] = {}
         self.min_gap, self.top_k, self.min_score = min_gap, top_k, min_score
+        self.roll_pitch_sigma = float(roll_pitch_sigma)
+        self.cfg = cfg or VerifyConfig()
+        self.counts: Counter = Counter()
 
     @staticmethod
     def loop_closure_id(i: int, j: int) -> int:
@@ -336,10 +1046,8 @@ class PlaceRecognizer:
         cands += [n for n in extra_candidates if n in self.kfs and n not in cands]
         out = []
         for n in cands:
-            v = verify_pair(self.kfs[n], self.feats[n], kf, f)
-            if v is None:
-                continue
-            lc = loop_closure_from_camera(v, self.kfs[n], kf, self.loop_closure_id(n, kf.node))
+            lc = closure_from_pair(self.kfs[n], self.feats[n], kf, f, self.loop_closure_id(n, kf.node),
+                                   self.roll_pitch_sigma, self.cfg, self.counts)
             if lc is not None:
                 out.append(lc)
         self.db.add(kf.node, f.bow)
@@ -348,4 +1056,5 @@ class PlaceRecognizer:
         return out
 
 
-__all__ += ["Verification", "keyframe_images", "orb"]
+__all__ += ["Verification", "RefineResult", "keyframe_images", "orb", "bilinear_depth", "agreement_chi2",
+            "correlation_factor"]
