@@ -10,35 +10,45 @@ covariance comes from the registration itself.
    3-D points of i's keypoints from its depth image; PnP with RANSAC (OpenCV EPnP) gives a first
    ``T_CiCj`` (pose of camera j in camera i) and the feature inliers. Then three robust
    Gauss-Newton problems over the same residuals (:func:`refine`): the features alone (F), the
-   dense point-to-plane residuals alone (D, started from F), and both jointly (J, the estimate).
-3. Covariance: the inverse Gauss-Newton information of J, every residual weighted by its own
-   noise model (below); then mapped to the 4-DoF node frames together with the two keyframes'
-   roll/pitch uncertainty (:func:`loop_closure_from_camera`).
-4. Rejections (reason counted in ``PlaceRecognizer.counts``): too few matches or PnP inliers,
-   too small a dense overlap, F and D disagreeing beyond their joint covariance (chi-square), a
-   problem too degenerate for a useful closure (4-DoF sigma above :class:`VerifyConfig`'s
-   bounds), and a closure whose roll/pitch (zero for gravity-aligned nodes) is not zero within
-   its covariance.
+   dense point-to-plane residuals alone (D, started from F) and both jointly (J, the estimate).
+3. Covariance: that of J, every residual weighted by its own noise model (below); mapped to the
+   4-DoF node frames together with the two keyframes' roll/pitch uncertainty
+   (:func:`loop_closure_from_camera`). No calibrated inflation factor.
+4. Rejections (the reason is counted in ``PlaceRecognizer.counts``): too few matches or PnP
+   inliers, too small a dense overlap, F and D disagreeing beyond their joint covariance
+   (chi-square), a problem too degenerate for a useful closure (4-DoF sigma above
+   :class:`VerifyConfig`'s bounds), and a closure whose roll/pitch (zero between gravity-aligned
+   nodes) is not zero within its covariance.
 
 Frames and conventions (shared/MODEL.md): cameras C are OpenCV optical (x right, y down, z
 forward), body B FRD, node frames N gravity-aligned with ``T_NB = (R(roll, pitch, 0), 0)``. The
 unknown is ``T = T_CiCj``, right-perturbed in GTSAM's Pose3 tangent order:
-``T = T^ Exp(xi)``, ``xi = [omega (rad), v (m)]``. Pixels ``u = [col, row]``; depths z (m) along
-the optical axis; a pixel's ray ``d = K^-1 [u, 1]`` has unit z, so ``X = z d``.
+``T = T^ Exp(xi)``, ``xi = [omega (rad), v (m)]``. Pixels ``u = [col, row]`` (pixel centres at
+integers); depths z (m) along the optical axis; a pixel's ray ``m = K^-1 [u, 1]`` has unit z, so
+``X = z m``.
 
 Noise models (every sigma 1-sigma)
 ----------------------------------
 - Depth (Kinect-like, :class:`DepthNoise`): ``sigma_z(z) = a + b (z - z0)^2``, independent per
-  pixel, the vehicle's camera model (``shared.config.CameraConfig.depth_noise_a/b``: 1.2 mm and
-  1.9 mm/m^2 about 0.4 m). It is a floor: residuals may show more, never less.
-- Keypoints: ``sigma_u = kappa s`` px per axis, ``s = 1.2^octave`` the ORB pyramid scale; the
-  factor ``kappa`` (about 0.3-1 px) is estimated from the reprojection residuals (below).
+  pixel: the camera model's defaults (``shared.config.CameraConfig``: 1.2 mm + 1.9 mm/m^2 about
+  0.4 m). It is a floor: residuals may show more, never less.
+- Keypoints: ``sigma_u = kappa s`` px per axis, ``s = 1.2^octave`` the ORB pyramid scale, with
+  ``kappa`` (0.3-0.5 px on rendered images) estimated from the reprojection residuals; plus an
+  error common to all keypoints of a pair, ``common_px`` = 0.05 px (1 sigma per axis). On
+  rendered pairs the whitened reprojection residuals at the true pose are correlated by 0.004
+  between any two keypoints, whatever their distance in the image: small, but with 200 features
+  it is the largest error of the features' pose (it acts like a rotation), and the residuals at
+  the estimate cannot show it (the pose absorbs it). A real camera's calibration, lens
+  distortion and rolling shutter make such common errors larger: raise it there.
+- OpenCV reports a level-L ORB keypoint at ``s x_L``, while the centre of pixel ``x_L`` of the
+  resized level is at ``s (x_L + 0.5) - 0.5``: keypoints are moved by ``(s - 1) / 2`` px (a 0.1 px
+  bias per level of difference between two matched keypoints otherwise).
 
 Feature residuals (match k: keypoint ``u_i`` with depth ``z_i`` in i, keypoint ``u_j`` in j)
 --------------------------------------------------------------------------------------------
-``X = z_i K_i^-1 [u_i, 1]`` (in Ci; ``z_i`` bilinear in i's depth image at ``u_i``, variance
-factor ``sum w^2`` of the bilinear weights), ``p = T^-1 X = R^T (X - t)`` (in Cj),
-``r_k = u_j - pi(p)`` with ``pi(p) = [fx p_x / p_z + cx, fy p_y / p_z + cy]``. Since
+``X = z_i K_i^-1 [u_i, 1]`` (in Ci; ``z_i`` bilinear in i's depth image at ``u_i``, its variance
+times the bilinear weights' ``sum w^2``), ``p = T^-1 X = R^T (X - t)`` (in Cj),
+``r_k = u_j - pi(p)``, ``pi(p) = [fx p_x / p_z + cx, fy p_y / p_z + cy]``. Since
 ``Exp(-xi) p = p + [p]x omega - v`` to first order,
 
     dr_k / dxi = -P_k [[p]x, -I],    P_k = d pi / dp = [[fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]].
@@ -47,70 +57,92 @@ Its covariance (first order; the point X is a measurement, eliminated):
 ``C_k = sigma_u,j^2 I + P_k R^T S_X R P_k^T``, ``S_X = B diag(sigma_u,i^2, sigma_u,i^2, sigma_z^2) B^T``,
 ``B = dX / d(u, v, z) = [[z/fx, 0, (u - cx)/fx], [0, z/fy, (v - cy)/fy], [0, 0, 1]]``.
 ``kappa`` solves ``sum_k r_k^T C_k(kappa)^-1 r_k = 2 m - 6`` (variance-component estimation with
-the depth part held at the sensor model, as the front end's VO: ``frontend/vo/refine.py``); at
+the depth part held at the sensor model, as the front end's VO, ``frontend/vo/refine.py``); at
 its bounds the feature information is divided by ``max(1, s^2)``.
 
 Dense point-to-plane residuals
 ------------------------------
-Source points ``P_m = z_m d_m`` on a pixel grid of j's depth image (every ``grid_step`` pixels:
-independent pixels); target planes from i's depth image: at each pixel of a 2-pixel grid, the
-centroid ``c`` and normal ``n`` (smallest principal axis) of the points in a
-``plane_window`` x ``plane_window`` window, kept where the window is planar (rms off-plane distance
-``sqrt(lambda_min) < 2 sigma_z + 1 mm``, at least 60% of it with depth). Projective association
-(KinectFusion): ``y = T P_m`` is projected into i and paired with the plane of the nearest grid
-pixel. ``r_m = n^T (y - c)``, and since ``T^ Exp(xi) P = T^ (P + omega x P + v)``,
+Source points ``P_m = z_m m_m`` on a pixel grid of j's depth image (every ``grid_step`` pixels:
+independent pixels). Target: local planes of i's depth image on a grid of non-overlapping windows
+(:class:`DensePlanes`, independent errors), each fitted in inverse depth: a plane ``theta^T X = 1`` has
+``1/z = theta^T m`` at every pixel, so ``theta`` is the ordinary least-squares fit of the measured
+``w = 1/z`` on the exact pixel rays of a ``plane_window`` x ``plane_window`` window. Depth noise
+lies along the rays, i.e. in w alone, so this fit is unbiased, where a principal-axis fit of the
+3-D points is not (on a wall seen obliquely its normal tilts by about ``sigma_z^2 / spread^2``,
+the same way over the whole wall, and the registration slides along it). ``cov(theta) =
+sigma_w^2 (A^T A)^-1`` with ``sigma_w`` the larger of the model's ``sigma_z / z^2`` and the
+window's residual rms. Planes are kept where the window is well filled, planar (residual rms
+below twice the model) and *interior*: the planes half a window away on all four sides predict
+this window's centre within 3 sigma, so no edge, step, depth discontinuity or image border is in
+or next to the window (a window straddling an edge is biased, and on rendered images 10-15% of
+the associations were).
 
-    dr_m / dxi = [ (P_m x R^T n)^T, (R^T n)^T ].
+Association is projective (KinectFusion) and continuous: ``y = T P_m`` is projected into i and
+its residual is the bilinear blend of its distances to the four grid planes around the
+projection, ``r_m = sum_k w_k (theta_k^T y - 1) / |theta_k|``. With ``Y_xi = R [-[P]x, I]``
+(``T^ Exp(xi) P = T^ (P + omega x P + v)``),
 
-Variance: ``sigma_m^2 = (n^T R d_m)^2 sigma_z(z_m)^2 + lambda_min / N_w + (lambda_min / (N_w lambda_mid)) |y - c|_t^2``
-(source depth along its ray; the plane's offset and tilt fitted from ``N_w`` points; ``|.|_t``
-the offset within the plane). Then two factors from the residuals themselves, both floored at 1
-so the covariance is never below the sensor model:
+    dr_m / dxi = (sum_k w_k n_k + sum_k r_k dw_k/du P_i(y))^T Y_xi,     n_k = theta_k / |theta_k|,
 
-- ``s_D^2``, the mean of ``(r_m / sigma_m)^2`` over the inliers (what the model misses:
-  normals at edges, sampling, mixed pixels);
-- ``f_D``, correlation between residuals of neighbouring source points (a real sensor's depth
-  errors are correlated over tens of pixels; normals and planes shared by neighbours): the
-  effective number of independent residuals is ``M / f_D``. It is estimated from block sums of
-  the normalised residuals ``e_m`` on the source grid,
-  ``f_D = sum_b (sum_{m in b} e_m)^2 / sum_m e_m^2`` over blocks of ``corr_block`` x ``corr_block``
-  grid points (1 for independent residuals, the block size for fully correlated ones).
+``P_i`` the projection's Jacobian in i. Variance: ``sigma_m^2 = (n^T R m_m)^2 sigma_z(z_m)^2 +
+sum_k w_k^2 y^T cov(theta_k) y / |theta_k|^2`` (source depth along its ray; the planes' fit).
+Two factors from the residuals themselves, both floored at 1 (never below the sensor model):
+``s_D^2``, the mean of ``(r_m / sigma_m)^2`` over the inliers (what the model misses), and
+``f_D``, the correlation between neighbouring residuals (a real sensor's depth errors are
+correlated over tens of pixels; in the simulator they are not): the effective number of
+independent residuals is ``M / f_D``, estimated from block sums of the normalised residuals on
+the source grid, ``f_D = sum_b (sum_{m in b} e_m)^2 / sum_m e_m^2`` over blocks of ``corr_block``
+x ``corr_block`` grid points (1 for independent residuals, the block size for fully correlated
+ones). Each residual's weight is ``W_m = 1 / (s_D^2 f_D sigma_m^2)``.
 
-Each dense residual gets the weight ``1 / (s_D^2 f_D sigma_m^2)``.
+Noisy normals give information that is not there. ``J_m = n^_m^T Y_xi`` with a fitted normal
+``n^ = n + dn``; ``E[n^ n^^T] = n n^T + S_n``, so ``sum W J^T J`` over-counts by
+``sum_m W_m Y_xi^T S_n,m Y_xi`` (:func:`dense_normal_noise_information`;
+``S_n = (I - n n^T) cov(theta) (I - n n^T) / |theta|^2``). Along a direction the geometry leaves
+free (sliding along a wall), that term is all the information there is: on rendered pairs it
+made the depth-only covariance 4-10 times too small. The dense information is the PSD part of
+the difference. The blended planes' noisy slopes (the ``dw`` term) make the cost slightly rough
+at the grid's scale, and re-associating at every iteration lets the estimate random-walk along
+weak directions; the association is therefore re-made only until the steps are small (at most
+``assoc_iterations`` times) and then held fixed to convergence.
 
 Estimate, covariance, checks
 ----------------------------
-J minimises ``sum_k rho(r_k^T C_k^-1 r_k) + sum_m rho(r_m^2 / (s_D^2 f_D sigma_m^2))`` (Huber IRLS,
-outliers beyond ``outlier_sigma`` dropped; association and the noise factors recomputed each
-iteration) from the PnP pose. ``cov6 = H_J^-1``, ``H_J = H_F + H_D`` at the solution: the
-features constrain what the depth cannot (a wall-only view constrains 3 dof: the translation
-along its normal and the two rotations about axes in it) and vice versa.
+J minimises ``sum_k rho(r_k^T C_k^-1 r_k) + sum_m rho(W_m r_m^2)`` (Huber IRLS, outliers beyond
+``outlier_sigma`` dropped) from the PnP pose. With ``H = H_F + H_D`` (features; dense, corrected
+as above) at the solution and ``B = sum_k J_k^T C_k^-1`` (the gradient per pixel of common
+keypoint shift), ``cov6 = H^-1 (H + common_px^2 B B^T) H^-1``. The features constrain what the
+depth cannot (a wall-only view constrains 3 dof by depth: the translation along its normal and
+the rotations about the two axes in it) and vice versa.
 
 F and D are independent measurements of T (disjoint pixels), so their difference
-``d = Log(T_F^-1 T_D)`` has covariance ``H_F^-1 + H_D^-1`` and
-``chi2 = d^T (H_F^-1 + H_D^-1)^-1 d = d^T H_F (H_F + H_D)^-1 H_D d`` (no inverse of the possibly
-singular ``H_D``: degenerate directions of the depth are not tested); above
+``d = Log(T_F^-1 T_D)`` has covariance ``C_F + H_D^-1`` and
+``chi2 = d^T (C_F + H_D^-1)^-1 d = d^T H'_F (H'_F + H_D)^-1 H_D d`` with ``H'_F = C_F^-1`` (no
+inverse of the possibly singular ``H_D``: directions the depth leaves free are not tested); above
 ``chi2_6(agreement_probability)`` the pair is rejected (a wrong place, or a registration in the
-wrong basin).
+wrong basin). This replaces a fixed 15 cm / 5 degree check.
 
 Loop closure (:func:`loop_closure_from_camera`): ``T_NiNj = A T Bm`` with
 ``A = T_NiBi T_BC``, ``Bm = T_CB T_BjNj``. With ``eta`` the right tangent of ``T_NiNj`` (so
 ``eta = Ad(Bm^-1) xi`` for the registration error), ``[x, y, z] = t`` moves by ``R_N v_eta`` and
-yaw by ``e_psi^T omega_eta``, ``e_psi = [0, sin(phi)/cos(theta), cos(phi)/cos(theta)]`` (ZYX,
-body-side perturbation; ``phi, theta`` the roll and pitch of ``T_NiNj``, near 0). A keyframe's
-roll/pitch error ``(dphi, dtheta)`` perturbs ``R_NB = Ry(theta) Rx(phi)`` on the right by
-``omega_B = e_x dphi + Rx(phi)^T e_y dtheta``, hence ``eta = Ad(C^-1) [omega_Bi; 0]`` with
-``C = T_BC T Bm`` for keyframe i, and ``eta = -Ad(T_NjBj) [omega_Bj; 0]`` for keyframe j. Each
-keyframe's roll and pitch get the 1-sigma :data:`ROLL_PITCH_SIGMA` (the filter's estimate, which
-``Keyframe`` does not carry). The 4x4 covariance is the sum of the three congruences. The roll
-and pitch of ``T_NiNj`` (zero for the truth) must be zero within their own covariance
-(chi-square, 2 dof); the closure is rejected otherwise, and when its position or yaw sigma is
-above :class:`VerifyConfig`'s ``max_position_sigma`` / ``max_yaw_sigma`` (too degenerate).
+the ZYX angles by ``E omega_eta``, ``E = [[1, s_phi t_theta, c_phi t_theta], [0, c_phi, -s_phi],
+[0, s_phi / c_theta, c_phi / c_theta]]`` (body-side perturbation; ``phi, theta`` the roll and
+pitch of ``T_NiNj``, near 0). A keyframe's roll/pitch error ``(dphi, dtheta)`` perturbs
+``R_NB = Ry(theta) Rx(phi)`` on the right by ``omega_B = e_x dphi + Rx(phi)^T e_y dtheta``, so
+``eta = Ad(C^-1) [omega_Bi; 0]`` with ``C = T_BC T Bm`` for keyframe i, and
+``eta = -Ad(T_NjBj) [omega_Bj; 0]`` for keyframe j. Each keyframe's roll and pitch get the
+1-sigma :data:`ROLL_PITCH_SIGMA` (the filter's estimate; ``Keyframe`` does not carry its
+covariance). The 6x6 covariance of ``[x, y, z, yaw, roll, pitch]`` is the sum of the three
+congruences; the closure's roll and pitch (zero for the truth) must be zero within their block
+(chi-square, 2 dof, ``tilt_probability``), and ``[x, y, z, yaw]`` with its 4x4 block is the
+loop closure; rejected when its position or yaw sigma is above ``max_position_sigma`` /
+``max_yaw_sigma`` (too degenerate to be useful).
 
 Checked in tests/test_loop_closure_covariance.py: every Jacobian against finite differences of
-independently written functions, the covariance by Monte Carlo on data drawn from the model, and
-the NEES over many rendered keyframe pairs against the simulator's truth
-(``python -m tools.bench.loop_closure_nees`` prints the table).
+independently written functions, the residual covariances and the plane fit by Monte Carlo, the
+estimator's NEES on data drawn from its model, and the NEES over many rendered keyframe pairs
+against the simulator's truth (``python -m tools.bench.loop_closure_nees`` prints the table,
+with the covariance relnav used before beside it).
 """
 
 from __future__ import annotations
@@ -122,7 +154,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.geometry import rot_from_euler_zyx, rot_x, se3, se3_adjoint, se3_exp, se3_inv, skew, yaw_of
+from shared.geometry import rot_from_euler_zyx, rot_x, se3, se3_adjoint, se3_exp, se3_inv
 from shared.messages import Keyframe, LoopClosure
 
 __all__ = ["VOCAB_PATH", "ROLL_PITCH_SIGMA", "DepthNoise", "VerifyConfig", "PlaceFeatures", "Vocabulary",
@@ -185,6 +217,7 @@ class VerifyConfig:
     max_yaw_sigma: float = np.radians(2.0)  # rad
     depth: DepthNoise = field(default_factory=DepthNoise)
     iterations: int = 25
+    assoc_iterations: int = 10  # dense association re-made in the first iterations only (module docstring)
 
 
 @dataclass
@@ -460,8 +493,11 @@ class DensePlanes:
     shape: tuple[int, int]
 
     @classmethod
-    def from_depth(cls, depth: np.ndarray, K: np.ndarray, window: int, noise: DepthNoise, step: int = 2,
+    def from_depth(cls, depth: np.ndarray, K: np.ndarray, window: int, noise: DepthNoise, step: int | None = None,
                    max_depth: float = 5.0, min_fill: float = 0.6) -> "DensePlanes":
+        """``step`` defaults to the window: neighbouring planes share no pixel, so their errors
+        are independent (the residuals' blend and the normal-noise term rely on it)."""
+        step = window if step is None else int(step)
         h, w = depth.shape
         vv, uu = np.mgrid[0:h, 0:w].astype(float)
         xn, yn = (uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1]
@@ -571,7 +607,7 @@ def dense_residuals(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc=
     Y = src.P @ R.T + t
     idx, w, dw, has = planes.associate(Y) if assoc is None else assoc
     th = planes.theta.reshape(-1, 3)[idx]  # (n, 4, 3)
-    nt = np.linalg.norm(th, axis=2)
+    nt = np.maximum(np.linalg.norm(th, axis=2), 1e-9)  # (planes that are not ok have theta 0)
     nk = th / nt[..., None]  # unit normals (away from the camera)
     rk = (np.einsum("nki,ni->nk", th, Y) - 1.0) / nt
     r = np.einsum("nk,nk->n", w, rk)
@@ -592,7 +628,7 @@ def dense_residuals(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc=
     ray = src.P / src.P[:, 2:3]
     # plane part: d r_k / d theta_k = y / |theta| (at r = 0): var = y^T cov y / |theta|^2
     cov = planes.cov.reshape(-1, 3, 3)[idx]
-    var_t = np.einsum("nk,nki,nkij,nj->n", w / nt ** 2, np.broadcast_to(Y[:, None, :], th.shape), cov, Y)
+    var_t = np.einsum("nk,nki,nkij,nj->n", w ** 2 / nt ** 2, np.broadcast_to(Y[:, None, :], th.shape), cov, Y)
     var = (np.einsum("ni,ij,nj->n", nbar, R, ray) * src.sz) ** 2 + var_t
     r, var = np.where(has, r, np.nan), np.where(has, var, np.nan)
     J[~has] = np.nan
@@ -602,24 +638,62 @@ def dense_residuals(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc=
 def dense_normal_noise_information(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc, weights: np.ndarray,
                                    sel: np.ndarray) -> np.ndarray:
     """The part of the dense Gauss-Newton information ``sum_m W_m J_m^T J_m`` that comes from the
-    noise of the fitted normals, not from the geometry: ``J_m = n^_m^T L_m`` with
-    ``L_m = R [-[P_m]x, I]`` and ``E[n^ n^T] = n n^T + S_n``, so it is ``sum_m W_m L_m^T S_n,m L_m``
-    with ``S_n = (I - n n^T) cov(theta) (I - n n^T) / |theta|^2`` (averaged over the four planes
-    with the bilinear weights: the windows overlap, so their errors are treated as shared). Over
-    ``sel`` (the residuals used), ``weights`` their weights ``W_m``."""
-    idx, w, _, _ = assoc
-    idx, w = idx[sel], w[sel]
+    noise of the fitted planes, not from the geometry. ``J_m = g_m^T Y_m`` with
+    ``Y_m = R [-[P_m]x, I]`` and ``g_m = sum_k w_k n^_k + P_i^T sum_k r_k dw_k`` (see
+    :func:`dense_residuals`); ``E[g g^T] = g0 g0^T + S_g`` with the noise part
+    ``S_g = sum_k w_k^2 S_n,k + P_i^T (sum_k var(r_k) dw_k dw_k^T) P_i``,
+    ``S_n = (I - n n^T) cov(theta) (I - n n^T) / |theta|^2`` (the normals' noise) and
+    ``var(r_k) = y^T cov(theta_k) y / |theta_k|^2`` (the planes' offsets at y, whose differences
+    are the blend's slope); the windows do not overlap, so the four planes' errors are
+    independent. Returns ``sum_m W_m Y_m^T S_g,m Y_m`` over ``sel`` (the residuals used) with
+    their weights ``weights``."""
+    idx, w, dw, _ = assoc
+    idx, w, dw = idx[sel], w[sel], dw[sel]
     R = T[:3, :3]
+    Y = src.P[sel] @ R.T + T[:3, 3]
     th = planes.theta.reshape(-1, 3)[idx]
-    nt2 = np.einsum("nki,nki->nk", th, th)
+    nt2 = np.maximum(np.einsum("nki,nki->nk", th, th), 1e-18)
     n = th / np.sqrt(nt2)[..., None]
     Pp = np.eye(3) - np.einsum("nki,nkj->nkij", n, n)
     cov = planes.cov.reshape(-1, 3, 3)[idx]
-    Sn = np.einsum("nk,nkij,nkjl,nkml->nim", w / nt2, Pp, cov, Pp)
+    Sg = np.einsum("nk,nkij,nkjl,nkml->nim", w ** 2 / nt2, Pp, cov, Pp)
+    var_k = np.einsum("ni,nkij,nj->nk", Y, cov, Y) / nt2
+    K = planes.K
+    zs = np.where(Y[:, 2] > 1e-6, Y[:, 2], 1.0)
+    Pi = np.zeros((len(Y), 2, 3))
+    Pi[:, 0, 0] = K[0, 0] / zs
+    Pi[:, 0, 2] = -K[0, 0] * Y[:, 0] / zs ** 2
+    Pi[:, 1, 1] = K[1, 1] / zs
+    Pi[:, 1, 2] = -K[1, 1] * Y[:, 1] / zs ** 2
+    D = np.einsum("nk,nka,nkb->nab", var_k, dw, dw)  # (n, 2, 2)
+    Sg = Sg + np.einsum("nai,nab,nbj->nij", Pi, D, Pi)
     L = np.zeros((len(idx), 3, 6))
     L[:, :, :3] = -np.einsum("ij,njk->nik", R, _skew_batch(src.P[sel]))
     L[:, :, 3:] = R
-    return np.einsum("n,nia,nij,njb->ab", weights, L, Sn, L)
+    return np.einsum("n,nia,nij,njb->ab", weights, L, Sg, L)
+
+
+def shrink_dense(H_raw: np.ndarray, N: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The dense measurement in information form, ``(H_raw, g)``, with the noise part ``N`` of its
+    information removed: in coordinates whitened by ``H_raw = L L^T``, ``L^-1 (H_raw - N) L^-T =
+    V diag(lam) V^T`` with ``lam`` clipped to [0, 1] (the share of each direction's information
+    that is real); returns ``(L V diag(lam) V^T L^T, L V diag(lam) V^T L^-1 g)``. The gradient is
+    shrunk alike, so the covariance of the shrunk gradient (``L V lam^2 V^T L^T`` if ``g`` has
+    covariance ``H_raw``) stays below the information it claims: directions the geometry leaves
+    free get neither information nor pull from the dense residuals."""
+    n = len(H_raw)
+    Hs = 0.5 * (H_raw + H_raw.T) + 1e-12 * max(np.trace(H_raw), 1e-30) * np.eye(n)
+    try:
+        L = np.linalg.cholesky(Hs)
+    except np.linalg.LinAlgError:
+        return np.zeros_like(H_raw), np.zeros_like(g)
+    Li = np.linalg.inv(L)
+    M = Li @ (Hs - N) @ Li.T
+    lam, V = np.linalg.eigh(0.5 * (M + M.T))
+    lam = np.clip(lam, 0.0, 1.0)
+    S = (V * lam) @ V.T
+    H = L @ S @ L.T
+    return 0.5 * (H + H.T), L @ S @ (Li @ g)
 
 
 def _sandwich(H: np.ndarray, B: np.ndarray, sigma_c: float) -> tuple[np.ndarray | None, np.ndarray]:
@@ -641,14 +715,6 @@ def _sandwich(H: np.ndarray, B: np.ndarray, sigma_c: float) -> tuple[np.ndarray 
     return C, 0.5 * (Hc + Hc.T)
 
 
-def _psd_part(H: np.ndarray) -> np.ndarray:
-    ev, V = np.linalg.eigh(0.5 * (H + H.T))
-    return (V * np.maximum(ev, 0.0)) @ V.T
-
-
-# ---------------------------------------------------------------------------------------------
-# Robust Gauss-Newton over features and/or dense residuals
-# ---------------------------------------------------------------------------------------------
 @dataclass
 class RefineResult:
     """``T`` (T_CiCj), information ``H`` (6x6) of the residuals used, and the noise factors:
@@ -746,9 +812,10 @@ def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, p
     s2d, fd = dense_noise if dense_noise is not None else (1.0, 1.0)
     scale_d = 1.0  # robust residual scale of the dense part (for the gates)
     res = RefineResult(T, np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6)))
+    frozen = None  # the dense association, once fixed
+    assoc = None
     for it in range(cfg.iterations + 1):
         H_f, g_f, H_d, g_d = np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6)), np.zeros(6)
-        H_d_step = H_d
         B_f = np.zeros((6, 2))
         n_f = n_d = 0
         if use_f:
@@ -772,7 +839,9 @@ def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, p
             B_f = np.einsum("n,nki,nkl->il", w, J[sel], Ci)
             n_f = int(sel.sum())
         if use_d:
-            rd, Jd, var, assoc = dense_residuals(T, src, planes)
+            if frozen is None and it >= cfg.assoc_iterations:
+                frozen = (assoc[0], assoc[1], np.zeros_like(assoc[2]), assoc[3])
+            rd, Jd, var, assoc = dense_residuals(T, src, planes, frozen)
             has = assoc[3]
             res.overlap = float(has.mean())
             gate = np.zeros(len(rd), bool)
@@ -789,12 +858,12 @@ def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, p
                 s2d = max(1.0, float(np.mean(e ** 2)))
                 fd = correlation_factor(e / np.sqrt(s2d), src.gr[gate], src.gc[gate], cfg.corr_block)
             wd = _huber_weight(e / max(scale_d, 1.0), cfg.huber) / (var[gate] * s2d * fd)
-            H_d_step = np.einsum("n,ni,nj->ij", wd, Jd[gate], Jd[gate])
-            g_d = np.einsum("n,ni,n->i", wd, Jd[gate], rd[gate])
-            H_d = _psd_part(H_d_step - dense_normal_noise_information(T, src, planes, assoc, wd, gate))
+            H_raw = np.einsum("n,ni,nj->ij", wd, Jd[gate], Jd[gate])
+            g_raw = np.einsum("n,ni,n->i", wd, Jd[gate], rd[gate])
+            H_d, g_d = shrink_dense(H_raw, dense_normal_noise_information(T, src, planes, assoc, wd, gate), g_raw)
             n_d = int(gate.sum())
             res.rms_dense = float(np.sqrt(np.mean(rd[gate] ** 2)))
-        H, g = H_f + H_d_step, g_f + g_d
+        H, g = H_f + H_d, g_f + g_d
         res.H_feat, res.H_dense, res.B_feat = H_f, H_d, B_f
         res.cov, res.H = _sandwich(H_f + H_d, B_f, cfg.common_px)
         res.kappa, res.s2_feat, res.s2_dense, res.f_dense, res.n_feat, res.n_dense = kappa, s2f, s2d, fd, n_f, n_d
@@ -810,7 +879,11 @@ def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, p
         if not np.all(np.isfinite(dx)) or np.linalg.norm(dx) > 1.0:
             return None
         T = T @ se3_exp(dx)
-        res.converged = bool(np.linalg.norm(dx[:3]) < 1e-7 and np.linalg.norm(dx[3:]) < 1e-6 and it >= 2)
+        small = np.linalg.norm(dx[:3]) < 1e-7 and np.linalg.norm(dx[3:]) < 1e-6
+        if use_d and frozen is None and np.linalg.norm(dx[:3]) < 1e-4 and np.linalg.norm(dx[3:]) < 2e-4:
+            frozen = (assoc[0], assoc[1], np.zeros_like(assoc[2]), assoc[3])  # settled: fix it
+            small = False  # at least one more step on the fixed association
+        res.converged = bool(small and it >= 2)
     return res
 
 
@@ -887,8 +960,7 @@ def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFe
     src = DenseSource.from_depth(d_j, K_j, step, cfg.max_depth_m, noise)
     if f_i.planes is None:
         win = int(round(cfg.plane_window * max(1.0, kf_i.width / 320.0))) | 1
-        f_i.planes = DensePlanes.from_depth(d_i, K_i, win, noise, step=max(2, int(round(2 * scale))),
-                                            max_depth=cfg.max_depth_m)
+        f_i.planes = DensePlanes.from_depth(d_i, K_i, win, noise, max_depth=cfg.max_depth_m)
     planes = f_i.planes
     if len(src.P) < 100 or planes.ok.sum() < 100:
         return _reject(reasons, "no_depth")

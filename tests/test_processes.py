@@ -155,10 +155,52 @@ def test_backend_killed_and_restarted_mid_flight(flight, tmp_path, endpoint):
     assert np.allclose((T @ np.r_[p_node, 1.0])[:3], goal_W, atol=1e-3)
 
 
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time (s) of a process so far, from /proc (None where there is no /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _wait_until_idle(proc: "Proc", quiet_s: float = 4.0, busy_fraction: float = 0.2, timeout: float = 600.0) -> bool:
+    """Wait until ``proc`` has used less than ``busy_fraction`` of a core over ``quiet_s`` seconds
+    (the back end's place recognition has searched every keyframe it was sent). Without /proc,
+    waits ``quiet_s`` x 10."""
+    if _cpu_seconds(proc.p.pid) is None:
+        time.sleep(10 * quiet_s)
+        return True
+    end = time.monotonic() + timeout
+    hist: list[tuple[float, float]] = []
+    while time.monotonic() < end and proc.p.poll() is None:
+        c = _cpu_seconds(proc.p.pid)
+        now = time.monotonic()
+        if c is None:
+            return False
+        hist.append((now, c))
+        old = [h for h in hist if now - h[0] >= quiet_s]
+        if old and (c - old[-1][1]) < busy_fraction * (now - old[-1][0]):
+            return True
+        time.sleep(0.25)
+    return False
+
+
 @pytest.mark.slow
 def test_live_place_recognition_on_a_loop_flight(tmp_path, endpoint):
     """`loop` flight through both processes with --place-recognition: the back end finds loop
-    closures on its own, each one a true revisit (checked against the simulator's truth)."""
+    closures on its own, each one a true revisit whose covariance tells the truth (against the
+    simulator's truth), and the optimised map is accurate.
+
+    Inputs are deterministic: the flight is simulated with a fixed seed, the front end plays it
+    with ``--rate 0`` (VO inline: the same keyframes and edges on every run), and the back end is
+    stopped only once it has gone idle (its place recognition has searched every keyframe). The
+    bounds are statistical, so that an honest covariance fails them by chance at most 1% of the
+    time: each closure's NEES (4 dof) is below the chi-square quantile at 1% false-alarm
+    probability for the whole flight (Bonferroni over the closures), and their mean is not far
+    below 4 (a covariance inflated to hide errors fails)."""
+    from scipy.stats import chi2
+
     from backend.store import load_map
     from tools.replay import interp_poses
     from shared.bag import read_truth
@@ -169,8 +211,9 @@ def test_live_place_recognition_on_a_loop_flight(tmp_path, endpoint):
     simulate("loop", flight, seed=2, width=320, height=240, progress=False)
     backend = Proc("backend", "--map", str(tmp_path / "map"), "--listen", endpoint, "--place-recognition")
     assert backend.wait_for("listening", 60), backend.output()
-    frontend = Proc("frontend", str(flight), "--connect", endpoint, "--rate", "3", "--linger", "30")
-    assert frontend.p.wait(300) == 0, frontend.output()
+    frontend = Proc("frontend", str(flight), "--connect", endpoint, "--rate", "0", "--linger", "30")
+    assert frontend.p.wait(600) == 0, frontend.output()
+    assert _wait_until_idle(backend), "the back end did not go idle\n" + backend.output()
     backend.p.send_signal(signal.SIGINT)
     assert backend.p.wait(120) == 0, backend.output()
 
@@ -184,14 +227,20 @@ def test_live_place_recognition_on_a_loop_flight(tmp_path, endpoint):
     T0 = se3(rot_z(yaw_of(T[0][:3, :3])), T[0][:3, 3])
     # true node frames: gravity-aligned, yaw of the body at the keyframe
     N = [se3_inv(T0) @ se3(rot_z(yaw_of(Ti[:3, :3])), Ti[:3, 3]) for Ti in T]
-    # (whether their covariances are honest is tested deterministically in
-    # test_backend_place_recognition.py; live, the set of keyframes varies from run to run)
+    nees = []
     for lc in loops:
         rel = se3_inv(N[lc.from_node]) @ N[lc.to_node]
         d = np.r_[rel[:3, 3] - lc.translation, (yaw_of(rel[:3, :3]) - lc.yaw + np.pi) % (2 * np.pi) - np.pi]
-        # a true revisit, not a look-alike place elsewhere in the room
-        assert np.linalg.norm(d[:3]) < 0.15 and abs(d[3]) < np.radians(3), (lc, d)
+        nees.append(float(d @ np.linalg.solve(lc.matrix(), d)))
+    n = len(nees)
+    per_closure = chi2.ppf(1 - 0.01 / n, 4)
+    mean_low = chi2.ppf(0.001, 4 * n) / n / 2  # half the 0.1% quantile of an honest mean
+    report = "\n".join(f"{lc.from_node} -> {lc.to_node}: NEES {v:.2f}" for lc, v in zip(loops, nees))
+    assert max(nees) < per_closure, f"bound {per_closure:.1f}\n{report}"
+    assert np.mean(nees) > mean_low, f"mean {np.mean(nees):.2f} < {mean_low:.2f}\n{report}"
     pg, _, meta = load_map(tmp_path / "map" / "map")
     assert meta["loop_closures"] >= 1
-    err = np.array([np.linalg.norm(pg.T_WN(n)[:3, 3] - N[n][:3, 3]) for n in range(len(edges) + 1)])
+    err = np.array([np.linalg.norm(pg.T_WN(k)[:3, 3] - N[k][:3, 3]) for k in range(len(edges) + 1)])
     assert np.sqrt(np.mean(err ** 2)) < 0.03
+    print(f"\n{n} loop closures, NEES mean {np.mean(nees):.2f} max {max(nees):.2f} (bound {per_closure:.1f}); "
+          f"map RMS {np.sqrt(np.mean(err ** 2)):.4f} m\n{report}")
