@@ -205,7 +205,7 @@ class VerifyConfig:
     plane_window: int = 7  # target plane window (px at 320 x 240; scaled with the width)
     max_depth_m: float = 5.0  # dense points farther than this are not used
     icp_max_dist: float = 0.08  # first association gate (m); then outlier_sigma of the residual model
-    min_overlap: float = 0.3  # fraction of the source points with an associated plane
+    min_overlap: float = 0.3  # fraction of the source points on i's depth (depth_overlap)
     outlier_sigma: float = 4.0  # residuals beyond this many (robust) sigma are outliers
     huber: float = 2.0  # Huber threshold on normalised residuals
     common_px: float = 0.05  # px, 1-sigma keypoint error common to all features of a pair (module docstring)
@@ -491,6 +491,23 @@ class DensePlanes:
     step: int
     K: np.ndarray
     shape: tuple[int, int]
+    # per plane, flat: unit normal n, 1/|theta|, cov(theta)/|theta|^2 (the offset's variance at y is
+    # y^T covn y) and the normal's noise S_n = (I - n n^T) covn (I - n n^T)
+    n: np.ndarray = field(default=None, repr=False)
+    inv_norm: np.ndarray = field(default=None, repr=False)
+    covn: np.ndarray = field(default=None, repr=False)
+    Sn: np.ndarray = field(default=None, repr=False)
+    PpC: np.ndarray = field(default=None, repr=False)  # (I - n n^T) covn
+
+    def __post_init__(self):
+        th = self.theta.reshape(-1, 3)
+        nt = np.maximum(np.linalg.norm(th, axis=1), 1e-9)  # (planes that are not ok have theta 0)
+        self.n = th / nt[:, None]
+        self.inv_norm = 1.0 / nt
+        self.covn = self.cov.reshape(-1, 3, 3) / (nt ** 2)[:, None, None]
+        Pp = np.eye(3) - np.einsum("ki,kj->kij", self.n, self.n)
+        self.PpC = Pp @ self.covn
+        self.Sn = self.PpC @ Pp
 
     @classmethod
     def from_depth(cls, depth: np.ndarray, K: np.ndarray, window: int, noise: DepthNoise, step: int | None = None,
@@ -596,6 +613,25 @@ class DensePlanes:
         return idx, w, dw, has
 
 
+def _projection_jacobian(K: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """d pi / dY (n, 2, 3) of the pinhole projection at points Y (n, 3)."""
+    zs = np.where(Y[:, 2] > 1e-6, Y[:, 2], 1.0)
+    Pi = np.zeros((len(Y), 2, 3))
+    Pi[:, 0, 0] = K[0, 0] / zs
+    Pi[:, 0, 2] = -K[0, 0] * Y[:, 0] / zs ** 2
+    Pi[:, 1, 1] = K[1, 1] / zs
+    Pi[:, 1, 2] = -K[1, 1] * Y[:, 1] / zs ** 2
+    return Pi
+
+
+def _pose_jacobian(R: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """dY / dxi = R [-[P]x, I] (n, 3, 6) of ``Y = T^ Exp(xi) P``."""
+    dY = np.empty((len(P), 3, 6))
+    dY[:, :, :3] = -R @ _skew_batch(P)
+    dY[:, :, 3:] = R
+    return dY
+
+
 def dense_residuals(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc=None):
     """Point-to-plane residuals of the source points mapped by ``T``, ``y = T P``:
     ``r = sum_k w_k (theta_k^T y - 1) / |theta_k|`` (n,) m, the bilinearly weighted distances to
@@ -607,29 +643,19 @@ def dense_residuals(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc=
     Y = src.P @ R.T + t
     idx, w, dw, has = planes.associate(Y) if assoc is None else assoc
     th = planes.theta.reshape(-1, 3)[idx]  # (n, 4, 3)
-    nt = np.maximum(np.linalg.norm(th, axis=2), 1e-9)  # (planes that are not ok have theta 0)
-    nk = th / nt[..., None]  # unit normals (away from the camera)
-    rk = (np.einsum("nki,ni->nk", th, Y) - 1.0) / nt
-    r = np.einsum("nk,nk->n", w, rk)
-    dY = np.zeros((len(Y), 3, 6))  # dY / dxi = R [-[P]x, I]
-    dY[:, :, :3] = -np.einsum("ij,njk->nik", R, _skew_batch(src.P))
-    dY[:, :, 3:] = R
-    K = planes.K
-    zs = np.where(Y[:, 2] > 1e-6, Y[:, 2], 1.0)
-    Pi = np.zeros((len(Y), 2, 3))
-    Pi[:, 0, 0] = K[0, 0] / zs
-    Pi[:, 0, 2] = -K[0, 0] * Y[:, 0] / zs ** 2
-    Pi[:, 1, 1] = K[1, 1] / zs
-    Pi[:, 1, 2] = -K[1, 1] * Y[:, 1] / zs ** 2
-    nbar = np.einsum("nk,nki->ni", w, nk)
+    nk = planes.n[idx]  # unit normals (away from the camera)
+    rk = (np.sum(th * Y[:, None, :], axis=2) - 1.0) * planes.inv_norm[idx]
+    r = np.sum(w * rk, axis=1)
+    dY = _pose_jacobian(R, src.P)
+    Pi = _projection_jacobian(planes.K, Y)
+    nbar = np.sum(w[..., None] * nk, axis=1)
     # dr = sum_k w_k n_k^T dY + sum_k r_k (dw_k/du) (du/dY) dY
-    g = nbar + np.einsum("nk,nkj,nji->ni", rk, dw, Pi)
+    g = nbar + np.einsum("na,nai->ni", np.sum(rk[..., None] * dw, axis=1), Pi)
     J = np.einsum("ni,nij->nj", g, dY)
     ray = src.P / src.P[:, 2:3]
-    # plane part: d r_k / d theta_k = y / |theta| (at r = 0): var = y^T cov y / |theta|^2
-    cov = planes.cov.reshape(-1, 3, 3)[idx]
-    var_t = np.einsum("nk,nki,nkij,nj->n", w ** 2 / nt ** 2, np.broadcast_to(Y[:, None, :], th.shape), cov, Y)
-    var = (np.einsum("ni,ij,nj->n", nbar, R, ray) * src.sz) ** 2 + var_t
+    # the planes' part: d r_k / d theta_k = y / |theta_k| (at r = 0), so var(r_k) = y^T covn_k y
+    var_k = np.einsum("nki,nki->nk", np.einsum("nkij,nj->nki", planes.covn[idx], Y), np.broadcast_to(Y[:, None], th.shape))
+    var = (np.einsum("ni,ni->n", nbar @ R, ray) * src.sz) ** 2 + np.sum(w ** 2 * var_k, axis=1)
     r, var = np.where(has, r, np.nan), np.where(has, var, np.nan)
     J[~has] = np.nan
     return r, J, var, (idx, w, dw, has)
@@ -640,37 +666,25 @@ def dense_normal_noise_information(T: np.ndarray, src: DenseSource, planes: Dens
     """The part of the dense Gauss-Newton information ``sum_m W_m J_m^T J_m`` that comes from the
     noise of the fitted planes, not from the geometry. ``J_m = g_m^T Y_m`` with
     ``Y_m = R [-[P_m]x, I]`` and ``g_m = sum_k w_k n^_k + P_i^T sum_k r_k dw_k`` (see
-    :func:`dense_residuals`); ``E[g g^T] = g0 g0^T + S_g`` with the noise part
-    ``S_g = sum_k w_k^2 S_n,k + P_i^T (sum_k var(r_k) dw_k dw_k^T) P_i``,
-    ``S_n = (I - n n^T) cov(theta) (I - n n^T) / |theta|^2`` (the normals' noise) and
-    ``var(r_k) = y^T cov(theta_k) y / |theta_k|^2`` (the planes' offsets at y, whose differences
-    are the blend's slope); the windows do not overlap, so the four planes' errors are
-    independent. Returns ``sum_m W_m Y_m^T S_g,m Y_m`` over ``sel`` (the residuals used) with
+    :func:`dense_residuals`). A plane's error ``d theta_k`` moves g by ``A_k d theta_k``,
+    ``A_k = (w_k (I - n_k n_k^T) + v_k y^T) / |theta_k|`` with ``v_k = P_i^T dw_k`` (its normal,
+    and its offset at y times the blend's slope), so ``E[g g^T] = g0 g0^T + S_g``,
+    ``S_g = sum_k A_k cov(theta_k) A_k^T`` (the windows do not overlap: the four planes' errors are
+    independent). Returns ``sum_m W_m Y_m^T S_g,m Y_m`` over ``sel`` (the residuals used) with
     their weights ``weights``."""
     idx, w, dw, _ = assoc
     idx, w, dw = idx[sel], w[sel], dw[sel]
     R = T[:3, :3]
     Y = src.P[sel] @ R.T + T[:3, 3]
-    th = planes.theta.reshape(-1, 3)[idx]
-    nt2 = np.maximum(np.einsum("nki,nki->nk", th, th), 1e-18)
-    n = th / np.sqrt(nt2)[..., None]
-    Pp = np.eye(3) - np.einsum("nki,nkj->nkij", n, n)
-    cov = planes.cov.reshape(-1, 3, 3)[idx]
-    Sg = np.einsum("nk,nkij,nkjl,nkml->nim", w ** 2 / nt2, Pp, cov, Pp)
-    var_k = np.einsum("ni,nkij,nj->nk", Y, cov, Y) / nt2
-    K = planes.K
-    zs = np.where(Y[:, 2] > 1e-6, Y[:, 2], 1.0)
-    Pi = np.zeros((len(Y), 2, 3))
-    Pi[:, 0, 0] = K[0, 0] / zs
-    Pi[:, 0, 2] = -K[0, 0] * Y[:, 0] / zs ** 2
-    Pi[:, 1, 1] = K[1, 1] / zs
-    Pi[:, 1, 2] = -K[1, 1] * Y[:, 1] / zs ** 2
-    D = np.einsum("nk,nka,nkb->nab", var_k, dw, dw)  # (n, 2, 2)
-    Sg = Sg + np.einsum("nai,nab,nbj->nij", Pi, D, Pi)
-    L = np.zeros((len(idx), 3, 6))
-    L[:, :, :3] = -np.einsum("ij,njk->nik", R, _skew_batch(src.P[sel]))
-    L[:, :, 3:] = R
-    return np.einsum("n,nia,nij,njb->ab", weights, L, Sg, L)
+    Pi = _projection_jacobian(planes.K, Y)
+    v = np.einsum("nai,nka->nki", Pi, dw)  # P_i^T dw_k (n, 4, 3)
+    u = np.einsum("nkij,nj->nki", planes.PpC[idx], Y)  # (I - n n^T) covn y
+    var_k = np.einsum("nkij,nj,ni->nk", planes.covn[idx], Y, Y)
+    wu = w[..., None] * u
+    Sg = (np.einsum("nk,nkij->nij", w ** 2, planes.Sn[idx]) + np.einsum("nki,nkj->nij", wu, v)
+          + np.einsum("nki,nkj->nij", v, wu) + np.einsum("nki,nkj->nij", var_k[..., None] * v, v))
+    L = _pose_jacobian(R, src.P[sel])
+    return np.einsum("nia,nib->ab", weights[:, None, None] * (Sg @ L), L)
 
 
 def shrink_dense(H_raw: np.ndarray, N: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -720,7 +734,7 @@ class RefineResult:
     """``T`` (T_CiCj), information ``H`` (6x6) of the residuals used, and the noise factors:
     ``kappa`` (px per unit scale), ``s2_feat`` (feature variance factor, 1 unless kappa hit a
     bound), ``s2_dense`` / ``f_dense`` (dense variance and correlation factors, floored at 1),
-    ``n_feat`` / ``n_dense`` inliers, ``overlap`` (fraction of source points with a plane),
+    ``n_feat`` / ``n_dense`` inliers, ``overlap`` (fraction of source points with planes),
     ``H_feat`` / ``H_dense`` (the two parts of the information), ``B_feat`` (6x2, the features'
     gradient per pixel of common keypoint shift) and ``cov`` (6x6: the estimate's covariance,
     ``H^-1 (H + sigma_c^2 B B^T) H^-1``, with ``H = H_feat + H_dense``); ``H`` is its inverse."""
@@ -895,7 +909,7 @@ class Verification:
     T_CiCj: np.ndarray  # pose of the current camera (j) in the candidate camera (i)
     cov6: np.ndarray  # [omega, v], right-perturbed
     n_pnp_inliers: int
-    icp_fitness: float  # fraction of j's dense points associated with a plane of i
+    icp_fitness: float  # fraction of j's dense points on i's depth within icp_max_dist (depth_overlap)
     icp_rmse: float  # rms point-to-plane residual (m) of the dense inliers
     notes: list[str] = field(default_factory=list)
     agreement_chi2: float = np.nan  # features vs depth (6 dof)
@@ -908,6 +922,21 @@ def _reject(reasons: Counter | None, why: str):
     if reasons is not None:
         reasons[why] += 1
     return None
+
+
+def depth_overlap(T: np.ndarray, src: DenseSource, depth_i: np.ndarray, K_i: np.ndarray, max_dist: float) -> float:
+    """Fraction of j's source points that, mapped by ``T = T_CiCj``, land in image i on a pixel
+    whose measured depth is within ``max_dist`` (m) of theirs (Open3D's ICP "fitness", projective)."""
+    Y = src.P @ T[:3, :3].T + T[:3, 3]
+    z = np.where(Y[:, 2] > 1e-6, Y[:, 2], np.nan)
+    u = np.round(K_i[0, 0] * Y[:, 0] / z + K_i[0, 2])
+    v = np.round(K_i[1, 1] * Y[:, 1] / z + K_i[1, 2])
+    h, w = depth_i.shape
+    inside = np.isfinite(z) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    zi = np.full(len(Y), np.nan)
+    zi[inside] = depth_i[v[inside].astype(int), u[inside].astype(int)]
+    with np.errstate(invalid="ignore"):
+        return float(np.mean(np.abs(zi - z) < max_dist)) if len(Y) else 0.0
 
 
 def agreement_chi2(T_F: np.ndarray, H_F: np.ndarray, T_D: np.ndarray, H_D: np.ndarray) -> float:
@@ -967,11 +996,14 @@ def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFe
     F = refine(T0, fm, None, None, cfg)
     if F is None or F.n_feat < cfg.min_inliers:
         return _reject(reasons, "pnp")
-    D = refine(F.T, None, src, planes, cfg)
-    if D is None or D.overlap < cfg.min_overlap:
+    if depth_overlap(F.T, src, d_i, K_i, cfg.icp_max_dist) < cfg.min_overlap:
         return _reject(reasons, "small_overlap")
+    D = refine(F.T, None, src, planes, cfg)
     J = refine(F.T, fm, src, planes, cfg)
-    if J is None or J.overlap < cfg.min_overlap:
+    if D is None or J is None:
+        return _reject(reasons, "small_overlap")
+    overlap = depth_overlap(J.T, src, d_i, K_i, cfg.icp_max_dist)
+    if overlap < cfg.min_overlap:
         return _reject(reasons, "small_overlap")
     chi2_fd = agreement_chi2(F.T, F.H, D.T, D.H)
     if not np.isfinite(chi2_fd) or chi2_fd > chi2.ppf(cfg.agreement_probability, 6):
@@ -985,7 +1017,7 @@ def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFe
     ev = np.linalg.eigvalsh(D.H)
     if ev[0] < 1e-6 * ev[-1]:
         notes.append("depth degenerate in some direction (the features constrain it)")
-    return Verification(J.T, 0.5 * (cov + cov.T), int(J.n_feat), float(J.overlap), float(J.rms_dense), notes,
+    return Verification(J.T, 0.5 * (cov + cov.T), int(J.n_feat), float(overlap), float(J.rms_dense), notes,
                         agreement_chi2=chi2_fd, kappa=float(J.kappa), dense_s2=float(J.s2_dense),
                         dense_f=float(J.f_dense))
 

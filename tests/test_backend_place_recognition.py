@@ -1,11 +1,14 @@
 """Place recognition on rendered keyframes of a two-lap flight in the simulator's room.
 
 Truth: the simulator's keyframe poses. The vocabulary (backend/data/orb_vocab.npz) was trained on
-other worlds (tools/train_vocabulary.py), so this room is unseen.
+other worlds (tools/train_vocabulary.py), so this room is unseen. The keyframes carry roll and
+pitch with the error the place recogniser assumes of the filter (``ROLL_PITCH_SIGMA``). The
+covariance itself is tested over many more pairs in tests/test_loop_closure_covariance.py.
 """
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from backend import place_recognition as PR
 from backend.service import BackEnd
@@ -24,6 +27,7 @@ def flight():
     T_BC = pose_from_quat(cam.p_BC, cam.q_BC_xyzw)
     r = Renderer(build_world("room", seed=0), cam)
     rng = np.random.default_rng(0)
+    rng_rp = np.random.default_rng(1)  # the filter's roll/pitch error at each keyframe
     n = 60
     kfs, truth = [], []
     for k, a in enumerate(np.linspace(0, 4 * np.pi, n, endpoint=False)):
@@ -32,7 +36,8 @@ def flight():
         roll, pitch = 0.03 * rng.normal(), 0.03 * rng.normal()
         rgb, d = r.render_sensor(se3(rot_from_euler_zyx(roll, pitch, yaw), p) @ T_BC, rng)
         f = RgbdFrame.from_arrays(0.0, rgb, d)
-        kfs.append(Keyframe(node=k, t=float(k), roll=roll, pitch=pitch, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+        roll_est, pitch_est = np.array([roll, pitch]) + PR.ROLL_PITCH_SIGMA * rng_rp.normal(size=2)
+        kfs.append(Keyframe(node=k, t=float(k), roll=roll_est, pitch=pitch_est, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
                             width=cam.width, height=cam.height, T_BC=T_BC.ravel().tolist(), color=f.color, depth=f.depth))
         truth.append([*p, yaw])
     rec = PR.PlaceRecognizer(min_gap=15)
@@ -64,8 +69,13 @@ def test_loop_closures_are_true_revisits_with_accurate_poses(flight):
     errs = np.array(errs)
     assert np.median(errs[:, 0]) < 0.02 and errs[:, 0].max() < 0.15, errs[:, 0]
     assert errs[:, 1].max() < 1.0
-    # Covariance honesty (calibrated COV_INFLATION): mean NEES near its 4 dof.
-    assert 1.5 < np.mean(nees) < 10.0, np.mean(nees)
+    # Covariance honesty: every NEES below the chi-square bound at 1% false alarm for the whole
+    # set (Bonferroni), and the mean inside the 99.9% interval of an honest mean of that many
+    # (4 dof each): a covariance off by a factor 2 either way fails it.
+    n = len(nees)
+    assert max(nees) < chi2.ppf(1 - 0.01 / n, 4), sorted(nees)
+    lo, hi = chi2.ppf([0.0005, 0.9995], 4 * n) / n
+    assert lo < np.mean(nees) < hi, (np.mean(nees), lo, hi)
 
 
 def test_wrong_pair_fails_geometric_verification(flight):

@@ -211,7 +211,7 @@ def test_dense_residual_variance_matches_monte_carlo():
     rng = np.random.default_rng(5)
     T_true, planes0, src0, T_WCi = _dense_setup(rng, noisy=False)
     _, _, var0, (_, _, _, has) = PR.dense_residuals(T_true, src0, planes0)
-    sel = np.flatnonzero(has)[::211][:12]
+    sel = np.flatnonzero(has)[::97][:24]
     rs, vs = [], []
     d_i0 = _depth_of_planes(SCENE, T_WCi)
     d_j0 = _depth_of_planes(SCENE, T_WCi @ T_true)
@@ -225,13 +225,39 @@ def test_dense_residual_variance_matches_monte_carlo():
         r, _, var, _ = PR.dense_residuals(T_true, src, pl)
         rs.append(r)
         vs.append(var)
-    rs, vs = np.array(rs), np.nanmean(np.array(vs), axis=0)
-    ok = np.all(np.isfinite(rs), axis=0)
-    assert ok.sum() >= 8
-    ratio = np.nanvar(rs[:, ok], axis=0) / vs[ok]
-    # sample variance of 120 draws: ratio within chi-square(119) / 119 bounds (99.9%, Bonferroni)
-    lo, hi = chi2.ppf([0.0005 / ok.sum(), 1 - 0.0005 / ok.sum()], 119) / 119
-    assert np.all((ratio > lo * 0.85) & (ratio < hi * 1.15)), ratio
+    rs, vs = np.array(rs), np.array(vs)
+    cnt = np.sum(np.isfinite(rs), axis=0)
+    ok = cnt >= 100  # associated in most draws (near a plane's border the interior test may flip)
+    assert ok.sum() >= 6, cnt
+    ratio = np.nanvar(rs[:, ok], axis=0, ddof=1) / np.nanmean(vs[:, ok], axis=0)
+    # sample variances: each ratio within its chi-square bounds (99.9% for all points, Bonferroni)
+    p = 0.0005 / ok.sum()
+    lo, hi = chi2.ppf(p, cnt[ok] - 1) / (cnt[ok] - 1), chi2.ppf(1 - p, cnt[ok] - 1) / (cnt[ok] - 1)
+    assert np.all((ratio > lo) & (ratio < hi)), (ratio, lo, hi)
+
+
+def test_plane_noise_information_matches_monte_carlo():
+    """The information that noisy planes add to sum J^T J (noisy normals and offsets change the
+    Jacobians, not the geometry) against its Monte Carlo mean over noisy target depth images."""
+    rng = np.random.default_rng(9)
+    T_true, planes0, src, T_WCi = _dense_setup(rng, noisy=False)
+    d_i0 = _depth_of_planes(SCENE, T_WCi)
+    _, J0, _, assoc0 = PR.dense_residuals(T_true, src, planes0)
+    extra, pred, H0, m = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6)), 60
+    for _ in range(m):
+        pl = PR.DensePlanes.from_depth(d_i0 + NOISE.sigma(d_i0) * rng.normal(size=d_i0.shape), K, 7, NOISE)
+        sel = assoc0[3] & np.all(pl.ok.reshape(-1)[assoc0[0]], axis=1)
+        _, J, _, _ = PR.dense_residuals(T_true, src, pl, assoc0)
+        dJ = J[sel] - J0[sel]  # E[J^T J] - J0^T J0 = E[dJ^T dJ] (E[dJ] = 0); this form has less Monte Carlo noise
+        extra += dJ.T @ dJ / m
+        pred += PR.dense_normal_noise_information(T_true, src, pl, assoc0, np.ones(sel.sum()), sel) / m
+        H0 += J0[sel].T @ J0[sel] / m
+    # in coordinates where the geometric information is the identity: the noise term is not small
+    # there, and the predicted one is its Monte Carlo mean to within 20%
+    Li = np.linalg.inv(np.linalg.cholesky(H0))
+    E, P = Li @ extra @ Li.T, Li @ pred @ Li.T
+    assert np.linalg.eigvalsh(P)[-1] > 0.05
+    assert np.linalg.norm(E - P) < 0.2 * np.linalg.norm(P), (np.linalg.eigvalsh(E), np.linalg.eigvalsh(P))
 
 
 # ------------------------------------------------------------------------------- 4-DoF closure
@@ -342,3 +368,31 @@ def test_joint_refinement_is_consistent_on_data_drawn_from_its_model():
     for k, v in nees.items():
         assert lo < np.mean(v) < hi, (k, np.mean(v), (lo, hi))
     assert np.median(tr["J"]) < min(np.median(tr["F"]), np.median(tr["D"]))
+
+
+# ------------------------------------------------------------------------------- against the simulator
+@pytest.mark.slow
+def test_loop_closure_nees_over_many_rendered_pairs():
+    """Rendered keyframe pairs in four worlds x four revisit geometries (revisits, a wall alone in
+    view, far depth, small overlap; tools/bench/loop_closure_nees.py), keyframe roll/pitch with
+    the filter's error: over the accepted closures, the mean NEES (4 dof) lies in the 99.9%
+    chi-square interval for their number (a covariance off by a factor 2 either way is far
+    outside it), at most 3% lie beyond the 99% bound (1% expected), and none is a gross error."""
+    from tools.bench.loop_closure_nees import GROSS_M, GROSS_RAD, closure_error, make_cases
+
+    cases = make_cases(96, seed=11)
+    nees, gross, kinds = [], 0, set()
+    for c in cases:
+        lc = PR.closure_from_pair(c.kf_i, PR.keyframe_features(c.kf_i), c.kf_j, PR.keyframe_features(c.kf_j), 1)
+        if lc is None:
+            continue
+        e, v = closure_error(lc, c.truth4)
+        nees.append(v)
+        kinds.add(c.kind)
+        gross += bool(np.linalg.norm(e[:3]) > GROSS_M or abs(e[3]) > GROSS_RAD)
+    n = len(nees)
+    assert n >= 50 and kinds == {"revisit", "wall", "far", "overlap"}, (n, kinds)
+    lo, hi = chi2.ppf([0.0005, 0.9995], 4 * n) / n
+    assert lo < np.mean(nees) < hi, (np.mean(nees), lo, hi, n)
+    assert np.mean(np.array(nees) > chi2.ppf(0.99, 4)) <= 0.03, sorted(nees)[-5:]
+    assert gross == 0
