@@ -204,7 +204,7 @@ class VerifyConfig:
     grid_step: int = 4  # source pixel grid of the dense residuals (px at 320 x 240; scaled with the width)
     plane_window: int = 7  # target plane window (px at 320 x 240; scaled with the width)
     max_depth_m: float = 5.0  # dense points farther than this are not used
-    icp_max_dist: float = 0.08  # first association gate (m); then outlier_sigma of the residual model
+    icp_max_dist: float = 0.08  # association gate (m) in the first iteration, then outlier_sigma of the model
     min_overlap: float = 0.3  # fraction of the source points on i's depth (depth_overlap)
     outlier_sigma: float = 4.0  # residuals beyond this many (robust) sigma are outliers
     huber: float = 2.0  # Huber threshold on normalised residuals
@@ -262,10 +262,13 @@ def keyframe_images(kf: Keyframe) -> tuple[np.ndarray, np.ndarray]:
     return rgb, d
 
 
-def bilinear_depth(depth: np.ndarray, uv: np.ndarray, max_step: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def bilinear_depth(depth: np.ndarray, uv: np.ndarray, noise: DepthNoise | None = None,
+                   max_step: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
     """Depth (m) at sub-pixel positions ``uv`` (n, 2) by bilinear interpolation of the four
-    neighbouring pixels (NaN if one is a hole or they differ by more than ``max_step`` m: an edge),
-    and the factor ``sum w^2`` by which it scales the variance of independent per-pixel noise."""
+    neighbouring pixels (NaN if one is a hole or they differ by more than ``max_step`` m plus
+    5.5 sigma of the depth noise, the 99.9% range of four draws: an edge), and the factor
+    ``sum w^2`` by which it scales the variance of independent per-pixel noise."""
+    noise = noise or DepthNoise()
     h, w = depth.shape
     x, y = uv[:, 0].astype(float), uv[:, 1].astype(float)
     x0 = np.clip(np.floor(x).astype(int), 0, w - 2)
@@ -275,7 +278,8 @@ def bilinear_depth(depth: np.ndarray, uv: np.ndarray, max_step: float = 0.05) ->
     wts = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
     ok = np.all(np.isfinite(z), axis=1)
     zz = np.where(np.isfinite(z), z, 0.0)
-    ok &= (np.nanmax(np.where(np.isfinite(z), z, -np.inf), axis=1) - np.nanmin(np.where(np.isfinite(z), z, np.inf), axis=1)) < max_step
+    rng = np.where(ok, np.max(zz, axis=1) - np.min(np.where(np.isfinite(z), z, np.inf), axis=1), np.inf)
+    ok &= rng < max_step + 5.5 * noise.sigma(np.where(ok, zz.mean(axis=1), 1.0))
     out = np.where(ok, np.sum(wts * zz, axis=1), np.nan)
     return out, np.sum(wts ** 2, axis=1)
 
@@ -466,7 +470,13 @@ class DenseSource:
     def from_depth(cls, depth: np.ndarray, K: np.ndarray, step: int, max_depth: float, noise: DepthNoise):
         r, c = np.mgrid[step // 2:depth.shape[0]:step, step // 2:depth.shape[1]:step]
         z = depth[r, c].astype(float)
-        ok = np.isfinite(z) & (z < max_depth)
+        # select on the local mean depth, not the pixel's own (noisy) value: a cut on the noisy
+        # value keeps the near-side draws only, a bias at the cut
+        valid = np.isfinite(depth)
+        m = cv2.boxFilter(valid.astype(float), cv2.CV_64F, (5, 5), normalize=False)
+        sm = cv2.boxFilter(np.where(valid, depth, 0.0).astype(float), cv2.CV_64F, (5, 5), normalize=False)
+        zbar = (sm / np.maximum(m, 1.0))[r, c]
+        ok = np.isfinite(z) & (zbar < max_depth)
         uv = np.column_stack([c[ok], r[ok]]).astype(float)
         return cls(_backproject(uv, z[ok], K), noise.sigma(z[ok]), r[ok] // step, c[ok] // step)
 
@@ -654,7 +664,7 @@ def dense_residuals(T: np.ndarray, src: DenseSource, planes: DensePlanes, assoc=
     J = np.einsum("ni,nij->nj", g, dY)
     ray = src.P / src.P[:, 2:3]
     # the planes' part: d r_k / d theta_k = y / |theta_k| (at r = 0), so var(r_k) = y^T covn_k y
-    var_k = np.einsum("nki,nki->nk", np.einsum("nkij,nj->nki", planes.covn[idx], Y), np.broadcast_to(Y[:, None], th.shape))
+    var_k = np.einsum("nkij,nj,ni->nk", planes.covn[idx], Y, Y)
     var = (np.einsum("ni,ni->n", nbar @ R, ray) * src.sz) ** 2 + np.sum(w ** 2 * var_k, axis=1)
     r, var = np.where(has, r, np.nan), np.where(has, var, np.nan)
     J[~has] = np.nan
@@ -863,7 +873,6 @@ def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, p
                 gate[has] = np.abs(rd[has]) < cfg.icp_max_dist
             else:
                 gate[has] = np.abs(rd[has]) < cfg.outlier_sigma * scale_d * np.sqrt(var[has])
-            gate[has] &= np.abs(rd[has]) < cfg.icp_max_dist
             if gate.sum() < 20:
                 return None
             e = rd[gate] / np.sqrt(var[gate])

@@ -37,7 +37,8 @@ def flight():
         rgb, d = r.render_sensor(se3(rot_from_euler_zyx(roll, pitch, yaw), p) @ T_BC, rng)
         f = RgbdFrame.from_arrays(0.0, rgb, d)
         roll_est, pitch_est = np.array([roll, pitch]) + PR.ROLL_PITCH_SIGMA * rng_rp.normal(size=2)
-        kfs.append(Keyframe(node=k, t=float(k), roll=roll_est, pitch=pitch_est, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+        kfs.append(Keyframe(node=k, t=float(k), roll=roll_est, pitch=pitch_est, fx=cam.fx, fy=cam.fy, cx=cam.cx,
+                            cy=cam.cy,
                             width=cam.width, height=cam.height, T_BC=T_BC.ravel().tolist(), color=f.color, depth=f.depth))
         truth.append([*p, yaw])
     rec = PR.PlaceRecognizer(min_gap=15)

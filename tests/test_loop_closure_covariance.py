@@ -115,10 +115,12 @@ def test_orb_keypoints_at_coarse_levels_are_in_full_image_pixel_coordinates():
     for _ in range(40):
         c = rng.uniform([60, 60], [580, 420])
         s = rng.uniform(4, 30)
-        cv2.rectangle(img, tuple(np.round(c - s).astype(int)), tuple(np.round(c + s).astype(int)), int(rng.integers(120, 255)), -1)
+        lo, hi = tuple(np.round(c - s).astype(int)), tuple(np.round(c + s).astype(int))
+        cv2.rectangle(img, lo, hi, int(rng.integers(120, 255)), -1)
         centres.append(c)
     uv, _, scale = PR.orb(img, n_features=2000, with_scale=True)
-    raw = np.array([k.pt for k in cv2.ORB_create(nfeatures=2000, scaleFactor=1.2, nlevels=8, fastThreshold=10).detect(img)])
+    det = cv2.ORB_create(nfeatures=2000, scaleFactor=1.2, nlevels=8, fastThreshold=10)
+    raw = np.array([k.pt for k in det.detect(img)])
     assert len(uv) == len(raw) and np.allclose(uv - raw, 0.5 * (scale[:, None] - 1.0), atol=1e-4)
 
 

@@ -146,7 +146,8 @@ def _keyframe(node: int, rgb, depth, T_WB, cam, T_BC, roll_pitch_err) -> Keyfram
 
     roll, pitch, _ = euler_zyx_from_rot(T_WB[:3, :3])
     f = RgbdFrame.from_arrays(0.0, rgb, depth)
-    return Keyframe(node=node, t=float(node), roll=float(roll + roll_pitch_err[0]), pitch=float(pitch + roll_pitch_err[1]),
+    return Keyframe(node=node, t=float(node), roll=float(roll + roll_pitch_err[0]),
+                    pitch=float(pitch + roll_pitch_err[1]),
                     fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height,
                     T_BC=T_BC.ravel().tolist(), color=f.color, depth=f.depth)
 
@@ -307,7 +308,8 @@ def nees_table(rows: list[tuple[str, str, float, bool]], dof: int = 4) -> list[s
     """Markdown table of NEES statistics; rows are ``(method, group, nees, gross)`` per accepted closure."""
     from scipy.stats import chi2
 
-    lines = ["| method | cases | closures | mean NEES (95% interval) | median | 90% | 99% | > chi2 95% | > chi2 99% | gross |",
+    lines = ["| method | cases | closures | mean NEES (95% interval) | median | 90% | 99% | > chi2 95% | > chi2 99% "
+             "| gross |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     b95, b99 = chi2.ppf(0.95, dof), chi2.ppf(0.99, dof)
     groups: dict = {}
@@ -339,7 +341,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     cases = make_cases(args.cases, args.seed)
     print(f"{len(cases)} cases rendered in {time.perf_counter() - t0:.0f} s", flush=True)
-    methods = {"joint": lambda c, fi, fj: PR.closure_from_pair(c.kf_i, fi, c.kf_j, fj, lc_id=1)}
+    from collections import Counter
+
+    reasons: Counter = Counter()
+    methods = {"joint": lambda c, fi, fj: PR.closure_from_pair(c.kf_i, fi, c.kf_j, fj, lc_id=1, reasons=reasons)}
     if not args.no_legacy:
         methods = {"legacy": lambda c, fi, fj: legacy_closure(c.kf_i, fi, c.kf_j, fj), **methods}
     rows, csv_rows = [], []
@@ -367,6 +372,7 @@ def main(argv=None) -> int:
     print("\n".join(nees_table(rows)))
     print("\naccepted per kind: " + "; ".join(
         f"{m}: " + ", ".join(f"{k} {a}/{n}" for k, (a, n) in accepted[m].items()) for m in methods))
+    print("joint: how the pairs ended: " + ", ".join(f"{k} {v}" for k, v in reasons.most_common()))
     print("median time per pair: " + ", ".join(f"{m} {1e3 * np.median(t):.0f} ms" for m, t in times.items()))
     if args.csv:
         with open(args.csv, "w") as fh:
