@@ -199,6 +199,7 @@ class VerifyConfig:
     """Thresholds and model constants of :func:`verify_pair` (units in the names)."""
 
     min_inliers: int = 25  # PnP inliers (and matches) needed
+    min_plane_features: int = 10  # PnP inliers on planes (the refinement's features) needed
     ratio: float = 0.8  # Lowe's ratio test on Hamming distances
     ransac_px: float = 3.0  # PnP-RANSAC reprojection threshold (px)
     grid_step: int = 4  # source pixel grid of the dense residuals (px at 320 x 240; scaled with the width)
@@ -592,6 +593,46 @@ class DensePlanes:
             interior &= nb_ok & (diff * diff < 9.0 * var)
         return cls(theta, cov, interior, step, np.asarray(K, float), (h, w))
 
+    def _cells(self, u: np.ndarray, v: np.ndarray):
+        """The four grid planes around pixel positions (u, v): flat indices (n, 4), bilinear
+        weights (n, 4), their derivatives with respect to (u, v) (n, 4, 2) and whether all four
+        are there (n,) (before the planes' ``ok``)."""
+        gx = (u - self.step // 2) / self.step
+        gy = (v - self.step // 2) / self.step
+        H, W = self.ok.shape
+        x0 = np.floor(gx).astype(int)
+        y0 = np.floor(gy).astype(int)
+        inside = (x0 >= 0) & (x0 < W - 1) & (y0 >= 0) & (y0 < H - 1)
+        x0 = np.where(inside, x0, 0)
+        y0 = np.where(inside, y0, 0)
+        ax, ay = gx - x0, gy - y0
+        idx = np.stack([y0 * W + x0, y0 * W + x0 + 1, (y0 + 1) * W + x0, (y0 + 1) * W + x0 + 1], axis=1)
+        w = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
+        s = 1.0 / self.step
+        dw = np.zeros((len(u), 4, 2))
+        dw[:, 0] = np.column_stack([-(1 - ay), -(1 - ax)]) * s
+        dw[:, 1] = np.column_stack([(1 - ay), -ax]) * s
+        dw[:, 2] = np.column_stack([-ay, (1 - ax)]) * s
+        dw[:, 3] = np.column_stack([ay, ax]) * s
+        return idx, w, dw, inside
+
+    def depth_at(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """z-depth (m) at pixel positions ``uv`` (n, 2) from the planes (bilinear blend of the four
+        around it, in inverse depth: ``w = sum_k w_k theta_k^T m``, ``z = 1 / w``) and its sigma
+        (m; ``var(w) = sum_k w_k^2 m^T cov_k m``, ``sigma_z = sigma_w z^2``); NaN where a plane is
+        missing or not interior (an edge, a step, a discontinuity nearby)."""
+        K = self.K
+        u, v = uv[:, 0].astype(float), uv[:, 1].astype(float)
+        m = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], axis=1)
+        idx, w, _, inside = self._cells(u, v)
+        has = inside & np.all(self.ok.reshape(-1)[idx], axis=1)
+        th = self.theta.reshape(-1, 3)[idx]
+        wi = np.sum(w * np.einsum("nki,ni->nk", th, m), axis=1)
+        var = np.sum(w ** 2 * np.einsum("nkij,ni,nj->nk", self.cov.reshape(-1, 3, 3)[idx], m, m), axis=1)
+        good = has & (wi > 1e-6)
+        z = np.where(good, 1.0 / np.where(good, wi, 1.0), np.nan)
+        return z, np.where(good, np.sqrt(var) * z ** 2, np.nan)
+
     def associate(self, Y: np.ndarray):
         """Projective association of points ``Y`` (n, 3) in Ci: the four grid planes around each
         projection ``u = pi_i(Y)`` (flat indices (n, 4)), their bilinear weights (n, 4) and the
@@ -602,24 +643,8 @@ class DensePlanes:
         zs = np.where(z > 1e-6, z, 1.0)
         u = K[0, 0] * Y[:, 0] / zs + K[0, 2]
         v = K[1, 1] * Y[:, 1] / zs + K[1, 2]
-        gx = (u - self.step // 2) / self.step
-        gy = (v - self.step // 2) / self.step
-        H, W = self.ok.shape
-        x0 = np.floor(gx).astype(int)
-        y0 = np.floor(gy).astype(int)
-        inside = (z > 1e-6) & (x0 >= 0) & (x0 < W - 1) & (y0 >= 0) & (y0 < H - 1)
-        x0 = np.where(inside, x0, 0)
-        y0 = np.where(inside, y0, 0)
-        ax, ay = gx - x0, gy - y0
-        idx = np.stack([y0 * W + x0, y0 * W + x0 + 1, (y0 + 1) * W + x0, (y0 + 1) * W + x0 + 1], axis=1)
-        w = np.stack([(1 - ax) * (1 - ay), ax * (1 - ay), (1 - ax) * ay, ax * ay], axis=1)
-        s = 1.0 / self.step
-        dw = np.zeros((len(Y), 4, 2))
-        dw[:, 0] = np.column_stack([-(1 - ay), -(1 - ax)]) * s
-        dw[:, 1] = np.column_stack([(1 - ay), -ax]) * s
-        dw[:, 2] = np.column_stack([-ay, (1 - ax)]) * s
-        dw[:, 3] = np.column_stack([ay, ax]) * s
-        has = inside & np.all(self.ok.reshape(-1)[idx], axis=1)
+        idx, w, dw, inside = self._cells(u, v)
+        has = inside & (z > 1e-6) & np.all(self.ok.reshape(-1)[idx], axis=1)
         return idx, w, dw, has
 
 
@@ -985,11 +1010,6 @@ def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFe
     rvec, tvec = cv2.solvePnPRefineLM(X_i[inl], f_j.uv[qj][inl].astype(np.float64), K_j, None, rvec, tvec)
     T0 = se3_inv(se3(cv2.Rodrigues(rvec)[0], tvec.ravel()))  # T_CiCj
     noise = cfg.depth
-    s_i = f_i.scale[ti] if f_i.scale is not None else np.ones(len(ti))
-    s_j = f_j.scale[qj] if f_j.scale is not None else np.ones(len(qj))
-    vf = f_i.depth_var_factor[ti] if f_i.depth_var_factor is not None else np.ones(len(ti))
-    fm = FeatureMatches.from_keypoints(f_i.uv[ti], f_i.depth[ti], s_i, noise.sigma(f_i.depth[ti]) * np.sqrt(vf), K_i,
-                                       f_j.uv[qj], s_j, K_j).subset(inl)
     # Dense data: source grid of j, target planes of i (cached on the features of i).
     scale = max(1.0, kf_j.width / 320.0)
     _, d_i = keyframe_images(kf_i)
@@ -1002,8 +1022,20 @@ def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFe
     planes = f_i.planes
     if len(src.P) < 100 or planes.ok.sum() < 100:
         return _reject(reasons, "no_depth")
+    # The refinement uses the inliers on a plane's interior only, with that plane's depth: a
+    # keypoint near an edge or a depth discontinuity is often no fixed 3-D point at all (a
+    # T-junction of foreground and background texture, or a bilinear depth across the step), and
+    # on rendered pairs seen from far apart those made the features' covariance 3 times too small.
+    uv_in, qj_in, ti_in = f_i.uv[ti][inl], qj[inl], ti[inl]
+    z_pl, sz_pl = planes.depth_at(uv_in)
+    on = np.isfinite(z_pl)
+    if on.sum() < cfg.min_plane_features:
+        return _reject(reasons, "few_planar_features")
+    s_i = f_i.scale[ti_in] if f_i.scale is not None else np.ones(len(ti_in))
+    s_j = f_j.scale[qj_in] if f_j.scale is not None else np.ones(len(qj_in))
+    fm = FeatureMatches.from_keypoints(uv_in[on], z_pl[on], s_i[on], sz_pl[on], K_i, f_j.uv[qj_in][on], s_j[on], K_j)
     F = refine(T0, fm, None, None, cfg)
-    if F is None or F.n_feat < cfg.min_inliers:
+    if F is None or F.n_feat < cfg.min_plane_features:
         return _reject(reasons, "pnp")
     if depth_overlap(F.T, src, d_i, K_i, cfg.icp_max_dist) < cfg.min_overlap:
         return _reject(reasons, "small_overlap")

@@ -4,14 +4,16 @@
 
 Keyframe pairs are rendered by the simulator (tools/sim: sensor noise, Kinect-like depth noise and
 holes) at 320 x 240 (the live flights' resolution) in several worlds (``room`` with two texture
-seeds, ``lab``, ``office``) and four revisit geometries (:data:`KINDS`):
+seeds, ``lab``, ``office``) and five revisit geometries (:data:`KINDS`):
 
 - ``revisit``: a second pass near the first: 5-50 cm apart, yaw 12 degrees (1 sigma) apart;
 - ``wall``: 0.7-1.6 m in front of one wall, looking at it, the second view shifted 10-40 cm along
   it (point-to-plane ICP constrains only 3 of the 6 dof: the features must do the rest);
 - ``far``: from one end of the room looking down its length (depth 4-13 m, beyond the sensor's
   range for the far wall: few close points, noisy depth);
-- ``overlap``: a small overlap: yaw 25-35 degrees apart or 50-90 cm sideways.
+- ``overlap``: a small overlap: yaw 25-35 degrees apart or 50-90 cm sideways;
+- ``wide``: the same spot on a wall seen from 0.6-3 m apart, 1.8-3.5 m away, yaw 20-50 degrees
+  apart (the loop closures of a flight around a room are like this).
 
 Bodies have roll and pitch of 3 degrees (1 sigma), as a multirotor flying; the keyframes carry
 them perturbed by :data:`backend.place_recognition.ROLL_PITCH_SIGMA` (the filter's estimate,
@@ -47,7 +49,7 @@ from shared.pose4 import relative as relative4, wrap  # noqa: E402
 
 __all__ = ["KINDS", "WORLDS", "Case", "make_cases", "legacy_closure", "closure_error", "nees_table", "main"]
 
-KINDS = ("revisit", "wall", "far", "overlap")
+KINDS = ("revisit", "wall", "far", "overlap", "wide")
 #: (layout, texture seed) of the worlds the cases are drawn in.
 WORLDS = (("room", 0), ("room", 5), ("lab", 1), ("office", 2))
 GROSS_M, GROSS_RAD = 0.10, np.radians(3.0)
@@ -134,6 +136,22 @@ def _sample_geometry(kind: str, layout, rng) -> tuple[np.ndarray, np.ndarray] | 
         a, r = rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 0.5)
         q = p + np.array([r * np.cos(a), r * np.sin(a), rng.normal(0, 0.08)])
         yaw_j = yaw + rng.normal(0, np.radians(8.0))
+    elif kind == "wide":
+        # two views of the same spot on a wall from 0.6-3 m apart (yaw 20-50 degrees apart)
+        o, n, u, half = _walls(layout)[rng.integers(4)]
+        target = o + rng.uniform(-half + 1.0, half - 1.0) * u + np.array([0.0, 0.0, -rng.uniform(0.8, 2.0)])
+        dist = rng.uniform(1.8, 3.5)
+        a = rng.uniform(-np.radians(45), np.radians(45))
+        da = rng.choice([-1, 1]) * np.radians(rng.uniform(20.0, 50.0))
+
+        def view(ang, d):
+            direction = np.cos(ang) * n + np.sin(ang) * u
+            c = target + d * direction
+            c[2] = target[2] + rng.normal(0, 0.2)
+            return c, _heading(target - c) + rng.normal(0, np.radians(5.0))
+
+        p, yaw = view(a, dist)
+        q, yaw_j = view(a + da, dist + rng.uniform(-0.5, 0.5))
     else:
         raise ValueError(f"unknown case kind {kind!r}; known: {', '.join(KINDS)}")
     if not (free(p) and free(q)):
