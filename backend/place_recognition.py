@@ -33,13 +33,22 @@ Noise models (every sigma 1-sigma)
   pixel: the camera model's defaults (``shared.config.CameraConfig``: 1.2 mm + 1.9 mm/m^2 about
   0.4 m). It is a floor: residuals may show more, never less.
 - Keypoints: ``sigma_u = kappa s`` px per axis, ``s = 1.2^octave`` the ORB pyramid scale, with
-  ``kappa`` (0.3-0.5 px on rendered images) estimated from the reprojection residuals; plus an
-  error common to all keypoints of a pair, ``common_px`` = 0.05 px (1 sigma per axis). On
-  rendered pairs the whitened reprojection residuals at the true pose are correlated by 0.004
-  between any two keypoints, whatever their distance in the image: small, but with 200 features
-  it is the largest error of the features' pose (it acts like a rotation), and the residuals at
-  the estimate cannot show it (the pose absorbs it). A real camera's calibration, lens
-  distortion and rolling shutter make such common errors larger: raise it there.
+  ``kappa`` (0.3-0.5 px on rendered images) estimated from the reprojection residuals; plus a
+  shift ``c`` common to all keypoints of image j, estimated with the pose under the prior
+  ``c ~ N(0, common_px^2 I)``, ``common_px`` = 0.5 px. At the true pose the reprojection
+  residuals of rendered pairs have such a common part: whitened, they are correlated by 0.004
+  between any two keypoints of a nearby revisit whatever their distance in the image, and their
+  mean is 0.3-1 px for views 3 m and 30-70 degrees apart. It acts like a rotation of camera j,
+  the pose absorbs it, so the residuals at the estimate cannot show it; left out, it is the
+  largest error of the features' pose. With the shift estimated, the features constrain the
+  rotations about the image axes only as well as the prior allows; the depth does the rest. A
+  real camera's calibration, lens distortion and rolling shutter make such errors larger.
+- Only keypoints inside a plane of i (:meth:`DensePlanes.depth_at`) are refined, with that
+  plane's depth and its sigma: a keypoint near an edge or a depth discontinuity is often no fixed
+  3-D point (a T-junction of foreground and background texture, or a depth mixed across the
+  step); on rendered pairs seen from far apart those made the features' covariance 3 times too
+  small. (The plane's error then also enters the dense residuals' targets; that share is small
+  and the two are treated as independent.)
 - OpenCV reports a level-L ORB keypoint at ``s x_L``, while the centre of pixel ``x_L`` of the
   resized level is at ``s (x_L + 0.5) - 0.5``: keypoints are moved by ``(s - 1) / 2`` px (a 0.1 px
   bias per level of difference between two matched keypoints otherwise).
@@ -108,12 +117,12 @@ weak directions; the association is therefore re-made only until the steps are s
 
 Estimate, covariance, checks
 ----------------------------
-J minimises ``sum_k rho(r_k^T C_k^-1 r_k) + sum_m rho(W_m r_m^2)`` (Huber IRLS, outliers beyond
-``outlier_sigma`` dropped) from the PnP pose. With ``H = H_F + H_D`` (features; dense, corrected
-as above) at the solution and ``B = sum_k J_k^T C_k^-1`` (the gradient per pixel of common
-keypoint shift), ``cov6 = H^-1 (H + common_px^2 B B^T) H^-1``. The features constrain what the
-depth cannot (a wall-only view constrains 3 dof by depth: the translation along its normal and
-the rotations about the two axes in it) and vice versa.
+J minimises ``sum_k rho(r_k^T C_k^-1 r_k) + sum_m rho(W_m r_m^2) + |c|^2 / common_px^2`` over
+``[xi, c]`` (Huber IRLS, outliers beyond ``outlier_sigma`` dropped) from the PnP pose, with
+``r_k = u_j - c - pi(p)``. ``cov6`` is the pose block of the inverse of the 8x8 information at
+the solution (the shift marginalised), the dense information corrected as above. The features
+constrain what the depth cannot (a wall-only view constrains 3 dof by depth: the translation
+along its normal and the rotations about the two axes in it) and vice versa.
 
 F and D are independent measurements of T (disjoint pixels), so their difference
 ``d = Log(T_F^-1 T_D)`` has covariance ``C_F + H_D^-1`` and
@@ -209,7 +218,7 @@ class VerifyConfig:
     min_overlap: float = 0.3  # fraction of the source points on i's depth (depth_overlap)
     outlier_sigma: float = 4.0  # residuals beyond this many (robust) sigma are outliers
     huber: float = 2.0  # Huber threshold on normalised residuals
-    common_px: float = 0.05  # px, 1-sigma keypoint error common to all features of a pair (module docstring)
+    common_px: float = 0.5  # px, prior 1-sigma of a shift common to all keypoints of j (module docstring)
     corr_block: int = 4  # block (grid points) for the correlation factor f_D
     agreement_probability: float = 0.999  # chi-square test of F against D
     tilt_probability: float = 0.999  # chi-square test of the closure's roll/pitch
@@ -745,23 +754,18 @@ def shrink_dense(H_raw: np.ndarray, N: np.ndarray, g: np.ndarray) -> tuple[np.nd
     return 0.5 * (H + H.T), L @ S @ (Li @ g)
 
 
-def _sandwich(H: np.ndarray, B: np.ndarray, sigma_c: float) -> tuple[np.ndarray | None, np.ndarray]:
-    """(covariance ``H^-1 (H + sigma_c^2 B B^T) H^-1``, its inverse) of an estimate with
-    information ``H`` whose keypoints share an unmodelled common shift of sigma ``sigma_c`` px
-    (``B`` = d gradient / d shift); (None, H) if H is singular."""
+def _marginal(H8: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """(covariance of the pose block of an 8x8 information over ``[xi, c]``, its inverse: the
+    marginal information ``H_xixi - H_xic H_cc^-1 H_cxi``); (None, that information) if singular."""
+    Hm = H8[:6, :6] - H8[:6, 6:] @ np.linalg.solve(H8[6:, 6:], H8[6:, :6])
+    Hm = 0.5 * (Hm + Hm.T)
     try:
-        Hi = np.linalg.inv(H)
+        C = np.linalg.inv(Hm)
     except np.linalg.LinAlgError:
-        return None, H
-    if not np.all(np.isfinite(Hi)):
-        return None, H
-    C = Hi + sigma_c ** 2 * Hi @ B @ B.T @ Hi
-    C = 0.5 * (C + C.T)
-    try:
-        Hc = np.linalg.inv(C)
-    except np.linalg.LinAlgError:
-        return None, H
-    return C, 0.5 * (Hc + Hc.T)
+        return None, Hm
+    if not np.all(np.isfinite(C)) or np.linalg.eigvalsh(0.5 * (C + C.T))[0] <= 0:
+        return None, Hm
+    return 0.5 * (C + C.T), Hm
 
 
 @dataclass
@@ -770,9 +774,9 @@ class RefineResult:
     ``kappa`` (px per unit scale), ``s2_feat`` (feature variance factor, 1 unless kappa hit a
     bound), ``s2_dense`` / ``f_dense`` (dense variance and correlation factors, floored at 1),
     ``n_feat`` / ``n_dense`` inliers, ``overlap`` (fraction of source points with planes),
-    ``H_feat`` / ``H_dense`` (the two parts of the information), ``B_feat`` (6x2, the features'
-    gradient per pixel of common keypoint shift) and ``cov`` (6x6: the estimate's covariance,
-    ``H^-1 (H + sigma_c^2 B B^T) H^-1``, with ``H = H_feat + H_dense``); ``H`` is its inverse."""
+    ``H_feat`` / ``H_dense`` (the two parts of the pose information), ``B_feat`` (6x2, minus the
+    pose-shift block of the information), ``common_shift`` (px, the keypoints' estimated common
+    shift) and ``cov`` (6x6: the pose's covariance, the shift marginalised); ``H`` is its inverse."""
 
     T: np.ndarray
     H: np.ndarray
@@ -780,6 +784,7 @@ class RefineResult:
     H_dense: np.ndarray
     B_feat: np.ndarray = field(default_factory=lambda: np.zeros((6, 2)))
     cov: np.ndarray | None = None
+    common_shift: np.ndarray = field(default_factory=lambda: np.zeros(2))
     kappa: float = np.nan
     s2_feat: float = 1.0
     s2_dense: float = 1.0
@@ -863,12 +868,16 @@ def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, p
     res = RefineResult(T, np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6)))
     frozen = None  # the dense association, once fixed
     assoc = None
+    c = np.zeros(2)  # the keypoints' common shift in image j (px), estimated with its prior
+    sc2 = cfg.common_px ** 2
     for it in range(cfg.iterations + 1):
         H_f, g_f, H_d, g_d = np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6)), np.zeros(6)
         B_f = np.zeros((6, 2))
+        H_cc, g_c = np.eye(2), np.zeros(2)
         n_f = n_d = 0
         if use_f:
             r, J, C_px, C_z = feature_residuals(T, fm)
+            r = r - c  # u_j - c - pi(p): d r / d c = -I
             okf = np.all(np.isfinite(r), axis=1)
             if feat_noise is None and okf.sum() > 3:
                 # kappa from the current inliers (features beyond outlier_sigma at the current kappa dropped)
@@ -884,8 +893,10 @@ def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, p
             Ci = _inv2(C[sel]) / s2f
             H_f = np.einsum("n,nki,nkl,nlj->ij", w, J[sel], Ci, J[sel])
             g_f = np.einsum("n,nki,nkl,nl->i", w, J[sel], Ci, r[sel])
-            # d g_f / d c for a shift c common to every keypoint in j (r_k -> r_k + c)
+            # the common shift's blocks: H_xi,c = -B_f, H_cc = sum W + I / sigma_c^2
             B_f = np.einsum("n,nki,nkl->il", w, J[sel], Ci)
+            H_cc = np.einsum("n,nkl->kl", w, Ci) + np.eye(2) / sc2
+            g_c = -np.einsum("n,nkl,nl->k", w, Ci, r[sel]) + c / sc2
             n_f = int(sel.sum())
         if use_d:
             if frozen is None and it >= cfg.assoc_iterations:
@@ -911,22 +922,30 @@ def refine(T0: np.ndarray, fm: FeatureMatches | None, src: DenseSource | None, p
             H_d, g_d = shrink_dense(H_raw, dense_normal_noise_information(T, src, planes, assoc, wd, gate), g_raw)
             n_d = int(gate.sum())
             res.rms_dense = float(np.sqrt(np.mean(rd[gate] ** 2)))
-        H, g = H_f + H_d, g_f + g_d
+        # the full problem over [xi, c] (c only with features); the pose's covariance is its
+        # marginal, cov(xi) = (H_xixi - B H_cc^-1 B^T)^-1
+        H = np.zeros((8, 8))
+        H[:6, :6], H[:6, 6:], H[6:, :6], H[6:, 6:] = H_f + H_d, -B_f, -B_f.T, H_cc
+        g = np.r_[g_f + g_d, g_c if use_f else np.zeros(2)]
         res.H_feat, res.H_dense, res.B_feat = H_f, H_d, B_f
-        res.cov, res.H = _sandwich(H_f + H_d, B_f, cfg.common_px)
+        res.cov, res.H = _marginal(H)
+        res.common_shift = c.copy()
         res.kappa, res.s2_feat, res.s2_dense, res.f_dense, res.n_feat, res.n_dense = kappa, s2f, s2d, fd, n_f, n_d
         res.T = T
         if res.converged or it == cfg.iterations:
             break  # H and the noise factors are those at the final T
         # LM-style damping keeps unconstrained directions (a wall seen by the depth alone) in place
-        lam = 1e-9 * max(np.trace(H), 1e-12)
+        lam = 1e-9 * max(np.trace(H[:6, :6]), 1e-12)
         try:
-            dx = -np.linalg.solve(H + lam * np.eye(6) + 1e-6 * np.diag(np.diag(H)), g)
+            dx8 = -np.linalg.solve(H + lam * np.eye(8) + 1e-6 * np.diag(np.diag(H)), g)
         except np.linalg.LinAlgError:
             return None
-        if not np.all(np.isfinite(dx)) or np.linalg.norm(dx) > 1.0:
+        dx = dx8[:6]
+        if not np.all(np.isfinite(dx8)) or np.linalg.norm(dx) > 1.0:
             return None
         T = T @ se3_exp(dx)
+        if use_f:
+            c = c + dx8[6:]
         small = np.linalg.norm(dx[:3]) < 1e-7 and np.linalg.norm(dx[3:]) < 1e-6
         if use_d and frozen is None and np.linalg.norm(dx[:3]) < 1e-4 and np.linalg.norm(dx[3:]) < 2e-4:
             frozen = (assoc[0], assoc[1], np.zeros_like(assoc[2]), assoc[3])  # settled: fix it

@@ -351,7 +351,7 @@ def _model_pair(rng, n_feat: int = 80, kappa: float = 0.5, common_px: float = PR
 def test_joint_refinement_is_consistent_on_data_drawn_from_its_model():
     """Features alone (F), depth alone (D) and both (J), started 1 cm / 10 mrad off: the mean NEES
     of each over 40 pairs is inside the chi-square interval of 6 x 40 dof (99.9%), and the joint
-    estimate is the more precise one."""
+    estimate is the more precise one. (The features' common shift is drawn from its prior.)"""
     rng = np.random.default_rng(8)
     cfg = PR.VerifyConfig()
     nees = {"F": [], "D": [], "J": []}
@@ -363,11 +363,16 @@ def test_joint_refinement_is_consistent_on_data_drawn_from_its_model():
         res = {"F": PR.refine(T0, fm, None, None, cfg), "D": PR.refine(T0, None, src, planes, cfg),
                "J": PR.refine(T0, fm, src, planes, cfg)}
         for k, r in res.items():
+            if r.cov is None:  # the depth alone may leave directions free (then it says so)
+                assert k == "D" and np.linalg.matrix_rank(r.H, tol=1e-6 * np.abs(r.H).max()) < 6
+                continue
             e = se3_log(se3_inv(T_true) @ r.T)
             nees[k].append(e @ r.H @ e)
             tr[k].append(np.trace(r.cov))
-    lo, hi = chi2.ppf([0.0005, 0.9995], 6 * n) / n
     for k, v in nees.items():
+        m = len(v)
+        assert m >= 0.7 * n, (k, m)
+        lo, hi = chi2.ppf([0.0005, 0.9995], 6 * m) / m
         assert lo < np.mean(v) < hi, (k, np.mean(v), (lo, hi))
     assert np.median(tr["J"]) < min(np.median(tr["F"]), np.median(tr["D"]))
 
