@@ -15,7 +15,7 @@ covariance comes from the registration itself.
    4-DoF node frames together with the two keyframes' roll/pitch uncertainty
    (:func:`loop_closure_from_camera`). No calibrated inflation factor.
 4. Rejections (the reason is counted in ``PlaceRecognizer.counts``): too few matches or PnP
-   inliers, too small a dense overlap, F and D disagreeing beyond their joint covariance
+   inliers, too few of them inside planes, too small an overlap of the depth images, F and D disagreeing beyond their joint covariance
    (chi-square), a problem too degenerate for a useful closure (4-DoF sigma above
    :class:`VerifyConfig`'s bounds), and a closure whose roll/pitch (zero between gravity-aligned
    nodes) is not zero within its covariance.
