@@ -15,7 +15,8 @@ covariance comes from the registration itself.
    4-DoF node frames together with the two keyframes' roll/pitch uncertainty
    (:func:`loop_closure_from_camera`). No calibrated inflation factor.
 4. Rejections (the reason is counted in ``PlaceRecognizer.counts``): too few matches or PnP
-   inliers, too few of them inside planes, too small an overlap of the depth images, F and D disagreeing beyond their joint covariance
+   inliers, too few of them inside planes, too small an overlap of the depth images, a joint
+   estimate away from the combination of the separate ones, F and D disagreeing beyond their joint covariance
    (chi-square), a problem too degenerate for a useful closure (4-DoF sigma above
    :class:`VerifyConfig`'s bounds), and a closure whose roll/pitch (zero between gravity-aligned
    nodes) is not zero within its covariance.
@@ -129,7 +130,10 @@ F and D are independent measurements of T (disjoint pixels), so their difference
 ``chi2 = d^T (C_F + H_D^-1)^-1 d = d^T H'_F (H'_F + H_D)^-1 H_D d`` with ``H'_F = C_F^-1`` (no
 inverse of the possibly singular ``H_D``: directions the depth leaves free are not tested); above
 ``chi2_6(agreement_probability)`` the pair is rejected (a wrong place, or a registration in the
-wrong basin). This replaces a fixed 15 cm / 5 degree check.
+wrong basin). This replaces a fixed 15 cm / 5 degree check. The joint estimate must also be
+where the two point together (:func:`combination_chi2`, same bound): on a view like a corridor
+whose far end is beyond the depth range, the joint problem can slide far along a direction both
+parts constrain weakly, where its linearised covariance means nothing.
 
 Loop closure (:func:`loop_closure_from_camera`): ``T_NiNj = A T Bm`` with
 ``A = T_NiBi T_BC``, ``Bm = T_CB T_BjNj``. With ``eta`` the right tangent of ``T_NiNj`` (so
@@ -992,6 +996,24 @@ def depth_overlap(T: np.ndarray, src: DenseSource, depth_i: np.ndarray, K_i: np.
         return float(np.mean(np.abs(zi - z) < max_dist)) if len(Y) else 0.0
 
 
+def combination_chi2(T_F: np.ndarray, H_F: np.ndarray, T_D: np.ndarray, H_D: np.ndarray, T_J: np.ndarray) -> float:
+    """How far the joint estimate ``T_J`` is from the information-weighted combination of the two
+    separate ones, ``T_D Exp((H_F + H_D)^-1 H_F Log(T_D^-1 T_F))``, in the combined information
+    (squared Mahalanobis distance). Near 0 when the problem is linear on the scale of the
+    estimates' differences; large when the joint problem went somewhere neither part points to
+    (a weakly constrained direction, a different association basin): its covariance then does
+    not describe its error."""
+    from shared.geometry import se3_log
+
+    Hs = H_F + H_D
+    try:
+        d = np.linalg.solve(Hs, H_F @ se3_log(se3_inv(T_D) @ T_F))
+    except np.linalg.LinAlgError:
+        return np.inf
+    dd = se3_log(se3_inv(T_D @ se3_exp(d)) @ T_J)
+    return float(dd @ Hs @ dd)
+
+
 def agreement_chi2(T_F: np.ndarray, H_F: np.ndarray, T_D: np.ndarray, H_D: np.ndarray) -> float:
     """``d^T H_F (H_F + H_D)^-1 H_D d`` with ``d = Log(T_F^-1 T_D)``: the squared Mahalanobis
     distance between two independent estimates with informations ``H_F``, ``H_D`` (either may be
@@ -1068,6 +1090,8 @@ def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFe
     chi2_fd = agreement_chi2(F.T, F.H, D.T, D.H)
     if not np.isfinite(chi2_fd) or chi2_fd > chi2.ppf(cfg.agreement_probability, 6):
         return _reject(reasons, "disagree")
+    if combination_chi2(F.T, F.H, D.T, D.H, J.T) > chi2.ppf(cfg.agreement_probability, 6):
+        return _reject(reasons, "nonlinear")
     cov = J.cov
     if cov is None:
         return _reject(reasons, "degenerate")
@@ -1221,4 +1245,5 @@ class PlaceRecognizer:
 
 
 __all__ += ["Verification", "RefineResult", "keyframe_images", "orb", "bilinear_depth", "agreement_chi2",
+            "combination_chi2", "depth_overlap", "shrink_dense", "dense_normal_noise_information",
             "correlation_factor"]
