@@ -76,7 +76,7 @@ class _Lazy:
 sp = _Lazy("scipy.sparse")
 sla = _Lazy("scipy.sparse.linalg")
 
-__all__ = ["SESyncProblem", "problem_from_edges", "sesync_graph", "objective", "poses_to_arrays",
+__all__ = ["SESyncProblem", "problem_from_edges", "problem_from_arrays", "sesync_graph", "objective", "poses_to_arrays",
            "arrays_to_values", "chordal_initialization", "recover_translations", "refine", "Certificate",
            "certificate", "shonan_rotations", "certify", "CertifyResult", "ETA"]
 
@@ -183,32 +183,53 @@ def problem_from_edges(dim: int, edges, ids=None) -> SESyncProblem:
     """SE-Sync's problem from g2o edges ``(i, j, measurement, information)`` (information in GTSAM's
     tangent order: Pose3 ``[r, t]``, Pose2 ``[x, y, theta]``). ``ids``: the vertices (default: those of
     the edges), sorted; pose index 0 (the smallest id) is the gauge."""
-    if ids is None:
-        ids = sorted({e[0] for e in edges} | {e[1] for e in edges})
-    ids = np.asarray(ids, dtype=np.int64)
-    index = {int(v): k for k, v in enumerate(ids)}
-    I = np.array([index[e[0]] for e in edges], dtype=np.int64)
-    J = np.array([index[e[1]] for e in edges], dtype=np.int64)
+    m = len(edges)
+    ij = np.array([(e[0], e[1]) for e in edges], dtype=np.int64).reshape(m, 2)
     meas = np.array([e[2] for e in edges], dtype=float)
     info = np.array([e[3] for e in edges], dtype=float)
+    return problem_from_arrays(dim, ij, meas, info, ids)
+
+
+def _trace_inv(B: np.ndarray) -> np.ndarray:
+    """``tr(inv(B))`` of a stack of symmetric 2x2 or 3x3 matrices, in closed form (the sum of the
+    principal minors of order d-1 over the determinant); inf or nan where B is singular."""
+    if B.shape[-1] == 2:
+        num = B[:, 0, 0] + B[:, 1, 1]
+        det = B[:, 0, 0] * B[:, 1, 1] - B[:, 0, 1] * B[:, 1, 0]
+    else:
+        a, b, c = B[:, 0, 0], B[:, 1, 1], B[:, 2, 2]
+        num = (b * c - B[:, 1, 2] * B[:, 2, 1]) + (a * c - B[:, 0, 2] * B[:, 2, 0]) + (a * b - B[:, 0, 1] * B[:, 1, 0])
+        det = np.linalg.det(B)
+    with np.errstate(all="ignore"):
+        return num / det
+
+
+def problem_from_arrays(dim: int, ij: np.ndarray, meas: np.ndarray, info: np.ndarray, ids=None) -> SESyncProblem:
+    """:func:`problem_from_edges` from arrays: ``ij`` (m, 2) vertex ids, ``meas`` (m, 4, 4) or (m, 3),
+    ``info`` (m, q, q) in GTSAM's order. Weights (the benchmark README, SE-Sync's g2o reader):
+    ``tau = d / tr(inv(I_tt))``; ``kappa = 3 / (2 tr(inv(I_RR)))`` in 3D, ``I_thth`` in 2D."""
+    ij = np.asarray(ij, dtype=np.int64).reshape(-1, 2)
+    ids = np.unique(ij) if ids is None else np.asarray(ids, dtype=np.int64)
+    I = np.searchsorted(ids, ij[:, 0])
+    J = np.searchsorted(ids, ij[:, 1])
     if dim == 3:
         R, t = meas[:, :3, :3], meas[:, :3, 3]
         with np.errstate(all="ignore"):
-            tau = 3.0 / np.trace(np.linalg.inv(info[:, 3:, 3:]), axis1=1, axis2=2)
-            kappa = 3.0 / (2.0 * np.trace(np.linalg.inv(info[:, :3, :3]), axis1=1, axis2=2))
+            tau = 3.0 / _trace_inv(info[:, 3:, 3:])
+            kappa = 3.0 / (2.0 * _trace_inv(info[:, :3, :3]))
     else:
         c, s = np.cos(meas[:, 2]), np.sin(meas[:, 2])
         R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
         t = meas[:, :2]
         with np.errstate(all="ignore"):
-            tau = 2.0 / np.trace(np.linalg.inv(info[:, :2, :2]), axis1=1, axis2=2)
+            tau = 2.0 / _trace_inv(info[:, :2, :2])
         kappa = info[:, 2, 2].copy()
     bad = ~(np.isfinite(tau) & np.isfinite(kappa) & (tau > 0) & (kappa > 0))
     if np.any(bad):
         e = int(np.argmax(bad))
-        raise ProblemError(f"edge {edges[e][0]}->{edges[e][1]}: its information gives no positive SE-Sync "
+        raise ProblemError(f"edge {ij[e, 0]}->{ij[e, 1]}: its information gives no positive SE-Sync "
                            f"weights (kappa={kappa[e]:.3g}, tau={tau[e]:.3g})")
-    return SESyncProblem(dim, ids, I, J, R, t, kappa, tau)
+    return SESyncProblem(dim, ids, I, J, np.ascontiguousarray(R), np.ascontiguousarray(t), kappa, tau)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -286,8 +307,15 @@ def poses_to_arrays(P: SESyncProblem, values: gtsam.Values) -> tuple[np.ndarray,
 
 def arrays_to_values(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> gtsam.Values:
     values = gtsam.Values()
-    for k, key in enumerate(P.ids):
-        values.insert(int(key), _pose(P.d, R[k], t[k]))
+    insert = values.insert
+    if P.d == 3:
+        pose, rot = gtsam.Pose3, gtsam.Rot3
+        for key, Rk, tk in zip(P.ids.tolist(), R, t):
+            insert(key, pose(rot(Rk), tk))
+    else:
+        theta = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+        for key, (x, y), th in zip(P.ids.tolist(), t.tolist(), theta.tolist()):
+            insert(key, gtsam.Pose2(x, y, th))
     return values
 
 
@@ -322,40 +350,61 @@ def chordal_initialization(P: SESyncProblem, R0=None, t0=None) -> tuple[np.ndarr
     ``min sum kappa ||R_j - R_i R~||_F^2`` over unconstrained d x d matrices with pose 0 held at ``R0``
     (linear least squares), each block projected to SO(d), then the optimal translations
     ``min sum tau ||t_j - t_i - R_i t~||^2`` with pose 0 at ``t0``. Both linear problems are solved by
-    GTSAM (a Gaussian factor graph, one factor per edge, multifrontal elimination)."""
+    GTSAM (a Gaussian factor graph, one factor per edge, multifrontal elimination).
+
+    The rows of the unknown matrices do not interact (``R_j - R_i R~`` acts on each row alone), so
+    in 3D each pose has the 9 entries of ``vec(R_k)`` as one variable (9 x 9 blocks ``R~^T kron I``);
+    in 2D the second row of the solution is the first times ``[[0, 1], [-1, 0]]`` (2D rotations
+    commute, and pose 0's second row is its first times that matrix), so one 2-vector per pose
+    (the first row) is solved for: the 2D problem in half the unknowns, with the same solution."""
     d, n, m = P.d, P.n, P.m
     R0 = np.eye(d) if R0 is None else np.asarray(R0, float)
     t0 = np.zeros(d) if t0 is None else np.asarray(t0, float)
-    keys = [int(k) for k in P.ids]
-    I, J = P.i.tolist(), P.j.tolist()
-    # Rotations: unknown vec(R_k) (column-major, d^2); residual sqrt(kappa) (vec R_j - (R~^T kron I) vec R_i).
+    keys = P.ids.tolist()
+    ki, kj = P.ids[P.i].tolist(), P.ids[P.j].tolist()
     sk = np.sqrt(P.kappa)
-    Aj = sk[:, None, None] * np.eye(d * d)
-    Ai = -sk[:, None, None] * np.einsum("eba,cd->eacbd", P.R, np.eye(d)).reshape(m, d * d, d * d)
-    zero = np.zeros(d * d)
-    unit = gtsam.noiseModel.Unit.Create(d * d)
-    gfg = gtsam.GaussianFactorGraph()
-    for e in range(m):
-        gfg.add(gtsam.JacobianFactor(keys[I[e]], Ai[e], keys[J[e]], Aj[e], zero, unit))
-    w = 1e6 * float(P.kappa.max())
-    gfg.add(gtsam.JacobianFactor(keys[0], np.sqrt(w) * np.eye(d * d), np.sqrt(w) * R0.T.ravel(), unit))
-    sol = gfg.optimize()
-    R = project_to_SOd(np.array([sol.at(k) for k in keys]).reshape(n, d, d).transpose(0, 2, 1))
+    if d == 3:
+        # Unknown vec(R_k) (column-major, 9); residual sqrt(kappa) (vec R_j - (R~^T kron I) vec R_i).
+        q = 9
+        Ai = -sk[:, None, None] * np.einsum("eba,cd->eacbd", P.R, np.eye(3)).reshape(m, 9, 9)
+        Aj = sk[:, None, None] * np.eye(9)
+        anchor = R0.T.ravel()
+    else:
+        # Unknown: the first row r_k (as a column); residual sqrt(kappa) (r_j - R~^T r_i).
+        q = 2
+        Ai = -sk[:, None, None] * P.R.transpose(0, 2, 1)
+        Aj = sk[:, None, None] * np.eye(2)
+        anchor = R0[0].copy()
+    w = np.sqrt(1e6 * float(P.kappa.max()))
+    sol = _solve_pairs(ki, kj, Ai, Aj, np.zeros((m, q)), keys[0], w, anchor)
+    X = np.array([sol.at(k) for k in keys])
+    if d == 3:
+        R = project_to_SOd(X.reshape(n, 3, 3).transpose(0, 2, 1))
+    else:
+        R = project_to_SOd(np.stack([X, X[:, ::-1] * [-1.0, 1.0]], axis=1))
     R[0] = R0
     # Translations: residual sqrt(tau) (t_j - t_i - R_i t~).
     st = np.sqrt(P.tau)
     b = st[:, None] * np.einsum("eab,eb->ea", R[P.i], P.t)
-    Id = np.eye(d)
-    unit = gtsam.noiseModel.Unit.Create(d)
-    gfg = gtsam.GaussianFactorGraph()
-    for e in range(m):
-        gfg.add(gtsam.JacobianFactor(keys[I[e]], -st[e] * Id, keys[J[e]], st[e] * Id, b[e], unit))
-    w = 1e6 * float(P.tau.max())
-    gfg.add(gtsam.JacobianFactor(keys[0], np.sqrt(w) * Id, np.sqrt(w) * t0, unit))
-    sol = gfg.optimize()
+    I = np.eye(d)
+    w = np.sqrt(1e6 * float(P.tau.max()))
+    sol = _solve_pairs(ki, kj, -st[:, None, None] * I, st[:, None, None] * I, b, keys[0], w, t0)
     t = np.array([sol.at(k) for k in keys])
     t += t0 - t[0]
     return R, t
+
+
+def _solve_pairs(ki, kj, Ai, Aj, b, k0, w0, x0) -> gtsam.VectorValues:
+    """Least squares ``sum_e ||Ai[e] x_ki[e] + Aj[e] x_kj[e] - b[e]||^2 + w0^2 ||x_k0 - x0||^2`` by
+    GTSAM (one JacobianFactor per pair, multifrontal Cholesky)."""
+    q = b.shape[1]
+    unit = gtsam.noiseModel.Unit.Create(q)
+    gfg = gtsam.GaussianFactorGraph()
+    add, factor = gfg.add, gtsam.JacobianFactor
+    for i, j, A, B, r in zip(ki, kj, Ai, Aj, b):
+        add(factor(i, A, j, B, r, unit))
+    add(factor(k0, w0 * np.eye(q), w0 * np.asarray(x0, float), unit))
+    return gfg.optimize()
 
 
 # ---------------------------------------------------------------------------------------------

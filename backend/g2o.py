@@ -18,14 +18,26 @@ an unknown tag, a short or unparsable line, a non-finite number, an edge to an u
 information matrix with a non-positive diagonal, a mix of 2D and 3D records — raises
 :class:`G2oError` naming the file and the line. Writing goes to a temporary file that is renamed over
 the target only when complete.
+
+Speed (``relnav optimize`` is timed against plain GTSAM, whose reader and writer are C++): a file in
+the plain layout (ASCII, no comments, one record per line, every line starting with its tag and a
+space) is parsed by numpy's C tokenizer (``np.loadtxt``, one call per record type, which also
+enforces the field count and parses the ids as integers); any other file, and any file that parser
+refuses, goes through the line-by-line reader, which names the offending line. The value checks are
+one vectorised pass shared by both. :func:`gtsam_graph` then lets ``gtsam.readG2o`` build the factor
+graph of a file read the fast way (the same numbers, since that file is inside the grammar both
+parsers agree on; the counts and the vertices are compared, and anything else falls back to
+building the factors here). Writing a graph whose edges are still those read from a file copies
+their lines verbatim (lossless, and no re-formatting); vertices are formatted in one ``%`` call.
 """
 
 from __future__ import annotations
 
 import math
+import operator
 import os
-import tempfile
 from dataclasses import dataclass, field
+from itertools import compress, repeat
 from pathlib import Path
 
 import gtsam
@@ -33,7 +45,7 @@ import numpy as np
 
 
 __all__ = ["G2oError", "G2oGraph", "read_g2o", "write_g2o", "to_gtsam", "from_gtsam_values",
-           "PERM_G2O_TO_GTSAM", "spanning_tree_guess"]
+           "PERM_G2O_TO_GTSAM", "spanning_tree_guess", "gtsam_graph", "g2o_text", "atomic_write_text"]
 
 #: Index permutation from g2o's 3D order [t, r] to GTSAM's [r, t]: ``I_gtsam = I_g2o[P][:, P]``.
 PERM_G2O_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])
@@ -48,7 +60,9 @@ class G2oGraph:
     """A pose graph as read from g2o. 3D poses are 4x4 matrices; 2D poses ``[x, y, theta]``.
 
     ``edges`` hold ``(i, j, measurement, information)`` with the information matrix in GTSAM's
-    tangent order (Pose3: ``[r, t]``; Pose2: ``[x, y, theta]``)."""
+    tangent order (Pose3: ``[r, t]``; Pose2: ``[x, y, theta]``). The measurement and information
+    arrays of a graph read from a file are read-only views of one array per kind (see
+    :meth:`edge_arrays`); replace an edge (or append one) rather than writing into its arrays."""
 
     dim: int = 3
     poses: dict[int, np.ndarray] = field(default_factory=dict)
@@ -58,9 +72,43 @@ class G2oGraph:
     indefinite: list[int] = field(default_factory=list)  # lines whose information is not PD
     guess_from_edges: bool = False  # the file had no vertices; poses were composed from edges
     edge_lines: list[int] = field(default_factory=list)  # file line of each edge (as read)
+    # What the reader knew about the edges (arrays, their text, the file): valid while ``edges``
+    # holds the very tuples it made (:meth:`edges_as_read`).
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def edges_as_read(self) -> bool:
+        """True while ``edges`` are exactly the tuples :func:`read_g2o` made (none added, removed
+        or replaced): the cached arrays, the file's edge lines and its GTSAM graph still apply."""
+        snap = self._cache.get("edges")
+        return snap is not None and len(snap) == len(self.edges) and all(map(operator.is_, snap, self.edges))
+
+    def edge_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(ij (m, 2) int64 vertex ids, measurements (m, 4, 4) or (m, 3), information (m, q, q))``
+        of ``edges``, without a Python loop when they are as read."""
+        if self.edges_as_read():
+            c = self._cache
+            return c["ij"], c["meas"], c["info"]
+        m = len(self.edges)
+        ij = np.array([(e[0], e[1]) for e in self.edges], dtype=np.int64).reshape(m, 2)
+        if self.dim == 3:
+            meas = np.array([e[2] for e in self.edges], dtype=float).reshape(m, 4, 4)
+            info = np.array([e[3] for e in self.edges], dtype=float).reshape(m, 6, 6)
+        else:
+            meas = np.array([e[2] for e in self.edges], dtype=float).reshape(m, 3)
+            info = np.array([e[3] for e in self.edges], dtype=float).reshape(m, 3, 3)
+        return ij, meas, info
+
+    def vertex_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(ids (n,) sorted, poses (n, 4, 4) or (n, 3))`` of ``poses``."""
+        ids = np.array(sorted(self.poses), dtype=np.int64)
+        shape = (4, 4) if self.dim == 3 else (3,)
+        P = np.array([self.poses[k] for k in ids.tolist()], dtype=float).reshape(len(ids), *shape)
+        return ids, P
 
 
-_N_FIELDS = {"VERTEX_SE3:QUAT": 9, "EDGE_SE3:QUAT": 31, "VERTEX_SE2": 5, "EDGE_SE2": 12, "FIX": 2}
+#: Record tag -> (number of ids, number of values).
+_LAYOUT = {"VERTEX_SE3:QUAT": (1, 7), "EDGE_SE3:QUAT": (2, 28), "VERTEX_SE2": (1, 3), "EDGE_SE2": (2, 9), "FIX": (1, 0)}
+_N_FIELDS = {t: 1 + a + b for t, (a, b) in _LAYOUT.items()}
 
 
 #: Largest coordinate (vertex or edge translation) accepted, in the file's length unit: beyond it
@@ -114,13 +162,73 @@ def read_g2o(path) -> G2oGraph:
     in ``indefinite``."""
     path = Path(path)
     try:
+        st = path.stat()
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise G2oError(f"{path}: cannot read: {e}") from None
-    g = G2oGraph(source=str(path))
     lines = text.splitlines()
-    rec: dict[str, tuple[list[int], list[list[str]]]] = {t: ([], []) for t in _N_FIELDS}
+    parsed = _parse_fast(text, lines)
+    if parsed is None:
+        parsed, fast = _parse_lines(path, lines), False
+    else:
+        fast = True
+    g = _graph_from_records(path, *parsed)
+    if fast:
+        g._cache["file"] = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    return g
+
+
+def _dtype(tag: str) -> np.dtype:
+    nid, nnum = _LAYOUT[tag]
+    fields = [("tag", "S1"), ("ids", np.int64, (nid,))]
+    if nnum:
+        fields.append(("nums", float, (nnum,)))
+    return np.dtype(fields)
+
+
+def _parse_fast(text: str, lines: list[str]):
+    """The records of a file in the plain layout (ASCII, no comments, every non-empty line a known
+    record starting with its tag and a space), parsed by numpy's C tokenizer; ``None`` for any
+    other file or any line it refuses (the line reader then names the problem)."""
+    if "#" in text or not text.isascii():
+        return None
+    has3, has2 = "_SE3:QUAT " in text, "_SE2 " in text
+    if has3 == has2:  # neither, or a mix (the line reader reports it)
+        return None
+    dim = 3 if has3 else 2
+    tags = ("VERTEX_SE3:QUAT", "EDGE_SE3:QUAT") if dim == 3 else ("VERTEX_SE2", "EDGE_SE2")
+    n = len(lines)
+    covered = lines.count("")
+    rec = {}
+    edge_text = []
+    for tag in (*tags, "FIX"):
+        nid, nnum = _LAYOUT[tag]
+        mask = np.fromiter(map(str.startswith, lines, repeat(tag + " ")), bool, n)
+        k = int(np.count_nonzero(mask))
+        covered += k
+        if k == 0:
+            rec[tag] = (np.zeros(0, np.int64), np.zeros((0, nid), np.int64), np.zeros((0, nnum)))
+            continue
+        sel = list(compress(lines, mask))
+        try:
+            a = np.loadtxt(sel, dtype=_dtype(tag), comments=None, ndmin=1)
+        except (ValueError, TypeError, OverflowError):
+            return None
+        nums = a["nums"] if nnum else np.zeros((k, 0))
+        rec[tag] = (np.flatnonzero(mask) + 1, np.ascontiguousarray(a["ids"]), np.ascontiguousarray(nums, dtype=float))
+        if tag == tags[1]:
+            edge_text = sel
+    if covered != n:
+        return None
+    return {dim: 0}, rec, edge_text
+
+
+def _parse_lines(path: Path, lines: list[str]):
+    """The line-by-line reader (any layout the format allows: comments, blank lines, tabs).
+    Raises :class:`G2oError` at the first line that is not a valid record."""
+    tok_by_tag: dict[str, tuple[list[int], list[list[str]]]] = {t: ([], []) for t in _N_FIELDS}
     dims: dict[int, int] = {}  # dimension -> first line
+    edge_text: dict[int, list[str]] = {3: [], 2: []}
     for lineno, raw in enumerate(lines, start=1):
         line = raw.split("#", 1)[0].strip() if "#" in raw else raw.strip()
         if not line:
@@ -139,27 +247,42 @@ def read_g2o(path) -> G2oGraph:
                 dims[dim] = lineno
                 if len(dims) > 1:
                     raise G2oError(f"{path}:{lineno}: file mixes 2D (SE2) and 3D (SE3) records")
-        rec[tag][0].append(lineno)
-        rec[tag][1].append(tok[1:])
-    errors: list[tuple[int, str]] = []  # (line, message): the first in the file is raised
-
-    def parse(tag):
-        linenos, toks = rec[tag]
-        nid = 2 if tag.startswith("EDGE") else 1
+            if tag.startswith("EDGE"):
+                edge_text[dim].append(line)
+        tok_by_tag[tag][0].append(lineno)
+        tok_by_tag[tag][1].append(tok[1:])
+    rec = {}
+    for tag, (linenos, toks) in tok_by_tag.items():
+        nid, nnum = _LAYOUT[tag]
         ln = np.array(linenos, dtype=np.int64)
         if not toks:
-            return ln, np.zeros((0, nid), np.int64), np.zeros((0, _N_FIELDS[tag] - 1 - nid))
+            rec[tag] = (ln, np.zeros((0, nid), np.int64), np.zeros((0, nnum)))
+            continue
         try:
             ids = np.array([t[:nid] for t in toks], dtype=np.int64)
-            nums = np.array([t[nid:] for t in toks], dtype=float)
+            nums = np.array([t[nid:] for t in toks], dtype=float).reshape(len(toks), nnum)
         except (ValueError, OverflowError):
             for lineno, t in zip(linenos, toks):  # find the line
                 try:
-                    [int(x) for x in t[:nid]]
+                    for x in t[:nid]:
+                        if not -2**63 <= int(x) < 2**63:
+                            raise ValueError(f"vertex id {x} is out of range")
                     [float(x) for x in t[nid:]]
                 except ValueError as e:
                     raise G2oError(f"{path}:{lineno}: {e}") from None
             raise
+        rec[tag] = (ln, ids, nums)
+    dim = next(iter(dims)) if dims else 3
+    return dims, rec, edge_text[dim]
+
+
+def _graph_from_records(path: Path, dims: dict, rec: dict, edge_text: list[str]) -> G2oGraph:
+    """The value checks (the first problem in file order is raised) and the graph."""
+    g = G2oGraph(source=str(path))
+    errors: list[tuple[int, str]] = []  # (line, message): the first in the file is raised
+
+    def checked(tag):
+        ln, ids, nums = rec[tag]
         bad = np.flatnonzero((ids < 0).any(axis=1))
         if len(bad):
             errors.append((int(ln[bad[0]]), "negative vertex id"))
@@ -168,13 +291,13 @@ def read_g2o(path) -> G2oGraph:
             errors.append((int(ln[bad[0]]), "non-finite number"))
         return ln, ids, nums
 
-    g.fixed = parse("FIX")[1][:, 0].tolist()
+    g.fixed = checked("FIX")[1][:, 0].tolist()
     if not dims:
         raise G2oError(f"{path}: no vertices or edges (empty or not a g2o file)")
     g.dim = next(iter(dims))
     vtag, etag = ("VERTEX_SE3:QUAT", "EDGE_SE3:QUAT") if g.dim == 3 else ("VERTEX_SE2", "EDGE_SE2")
-    vln, vid, vnum = parse(vtag)
-    eln, eid, enum = parse(etag)
+    vln, vid, vnum = checked(vtag)
+    eln, eid, enum = checked(etag)
     if errors:
         ln, msg = min(errors)
         raise G2oError(f"{path}:{ln}: {msg}")
@@ -199,6 +322,8 @@ def read_g2o(path) -> G2oGraph:
             errors.append((int(vln[bad[0]]), "zero quaternion"))
     # Edges.
     m = len(eln)
+    n = 6 if g.dim == 3 else 3
+    info = np.zeros((m, n, n))
     if m:
         big = np.flatnonzero(np.abs(enum[:, :ncoord]).max(axis=1) > MAX_COORDINATE)
         if len(big):
@@ -210,17 +335,10 @@ def read_g2o(path) -> G2oGraph:
             bad = np.flatnonzero(qn < 1e-12)
             if len(bad):
                 errors.append((int(eln[bad[0]]), "zero quaternion"))
-            n = 6
             up = enum[:, 7:]
         else:
-            n = 3
             up = enum[:, 3:]
-        iu = np.triu_indices(n)
-        info = np.zeros((m, n, n))
-        info[:, iu[0], iu[1]] = up
-        info[:, iu[1], iu[0]] = up
-        if g.dim == 3:
-            info = info[:, PERM_G2O_TO_GTSAM][:, :, PERM_G2O_TO_GTSAM]
+        info.reshape(m, n * n)[:, _info_slots(g.dim)] = up[:, _info_sources(g.dim)]
         bad = np.flatnonzero(~(np.diagonal(info, axis1=1, axis2=2) > 0).all(axis=1))
         if len(bad):
             errors.append((int(eln[bad[0]]), "information matrix has a non-positive diagonal entry"))
@@ -229,18 +347,24 @@ def read_g2o(path) -> G2oGraph:
                       else [("translation", slice(0, 2))])
             for name, sl in blocks:
                 B = info[:, sl, sl]
-                w = np.linalg.eigvalsh(B)
-                bad = np.flatnonzero(~(w[:, 0] > 1e-12 * w[:, -1]))
-                if len(bad):
-                    k = bad[0]
-                    errors.append((int(eln[k]), f"edge {eid[k, 0]}->{eid[k, 1]}: the {name} block of the "
-                                                f"information matrix is not positive definite (eigenvalues "
-                                                f"{np.array2string(w[k], precision=3)})"))
-            w = np.linalg.eigvalsh(info)
+                # Positive definite with w_min > 1e-12 w_max: certain for a diagonally dominant
+                # block (Gershgorin); the eigenvalues decide for the others.
+                maybe = np.flatnonzero(~_dominant(B, 1e-12))
+                if len(maybe):
+                    w = np.linalg.eigvalsh(B[maybe])
+                    bad = np.flatnonzero(~(w[:, 0] > 1e-12 * w[:, -1]))
+                    if len(bad):
+                        k = maybe[bad[0]]
+                        errors.append((int(eln[k]), f"edge {eid[k, 0]}->{eid[k, 1]}: the {name} block of the "
+                                                    f"information matrix is not positive definite (eigenvalues "
+                                                    f"{np.array2string(w[bad[0]], precision=3)})"))
             # Some public benchmarks (cubicle, rim) have full matrices that are indefinite while
             # their blocks are not; GTSAM reads them and uses its own Cholesky factor as the
             # square-root information. Keep them, and count them.
-            g.indefinite = [int(x) for x in eln[~(w[:, 0] > 0)]]
+            maybe = np.flatnonzero(~_dominant(info, 0.0))
+            if len(maybe):
+                w = np.linalg.eigvalsh(info[maybe])
+                g.indefinite = [int(x) for x in eln[maybe[~(w[:, 0] > 0)]]]
     if errors:
         ln, msg = min(errors)
         raise G2oError(f"{path}:{ln}: {msg}")
@@ -251,14 +375,21 @@ def read_g2o(path) -> G2oGraph:
         T[:, 3, 3] = 1.0
         g.poses = dict(zip(ids.tolist(), T))
         M = np.zeros((m, 4, 4))
-        M[:, :3, :3] = _quat_to_rot_batch(enum[:, 3:7]) if m else 0
+        if m:
+            M[:, :3, :3] = _quat_to_rot_batch(enum[:, 3:7])
         M[:, :3, 3] = enum[:, :3]
         M[:, 3, 3] = 1.0
     else:
         g.poses = dict(zip(ids.tolist(), vnum.copy()))
         M = enum[:, :3].copy()
-    g.edges = list(zip(eid[:, 0].tolist(), eid[:, 1].tolist(), M, info if m else []))
+    M.setflags(write=False)
+    info.setflags(write=False)
+    eid = np.ascontiguousarray(eid)
+    eid.setflags(write=False)
+    g.edges = list(zip(eid[:, 0].tolist(), eid[:, 1].tolist(), M, info))
     g.edge_lines = eln.tolist()
+    g._cache.update(edges=tuple(g.edges), ij=eid, meas=M, info=info, text=edge_text if len(edge_text) == m else None,
+                    fix=bool(g.fixed))
     if not g.edges:
         raise G2oError(f"{path}: no edges")
     if not g.poses:
@@ -276,6 +407,33 @@ def read_g2o(path) -> G2oGraph:
         ln, msg = min(errors)
         raise G2oError(f"{path}:{ln}: {msg}")
     return g
+
+
+
+def _info_slots(dim: int) -> np.ndarray:
+    """Flat indices into GTSAM's (q, q) information matrix of g2o's upper-triangle entries, each
+    twice (its place and the mirror): ``info.reshape(m, q*q)[:, slots] = upper[:, sources]``."""
+    q = 6 if dim == 3 else 3
+    perm = np.argsort(PERM_G2O_TO_GTSAM) if dim == 3 else np.arange(q)  # g2o index -> GTSAM index
+    r, c = np.triu_indices(q)
+    a, b = perm[r], perm[c]
+    return np.concatenate([a * q + b, b * q + a])
+
+
+def _info_sources(dim: int) -> np.ndarray:
+    q = 6 if dim == 3 else 3
+    k = np.arange(q * (q + 1) // 2)
+    return np.concatenate([k, k])
+
+
+def _dominant(B: np.ndarray, rtol: float) -> np.ndarray:
+    """Per matrix of the stack ``B`` (k, q, q): Gershgorin's bound proves the symmetric matrix
+    positive definite with ``lambda_min > rtol * lambda_max`` (every row's diagonal exceeds the
+    absolute sum of its other entries by more than ``rtol`` times the largest row sum)."""
+    d = np.diagonal(B, axis1=1, axis2=2)
+    off = np.abs(B).sum(axis=2) - np.abs(d)
+    upper = (np.abs(d) + off).max(axis=1)  # >= lambda_max
+    return (d - off).min(axis=1) > rtol * upper
 
 
 def _compose2(a, b) -> np.ndarray:
@@ -318,48 +476,69 @@ def spanning_tree_guess(dim: int, edges) -> dict[int, np.ndarray]:
     return poses
 
 
-def _fmt(x: float) -> str:
-    return repr(float(x))
+def _format(tag: str, ids: np.ndarray, nums: np.ndarray) -> list[str]:
+    """Record lines ``tag id... x...`` (ids as integers, numbers as ``repr``: exact round trip), in
+    one ``%`` call over the whole block."""
+    k = len(ids)
+    if k == 0:
+        return []
+    ids = np.asarray(ids, dtype=np.int64).reshape(k, -1)
+    nums = np.asarray(nums, dtype=float).reshape(k, -1)
+    if np.abs(ids).max() >= 2**53:  # not exact as floats: one line at a time
+        return [" ".join([tag, *map(str, i), *map(repr, x)]) for i, x in zip(ids.tolist(), nums.tolist())]
+    row = " ".join([tag] + ["%d"] * ids.shape[1] + ["%r"] * nums.shape[1])
+    return ["\n".join([row] * k) % tuple(np.hstack([ids.astype(float), nums]).ravel().tolist())]
 
 
-def _lines(tag: str, ids: np.ndarray, nums: np.ndarray) -> list[str]:
-    return [" ".join([tag, *map(str, i), *map(repr, x)]) for i, x in zip(ids.tolist(), nums.tolist())]
+def g2o_text(g: G2oGraph) -> str:
+    """``g`` in g2o: vertices by id, the edges (their lines as read when ``g.edges_as_read()``),
+    then the FIX records."""
+    out: list[str] = []
+    vid, P = g.vertex_arrays()
+    if g.dim == 3:
+        out += _format("VERTEX_SE3:QUAT", vid, np.hstack([P[:, :3, 3], _rot_to_quat_batch(P[:, :3, :3])]))
+    else:
+        out += _format("VERTEX_SE2", vid, P)
+    text = g._cache.get("text")
+    if text is not None and g.edges_as_read():
+        out += text
+    else:
+        ij, M, info = g.edge_arrays()
+        n = 6 if g.dim == 3 else 3
+        iu = np.triu_indices(n)
+        if g.dim == 3:
+            inv = np.argsort(PERM_G2O_TO_GTSAM)
+            info = info[:, inv][:, :, inv]
+            out += _format("EDGE_SE3:QUAT", ij, np.hstack([M[:, :3, 3], _rot_to_quat_batch(M[:, :3, :3]),
+                                                            info[:, iu[0], iu[1]]]))
+        else:
+            out += _format("EDGE_SE2", ij, np.hstack([M, info[:, iu[0], iu[1]]]))
+    out += [f"FIX {k}" for k in g.fixed]
+    return "\n".join(out) + "\n"
 
 
 def write_g2o(path, g: G2oGraph) -> None:
-    """Write ``g`` as g2o (temp file in the same directory, fsync, rename: never a half file)."""
-    path = Path(path)
-    out: list[str] = []
-    vid = np.array(sorted(g.poses), dtype=np.int64).reshape(-1, 1)
-    eid = np.array([(i, j) for i, j, _, _ in g.edges], dtype=np.int64).reshape(-1, 2)
-    n = 6 if g.dim == 3 else 3
-    iu = np.triu_indices(n)
-    if g.dim == 3:
-        T = np.array([g.poses[k] for k in vid[:, 0]]).reshape(-1, 4, 4)
-        out += _lines("VERTEX_SE3:QUAT", vid, np.hstack([T[:, :3, 3], _rot_to_quat_batch(T[:, :3, :3])]))
-        inv = np.argsort(PERM_G2O_TO_GTSAM)
-        M = np.array([e[2] for e in g.edges]).reshape(-1, 4, 4)
-        info = np.array([e[3] for e in g.edges]).reshape(-1, 6, 6)[:, inv][:, :, inv]
-        out += _lines("EDGE_SE3:QUAT", eid, np.hstack([M[:, :3, 3], _rot_to_quat_batch(M[:, :3, :3]),
-                                                         info[:, iu[0], iu[1]]]))
-    else:
-        P = np.array([g.poses[k] for k in vid[:, 0]]).reshape(-1, 3)
-        out += _lines("VERTEX_SE2", vid, P)
-        M = np.array([e[2] for e in g.edges]).reshape(-1, 3)
-        info = np.array([e[3] for e in g.edges]).reshape(-1, 3, 3)
-        out += _lines("EDGE_SE2", eid, np.hstack([M, info[:, iu[0], iu[1]]]))
-    for k in g.fixed:
-        out.append(f"FIX {k}")
-    atomic_write_text(path, "\n".join(out) + "\n")
+    """Write ``g`` as g2o (:func:`g2o_text`; temp file in the same directory, fsync, rename: never a
+    half file)."""
+    atomic_write_text(path, g2o_text(g))
 
 
 def atomic_write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same directory and a rename."""
+    """Write ``text`` to ``path`` via a temporary file in the same directory (created exclusively,
+    permissions as for any new file), fsync, and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    for _ in range(100):
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}.tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            break
+        except FileExistsError:
+            continue
+    else:
+        raise FileExistsError(f"{path}: no free temporary name")
     try:
-        with os.fdopen(fd, "w") as f:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
@@ -378,31 +557,88 @@ def to_gtsam(g: G2oGraph, noise_fn=None) -> tuple[gtsam.NonlinearFactorGraph, gt
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     if noise_fn is None:
-        def noise_fn(info):
-            return gtsam.noiseModel.Gaussian.Information(info)
+        noise_fn = gtsam.noiseModel.Gaussian.Information
+    ij, meas, info = g.edge_arrays()
+    add, insert = graph.add, values.insert
     if g.dim == 3:
+        pose, between = gtsam.Pose3, gtsam.BetweenFactorPose3
         for n, T in g.poses.items():
-            values.insert(n, gtsam.Pose3(T))
-        for i, j, meas, info in g.edges:
-            graph.add(gtsam.BetweenFactorPose3(i, j, gtsam.Pose3(meas), noise_fn(info)))
+            insert(n, pose(T))
+        for (i, j), M, I in zip(ij.tolist(), meas, info):
+            add(between(i, j, pose(M), noise_fn(I)))
     else:
+        pose, between = gtsam.Pose2, gtsam.BetweenFactorPose2
         for n, p in g.poses.items():
-            values.insert(n, gtsam.Pose2(*p))
-        for i, j, meas, info in g.edges:
-            graph.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(*meas), noise_fn(info)))
+            insert(n, pose(*p))
+        for (i, j), (x, y, th), I in zip(ij.tolist(), meas.tolist(), info):
+            add(between(i, j, pose(x, y, th), noise_fn(I)))
     return graph, values
+
+
+def gtsam_graph(g: G2oGraph) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """:func:`to_gtsam` with the default noise models, built by ``gtsam.readG2o`` (C++) when ``g``
+    is a file read by the fast parser, unchanged since (edges as read, file size and time), without
+    FIX records (``readG2o`` stops reading edges at one) and with vertices: then both parsers read
+    the same numbers. The factor and vertex counts and the vertices themselves are compared with
+    ``g``; on any difference the factors are built here instead."""
+    f = g._cache.get("file")
+    if f is not None and not g._cache.get("fix") and not g.guess_from_edges and g.edges_as_read():
+        path, mtime, size = f
+        try:
+            st = os.stat(path)
+            if (st.st_mtime_ns, st.st_size) == (mtime, size):
+                graph, values = gtsam.readG2o(path, g.dim == 3)
+                if graph.size() == len(g.edges) and values.size() == len(g.poses) and _same_vertices(g, values):
+                    return graph, values
+        except (OSError, RuntimeError, ValueError, IndexError):
+            pass
+    return to_gtsam(g)
+
+
+def _same_vertices(g: G2oGraph, values: gtsam.Values) -> bool:
+    ids, P = g.vertex_arrays()
+    if not np.array_equal(np.asarray(values.keys(), dtype=np.int64), ids):
+        return False
+    if g.dim == 3:
+        A = gtsam.utilities.extractPose3(values)
+        ours = np.hstack([P[:, :3, :3].reshape(-1, 9), P[:, :3, 3]])
+        scale = max(1.0, float(np.abs(ours).max(initial=0.0)))
+        return bool(np.abs(A - ours).max(initial=0.0) <= 1e-9 * scale)
+    A = gtsam.utilities.extractPose2(values)
+    scale = max(1.0, float(np.abs(P[:, :2]).max(initial=0.0)))
+    dth = np.angle(np.exp(1j * (A[:, 2] - P[:, 2])))
+    return bool(np.abs(A[:, :2] - P[:, :2]).max(initial=0.0) <= 1e-9 * scale and np.abs(dth).max(initial=0.0) <= 1e-9)
+
+
+def poses_from_values(dim: int, values: gtsam.Values, keys) -> dict[int, np.ndarray]:
+    """The poses ``keys`` of ``values`` (4x4 matrices in 3D, ``[x, y, theta]`` in 2D), extracted in
+    bulk. Raises ``KeyError`` for a key without a pose."""
+    keys = np.asarray(keys, dtype=np.int64)
+    vkeys = np.asarray(values.keys(), dtype=np.int64)
+    A = gtsam.utilities.extractPose3(values) if dim == 3 else gtsam.utilities.extractPose2(values)
+    if len(A) != len(vkeys):  # other value types mixed in: one at a time
+        if dim == 3:
+            return {int(k): values.atPose3(int(k)).matrix() for k in keys}
+        return {int(k): np.array([p.x(), p.y(), p.theta()]) for k in keys for p in [values.atPose2(int(k))]}
+    idx = np.searchsorted(vkeys, keys)
+    if len(keys) and (idx.max() >= len(vkeys) or not np.array_equal(vkeys[idx], keys)):
+        missing = keys[(idx >= len(vkeys)) | (vkeys[np.minimum(idx, len(vkeys) - 1)] != keys)][0]
+        raise KeyError(f"no pose for vertex {missing}")
+    A = A[idx]
+    if dim == 3:
+        T = np.zeros((len(keys), 4, 4))
+        T[:, :3, :3] = A[:, :9].reshape(-1, 3, 3)
+        T[:, :3, 3] = A[:, 9:]
+        T[:, 3, 3] = 1.0
+        return dict(zip(keys.tolist(), T))
+    return dict(zip(keys.tolist(), A.copy()))
 
 
 def from_gtsam_values(g: G2oGraph, values: gtsam.Values) -> G2oGraph:
     """A copy of ``g`` whose vertices are ``values`` (edges unchanged)."""
-    out = G2oGraph(dim=g.dim, edges=list(g.edges), fixed=list(g.fixed), source=g.source)
-    for n in g.poses:
-        if g.dim == 3:
-            out.poses[n] = values.atPose3(n).matrix()
-        else:
-            p = values.atPose2(n)
-            out.poses[n] = np.array([p.x(), p.y(), p.theta()])
+    out = G2oGraph(dim=g.dim, edges=list(g.edges), fixed=list(g.fixed), source=g.source, _cache=g._cache)
+    out.poses = poses_from_values(g.dim, values, list(g.poses))
     return out
 
 
-__all__.append("atomic_write_text")
+__all__.append("poses_from_values")

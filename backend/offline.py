@@ -9,13 +9,22 @@ Recipe (:func:`optimize_graph`):
 2. Gauge: a tight prior on the smallest vertex id at its pose in the file.
 3. Initialisation: SE-Sync's chordal relaxation (:func:`backend.certify.chordal_initialization`) on
    the isotropic weights of SE-Sync's model (``kappa``, ``tau``; positive for every graph the reader
-   accepts): rotations from one sparse linear solve in the connection Laplacian, projected to SO(d),
+   accepts): rotations from a sparse linear solve in the connection Laplacian, projected to SO(d),
    then the optimal translations from one solve in the translation Laplacian; 2D and 3D alike. It
    needs no vertices (files with only edges), and does not depend on how anisotropic the file's
    information is (cubicle's indefinite matrices, relnav's 1e-5 rad roll/pitch sigmas, on which
    GTSAM's own ``InitializePose3`` throws ``IndeterminantLinearSystem`` and ``lago.initialize``
-   ``map::at`` on ais2klinik). ``init="file"`` starts from the file's vertices instead.
-4. Levenberg-Marquardt on the real graph (optionally with a robust kernel, or GNC).
+   ``map::at`` on ais2klinik). One exception, in 2D: when every edge's information is diagonal and
+   the vertex ids form an odometry chain (an edge between every two consecutive ids), GTSAM's LAGO
+   (Carlone et al., ICRA 2014: orientations from the odometric spanning tree with the loops' 2 pi
+   regularised, then one linear solve for the poses; C++, on the very factor graph that is
+   optimised) is used: it starts LM closer to the optimum (city10000: 256.03 against 303.5 from the
+   chordal relaxation, one LM iteration fewer), and if it throws, the chordal relaxation runs.
+   ``init="file"`` starts from the file's vertices instead.
+4. Levenberg-Marquardt on the real graph (optionally with a robust kernel, or GNC), with GTSAM's
+   default parameters (relative and absolute decrease 1e-5, lambda 1e-5, multifrontal Cholesky,
+   COLAMD): the same optimiser as plain GTSAM's, so that their final errors differ only by where
+   each starts (by 1e-9 relative or less on the public benchmarks).
 5. Optionally (``certify=True``) the SE-Sync certificate (:mod:`backend.certify`): SE-Sync's
    objective is minimised from the result and its critical point checked for global optimality;
    if it is not certified, the escape (Shonan-averaged rotations) is tried, and when it finds a lower
@@ -39,7 +48,7 @@ import gtsam
 import numpy as np
 
 from backend import certify as C
-from backend.g2o import G2oError, G2oGraph, from_gtsam_values, read_g2o, to_gtsam
+from backend.g2o import G2oError, G2oGraph, gtsam_graph, poses_from_values, read_g2o, to_gtsam
 
 __all__ = [
     "OptimizeResult", "GraphError", "load_input", "anchor_key", "add_anchor", "isotropic_copy", "initialize",
@@ -95,10 +104,12 @@ def anchor_key(values: gtsam.Values) -> int:
     return int(min(values.keys()))
 
 
-def add_anchor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, dim: int) -> gtsam.NonlinearFactorGraph:
-    """A copy of ``graph`` with a tight prior on the smallest key at its value in ``values``."""
+def add_anchor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, dim: int,
+               key: int | None = None) -> gtsam.NonlinearFactorGraph:
+    """A copy of ``graph`` with a tight prior on ``key`` (default: the smallest key of ``values``)
+    at its value in ``values``."""
     g = gtsam.NonlinearFactorGraph(graph)
-    k = anchor_key(values)
+    k = anchor_key(values) if key is None else int(key)
     if dim == 3:
         g.add(gtsam.PriorFactorPose3(k, values.atPose3(k), gtsam.noiseModel.Isotropic.Sigma(6, SIGMA_ANCHOR)))
     else:
@@ -153,25 +164,67 @@ def _pose0(g: G2oGraph, k: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array([[c, -s], [s, c]]), np.asarray(p[:2], float)
 
 
-def initialize(g: G2oGraph, P: C.SESyncProblem | None = None) -> tuple[gtsam.Values, str]:
-    """SE-Sync's chordal initialisation of ``g`` (see the module docstring), with the smallest vertex
-    at its pose in the file. Returns ``(values, "chordal")``."""
-    P = C.problem_from_edges(g.dim, g.edges, sorted(g.poses)) if P is None else P
+def initialize(g: G2oGraph, P: C.SESyncProblem | None = None,
+               anchored: gtsam.NonlinearFactorGraph | None = None) -> tuple[gtsam.Values, str]:
+    """The starting point of LM (see the module docstring, step 3): ``(values, "lago")`` when
+    ``anchored`` (the factor graph to be optimised, with its anchor) is 2D with diagonal noise
+    models on an odometry chain and LAGO succeeds on it, else SE-Sync's chordal initialisation of
+    ``g`` with the smallest vertex at its pose in the file, ``(values, "chordal")``."""
+    if P is None:
+        ij, meas, info = g.edge_arrays()
+        P = C.problem_from_arrays(g.dim, ij, meas, info, _structure(g)[0])
+    if anchored is not None and g.dim == 2 and _lago_applies(g, P):
+        try:
+            return gtsam.lago.initialize(anchored), "lago"
+        except (RuntimeError, ValueError, IndexError):
+            pass
     R, t = C.chordal_initialization(P, *_pose0(g, int(P.ids[0])))
     return C.arrays_to_values(P, R, t), "chordal"
+
+
+def _lago_applies(g: G2oGraph, P: C.SESyncProblem) -> bool:
+    """LAGO's preconditions (GTSAM's lago.cpp): diagonal noise models (it reads the angle's sigma
+    from a ``noiseModel::Diagonal``) and, with its default odometric spanning tree, an edge between
+    every two consecutive vertex ids."""
+    ids = P.ids
+    if ids[-1] - ids[0] != len(ids) - 1:
+        return False
+    info = g.edge_arrays()[2]
+    if np.any(info * (1.0 - np.eye(3)) != 0.0):
+        return False
+    return _chain(P.n, np.stack([P.i, P.j], axis=1))
+
+
+def _chain(n: int, idx: np.ndarray) -> bool:
+    """True when the edges ``idx`` (index pairs) join every two consecutive indices of ``n``."""
+    a, b = idx[:, 0], idx[:, 1]
+    step = np.abs(a - b) == 1
+    link = np.zeros(max(n - 1, 0), dtype=bool)
+    link[np.minimum(a, b)[step]] = True
+    return bool(link.all())
 
 
 def check_structure(g: G2oGraph) -> list[int]:
     """The vertices without any edge (returned; they are left out of the optimisation). Raises
     :class:`GraphError` when the edges form more than one connected part."""
+    return _structure(g)[1]
+
+
+def _structure(g: G2oGraph) -> tuple[np.ndarray, list[int]]:
+    """``(ids of the vertices with edges (sorted), ids without)``; :class:`GraphError` when not
+    connected. An odometry chain through consecutive ids proves connectivity at once; otherwise a
+    vectorised union-find decides."""
     ids = np.array(sorted(g.poses), dtype=np.int64)
-    ij = np.array([(i, j) for i, j, _, _ in g.edges], dtype=np.int64).reshape(-1, 2)
-    used = np.isin(ids, ij)
+    ij = g.edge_arrays()[0]
+    used = np.zeros(len(ids), dtype=bool)
+    used[np.searchsorted(ids, ij.ravel())] = True
     isolated = ids[~used].tolist()
     used_ids = ids[used]
     idx = np.searchsorted(used_ids, ij)
+    if _chain(len(used_ids), idx):
+        return used_ids, isolated
     label = _components(len(used_ids), idx)
-    ncomp = len(np.unique(label))
+    ncomp = int(np.count_nonzero(label == np.arange(len(label))))
     if ncomp > 1:
         main = label[0]  # the part of the smallest vertex (the gauge)
         e = int(np.flatnonzero(label[idx[:, 0]] != main)[0])
@@ -180,7 +233,7 @@ def check_structure(g: G2oGraph) -> list[int]:
         raise GraphError(f"{g.source}: the graph is not connected ({ncomp} parts): edge {ij[e, 0]}->{ij[e, 1]}"
                          f"{line} belongs to a part of {len(part)} vertices ({_id_list(part)}) that no edge "
                          f"joins to vertex {used_ids[0]}; optimise the parts separately or add an edge between them")
-    return isolated
+    return used_ids, isolated
 
 
 def _components(n: int, ij: np.ndarray) -> np.ndarray:
@@ -204,11 +257,15 @@ def _id_list(ids, k: int = 5) -> str:
     return ", ".join(map(str, ids[:k])) + (f", ... {ids[-1]}" if len(ids) > k else "")
 
 
-def lm_params(max_iterations: int = 100, relative_tol: float = 1e-6, lambda_initial: float | None = None) -> gtsam.LevenbergMarquardtParams:
+def lm_params(max_iterations: int = 100, relative_tol: float | None = None,
+              lambda_initial: float | None = None) -> gtsam.LevenbergMarquardtParams:
+    """GTSAM's default Levenberg-Marquardt parameters (what plain GTSAM uses), with
+    ``max_iterations`` and optionally another relative decrease tolerance (then no absolute one)."""
     p = gtsam.LevenbergMarquardtParams()
     p.setMaxIterations(max_iterations)
-    p.setRelativeErrorTol(relative_tol)
-    p.setAbsoluteErrorTol(0.0)
+    if relative_tol is not None:
+        p.setRelativeErrorTol(relative_tol)
+        p.setAbsoluteErrorTol(0.0)
     if lambda_initial is not None:
         p.setlambdaInitial(lambda_initial)
     return p
@@ -237,33 +294,34 @@ def _robust_noise(kind: str):
 def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_iterations: int = 100,
                    init: str = "auto", gnc_probability: float = 0.99, certify: bool = False,
                    escape: bool = True) -> OptimizeResult:
-    """Optimise a g2o graph (see the module docstring). ``init``: ``"auto"`` (SE-Sync's chordal
-    initialisation) or ``"file"`` (start LM from the file's vertices). ``certify``: run the SE-Sync
-    certificate on the result (``escape``: try to escape when it is not certified)."""
+    """Optimise a g2o graph (see the module docstring). ``init``: ``"auto"`` (LAGO or SE-Sync's
+    chordal initialisation, step 3) or ``"file"`` (start LM from the file's vertices). ``certify``:
+    run the SE-Sync certificate on the result (``escape``: try to escape when it is not certified)."""
     notes = []
-    isolated = check_structure(g)
+    ids, isolated = _structure(g)
     if isolated:
         notes.append(f"{len(isolated)} vertices have no edge ({_id_list(isolated)}): left where the file puts "
                      "them, outside the optimisation")
-        g = G2oGraph(dim=g.dim, poses={k: v for k, v in g.poses.items() if k not in set(isolated)},
-                     edges=g.edges, fixed=g.fixed, source=g.source, indefinite=g.indefinite,
-                     guess_from_edges=g.guess_from_edges, edge_lines=g.edge_lines)
     if g.indefinite:
         notes.append(f"{len(g.indefinite)} edges have information matrices that are not positive definite "
                      f"(first at line {g.indefinite[0]}); GTSAM uses their Cholesky factor as given")
     if g.guess_from_edges:
         notes.append("the file has no vertices: the initial guess composes the edges along a spanning tree")
-    P = C.problem_from_edges(g.dim, g.edges, sorted(g.poses))
-    noise = None if robust in (None, "none") else _robust_noise(robust)
-    graph_plain, guess = to_gtsam(g)
-    graph, _ = to_gtsam(g, noise) if noise else (graph_plain, guess)
-    anchored = add_anchor(graph, guess, g.dim)
+    ij, meas, info = g.edge_arrays()
+    P = C.problem_from_arrays(g.dim, ij, meas, info, ids)
+    if robust in (None, "none"):
+        graph, guess = gtsam_graph(g)
+    else:
+        graph, guess = to_gtsam(g, _robust_noise(robust))
+    anchored = add_anchor(graph, guess, g.dim, key=int(ids[0]))
     err_file = float(anchored.error(guess))
     t0 = time.perf_counter()
     if init == "file":
-        start, method = guess, "file"
+        start, method = gtsam.Values(guess), "file"
+        for k in isolated:
+            start.erase(k)
     else:
-        start, method = initialize(g, P)
+        start, method = initialize(g, P, anchored if robust in (None, "none") else None)
     t1 = time.perf_counter()
     err_init = float(anchored.error(start))
 
@@ -363,13 +421,13 @@ def se_sync_twin(g: G2oGraph) -> G2oGraph:
 
 
 def optimized_g2o(g: G2oGraph, result: OptimizeResult) -> G2oGraph:
-    """``g`` with the optimised vertices (those without edges keep their pose from the file)."""
-    out = from_gtsam_values(G2oGraph(dim=g.dim, poses={k: v for k, v in g.poses.items() if k not in set(result.isolated)},
-                                     edges=g.edges, fixed=g.fixed, source=g.source), result.values)
-    for k in result.isolated:
-        out.poses[k] = g.poses[k]
-    out.poses = dict(sorted(out.poses.items()))
-    return out
+    """``g`` with the optimised vertices (those without edges keep their pose from the file); its
+    edges are ``g``'s own (written as the file had them)."""
+    poses = dict(g.poses)
+    iso = set(result.isolated)
+    poses.update(poses_from_values(g.dim, result.values, [k for k in poses if k not in iso]))
+    return G2oGraph(dim=g.dim, poses=dict(sorted(poses.items())), edges=g.edges, fixed=g.fixed,
+                    source=g.source, _cache=g._cache)
 
 
 def summary(result: OptimizeResult) -> dict:
