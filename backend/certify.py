@@ -352,59 +352,60 @@ def chordal_initialization(P: SESyncProblem, R0=None, t0=None) -> tuple[np.ndarr
     ``min sum tau ||t_j - t_i - R_i t~||^2`` with pose 0 at ``t0``. Both linear problems are solved by
     GTSAM (a Gaussian factor graph, one factor per edge, multifrontal elimination).
 
-    The rows of the unknown matrices do not interact (``R_j - R_i R~`` acts on each row alone), so
-    in 3D each pose has the 9 entries of ``vec(R_k)`` as one variable (9 x 9 blocks ``R~^T kron I``);
-    in 2D the second row of the solution is the first times ``[[0, 1], [-1, 0]]`` (2D rotations
-    commute, and pose 0's second row is its first times that matrix), so one 2-vector per pose
-    (the first row) is solved for: the 2D problem in half the unknowns, with the same solution."""
+    The rows of the unknown matrices do not interact (``R_j - R_i R~`` acts on each row alone): row
+    ``r`` of every ``R_k`` solves the same sparse system with d x d blocks (``R~^T`` and ``I``), whose
+    only right-hand side is pose 0's row ``r``. So in 3D one graph of 3 x 3 blocks is built and solved
+    three times, one anchor row at a time (a third of the cost of one solve with the 9 x 9 blocks of
+    ``vec(R_k)``, as measured on torus3D); in 2D the second row of the solution is the first times
+    ``[[0, 1], [-1, 0]]`` (2D rotations commute, and pose 0's second row is its first times that
+    matrix), so one solve gives both. The solution is the same as the joint solve's."""
     d, n, m = P.d, P.n, P.m
     R0 = np.eye(d) if R0 is None else np.asarray(R0, float)
     t0 = np.zeros(d) if t0 is None else np.asarray(t0, float)
     keys = P.ids.tolist()
     ki, kj = P.ids[P.i].tolist(), P.ids[P.j].tolist()
     sk = np.sqrt(P.kappa)
-    if d == 3:
-        # Unknown vec(R_k) (column-major, 9); residual sqrt(kappa) (vec R_j - (R~^T kron I) vec R_i).
-        q = 9
-        Ai = -sk[:, None, None] * np.einsum("eba,cd->eacbd", P.R, np.eye(3)).reshape(m, 9, 9)
-        Aj = sk[:, None, None] * np.eye(9)
-        anchor = R0.T.ravel()
-    else:
-        # Unknown: the first row r_k (as a column); residual sqrt(kappa) (r_j - R~^T r_i).
-        q = 2
-        Ai = -sk[:, None, None] * P.R.transpose(0, 2, 1)
-        Aj = sk[:, None, None] * np.eye(2)
-        anchor = R0[0].copy()
+    # Row r of every R_k (as a column y_k): residual sqrt(kappa) (y_j - R~^T y_i), y_0 = row r of R0.
+    Ai = -sk[:, None, None] * P.R.transpose(0, 2, 1)
+    Aj = sk[:, None, None] * np.eye(d)
     w = np.sqrt(1e6 * float(P.kappa.max()))
-    sol = _solve_pairs(ki, kj, Ai, Aj, np.zeros((m, q)), keys[0], w, anchor)
-    X = np.array([sol.at(k) for k in keys])
-    if d == 3:
-        R = project_to_SOd(X.reshape(n, 3, 3).transpose(0, 2, 1))
-    else:
-        R = project_to_SOd(np.stack([X, X[:, ::-1] * [-1.0, 1.0]], axis=1))
+    base, order = _pair_graph(ki, kj, Ai, Aj, np.zeros((m, d)))
+    rows = range(d) if d == 3 else range(1)
+    Y = np.stack([_solve_anchored(base, order, keys[0], w, R0[r]).reshape(n, d) for r in rows], axis=1)
+    if d == 2:
+        Y = np.concatenate([Y, (Y[:, 0, ::-1] * [-1.0, 1.0])[:, None, :]], axis=1)
+    R = project_to_SOd(Y)
     R[0] = R0
     # Translations: residual sqrt(tau) (t_j - t_i - R_i t~).
     st = np.sqrt(P.tau)
     b = st[:, None] * np.einsum("eab,eb->ea", R[P.i], P.t)
     I = np.eye(d)
     w = np.sqrt(1e6 * float(P.tau.max()))
-    sol = _solve_pairs(ki, kj, -st[:, None, None] * I, st[:, None, None] * I, b, keys[0], w, t0)
-    t = np.array([sol.at(k) for k in keys])
+    base, order = _pair_graph(ki, kj, -st[:, None, None] * I, st[:, None, None] * I, b)
+    t = _solve_anchored(base, order, keys[0], w, t0).reshape(n, d)
     t += t0 - t[0]
     return R, t
 
 
-def _solve_pairs(ki, kj, Ai, Aj, b, k0, w0, x0) -> gtsam.VectorValues:
-    """Least squares ``sum_e ||Ai[e] x_ki[e] + Aj[e] x_kj[e] - b[e]||^2 + w0^2 ||x_k0 - x0||^2`` by
-    GTSAM (one JacobianFactor per pair, multifrontal Cholesky)."""
-    q = b.shape[1]
-    unit = gtsam.noiseModel.Unit.Create(q)
+def _pair_graph(ki, kj, Ai, Aj, b) -> tuple[gtsam.GaussianFactorGraph, gtsam.Ordering]:
+    """The Gaussian factor graph ``sum_e ||Ai[e] x_ki[e] + Aj[e] x_kj[e] - b[e]||^2`` (one
+    JacobianFactor per pair) and its COLAMD ordering."""
+    unit = gtsam.noiseModel.Unit.Create(b.shape[1])
     gfg = gtsam.GaussianFactorGraph()
     add, factor = gfg.add, gtsam.JacobianFactor
     for i, j, A, B, r in zip(ki, kj, Ai, Aj, b):
         add(factor(i, A, j, B, r, unit))
-    add(factor(k0, w0 * np.eye(q), w0 * np.asarray(x0, float), unit))
-    return gfg.optimize()
+    return gfg, gtsam.Ordering.ColamdGaussianFactorGraph(gfg)
+
+
+def _solve_anchored(base, order, k0, w0, x0) -> np.ndarray:
+    """Least squares of ``base`` plus ``w0^2 ||x_k0 - x0||^2`` (multifrontal Cholesky in ``order``):
+    the solution stacked in key order."""
+    q = len(x0)
+    gfg = gtsam.GaussianFactorGraph()
+    gfg.push_back(base)
+    gfg.add(gtsam.JacobianFactor(k0, w0 * np.eye(q), w0 * np.asarray(x0, float), gtsam.noiseModel.Unit.Create(q)))
+    return gfg.optimize(order).vector()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -36,7 +36,6 @@ from __future__ import annotations
 import math
 import operator
 import os
-from dataclasses import dataclass, field
 from itertools import compress, repeat
 from pathlib import Path
 
@@ -55,37 +54,70 @@ class G2oError(ValueError):
     """A g2o file that cannot be read (the message names the file and line)."""
 
 
-@dataclass
 class G2oGraph:
     """A pose graph as read from g2o. 3D poses are 4x4 matrices; 2D poses ``[x, y, theta]``.
 
     ``edges`` hold ``(i, j, measurement, information)`` with the information matrix in GTSAM's
-    tangent order (Pose3: ``[r, t]``; Pose2: ``[x, y, theta]``). The measurement and information
-    arrays of a graph read from a file are read-only views of one array per kind (see
-    :meth:`edge_arrays`); replace an edge (or append one) rather than writing into its arrays."""
+    tangent order (Pose3: ``[r, t]``; Pose2: ``[x, y, theta]``). For a graph read from a file the
+    edges are kept as arrays (:meth:`edge_arrays`) and the list of tuples is made on first use of
+    ``edges``; their measurement and information arrays are read-only views of those arrays:
+    replace an edge (or append one) rather than writing into its arrays."""
 
-    dim: int = 3
-    poses: dict[int, np.ndarray] = field(default_factory=dict)
-    edges: list[tuple[int, int, np.ndarray, np.ndarray]] = field(default_factory=list)
-    fixed: list[int] = field(default_factory=list)
-    source: str = ""
-    indefinite: list[int] = field(default_factory=list)  # lines whose information is not PD
-    guess_from_edges: bool = False  # the file had no vertices; poses were composed from edges
-    edge_lines: list[int] = field(default_factory=list)  # file line of each edge (as read)
-    # What the reader knew about the edges (arrays, their text, the file): valid while ``edges``
-    # holds the very tuples it made (:meth:`edges_as_read`).
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+    def __init__(self, dim: int = 3, poses: dict | None = None, edges: list | None = None,
+                 fixed: list | None = None, source: str = "", indefinite: list | None = None,
+                 guess_from_edges: bool = False, edge_lines: list | None = None, _cache: dict | None = None):
+        self.dim = dim
+        self.poses: dict[int, np.ndarray] = {} if poses is None else poses
+        self.fixed: list[int] = [] if fixed is None else fixed
+        self.source = source
+        self.indefinite: list[int] = [] if indefinite is None else indefinite  # lines whose information is not PD
+        self.guess_from_edges = guess_from_edges  # the file had no vertices; poses were composed from edges
+        self.edge_lines: list[int] = [] if edge_lines is None else edge_lines  # file line of each edge (as read)
+        # What the reader knew about the edges (arrays, their text, the file); shared by the graphs
+        # made from this one, and valid for each while its edges are those tuples (edges_as_read).
+        self._cache: dict = {} if _cache is None else _cache
+        self._edges = edges if edges is not None or "ij" in self._cache else []
+
+    def __repr__(self) -> str:
+        return f"G2oGraph(dim={self.dim}, {len(self.poses)} poses, {self.edge_count} edges, source={self.source!r})"
+
+    @property
+    def edges(self) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+        if self._edges is None:
+            c = self._cache
+            if "tuples" not in c:
+                ij = c["ij"]
+                c["tuples"] = tuple(zip(ij[:, 0].tolist(), ij[:, 1].tolist(), c["meas"], c["info"]))
+            self._edges = list(c["tuples"])
+        return self._edges
+
+    @edges.setter
+    def edges(self, value) -> None:
+        self._edges = value
+
+    @property
+    def edge_count(self) -> int:
+        return len(self._cache["ij"]) if self._edges is None else len(self._edges)
 
     def edges_as_read(self) -> bool:
         """True while ``edges`` are exactly the tuples :func:`read_g2o` made (none added, removed
         or replaced): the cached arrays, the file's edge lines and its GTSAM graph still apply."""
-        snap = self._cache.get("edges")
-        return snap is not None and len(snap) == len(self.edges) and all(map(operator.is_, snap, self.edges))
+        if self._edges is None:
+            return True
+        snap = self._cache.get("tuples")
+        return snap is not None and len(snap) == len(self._edges) and all(map(operator.is_, snap, self._edges))
+
+    def with_poses(self, poses: dict) -> "G2oGraph":
+        """A graph with these vertices and this graph's edges (shared, not copied), FIX records and
+        source."""
+        lazy = self._edges is None
+        return G2oGraph(dim=self.dim, poses=poses, edges=None if lazy else list(self._edges), fixed=list(self.fixed),
+                        source=self.source, _cache=self._cache)
 
     def edge_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(ij (m, 2) int64 vertex ids, measurements (m, 4, 4) or (m, 3), information (m, q, q))``
         of ``edges``, without a Python loop when they are as read."""
-        if self.edges_as_read():
+        if self.edges_as_read() and "ij" in self._cache:
             c = self._cache
             return c["ij"], c["meas"], c["info"]
         m = len(self.edges)
@@ -386,11 +418,10 @@ def _graph_from_records(path: Path, dims: dict, rec: dict, edge_text: list[str])
     info.setflags(write=False)
     eid = np.ascontiguousarray(eid)
     eid.setflags(write=False)
-    g.edges = list(zip(eid[:, 0].tolist(), eid[:, 1].tolist(), M, info))
     g.edge_lines = eln.tolist()
-    g._cache.update(edges=tuple(g.edges), ij=eid, meas=M, info=info, text=edge_text if len(edge_text) == m else None,
-                    fix=bool(g.fixed))
-    if not g.edges:
+    g._cache.update(ij=eid, meas=M, info=info, text=edge_text if len(edge_text) == m else None, fix=bool(g.fixed))
+    g.edges = None  # made from the arrays when first asked for
+    if not m:
         raise G2oError(f"{path}: no edges")
     if not g.poses:
         # Some files (manhattan) give only edges: start from the composition along a spanning tree.
@@ -430,10 +461,11 @@ def _dominant(B: np.ndarray, rtol: float) -> np.ndarray:
     """Per matrix of the stack ``B`` (k, q, q): Gershgorin's bound proves the symmetric matrix
     positive definite with ``lambda_min > rtol * lambda_max`` (every row's diagonal exceeds the
     absolute sum of its other entries by more than ``rtol`` times the largest row sum)."""
-    d = np.diagonal(B, axis1=1, axis2=2)
-    off = np.abs(B).sum(axis=2) - np.abs(d)
-    upper = (np.abs(d) + off).max(axis=1)  # >= lambda_max
-    return (d - off).min(axis=1) > rtol * upper
+    k, q, _ = B.shape
+    rows = np.abs(B).reshape(k, q * q) @ np.repeat(np.eye(q), q, axis=0)  # absolute row sums
+    d = B.reshape(k, q * q)[:, :: q + 1]
+    margin = 2.0 * d - rows  # diagonal minus the other entries' absolute sum
+    return margin.min(axis=1) > rtol * rows.max(axis=1)
 
 
 def _compose2(a, b) -> np.ndarray:
@@ -517,15 +549,19 @@ def g2o_text(g: G2oGraph) -> str:
     return "\n".join(out) + "\n"
 
 
-def write_g2o(path, g: G2oGraph) -> None:
-    """Write ``g`` as g2o (:func:`g2o_text`; temp file in the same directory, fsync, rename: never a
-    half file)."""
-    atomic_write_text(path, g2o_text(g))
+def write_g2o(path, g: G2oGraph, fsync: bool = True) -> None:
+    """Write ``g`` as g2o (:func:`g2o_text`; temp file in the same directory, rename: never a half
+    file; ``fsync``: on disk before the rename, see :func:`atomic_write_text`)."""
+    atomic_write_text(path, g2o_text(g), fsync=fsync)
 
 
-def atomic_write_text(path, text: str) -> None:
+def atomic_write_text(path, text: str, fsync: bool = True) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same directory (created exclusively,
-    permissions as for any new file), fsync, and a rename."""
+    permissions as for any new file) and a rename: a reader (or a crash of this process) sees the
+    old file or the complete new one, never a part. ``fsync``: flush the data to the disk before the
+    rename, so that the new file also survives a power failure (a few milliseconds to tens of them;
+    for outputs that can be made again from their input, ``fsync=False`` leaves it to the file
+    system, as GTSAM's own writer does)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     for _ in range(100):
@@ -540,8 +576,9 @@ def atomic_write_text(path, text: str) -> None:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -588,7 +625,7 @@ def gtsam_graph(g: G2oGraph) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
             st = os.stat(path)
             if (st.st_mtime_ns, st.st_size) == (mtime, size):
                 graph, values = gtsam.readG2o(path, g.dim == 3)
-                if graph.size() == len(g.edges) and values.size() == len(g.poses) and _same_vertices(g, values):
+                if graph.size() == g.edge_count and values.size() == len(g.poses) and _same_vertices(g, values):
                     return graph, values
         except (OSError, RuntimeError, ValueError, IndexError):
             pass
@@ -636,9 +673,7 @@ def poses_from_values(dim: int, values: gtsam.Values, keys) -> dict[int, np.ndar
 
 def from_gtsam_values(g: G2oGraph, values: gtsam.Values) -> G2oGraph:
     """A copy of ``g`` whose vertices are ``values`` (edges unchanged)."""
-    out = G2oGraph(dim=g.dim, edges=list(g.edges), fixed=list(g.fixed), source=g.source, _cache=g._cache)
-    out.poses = poses_from_values(g.dim, values, list(g.poses))
-    return out
+    return g.with_poses(poses_from_values(g.dim, values, list(g.poses)))
 
 
 __all__.append("poses_from_values")

@@ -323,11 +323,15 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
     else:
         start, method = initialize(g, P, anchored if robust in (None, "none") else None)
     t1 = time.perf_counter()
-    err_init = float(anchored.error(start))
 
     def solve(start):
+        """LM (or GNC) from ``start``: ``(values, iterations, note, error at start, error at the end)``;
+        LM's own errors (it evaluates both anyway)."""
         if not gnc:
-            return (*run_lm(anchored, start, lm_params(max_iterations)), None)
+            opt = gtsam.LevenbergMarquardtOptimizer(anchored, start, lm_params(max_iterations))
+            e0 = float(opt.error())
+            out = opt.optimize()
+            return out, int(opt.iterations()), None, e0, float(opt.error())
         params = gtsam.GncLMParams(lm_params(max_iterations))
         # The anchor prior (last factor) is a known inlier.
         params.setKnownInliers([anchored.size() - 1])
@@ -337,13 +341,13 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
         opt.setInlierCostThresholdsAtProbability(gnc_probability)
         out = opt.optimize()
         weights = np.asarray(opt.getWeights())
-        return out, -1, f"GNC: {int(np.sum(weights < 0.5))} of {len(weights) - 1} edges rejected as outliers"
+        note = f"GNC: {int(np.sum(weights < 0.5))} of {len(weights) - 1} edges rejected as outliers"
+        return out, -1, note, float(anchored.error(start)), float(anchored.error(out))
 
-    out, iters, gnc_note = solve(start)
+    out, iters, gnc_note, err_init, err = solve(start)
     if gnc_note:
         notes.append(gnc_note)
     t2 = time.perf_counter()
-    err = float(anchored.error(out))
     cert, t_cert = None, 0.0
     if certify:
         cert, out, err, extra = _certify(P, anchored, out, err, solve, escape)
@@ -366,8 +370,7 @@ def _certify(P, anchored, out, err, solve, escape):
              "sesync_iterations": res.iterations}
     if res.escaped:
         # The escape found a lower SE-Sync optimum, certified or not: LM on the real graph from it.
-        out2, _, _ = solve(res.values)
-        err2 = float(anchored.error(out2))
+        out2, _, _, _, err2 = solve(res.values)
         notes.append(f"certificate: the first SE-Sync optimum ({res.attempts[0].objective:.10g}) was not certified; "
                      f"the escape found {cert.objective:.10g}; LM from there: GTSAM error {err2:.10g} "
                      f"(was {err:.10g})")
@@ -397,8 +400,8 @@ def se_sync_objective(g: G2oGraph, values: gtsam.Values) -> float:
     isotropic weights from each edge's information blocks: ``tau = d / tr(inv(I_tt))`` and, in 3D,
     ``kappa = 3 / (2 tr(inv(I_RR)))``; in 2D ``kappa = I_thth`` (as SE-Sync's g2o reader does).
     (:func:`backend.certify.objective` on :func:`backend.certify.problem_from_edges`.)"""
-    ids = sorted({e[0] for e in g.edges} | {e[1] for e in g.edges})
-    P = C.problem_from_edges(g.dim, g.edges, ids)
+    ij, meas, info = g.edge_arrays()
+    P = C.problem_from_arrays(g.dim, ij, meas, info, np.array(sorted(set(ij.ravel().tolist())), dtype=np.int64))
     return C.objective(P, *C.poses_to_arrays(P, values))
 
 
@@ -426,8 +429,7 @@ def optimized_g2o(g: G2oGraph, result: OptimizeResult) -> G2oGraph:
     poses = dict(g.poses)
     iso = set(result.isolated)
     poses.update(poses_from_values(g.dim, result.values, [k for k in poses if k not in iso]))
-    return G2oGraph(dim=g.dim, poses=dict(sorted(poses.items())), edges=g.edges, fixed=g.fixed,
-                    source=g.source, _cache=g._cache)
+    return g.with_poses(dict(sorted(poses.items())))
 
 
 def summary(result: OptimizeResult) -> dict:

@@ -38,7 +38,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser()
     if argv and argv[0] in {c for c, _, _ in COMMANDS}:
         name = argv[0]
         module_name = next(m for c, m, _ in COMMANDS if c == name)
@@ -52,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
+    parser = build_parser()  # only for the top level (--help, no or unknown command)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

@@ -6,7 +6,8 @@ check of global optimality (see ``backend/certify.py``: what is certified is the
 isotropic objective). Bad input (unreadable file, disconnected graph, information that is not
 positive definite, absurd coordinates) is one line on stderr and exit code 2.
 
-Only numpy, scipy and gtsam are imported (``python -X importtime -m tools.cli optimize ...``)."""
+Only numpy and gtsam are imported, and scipy with ``--certify`` (``python -X importtime -m tools.cli optimize
+...``)."""
 
 from __future__ import annotations
 
@@ -57,7 +58,7 @@ def main(args) -> int:
     src = Path(g.source).resolve()
     if out.resolve() == src or out.with_suffix(".json").resolve() == src:
         return _error(f"refusing to overwrite the input {src}")
-    print(f"{g.source}: {'3D' if g.dim == 3 else '2D'}, {len(g.poses)} poses, {len(g.edges)} edges")
+    print(f"{g.source}: {'3D' if g.dim == 3 else '2D'}, {len(g.poses)} poses, {g.edge_count} edges")
     kw = dict(robust=args.robust, gnc=args.gnc, max_iterations=args.max_iterations, init=args.init,
               certify=args.certify, escape=not args.no_escape)
     try:
@@ -91,8 +92,9 @@ def main(args) -> int:
         print(f"  the result is within {c['max_rotation_deviation_deg']:.3g} deg / {c['max_translation_deviation']:.3g} "
               "of that SE-Sync optimum (GTSAM's objective is its anisotropic re-weighting)")
     try:
-        write_g2o(out, optimized_g2o(g, r))
-        atomic_write_text(out.with_suffix(".json"), summary_json(r) + "\n")
+        # Never a half file (temp file + rename); no fsync: the outputs are made again from the input.
+        write_g2o(out, optimized_g2o(g, r), fsync=False)
+        atomic_write_text(out.with_suffix(".json"), summary_json(r) + "\n", fsync=False)
     except OSError as e:
         return _error(f"cannot write {out}: {e}")
     print(f"wrote {out} and {out.with_suffix('.json').name}")

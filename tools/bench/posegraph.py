@@ -4,21 +4,28 @@ same run, same graphs, plus the SE-Sync certificate.
     python -m tools.bench.posegraph [--data DIR] [--sets a,b,...] [--repeats N] [--no-certify]
 
 For every ``*.g2o`` in ``--data`` (default ``../shared/benchmarks/posegraph``, relative to the current
-directory): wall-clock time of the whole process ``python -m tools.cli optimize SET.g2o --out ...``
-(imports, parsing, initialisation, LM, writing the graph and its JSON) and of the whole process
-``python -m tools.bench.gtsam_baseline SET.g2o ...`` (plain GTSAM: readG2o, InitializePose3 / LAGO,
-LM with GTSAM's defaults, writeG2o; see that module), run alternately ``--repeats`` times; medians and
-their ratio. Then once ``relnav optimize --certify``: SE-Sync's optimum and whether it is certified,
-the certificate's own time (from the JSON summary). f* is SE-Sync's published optimum (README of the
-data directory). gtsam.readG2o stops at the first FIX line (ais2klinik has one): the baseline reads a
-copy without FIX lines, made before timing.
+directory): the time of the whole process ``python -m tools.cli optimize SET.g2o --out ...``
+(interpreter start, imports, parsing, initialisation, LM, writing the graph and its JSON) and of the
+whole process ``python -m tools.bench.gtsam_baseline SET.g2o ...`` (plain GTSAM: readG2o,
+InitializePose3 / LAGO, LM with GTSAM's defaults, writeG2o; see that module), run alternately
+``--repeats`` times (relnav first in odd rounds, plain GTSAM first in even ones); medians of the wall
+clock and of the CPU time (user + system, from ``wait4``: what the process itself used, the better
+measure on a loaded machine), and their ratios. Then once ``relnav optimize --certify``: SE-Sync's
+optimum and whether it is certified, the certificate's own time (from the JSON summary). f* is
+SE-Sync's published optimum (README of the data directory). ``gtsam.readG2o`` stops reading edges at
+the first FIX line (ais2klinik has one): the baseline reads a copy without FIX lines, made before
+timing. Each process runs once untimed first (bytecode caches, file cache); the children run with
+bytecode caching on (``PYTHONDONTWRITEBYTECODE`` removed from their environment). The load average
+before and after is printed with the table.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -31,10 +38,20 @@ F_STAR = {"sphere2500": 1.687e3, "torus3D": 2.423e4, "parking-garage": 1.263, "c
           "manhattan": 6.432e3, "city10000": 6.386e2, "intel": 5.235e1}
 
 
-def _run(cmd) -> tuple[float, subprocess.CompletedProcess]:
+#: The children's environment: bytecode caching on (``PYTHONDONTWRITEBYTECODE`` unset), as for any
+#: installed Python program; otherwise every relnav process would compile its modules from source.
+_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
+def _timed(cmd) -> tuple[float, float, subprocess.CompletedProcess]:
+    """``(wall s, CPU s (user + system) of the child, completed process)``; the CPU time is the
+    growth of this process's RUSAGE_CHILDREN over the run (children run one at a time)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    return time.perf_counter() - t0, p
+    p = subprocess.run(cmd, capture_output=True, text=True, env=_ENV)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), p
 
 
 def main(argv=None) -> int:
@@ -46,10 +63,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     names = args.sets.split(",") if args.sets else sorted(p.stem for p in args.data.glob("*.g2o"))
     py = sys.executable
-    rows = []
-    print(f"{'set':15s} {'dim':>3s} {'poses':>6s} | {'GTSAM err':>12s} {'(plain)':>12s} {'SE-Sync':>10s} "
-          f"{'f* cert.':>10s} {'f* publ.':>8s} {'cert':>4s} {'relnav s':>8s} {'GTSAM s':>8s} {'ratio':>5s} "
-          f"{'cert. s':>7s}")
+    load0 = os.getloadavg()
+    print(f"load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} ({os.cpu_count()} CPUs)")
+    print(f"{'set':15s} {'dim':>3s} {'poses':>6s} | {'GTSAM err':>14s} {'plain GTSAM':>14s} {'rel.diff':>9s} | "
+          f"{'SE-Sync':>10s} {'f* cert.':>10s} {'f* publ.':>8s} {'cert':>4s} | {'relnav s':>8s} {'GTSAM s':>8s} "
+          f"{'ratio':>5s} | {'CPU s':>6s} {'GTSAM':>6s} {'ratio':>5s} | {'cert. s':>7s}")
+    worst = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name in names:
@@ -65,13 +84,18 @@ def main(argv=None) -> int:
                 base_in.write_text("".join(x for x in text.splitlines(True) if not x.startswith("FIX")))
             relnav = [py, "-m", "tools.cli", "optimize", str(path), "--out", str(tmp / f"{name}_relnav.g2o")]
             base = [py, "-m", "tools.bench.gtsam_baseline", str(base_in), str(tmp / f"{name}_gtsam.g2o"), dim]
-            t_r, t_b = [], []
+            t_r, t_b, c_r, c_b = [], [], [], []
             p_r = p_b = None
-            for _ in range(args.repeats):
-                dt, p_r = _run(relnav)
-                t_r.append(dt)
-                dt, p_b = _run(base)
-                t_b.append(dt)
+            _timed(relnav), _timed(base)  # warm-up (bytecode, file cache), not timed
+            for k in range(args.repeats):
+                for which in ((relnav, base) if k % 2 == 0 else (base, relnav)):
+                    wall, cpu, p = _timed(which)
+                    if which is relnav:
+                        t_r.append(wall), c_r.append(cpu)
+                        p_r = p
+                    else:
+                        t_b.append(wall), c_b.append(cpu)
+                        p_b = p
             if p_r.returncode != 0:
                 print(f"{name:15s} relnav failed: {p_r.stderr.strip().splitlines()[-1]}")
                 continue
@@ -81,7 +105,7 @@ def main(argv=None) -> int:
             base_init = m.group(1) if m else "failed"
             cert, t_cert, fcert = "-", float("nan"), float("nan")
             if not args.no_certify:
-                _, p_c = _run(relnav + ["--certify"])
+                _, _, p_c = _timed(relnav + ["--certify"])
                 if p_c.returncode == 0:
                     c = json.loads((tmp / f"{name}_relnav.json").read_text())
                     cert = "yes" if c["certified"] else "no"
@@ -91,14 +115,20 @@ def main(argv=None) -> int:
                     cert = "err"
             fstar = f"{F_STAR[name]:.4g}" if name in F_STAR else "-"
             tr, tb = float(np.median(t_r)), float(np.median(t_b))
+            cr, cb = float(np.median(c_r)), float(np.median(c_b))
+            worst = max(worst, tr / tb)
             g = re.search(r"(\d+) poses", p_r.stdout)
-            print(f"{name:15s} {dim:>3s} {g.group(1) if g else '?':>6s} | {s['gtsam_error']:12.7g} {base_err:12.7g} "
-                  f"{s['sesync_objective']:10.6g} {fcert:10.6g} {fstar:>8s} {cert:>4s} {tr:8.2f} {tb:8.2f} "
-                  f"{tr / tb:5.2f} {t_cert:7.2f}   (GTSAM init: {base_init})", flush=True)
-            rows.append((name, tr, tb))
-    print(f"Times: medians of {args.repeats} whole processes each, run alternately. 'GTSAM err (plain)': the "
-          "baseline's final error; 'SE-Sync': SE-Sync's objective at relnav's result; 'f* cert.': the SE-Sync "
-          "optimum that --certify reaches from it and checks; 'cert. s': the certificate's own time.")
+            rel = (s["gtsam_error"] - base_err) / base_err
+            print(f"{name:15s} {dim:>3s} {g.group(1) if g else '?':>6s} | {s['gtsam_error']:14.10g} {base_err:14.10g} "
+                  f"{rel:9.1e} | {s['sesync_objective']:10.6g} {fcert:10.6g} {fstar:>8s} {cert:>4s} | {tr:8.2f} {tb:8.2f} "
+                  f"{tr / tb:5.2f} | {cr:6.2f} {cb:6.2f} {cr / cb:5.2f} | {t_cert:7.2f}   (relnav init: {s['init_method']}, "
+                  f"GTSAM init: {base_init})", flush=True)
+    load1 = os.getloadavg()
+    print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}; largest wall ratio {worst:.2f}")
+    print(f"Times: medians of {args.repeats} whole processes each, run alternately. 'GTSAM err': relnav's final "
+          "GTSAM error, 'plain GTSAM' the baseline's, 'rel.diff' (relnav - plain) / plain; 'SE-Sync': SE-Sync's "
+          "objective at relnav's result; 'f* cert.': the SE-Sync optimum that --certify reaches from it and checks; "
+          "'CPU s': user + system time of the process; 'cert. s': the certificate's own time.")
     return 0
 
 
