@@ -272,14 +272,24 @@ def _rot_mask(d: int) -> np.ndarray:
 def sesync_graph(P: SESyncProblem) -> gtsam.NonlinearFactorGraph:
     """SE-Sync's objective as GTSAM factors on the keys ``P.ids``: ``FrobeniusBetweenFactorPose{2,3}``,
     error ``vec(T_j - T_i T~)``, precision ``2 kappa`` on its rotation entries and ``2 tau`` on its
-    translation entries, so that ``graph.error(values) = f`` (GTSAM's error is ``0.5 sum p r^2``)."""
+    translation entries, so that ``graph.error(values) = f`` (GTSAM's error is ``0.5 sum p r^2``).
+    Edges with the same weights share one noise model."""
     mask = _rot_mask(P.d)
     factor = gtsam.FrobeniusBetweenFactorPose3 if P.d == 3 else gtsam.FrobeniusBetweenFactorPose2
     graph = gtsam.NonlinearFactorGraph()
-    for e in range(P.m):
-        prec = np.where(mask == 1, 2.0 * P.kappa[e], np.where(mask == 2, 2.0 * P.tau[e], 1.0))
-        T = _pose(P.d, P.R[e], P.t[e])
-        graph.add(factor(int(P.ids[P.i[e]]), int(P.ids[P.j[e]]), T, gtsam.noiseModel.Diagonal.Precisions(prec)))
+    models: dict[tuple[float, float], object] = {}
+    add = graph.add
+    ki, kj = P.ids[P.i].tolist(), P.ids[P.j].tolist()
+    if P.d == 3:
+        poses = [gtsam.Pose3(gtsam.Rot3(R), t) for R, t in zip(P.R, P.t)]
+    else:
+        poses = [gtsam.Pose2(x, y, th) for (x, y), th in zip(P.t.tolist(), np.arctan2(P.R[:, 1, 0], P.R[:, 0, 0]).tolist())]
+    for i, j, T, kappa, tau in zip(ki, kj, poses, P.kappa.tolist(), P.tau.tolist()):
+        model = models.get((kappa, tau))
+        if model is None:
+            prec = np.where(mask == 1, 2.0 * kappa, np.where(mask == 2, 2.0 * tau, 1.0))
+            model = models[(kappa, tau)] = gtsam.noiseModel.Diagonal.Precisions(prec)
+        add(factor(i, j, T, model))
     return graph
 
 
@@ -412,11 +422,13 @@ def _solve_anchored(base, order, k0, w0, x0) -> np.ndarray:
 # Local optimisation of f with GTSAM
 # ---------------------------------------------------------------------------------------------
 def anchored_sesync_graph(P: SESyncProblem, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
-    """:func:`sesync_graph` plus a tight prior on pose 0 at its value in ``values`` (the gauge; its
-    residual is zero at every optimum, so it does not change f*)."""
+    """:func:`sesync_graph` plus a prior on pose 0 at its value in ``values`` (the gauge; its residual
+    is zero at every optimum, so it does not change f*). Its precision is ``P.scale()``, the largest
+    per-pose weight of the problem: enough to fix the gauge, and no more (a prior 1e6 times stiffer
+    made the Newton systems of long chains, ais2klinik, too ill-conditioned for Cholesky)."""
     g = sesync_graph(P)
     k0 = int(P.ids[0])
-    w = 1e6 * P.scale()
+    w = P.scale()
     if P.d == 3:
         g.add(gtsam.PriorFactorPose3(k0, values.atPose3(k0), gtsam.noiseModel.Isotropic.Precision(6, w)))
     else:
@@ -432,27 +444,38 @@ def riemannian_gradient(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> tuple
 
 
 def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
-           graph: gtsam.NonlinearFactorGraph | None = None, gtol: float = 1e-7,
+           graph: gtsam.NonlinearFactorGraph | None = None, gtol: float = 1e-7, ftol: float = 1e-7,
            verbose: bool = False) -> tuple[gtsam.Values, int]:
-    """Minimise SE-Sync's objective from ``values`` to a precise first-order critical point (the
-    certificate needs one): damped Riemannian Newton with GTSAM's linear algebra. Each step solves
-    GTSAM's Gauss-Newton system of :func:`anchored_sesync_graph` plus, per pose, the curvature of the
-    rotation retraction that Gauss-Newton leaves out (f is quadratic in the matrix entries; along
-    ``R Exp(w)`` its second-order term is ``0.5 <df/dR, R [w]^2>``, i.e. the Hessian block
-    ``A - tr(A) I`` with ``A = Sym(R^T df/dR)`` in 3D, ``-tr(A)`` in 2D), plus ``mu I`` (Levenberg).
-    Pure Newton converges quadratically (3-4 steps on the benchmarks) where GTSAM's Gauss-Newton on
-    these factors converges only linearly. Stops when ``||grad f|| <= gtol * scale``, or when a step
-    no longer lowers f by more than 1e-13 of it (rounding)."""
+    """Minimise SE-Sync's objective from ``values`` towards a first-order critical point (the
+    certificate is valid at any point, and tight at a critical one): damped Riemannian Newton with
+    GTSAM's linear algebra. Each step solves GTSAM's Gauss-Newton system of
+    :func:`anchored_sesync_graph` plus, per pose, the curvature of the rotation retraction that
+    Gauss-Newton leaves out (f is quadratic in the matrix entries; along ``R Exp(w)`` its second-order
+    term is ``0.5 <df/dR, R [w]^2>``, i.e. the Hessian block ``A - tr(A) I`` with
+    ``A = Sym(R^T df/dR)`` in 3D, ``-tr(A)`` in 2D), plus ``mu I`` (Levenberg) when the Newton system is
+    not positive definite or its step does not lower f. Pure Newton converges quadratically (2-4 steps
+    on most benchmarks) where GTSAM's Gauss-Newton on these factors converges only linearly.
+
+    Damping: none while pure Newton works; else from ``1e-16 * scale``, eight times more per failed
+    attempt, a quarter on success (not back to none: the next pure attempt would fail again, one
+    solve wasted per iteration). Stops when ``||grad f|| <= gtol * scale``; when f has converged to
+    rounding (a step lowering it by less than 1e-13 of it, or none changing it by more); when a step
+    that was hardly damped (``mu <= 1e-10 scale``) lowered f by less than ``ftol`` of it (Newton's
+    progress has become linear: ais2klinik's nearly flat directions, where each further digit of f
+    costs several solves); or after ``max_iterations``. The elimination ordering (COLAMD) is computed
+    once."""
     g = anchored_sesync_graph(P, values) if graph is None else graph
     d = P.d
     q = 6 if d == 3 else 3
     scale = P.scale()
+    floor = 1e-16 * scale
     f = g.error(values)
     mu = 0.0
     it = 0
     eye = np.eye(q)
-    keys = [int(k) for k in P.ids]
+    keys = P.ids.tolist()
     zero = np.zeros(q)
+    order = None
     for it in range(1, max_iterations + 1):
         R, t = poses_to_arrays(P, values)
         rg, gt = riemannian_gradient(P, R, t)
@@ -465,29 +488,35 @@ def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
         A = 0.5 * (A + A.transpose(0, 2, 1))
         tr = np.trace(A, axis1=1, axis2=2)
         lin = g.linearize(values)
+        if order is None:
+            order = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
         H = np.zeros((P.n, q, q))
         if d == 3:
             H[:, :3, :3] = A - tr[:, None, None] * np.eye(3)
         else:
             H[:, 2, 2] = -tr
+        rounding = 1e-13 * abs(f)
         while True:
             gfg = lin.clone()
-            Hmu = H + mu * eye
-            for k in range(P.n):
-                gfg.add(gtsam.HessianFactor(keys[k], Hmu[k], zero, 0.0))
+            add, hessian = gfg.add, gtsam.HessianFactor
+            for k, Hk in zip(keys, H + mu * eye):
+                add(hessian(k, Hk, zero, 0.0))
             try:
-                new = values.retract(gfg.optimize())
+                new = values.retract(gfg.optimize(order))
                 f_new = g.error(new)
             except RuntimeError:  # indefinite Newton system: damp more
                 f_new = np.inf
             if f_new <= f:
-                done = f - f_new <= 1e-13 * f
+                decrease = f - f_new
                 values, f = new, f_new
-                mu = 0.0 if mu <= 1e-12 * scale else mu / 4.0
-                if done:
+                if decrease <= rounding or (decrease <= ftol * abs(f) and mu <= 1e-10 * scale):
                     return values, it
+                if mu > 4.0 * floor:
+                    mu /= 4.0
                 break
-            mu = max(8.0 * mu, 1e-12 * scale)
+            if f_new <= f + rounding:  # f at its minimum to rounding
+                return values, it
+            mu = max(8.0 * mu, floor)
             if mu > 1e-2 * scale:  # no step lowers f: at a critical point up to rounding
                 return values, it
     return values, it
@@ -679,15 +708,24 @@ class CertifyResult:
     time_s: float
 
 
-def certify(P: SESyncProblem, values: gtsam.Values, escape: bool = True, eta: float = ETA) -> CertifyResult:
+def certify(P: SESyncProblem, values: gtsam.Values, escape: bool = True, eta: float = ETA,
+            starts=()) -> CertifyResult:
     """Minimise SE-Sync's objective from ``values`` (:func:`refine`) and check the critical point
     (:func:`certificate`); when it is not certified and ``escape``, restart from Shonan-averaged
     rotations (:func:`shonan_rotations`) with their optimal translations, pose 0 where it was, and
-    check again. The lower of the two is returned."""
+    check again. The lower of the two is returned. ``starts``: other candidate poses (e.g. the
+    chordal initialisation, which is SE-Sync's own); the refinement starts from the candidate with
+    the lowest SE-Sync objective (cubicle: the chordal initialisation, 835 against 2568 at the
+    result of LM on the file's anisotropic weights, f* = 717: 4 Newton steps instead of 11)."""
     t0 = time.perf_counter()
     R0, tr0 = poses_to_arrays(P, values)
     f0 = objective(P, R0, tr0)
-    vals, iters = refine(P, values)
+    start, f_start = values, f0
+    for v in starts:
+        fv = objective(P, *poses_to_arrays(P, v))
+        if fv < f_start:
+            start, f_start = v, fv
+    vals, iters = refine(P, start)
     R, _ = poses_to_arrays(P, vals)
     cert = certificate(P, R, eta)
     attempts = [cert]

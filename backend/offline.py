@@ -350,7 +350,8 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
     t2 = time.perf_counter()
     cert, t_cert = None, 0.0
     if certify:
-        cert, out, err, extra = _certify(P, anchored, out, err, solve, escape)
+        cert, out, err, extra = _certify(P, anchored, out, err, solve, escape,
+                                         starts=[start] if method == "chordal" else [])
         notes += extra
         t_cert = time.perf_counter() - t2
     R, t = C.poses_to_arrays(P, out)
@@ -360,11 +361,11 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
     return result
 
 
-def _certify(P, anchored, out, err, solve, escape):
+def _certify(P, anchored, out, err, solve, escape, starts=()):
     """The certificate of an LM result ``out`` (GTSAM error ``err``); on a successful escape, LM again
     from the certified SE-Sync optimum. Returns ``(certificate dict, values, error, notes)``."""
     notes = []
-    res = C.certify(P, out, escape=escape)
+    res = C.certify(P, out, escape=escape, starts=starts)
     cert = res.certificate
     story = {"escaped": res.escaped, "attempts": [a.summary() for a in res.attempts],
              "sesync_iterations": res.iterations}
