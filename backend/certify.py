@@ -372,6 +372,8 @@ def chordal_initialization(P: SESyncProblem, R0=None, t0=None) -> tuple[np.ndarr
     d, n, m = P.d, P.n, P.m
     R0 = np.eye(d) if R0 is None else np.asarray(R0, float)
     t0 = np.zeros(d) if t0 is None else np.asarray(t0, float)
+    if n <= DENSE_CHORDAL_MAX_POSES:
+        return _chordal_dense(P, R0, t0)
     keys = P.ids.tolist()
     ki, kj = P.ids[P.i].tolist(), P.ids[P.j].tolist()
     sk = np.sqrt(P.kappa)
@@ -393,6 +395,53 @@ def chordal_initialization(P: SESyncProblem, R0=None, t0=None) -> tuple[np.ndarr
     w = np.sqrt(1e6 * float(P.tau.max()))
     base, order = _pair_graph(ki, kj, -st[:, None, None] * I, st[:, None, None] * I, b)
     t = _solve_anchored(base, order, keys[0], w, t0).reshape(n, d)
+    t += t0 - t[0]
+    return R, t
+
+
+#: Up to this many poses :func:`chordal_initialization` solves its normal equations densely with
+#: numpy (3n x 3n at most: a millisecond) instead of building GTSAM factor graphs (relnav's maps and
+#: smallGrid3D are this small; the GTSAM set-up costs more than the solve there).
+DENSE_CHORDAL_MAX_POSES = 200
+
+
+def _chordal_dense(P: SESyncProblem, R0: np.ndarray, t0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`chordal_initialization` by dense normal equations (same least-squares problems).
+
+    Rotations: with ``B = R~^T``, edge ``e`` adds ``kappa I`` to blocks (i, i) and (j, j), ``-kappa R~``
+    to (i, j) and ``-kappa R~^T`` to (j, i) (the Hessian of ``kappa ||y_j - B y_i||^2`` over the
+    stacked rows ``y``); the anchor adds ``w I`` at (0, 0) with right-hand side ``w R0^T``, whose
+    column r is pose 0's row r: one solve gives every row, ``R_k = Y_k^T``. Translations: the
+    weighted Laplacian ``sum tau`` with right-hand side ``+tau R_i t~`` at j and ``-tau R_i t~`` at i."""
+    d, n = P.d, P.n
+    k = P.kappa[:, None, None]
+    Hb = np.zeros((n, n, d, d))
+    I = np.eye(d)
+    np.add.at(Hb, (P.i, P.i), k * I)
+    np.add.at(Hb, (P.j, P.j), k * I)
+    np.add.at(Hb, (P.i, P.j), -k * P.R)
+    np.add.at(Hb, (P.j, P.i), -k * P.R.transpose(0, 2, 1))
+    w = 1e6 * float(P.kappa.max())
+    Hb[0, 0] += w * I
+    H = Hb.transpose(0, 2, 1, 3).reshape(n * d, n * d)
+    rhs = np.zeros((n * d, d))
+    rhs[:d] = w * R0.T
+    Y = np.linalg.solve(H, rhs).reshape(n, d, d)
+    R = project_to_SOd(Y.transpose(0, 2, 1))
+    R[0] = R0
+    L = np.zeros((n, n))
+    np.add.at(L, (P.i, P.i), P.tau)
+    np.add.at(L, (P.j, P.j), P.tau)
+    np.add.at(L, (P.i, P.j), -P.tau)
+    np.add.at(L, (P.j, P.i), -P.tau)
+    b = P.tau[:, None] * np.einsum("eab,eb->ea", R[P.i], P.t)
+    rhs = np.zeros((n, d))
+    np.add.at(rhs, P.j, b)
+    np.add.at(rhs, P.i, -b)
+    wt = 1e6 * float(P.tau.max())
+    L[0, 0] += wt
+    rhs[0] += wt * t0
+    t = np.linalg.solve(L, rhs)
     t += t0 - t[0]
     return R, t
 

@@ -462,7 +462,7 @@ def _dominant(B: np.ndarray, rtol: float) -> np.ndarray:
     positive definite with ``lambda_min > rtol * lambda_max`` (every row's diagonal exceeds the
     absolute sum of its other entries by more than ``rtol`` times the largest row sum)."""
     k, q, _ = B.shape
-    rows = np.abs(B).reshape(k, q * q) @ np.repeat(np.eye(q), q, axis=0)  # absolute row sums
+    rows = np.abs(B).sum(axis=2)  # absolute row sums (no matrix product: BLAS threads cost more here)
     d = B.reshape(k, q * q)[:, :: q + 1]
     margin = 2.0 * d - rows  # diagonal minus the other entries' absolute sum
     return margin.min(axis=1) > rtol * rows.max(axis=1)

@@ -11,8 +11,15 @@ Only numpy and gtsam are imported, and scipy with ``--certify`` (``python -X imp
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
+
+# One BLAS thread (unless the environment says otherwise), set before numpy loads: GTSAM is
+# single-threaded, numpy's work here is small, and OpenBLAS's thread pool only costs (on a loaded
+# 2-core machine a 375 x 375 solve took 150 ms of CPU with two threads, 4 ms with one).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 
 def add_arguments(parser) -> None:
