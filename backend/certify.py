@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import importlib
 import time
-from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -95,20 +94,18 @@ class ProblemError(ValueError):
     """A graph that has no SE-Sync problem (non-positive weights); the message names the edge."""
 
 
-@dataclass
 class SESyncProblem:
     """SE-Sync's data for a pose graph: ``n`` poses (index ``k`` is vertex ``ids[k]``) and ``m`` edges
-    ``i[e] -> j[e]`` with measurements ``R[e]`` (d x d), ``t[e]`` (d) and weights ``kappa[e]``, ``tau[e]``."""
+    ``i[e] -> j[e]`` with measurements ``R[e]`` (d x d), ``t[e]`` (d) and weights ``kappa[e]``, ``tau[e]``.
+    (A plain class, like the others here: ``dataclasses`` costs every ``relnav optimize`` start.)"""
 
-    d: int
-    ids: np.ndarray
-    i: np.ndarray
-    j: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    kappa: np.ndarray
-    tau: np.ndarray
-    _cache: dict = field(default_factory=dict, repr=False)
+    def __init__(self, d: int, ids: np.ndarray, i: np.ndarray, j: np.ndarray, R: np.ndarray, t: np.ndarray,
+                 kappa: np.ndarray, tau: np.ndarray):
+        self.d, self.ids, self.i, self.j, self.R, self.t, self.kappa, self.tau = d, ids, i, j, R, t, kappa, tau
+        self._cache: dict = {}
+
+    def __repr__(self) -> str:
+        return f"SESyncProblem(d={self.d}, n={self.n}, m={self.m})"
 
     @property
     def n(self) -> int:
@@ -574,7 +571,6 @@ def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
 # ---------------------------------------------------------------------------------------------
 # The certificate
 # ---------------------------------------------------------------------------------------------
-@dataclass
 class Certificate:
     """Result of the optimality check at rotations ``R`` (translations eliminated).
 
@@ -583,18 +579,21 @@ class Certificate:
     ``duality_gap`` = objective - tr(Lambda) (SE-Sync's; zero up to rounding since tr(Lambda) = F(R));
     ``gradient_norm`` = ||grad F(R)||_F = ||2 R S||_F (zero at a critical point)."""
 
-    certified: bool
-    objective: float
-    lambda_min: float
-    tolerance: float
-    scale: float
-    trace_lambda: float
-    lower_bound: float
-    suboptimality_bound: float
-    duality_gap: float
-    gradient_norm: float
-    eigenvector: np.ndarray | None
-    time_s: float
+    def __init__(self, certified: bool, objective: float, lambda_min: float, tolerance: float, scale: float,
+                 trace_lambda: float, lower_bound: float, suboptimality_bound: float, duality_gap: float,
+                 gradient_norm: float, eigenvector: np.ndarray | None, time_s: float):
+        self.certified = certified
+        self.objective = objective
+        self.lambda_min = lambda_min
+        self.tolerance = tolerance
+        self.scale = scale
+        self.trace_lambda = trace_lambda
+        self.lower_bound = lower_bound
+        self.suboptimality_bound = suboptimality_bound
+        self.duality_gap = duality_gap
+        self.gradient_norm = gradient_norm
+        self.eigenvector = eigenvector
+        self.time_s = time_s
 
     @property
     def relative_suboptimality(self) -> float:
@@ -742,19 +741,20 @@ def shonan_rotations(P: SESyncProblem, p_max: int = 10) -> np.ndarray:
     return R[0].T[None] @ R
 
 
-@dataclass
 class CertifyResult:
     """``values``: the SE-Sync critical point that was checked (poses ``P.ids``); ``certificate``: its
     check; ``start_objective``: f at the given poses; ``escaped``: whether the Shonan escape was needed
     and gave the certified point; ``attempts``: every check made, in order."""
 
-    values: gtsam.Values
-    certificate: Certificate
-    start_objective: float
-    iterations: int
-    escaped: bool
-    attempts: list[Certificate]
-    time_s: float
+    def __init__(self, values: gtsam.Values, certificate: Certificate, start_objective: float, iterations: int,
+                 escaped: bool, attempts: list[Certificate], time_s: float):
+        self.values = values
+        self.certificate = certificate
+        self.start_objective = start_objective
+        self.iterations = iterations
+        self.escaped = escaped
+        self.attempts = attempts
+        self.time_s = time_s
 
 
 def certify(P: SESyncProblem, values: gtsam.Values, escape: bool = True, eta: float = ETA,

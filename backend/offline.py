@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import gtsam
@@ -62,21 +61,29 @@ class GraphError(G2oError):
 SIGMA_ANCHOR = 1e-6
 
 
-@dataclass
 class OptimizeResult:
-    values: gtsam.Values
-    error_file_guess: float
-    error_initialized: float
-    error_final: float
-    iterations: int
-    time_init_s: float
-    time_lm_s: float
-    init_method: str
-    notes: list[str] = field(default_factory=list)
-    sesync_objective: float = float("nan")
-    certificate: dict | None = None  # see backend.certify.Certificate.summary, plus the escape's story
-    time_certificate_s: float = 0.0
-    isolated: list[int] = field(default_factory=list)
+    """What :func:`optimize_graph` found: the optimised ``values``, GTSAM's error at the file's guess,
+    after the initialisation and at the end, LM's iterations (-1 for GNC), the times, the
+    initialisation used, notes, SE-Sync's objective at the result, and with ``certify`` the
+    certificate (:meth:`backend.certify.Certificate.summary` plus the escape's story) and its time."""
+
+    def __init__(self, values: gtsam.Values, error_file_guess: float, error_initialized: float,
+                 error_final: float, iterations: int, time_init_s: float, time_lm_s: float, init_method: str,
+                 notes: list[str] | None = None, sesync_objective: float = float("nan"),
+                 certificate: dict | None = None, time_certificate_s: float = 0.0, isolated: list[int] | None = None):
+        self.values = values
+        self.error_file_guess = error_file_guess
+        self.error_initialized = error_initialized
+        self.error_final = error_final
+        self.iterations = iterations
+        self.time_init_s = time_init_s
+        self.time_lm_s = time_lm_s
+        self.init_method = init_method
+        self.notes = [] if notes is None else notes
+        self.sesync_objective = sesync_objective
+        self.certificate = certificate
+        self.time_certificate_s = time_certificate_s
+        self.isolated = [] if isolated is None else isolated
 
     @property
     def certified(self) -> bool | None:
