@@ -82,7 +82,7 @@ def main(args) -> int:
         print(f"note: {n}")
     print(f"initial error (file's guess)  {r.error_file_guess:.10g}")
     print(f"after {r.init_method:<19s}   {r.error_initialized:.10g}   ({r.time_init_s:.3f} s)")
-    its = "GNC" if r.iterations < 0 else f"{r.iterations} iterations"
+    its = "GNC" if r.iterations < 0 else f"{r.iterations} {r.optimizer} iterations"
     print(f"final error                   {r.error_final:.10g}   ({its}, {r.time_lm_s:.3f} s)")
     print(f"SE-Sync objective             {r.sesync_objective:.10g}")
     print(f"total time                    {r.time_s:.3f} s")
