@@ -235,8 +235,12 @@ def _parse_fast(text: str, lines: list[str]):
     edge_text = []
     for tag in (*tags, "FIX"):
         nid, nnum = _LAYOUT[tag]
-        mask = np.fromiter(map(str.startswith, lines, repeat(tag + " ")), bool, n)
-        k = int(np.count_nonzero(mask))
+        if tag == "FIX" and "FIX" not in text:
+            mask = None
+            k = 0
+        else:
+            mask = np.fromiter(map(str.startswith, lines, repeat(tag + " ")), bool, n)
+            k = int(np.count_nonzero(mask))
         covered += k
         if k == 0:
             rec[tag] = (np.zeros(0, np.int64), np.zeros((0, nid), np.int64), np.zeros((0, nnum)))
@@ -462,7 +466,10 @@ def _dominant(B: np.ndarray, rtol: float) -> np.ndarray:
     positive definite with ``lambda_min > rtol * lambda_max`` (every row's diagonal exceeds the
     absolute sum of its other entries by more than ``rtol`` times the largest row sum)."""
     k, q, _ = B.shape
-    rows = np.abs(B).sum(axis=2)  # absolute row sums (no matrix product: BLAS threads cost more here)
+    A = np.abs(B)
+    rows = A[:, :, 0].copy()  # absolute row sums, column by column (faster than a reduction over 3 or 6)
+    for c in range(1, q):
+        rows += A[:, :, c]
     d = B.reshape(k, q * q)[:, :: q + 1]
     margin = 2.0 * d - rows  # diagonal minus the other entries' absolute sum
     return margin.min(axis=1) > rtol * rows.max(axis=1)
