@@ -174,3 +174,175 @@ def test_cli_on_a_saved_map_directory(tmp_path):
     ref = pg.optimize()
     assert O.add_anchor(graph, values, 3).error(values) == pytest.approx(pg.graph.error(ref), rel=1e-3)
     assert (d / "graph.g2o").exists()  # the map itself is untouched
+
+
+# --------------------------------------------------------------------------------------------
+# The fast reader, GTSAM's C++ reader as factor builder, verbatim writing, the optimiser choices
+# --------------------------------------------------------------------------------------------
+def _same_graph(a, b, line_shift=0):
+    assert a.dim == b.dim and sorted(a.poses) == sorted(b.poses)
+    for k in a.poses:
+        assert np.array_equal(a.poses[k], b.poses[k])
+    ia, ma, Ia = a.edge_arrays()
+    ib, mb, Ib = b.edge_arrays()
+    assert np.array_equal(ia, ib) and np.array_equal(ma, mb) and np.array_equal(Ia, Ib)
+    assert a.fixed == b.fixed
+    assert [x + line_shift for x in a.edge_lines] == b.edge_lines
+    assert [x + line_shift for x in a.indefinite] == b.indefinite
+
+
+@pytest.mark.parametrize("name", ["smallGrid3D", "intel"])
+def test_fast_reader_agrees_with_the_line_reader(tmp_path, name):
+    """The numpy-tokenised reader (plain layout) and the line-by-line reader (taken for a file with a
+    comment and tabs) give the same graph, number for number."""
+    fast = read_g2o(DATA / f"{name}.g2o")
+    assert "file" in fast._cache  # the fast path was taken
+    L = (DATA / f"{name}.g2o").read_text().splitlines()
+    f = tmp_path / f"{name}_commented.g2o"
+    f.write_text("# a comment\n" + "\n".join(x.replace(" ", "\t", 1) + "  # trailing" for x in L) + "\n")
+    slow = read_g2o(f)
+    assert "file" not in slow._cache
+    _same_graph(fast, slow, line_shift=1)
+
+
+def test_strict_where_the_two_parsers_differ(tmp_path):
+    """An id written as a float is an error naming its line in both readers; a number only Python
+    reads (``1_0``) sends the file to the line reader, and then its factors are built by relnav,
+    not by gtsam.readG2o (which would read it differently)."""
+    L = _good_3d()
+    nv = sum(x.startswith("VERTEX") for x in L)
+    tok = L[nv].split()
+    tok[1] = tok[1] + ".0"
+    f = tmp_path / "float_id.g2o"
+    f.write_text("\n".join(L[:nv] + [" ".join(tok)] + L[nv + 1:]) + "\n")
+    with pytest.raises(G2oError, match=rf":{nv + 1}: invalid literal for int"):
+        read_g2o(f)
+    tok = L[nv].split()
+    tok[3] = "1_0"  # x of the measurement: Python's float() says 10.0
+    f = tmp_path / "underscore.g2o"
+    f.write_text("\n".join(L[:nv] + [" ".join(tok)] + L[nv + 1:]) + "\n")
+    g = read_g2o(f)
+    assert "file" not in g._cache and g.edge_arrays()[1][0, 0, 3] == 10.0
+    from backend.g2o import gtsam_graph
+
+    graph, values = gtsam_graph(g)
+    ref_graph, ref_values = to_gtsam(g)
+    assert graph.error(values) == pytest.approx(ref_graph.error(ref_values), rel=1e-14)
+
+
+def test_gtsam_reader_builds_the_same_factors_and_falls_back(tmp_path):
+    from backend.g2o import gtsam_graph
+
+    f = tmp_path / "grid.g2o"
+    f.write_text((DATA / "smallGrid3D.g2o").read_text().replace("\n", "\r\n"))  # CRLF: still the fast path
+    g = read_g2o(f)
+    assert "file" in g._cache
+    ref = to_gtsam(g)
+    graph, values = gtsam_graph(g)
+    assert graph.error(values) == pytest.approx(ref[0].error(ref[1]), rel=1e-12)
+    # The file changed on disk since it was read: relnav's own factors (of what was read).
+    f.write_text(f.read_text().replace("EDGE_SE3:QUAT 0 1 ", "EDGE_SE3:QUAT 0 1 5"))
+    graph, values = gtsam_graph(g)
+    assert graph.error(values) == pytest.approx(ref[0].error(ref[1]), rel=1e-14)
+    # An edge added in memory: counted in, whatever the file says.
+    g2 = read_g2o(DATA / "smallGrid3D.g2o")
+    e = g2.edges[0]
+    g2.edges.append((e[0], e[1], e[2], e[3]))
+    graph, values = gtsam_graph(g2)
+    assert graph.size() == len(g2.edges)
+    assert graph.error(values) == pytest.approx(to_gtsam(g2)[0].error(values), rel=1e-14)
+
+
+def test_write_copies_edge_lines_as_read_and_formats_changed_ones(tmp_path):
+    src = DATA / "intel.g2o"
+    g = read_g2o(src)
+    out = tmp_path / "w.g2o"
+    write_g2o(out, g)
+    edges_in = [x for x in src.read_text().splitlines() if x.startswith("EDGE")]
+    assert [x for x in out.read_text().splitlines() if x.startswith("EDGE")] == edges_in
+    with pytest.raises(ValueError):
+        g.edges[0][3][0, 0] = 1.0  # read-only: the lines copied above could not go stale
+    i, j, meas, info = g.edges[5]
+    g.edges[5] = (i, j, meas + np.array([0.5, 0.0, 0.0]), info)
+    write_g2o(out, g)
+    lines = [x for x in out.read_text().splitlines() if x.startswith("EDGE")]
+    assert lines[5] != edges_in[5] and lines[:5] == edges_in[:5] == [x.strip() for x in lines[:5]]
+    h = read_g2o(out)
+    ih, mh, Ih = h.edge_arrays()
+    ig, mg, Ig = g.edge_arrays()
+    assert np.array_equal(ih, ig) and np.array_equal(mh, mg) and np.array_equal(Ih, Ig)  # repr: exact round trip
+
+
+def _random_2d(seed: int, n: int = 40, loops: int = 12, info=(50.0, 50.0, 800.0)):
+    """A 2D chain with loop closures, diagonal information, the truth perturbed as the file's guess."""
+    rng = np.random.default_rng(seed)
+    from backend.g2o import G2oGraph
+
+    truth = [np.array([*rng.normal(scale=3.0, size=2), rng.uniform(-np.pi, np.pi)]) for _ in range(n)]
+    pairs = [(k, k + 1) for k in range(n - 1)] + [tuple(int(x) for x in rng.choice(n, 2, replace=False)) for _ in range(loops)]
+    g = G2oGraph(dim=2, source="random")
+    for i, j in pairs:
+        m = gtsam.Pose2(*truth[i]).between(gtsam.Pose2(*truth[j])).compose(gtsam.Pose2.Expmap(rng.normal(scale=0.05, size=3)))
+        g.edges.append((i, j, np.array([m.x(), m.y(), m.theta()]), np.diag(info)))
+    for k in range(n):
+        g.poses[k] = truth[k] + (rng.normal(scale=0.2, size=3) if k else 0)
+    return g
+
+
+def test_lago_on_a_diagonal_chain_reaches_the_chordal_optimum(monkeypatch):
+    """2D, diagonal information, an odometry chain: LAGO starts LM; it reaches the optimum the chordal
+    start reaches, and plain GTSAM (LAGO, then LM with its defaults) reaches."""
+    g = _random_2d(1)
+    r = O.optimize_graph(g)
+    assert r.init_method == "lago"
+    monkeypatch.setattr(O, "_lago_applies", lambda g, P: False)
+    r_chordal = O.optimize_graph(g)
+    assert r_chordal.init_method == "chordal"
+    graph, guess = to_gtsam(g)
+    anchored = O.add_anchor(graph, guess, 2)
+    plain = anchored.error(gtsam.LevenbergMarquardtOptimizer(anchored, gtsam.lago.initialize(anchored),
+                                                             gtsam.LevenbergMarquardtParams()).optimize())
+    assert r.error_final == pytest.approx(r_chordal.error_final, rel=1e-9)
+    assert r.error_final <= plain * (1 + 1e-9)
+    # Not diagonal, or not a chain: the chordal relaxation.
+    g.edges[3] = (*g.edges[3][:3], g.edges[3][3] + np.array([[0, 5.0, 0], [5.0, 0, 0], [0, 0, 0]]))
+    assert O.optimize_graph(g).init_method == "chordal"
+
+
+@pytest.mark.parametrize("seed,handover", [(1, False), (0, True)])
+def test_gauss_newton_steps_then_lm_reach_lms_optimum(seed, handover):
+    """From the file's guess with rotations scrambled by up to 3 rad: Gauss-Newton while it lowers the
+    error (seed 1: all the way), LM from the last accepted point when a step raises it (seed 0); both
+    end where LM alone ends."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_certify import random_graph
+
+    rng = np.random.default_rng(seed)
+    g, _ = random_graph(2, 30, rng, noise=0.05, loops=10)
+    for k in g.poses:
+        if k:
+            g.poses[k] = g.poses[k] + np.array([0.0, 0.0, rng.uniform(-3, 3)])
+    r = O.optimize_graph(g, init="file")
+    assert r.optimizer == ("gauss-newton+lm" if handover else "gauss-newton")
+    graph, guess = to_gtsam(g)
+    anchored = O.add_anchor(graph, guess, 2)
+    lm = anchored.error(gtsam.LevenbergMarquardtOptimizer(anchored, guess, O.lm_params()).optimize())
+    assert r.error_final == pytest.approx(lm, rel=1e-8)
+
+
+def test_optimize_imports_neither_scipy_nor_plotting(tmp_path):
+    """``relnav optimize`` loads gtsam and numpy only (scipy for --certify): ``python -X importtime``."""
+    def modules(*extra):
+        p = subprocess.run([sys.executable, "-X", "importtime", "-m", "tools.cli", "optimize", str(DATA / "intel.g2o"),
+                            "--out", str(tmp_path / "o.g2o"), *extra], capture_output=True, text=True,
+                           cwd=Path(__file__).parents[1])
+        assert p.returncode == 0, p.stderr[-500:]
+        return {x.rsplit("|", 1)[-1].strip() for x in p.stderr.splitlines() if x.startswith("import time:")}
+
+    def loaded(mods, names):
+        return sorted(m for m in mods if any(m == x or m.startswith(x + ".") for x in names))
+
+    assert loaded(modules(), ["scipy", "matplotlib", "open3d", "numba", "cv2", "numpy.ma"]) == []
+    assert "scipy.sparse._csr" in loaded(modules("--certify"), ["scipy"])

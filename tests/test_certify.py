@@ -347,3 +347,87 @@ def test_write_keeps_isolated_vertices_and_fix(tmp_path):
     g.fixed = [0]
     write_g2o(tmp_path / "w.g2o", g)
     assert read_g2o(tmp_path / "w.g2o").fixed == [0]
+
+
+# --------------------------------------------------------------------------------------------
+# The chordal relaxation three ways; the refinement's stopping rules and its starting point
+# --------------------------------------------------------------------------------------------
+def chordal_by_lstsq(P, R0, t0):
+    """SE-Sync's chordal relaxation written out: all d*d entries of every R_k at once (vec, column-
+    major, residual sqrt(kappa) (vec R_j - (R~^T kron I) vec R_i)), pose 0 pinned by a heavy row,
+    dense least squares, projection to SO(d); then the translations the same way."""
+    d, n = P.d, P.n
+    q = d * d
+    rows, rhs = [], []
+    for e in range(P.m):
+        A = np.zeros((q, n * q))
+        sk = np.sqrt(P.kappa[e])
+        A[:, P.j[e] * q:(P.j[e] + 1) * q] = sk * np.eye(q)
+        A[:, P.i[e] * q:(P.i[e] + 1) * q] = -sk * np.kron(P.R[e].T, np.eye(d))
+        rows.append(A)
+        rhs.append(np.zeros(q))
+    A = np.zeros((q, n * q))
+    A[:, :q] = 1e4 * np.eye(q)
+    rows.append(A)
+    rhs.append(1e4 * R0.T.ravel())
+    x = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    R = C.project_to_SOd(x.reshape(n, d, d).transpose(0, 2, 1))
+    R[0] = R0
+    rows, rhs = [], []
+    for e in range(P.m):
+        A = np.zeros((d, n * d))
+        st = np.sqrt(P.tau[e])
+        A[:, P.j[e] * d:(P.j[e] + 1) * d] = st * np.eye(d)
+        A[:, P.i[e] * d:(P.i[e] + 1) * d] = -st * np.eye(d)
+        rows.append(A)
+        rhs.append(st * R[P.i[e]] @ P.t[e])
+    A = np.zeros((d, n * d))
+    A[:, :d] = 1e4 * np.eye(d)
+    rows.append(A)
+    rhs.append(1e4 * t0)
+    t = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0].reshape(n, d)
+    return R, t + (t0 - t[0])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_chordal_dense_sparse_and_written_out_agree(dim, monkeypatch):
+    """The chordal initialisation by dense normal equations (small graphs), by GTSAM's sparse
+    elimination one row at a time (3D; the first row in 2D), and by the written-out joint least
+    squares over all matrix entries: the same rotations and translations."""
+    g, _ = random_graph(dim, 25, np.random.default_rng(20 + dim), noise=0.2, loops=12)
+    P = problem_of(g)
+    R0, t0 = O._pose0(g, 0)
+    R_ref, t_ref = chordal_by_lstsq(P, R0, t0)
+    R_dense, t_dense = C.chordal_initialization(P, R0, t0)
+    monkeypatch.setattr(C, "DENSE_CHORDAL_MAX_POSES", 0)
+    R_sparse, t_sparse = C.chordal_initialization(P, R0, t0)
+    for R, t in ((R_dense, t_dense), (R_sparse, t_sparse)):
+        assert np.abs(R - R_ref).max() < 1e-7
+        assert np.abs(t - t_ref).max() < 1e-6 * (1 + np.abs(t_ref).max())
+
+
+def test_refinement_stops_at_rounding_and_starts_from_the_better_candidate(monkeypatch):
+    """intel from LM's result: Newton reaches SE-Sync's critical point in a few steps; refining that
+    point again, with the gradient test off, takes one Newton solve and stops, f unchanged to 1e-10
+    (the step hardly moves f; the refinement before this one went on damping such steps: 2 solves
+    here, 13 on torus3D); a worse candidate (the file's guess) given first is not where the
+    refinement starts."""
+    g = read_g2o(DATA / "intel.g2o")
+    r = O.optimize_graph(g)
+    P = problem_of(g)
+    vals, its = C.refine(P, r.values)
+    assert its <= 4
+    f1 = C.objective(P, *C.poses_to_arrays(P, vals))
+    made = []  # one curvature factor per pose per Newton solve
+    real = gtsam.HessianFactor
+    monkeypatch.setattr(gtsam, "HessianFactor", lambda *a: made.append(1) or real(*a))
+    vals2, its2 = C.refine(P, vals, gtol=0.0)
+    monkeypatch.undo()
+    assert its2 == 1 and len(made) == P.n
+    assert C.objective(P, *C.poses_to_arrays(P, vals2)) == pytest.approx(f1, rel=1e-10)
+    guess = O.to_gtsam(g)[1]
+    res = C.certify(P, guess, escape=False, starts=[r.values])
+    assert res.start_objective == pytest.approx(C.objective(P, *C.poses_to_arrays(P, guess)), rel=1e-12)
+    assert res.certificate.certified is True
+    assert res.certificate.objective == pytest.approx(f1, rel=1e-9)
+    assert res.iterations == its
