@@ -14,12 +14,14 @@ Recipe (:func:`optimize_graph`):
    needs no vertices (files with only edges), and does not depend on how anisotropic the file's
    information is (cubicle's indefinite matrices, relnav's 1e-5 rad roll/pitch sigmas, on which
    GTSAM's own ``InitializePose3`` throws ``IndeterminantLinearSystem`` and ``lago.initialize``
-   ``map::at`` on ais2klinik). One exception, in 2D: when every edge's information is diagonal and
-   the vertex ids form an odometry chain (an edge between every two consecutive ids), GTSAM's LAGO
-   (Carlone et al., ICRA 2014: orientations from the odometric spanning tree with the loops' 2 pi
-   regularised, then one linear solve for the poses; C++, on the very factor graph that is
-   optimised) is used: it starts LM closer to the optimum (city10000: 256.03 against 303.5 from the
-   chordal relaxation, one LM iteration fewer), and if it throws, the chordal relaxation runs.
+   ``map::at`` on ais2klinik). One exception, in 2D: when the vertex ids form an odometry chain (an
+   edge between every two consecutive ids), GTSAM's LAGO (Carlone et al., ICRA 2014: orientations
+   from the odometric spanning tree with the loops' 2 pi regularised, then one linear solve for the
+   poses; C++) starts instead: on the very factor graph that is optimised when every edge's
+   information is diagonal (city10000: 256.03 against 303.5 from the chordal relaxation, one
+   iteration fewer), else on the edges with SE-Sync's isotropic weights (intel, manhattan: half the
+   time of the chordal relaxation, the same iterations after it); if it throws, the chordal
+   relaxation runs.
    ``init="file"`` starts from the file's vertices instead.
 4. Levenberg-Marquardt on the real graph (optionally with a robust kernel, or GNC), with GTSAM's
    default parameters (relative and absolute decrease 1e-5, lambda 1e-5, multifrontal Cholesky,
@@ -114,10 +116,10 @@ def anchor_key(values: gtsam.Values) -> int:
 
 
 def add_anchor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, dim: int,
-               key: int | None = None) -> gtsam.NonlinearFactorGraph:
-    """A copy of ``graph`` with a tight prior on ``key`` (default: the smallest key of ``values``)
-    at its value in ``values``."""
-    g = gtsam.NonlinearFactorGraph(graph)
+               key: int | None = None, copy: bool = True) -> gtsam.NonlinearFactorGraph:
+    """``graph`` (a copy, unless ``copy=False``) with a tight prior on ``key`` (default: the smallest
+    key of ``values``) at its value in ``values``."""
+    g = gtsam.NonlinearFactorGraph(graph) if copy else graph
     k = anchor_key(values) if key is None else int(key)
     if dim == 3:
         g.add(gtsam.PriorFactorPose3(k, values.atPose3(k), gtsam.noiseModel.Isotropic.Sigma(6, SIGMA_ANCHOR)))
@@ -175,16 +177,20 @@ def _pose0(g: G2oGraph, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 def initialize(g: G2oGraph, P: C.SESyncProblem | None = None,
                anchored: gtsam.NonlinearFactorGraph | None = None) -> tuple[gtsam.Values, str]:
-    """The starting point of LM (see the module docstring, step 3): ``(values, "lago")`` when
-    ``anchored`` (the factor graph to be optimised, with its anchor) is 2D with diagonal noise
-    models on an odometry chain and LAGO succeeds on it, else SE-Sync's chordal initialisation of
-    ``g`` with the smallest vertex at its pose in the file, ``(values, "chordal")``."""
+    """The starting point of the optimisation (see the module docstring, step 3). 2D with an
+    odometry chain and ``anchored`` (the factor graph to be optimised, with its anchor) given: GTSAM's
+    LAGO, on ``anchored`` itself when every edge's information is diagonal (``"lago"``), else on the
+    edges with SE-Sync's isotropic weights as diagonal noise (``"lago-isotropic"``). Otherwise, or if
+    LAGO throws: SE-Sync's chordal initialisation of ``g`` with the smallest vertex at its pose in
+    the file (``"chordal"``). Returns ``(values, method)``."""
     if P is None:
         ij, meas, info = g.edge_arrays()
         P = C.problem_from_arrays(g.dim, ij, meas, info, _structure(g)[0])
     if anchored is not None and g.dim == 2 and _lago_applies(g, P):
         try:
-            return gtsam.lago.initialize(anchored), "lago"
+            if _diagonal(g):
+                return gtsam.lago.initialize(anchored), "lago"
+            return gtsam.lago.initialize(_isotropic_pose2_graph(P, anchored)), "lago-isotropic"
         except (RuntimeError, ValueError, IndexError):
             pass
     R, t = C.chordal_initialization(P, *_pose0(g, int(P.ids[0])))
@@ -192,16 +198,33 @@ def initialize(g: G2oGraph, P: C.SESyncProblem | None = None,
 
 
 def _lago_applies(g: G2oGraph, P: C.SESyncProblem) -> bool:
-    """LAGO's preconditions (GTSAM's lago.cpp): diagonal noise models (it reads the angle's sigma
-    from a ``noiseModel::Diagonal``) and, with its default odometric spanning tree, an edge between
-    every two consecutive vertex ids."""
+    """LAGO's precondition with its default odometric spanning tree (GTSAM's lago.cpp): an edge
+    between every two consecutive vertex ids."""
     ids = P.ids
     if ids[-1] - ids[0] != len(ids) - 1:
         return False
-    info = g.edge_arrays()[2]
-    if np.any(info * (1.0 - np.eye(3)) != 0.0):
-        return False
     return _chain(P.n, np.stack([P.i, P.j], axis=1))
+
+
+def _diagonal(g: G2oGraph) -> bool:
+    """Every edge's information diagonal: GTSAM's noise models are then ``noiseModel::Diagonal``,
+    the only kind LAGO reads (the angle's sigma)."""
+    return not np.any(g.edge_arrays()[2] * (1.0 - np.eye(3)) != 0.0)
+
+
+def _isotropic_pose2_graph(P: C.SESyncProblem, anchored: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+    """The 2D edges with SE-Sync's isotropic weights as diagonal noise (precisions ``tau, tau,
+    kappa``), plus ``anchored``'s anchor (its last factor): the graph LAGO initialises when the
+    file's information is not diagonal (intel, manhattan; half the time of the chordal relaxation,
+    and LM needs no more iterations from it)."""
+    graph = gtsam.NonlinearFactorGraph()
+    add, between, pose, precisions = graph.add, gtsam.BetweenFactorPose2, gtsam.Pose2, gtsam.noiseModel.Diagonal.Precisions
+    theta = np.arctan2(P.R[:, 1, 0], P.R[:, 0, 0])
+    ki, kj = P.ids[P.i].tolist(), P.ids[P.j].tolist()
+    for i, j, (x, y), th, tau, kappa in zip(ki, kj, P.t.tolist(), theta.tolist(), P.tau.tolist(), P.kappa.tolist()):
+        add(between(i, j, pose(x, y, th), precisions(np.array([tau, tau, kappa]))))
+    add(anchored.at(anchored.size() - 1))
+    return graph
 
 
 def _chain(n: int, idx: np.ndarray) -> bool:
@@ -368,7 +391,7 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
         graph, guess = gtsam_graph(g)
     else:
         graph, guess = to_gtsam(g, _robust_noise(robust))
-    anchored = add_anchor(graph, guess, g.dim, key=int(ids[0]))
+    anchored = add_anchor(graph, guess, g.dim, key=int(ids[0]), copy=False)
     err_file = float(anchored.error(guess))
     t0 = time.perf_counter()
     if init == "file":
@@ -411,7 +434,7 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
     cert, t_cert = None, 0.0
     if certify:
         cert, out, err, extra = _certify(P, anchored, out, err, solve, escape,
-                                         starts=[start] if method == "chordal" else [])
+                                         starts=[start] if method != "file" else [])
         notes += extra
         t_cert = time.perf_counter() - t2
     R, t = C.poses_to_arrays(P, out)

@@ -289,24 +289,34 @@ def _random_2d(seed: int, n: int = 40, loops: int = 12, info=(50.0, 50.0, 800.0)
     return g
 
 
-def test_lago_on_a_diagonal_chain_reaches_the_chordal_optimum(monkeypatch):
-    """2D, diagonal information, an odometry chain: LAGO starts LM; it reaches the optimum the chordal
-    start reaches, and plain GTSAM (LAGO, then LM with its defaults) reaches."""
+def test_lago_on_an_odometry_chain_reaches_the_chordal_optimum(monkeypatch):
+    """2D with an odometry chain: LAGO starts the optimisation (on the graph itself when the
+    information is diagonal, on SE-Sync's isotropic weights otherwise); it reaches the optimum the
+    chordal start reaches, and plain GTSAM (LAGO, then LM with its defaults) reaches. Ids that are
+    not consecutive (no odometric tree for LAGO): the chordal relaxation."""
+    def ends(g, chordal=False):
+        with monkeypatch.context() as m:
+            if chordal:
+                m.setattr(O, "_lago_applies", lambda g, P: False)
+            return O.optimize_graph(g)
+
     g = _random_2d(1)
-    r = O.optimize_graph(g)
-    assert r.init_method == "lago"
-    monkeypatch.setattr(O, "_lago_applies", lambda g, P: False)
-    r_chordal = O.optimize_graph(g)
-    assert r_chordal.init_method == "chordal"
+    r, r_chordal = ends(g), ends(g, chordal=True)
+    assert (r.init_method, r_chordal.init_method) == ("lago", "chordal")
     graph, guess = to_gtsam(g)
     anchored = O.add_anchor(graph, guess, 2)
     plain = anchored.error(gtsam.LevenbergMarquardtOptimizer(anchored, gtsam.lago.initialize(anchored),
                                                              gtsam.LevenbergMarquardtParams()).optimize())
     assert r.error_final == pytest.approx(r_chordal.error_final, rel=1e-9)
     assert r.error_final <= plain * (1 + 1e-9)
-    # Not diagonal, or not a chain: the chordal relaxation.
     g.edges[3] = (*g.edges[3][:3], g.edges[3][3] + np.array([[0, 5.0, 0], [5.0, 0, 0], [0, 0, 0]]))
-    assert O.optimize_graph(g).init_method == "chordal"
+    r, r_chordal = ends(g), ends(g, chordal=True)
+    assert r.init_method == "lago-isotropic"
+    assert r.error_final == pytest.approx(r_chordal.error_final, rel=1e-9)
+    relabel = {39: 100}
+    g.edges = [(relabel.get(i, i), relabel.get(j, j), m, info) for i, j, m, info in g.edges]
+    g.poses = {relabel.get(k, k): p for k, p in g.poses.items()}
+    assert ends(g).init_method == "chordal"
 
 
 @pytest.mark.parametrize("seed,handover", [(1, False), (0, True)])
