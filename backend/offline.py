@@ -331,6 +331,7 @@ def run_gauss_newton(graph, values, max_iterations: int = 100, relative_tol: flo
     optimum (within 1e-11 relative on the public benchmarks, lower on some)."""
     p = gtsam.GaussNewtonParams()
     p.setMaxIterations(max_iterations)
+    p.setOrdering(gtsam.Ordering.ColamdNonlinearFactorGraph(graph))  # once, as LM does
     opt = gtsam.GaussNewtonOptimizer(graph, values, p)
     e_start = current = float(opt.error())
     accepted = values
