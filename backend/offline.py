@@ -322,7 +322,7 @@ def run_gauss_newton(graph, values, max_iterations: int = 100, relative_tol: flo
     lowers the error, stopping by GTSAM's own test with LM's default tolerances; the moment a step
     raises the error or its linear system is indefinite, Levenberg-Marquardt (GTSAM's defaults)
     continues from the last accepted point. Returns ``(values, iterations, error at start, error at
-    the end, "gauss-newton" or "gauss-newton+lm")``.
+    the end, "gauss-newton" or "gauss-newton+lm: <what happened>")``.
 
     Why: from a good start (the chordal or LAGO initialisation) LM's damping only slows it down.
     LM adds ``lambda I`` (1e-5, absolute) to systems whose curvature can be far smaller
@@ -335,13 +335,16 @@ def run_gauss_newton(graph, values, max_iterations: int = 100, relative_tol: flo
     opt = gtsam.GaussNewtonOptimizer(graph, values, p)
     e_start = current = float(opt.error())
     accepted = values
+    why = ""
     for it in range(1, max_iterations + 1):
         try:
             opt.iterate()
         except RuntimeError:  # indeterminate (or indefinite) linear system: LM's damping handles it
+            why = "its linear system was indeterminate"
             break
         new = float(opt.error())
         if not new <= current:  # the step raised the error (or gave nan): LM from the last point
+            why = "a step raised the error"
             break
         accepted = gtsam.Values(opt.values())  # a copy: values() refers into the optimizer's state
         done = _converged(current, new, relative_tol, absolute_tol)
@@ -353,7 +356,9 @@ def run_gauss_newton(graph, values, max_iterations: int = 100, relative_tol: flo
     done_its = it - 1
     lm = gtsam.LevenbergMarquardtOptimizer(graph, accepted, lm_params(max(max_iterations - done_its, 1)))
     out = lm.optimize()
-    return out, done_its + int(lm.iterations()), e_start, float(lm.error()), "gauss-newton+lm"
+    return (out, done_its + int(lm.iterations()), e_start, float(lm.error()),
+            f"gauss-newton+lm: Gauss-Newton stopped after {done_its} iterations ({why}); Levenberg-Marquardt "
+            "finished")
 
 
 def _robust_noise(kind: str):
@@ -408,8 +413,8 @@ def optimize_graph(g: G2oGraph, robust: str = "none", gnc: bool = False, max_ite
         LM's own errors (it evaluates both anyway)."""
         if not gnc and robust in (None, "none"):
             out, its, e0, e1, how = run_gauss_newton(anchored, start, max_iterations)
-            note = None if how == "gauss-newton" else ("a Gauss-Newton step raised the error or met an indefinite "
-                                                       "system: Levenberg-Marquardt finished")
+            how, _, why = how.partition(": ")
+            note = why or None
             return out, its, note, e0, e1, how
         if not gnc:
             opt = gtsam.LevenbergMarquardtOptimizer(anchored, start, lm_params(max_iterations))
