@@ -28,7 +28,8 @@ Recipe (:func:`optimize_graph`):
    COLAMD): the same optimiser as plain GTSAM's, so that their final errors differ only by where
    each starts (by 1e-9 relative or less on the public benchmarks).
 5. Optionally (``certify=True``) the SE-Sync certificate (:mod:`backend.certify`): SE-Sync's
-   objective is minimised from the result and its critical point checked for global optimality;
+   objective is minimised from the result (or from the initialisation, when SE-Sync's objective is
+   lower there) and its critical point checked for global optimality;
    if it is not certified, the escape (Shonan-averaged rotations) is tried, and when it finds a lower
    certified SE-Sync optimum, LM on the real graph restarts from there.
 
