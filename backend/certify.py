@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import importlib
 import time
-from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -76,7 +75,7 @@ class _Lazy:
 sp = _Lazy("scipy.sparse")
 sla = _Lazy("scipy.sparse.linalg")
 
-__all__ = ["SESyncProblem", "problem_from_edges", "sesync_graph", "objective", "poses_to_arrays",
+__all__ = ["SESyncProblem", "problem_from_edges", "problem_from_arrays", "sesync_graph", "objective", "poses_to_arrays",
            "arrays_to_values", "chordal_initialization", "recover_translations", "refine", "Certificate",
            "certificate", "shonan_rotations", "certify", "CertifyResult", "ETA"]
 
@@ -95,20 +94,18 @@ class ProblemError(ValueError):
     """A graph that has no SE-Sync problem (non-positive weights); the message names the edge."""
 
 
-@dataclass
 class SESyncProblem:
     """SE-Sync's data for a pose graph: ``n`` poses (index ``k`` is vertex ``ids[k]``) and ``m`` edges
-    ``i[e] -> j[e]`` with measurements ``R[e]`` (d x d), ``t[e]`` (d) and weights ``kappa[e]``, ``tau[e]``."""
+    ``i[e] -> j[e]`` with measurements ``R[e]`` (d x d), ``t[e]`` (d) and weights ``kappa[e]``, ``tau[e]``.
+    (A plain class, like the others here: ``dataclasses`` costs every ``relnav optimize`` start.)"""
 
-    d: int
-    ids: np.ndarray
-    i: np.ndarray
-    j: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    kappa: np.ndarray
-    tau: np.ndarray
-    _cache: dict = field(default_factory=dict, repr=False)
+    def __init__(self, d: int, ids: np.ndarray, i: np.ndarray, j: np.ndarray, R: np.ndarray, t: np.ndarray,
+                 kappa: np.ndarray, tau: np.ndarray):
+        self.d, self.ids, self.i, self.j, self.R, self.t, self.kappa, self.tau = d, ids, i, j, R, t, kappa, tau
+        self._cache: dict = {}
+
+    def __repr__(self) -> str:
+        return f"SESyncProblem(d={self.d}, n={self.n}, m={self.m})"
 
     @property
     def n(self) -> int:
@@ -183,32 +180,53 @@ def problem_from_edges(dim: int, edges, ids=None) -> SESyncProblem:
     """SE-Sync's problem from g2o edges ``(i, j, measurement, information)`` (information in GTSAM's
     tangent order: Pose3 ``[r, t]``, Pose2 ``[x, y, theta]``). ``ids``: the vertices (default: those of
     the edges), sorted; pose index 0 (the smallest id) is the gauge."""
-    if ids is None:
-        ids = sorted({e[0] for e in edges} | {e[1] for e in edges})
-    ids = np.asarray(ids, dtype=np.int64)
-    index = {int(v): k for k, v in enumerate(ids)}
-    I = np.array([index[e[0]] for e in edges], dtype=np.int64)
-    J = np.array([index[e[1]] for e in edges], dtype=np.int64)
+    m = len(edges)
+    ij = np.array([(e[0], e[1]) for e in edges], dtype=np.int64).reshape(m, 2)
     meas = np.array([e[2] for e in edges], dtype=float)
     info = np.array([e[3] for e in edges], dtype=float)
+    return problem_from_arrays(dim, ij, meas, info, ids)
+
+
+def _trace_inv(B: np.ndarray) -> np.ndarray:
+    """``tr(inv(B))`` of a stack of symmetric 2x2 or 3x3 matrices, in closed form (the sum of the
+    principal minors of order d-1 over the determinant); inf or nan where B is singular."""
+    if B.shape[-1] == 2:
+        num = B[:, 0, 0] + B[:, 1, 1]
+        det = B[:, 0, 0] * B[:, 1, 1] - B[:, 0, 1] * B[:, 1, 0]
+    else:
+        a, b, c = B[:, 0, 0], B[:, 1, 1], B[:, 2, 2]
+        num = (b * c - B[:, 1, 2] * B[:, 2, 1]) + (a * c - B[:, 0, 2] * B[:, 2, 0]) + (a * b - B[:, 0, 1] * B[:, 1, 0])
+        det = np.linalg.det(B)
+    with np.errstate(all="ignore"):
+        return num / det
+
+
+def problem_from_arrays(dim: int, ij: np.ndarray, meas: np.ndarray, info: np.ndarray, ids=None) -> SESyncProblem:
+    """:func:`problem_from_edges` from arrays: ``ij`` (m, 2) vertex ids, ``meas`` (m, 4, 4) or (m, 3),
+    ``info`` (m, q, q) in GTSAM's order. Weights (the benchmark README, SE-Sync's g2o reader):
+    ``tau = d / tr(inv(I_tt))``; ``kappa = 3 / (2 tr(inv(I_RR)))`` in 3D, ``I_thth`` in 2D."""
+    ij = np.asarray(ij, dtype=np.int64).reshape(-1, 2)
+    ids = np.unique(ij) if ids is None else np.asarray(ids, dtype=np.int64)
+    I = np.searchsorted(ids, ij[:, 0])
+    J = np.searchsorted(ids, ij[:, 1])
     if dim == 3:
         R, t = meas[:, :3, :3], meas[:, :3, 3]
         with np.errstate(all="ignore"):
-            tau = 3.0 / np.trace(np.linalg.inv(info[:, 3:, 3:]), axis1=1, axis2=2)
-            kappa = 3.0 / (2.0 * np.trace(np.linalg.inv(info[:, :3, :3]), axis1=1, axis2=2))
+            tau = 3.0 / _trace_inv(info[:, 3:, 3:])
+            kappa = 3.0 / (2.0 * _trace_inv(info[:, :3, :3]))
     else:
         c, s = np.cos(meas[:, 2]), np.sin(meas[:, 2])
         R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
         t = meas[:, :2]
         with np.errstate(all="ignore"):
-            tau = 2.0 / np.trace(np.linalg.inv(info[:, :2, :2]), axis1=1, axis2=2)
+            tau = 2.0 / _trace_inv(info[:, :2, :2])
         kappa = info[:, 2, 2].copy()
     bad = ~(np.isfinite(tau) & np.isfinite(kappa) & (tau > 0) & (kappa > 0))
     if np.any(bad):
         e = int(np.argmax(bad))
-        raise ProblemError(f"edge {edges[e][0]}->{edges[e][1]}: its information gives no positive SE-Sync "
+        raise ProblemError(f"edge {ij[e, 0]}->{ij[e, 1]}: its information gives no positive SE-Sync "
                            f"weights (kappa={kappa[e]:.3g}, tau={tau[e]:.3g})")
-    return SESyncProblem(dim, ids, I, J, R, t, kappa, tau)
+    return SESyncProblem(dim, ids, I, J, np.ascontiguousarray(R), np.ascontiguousarray(t), kappa, tau)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -251,14 +269,24 @@ def _rot_mask(d: int) -> np.ndarray:
 def sesync_graph(P: SESyncProblem) -> gtsam.NonlinearFactorGraph:
     """SE-Sync's objective as GTSAM factors on the keys ``P.ids``: ``FrobeniusBetweenFactorPose{2,3}``,
     error ``vec(T_j - T_i T~)``, precision ``2 kappa`` on its rotation entries and ``2 tau`` on its
-    translation entries, so that ``graph.error(values) = f`` (GTSAM's error is ``0.5 sum p r^2``)."""
+    translation entries, so that ``graph.error(values) = f`` (GTSAM's error is ``0.5 sum p r^2``).
+    Edges with the same weights share one noise model."""
     mask = _rot_mask(P.d)
     factor = gtsam.FrobeniusBetweenFactorPose3 if P.d == 3 else gtsam.FrobeniusBetweenFactorPose2
     graph = gtsam.NonlinearFactorGraph()
-    for e in range(P.m):
-        prec = np.where(mask == 1, 2.0 * P.kappa[e], np.where(mask == 2, 2.0 * P.tau[e], 1.0))
-        T = _pose(P.d, P.R[e], P.t[e])
-        graph.add(factor(int(P.ids[P.i[e]]), int(P.ids[P.j[e]]), T, gtsam.noiseModel.Diagonal.Precisions(prec)))
+    models: dict[tuple[float, float], object] = {}
+    add = graph.add
+    ki, kj = P.ids[P.i].tolist(), P.ids[P.j].tolist()
+    if P.d == 3:
+        poses = [gtsam.Pose3(gtsam.Rot3(R), t) for R, t in zip(P.R, P.t)]
+    else:
+        poses = [gtsam.Pose2(x, y, th) for (x, y), th in zip(P.t.tolist(), np.arctan2(P.R[:, 1, 0], P.R[:, 0, 0]).tolist())]
+    for i, j, T, kappa, tau in zip(ki, kj, poses, P.kappa.tolist(), P.tau.tolist()):
+        model = models.get((kappa, tau))
+        if model is None:
+            prec = np.where(mask == 1, 2.0 * kappa, np.where(mask == 2, 2.0 * tau, 1.0))
+            model = models[(kappa, tau)] = gtsam.noiseModel.Diagonal.Precisions(prec)
+        add(factor(i, j, T, model))
     return graph
 
 
@@ -286,8 +314,15 @@ def poses_to_arrays(P: SESyncProblem, values: gtsam.Values) -> tuple[np.ndarray,
 
 def arrays_to_values(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> gtsam.Values:
     values = gtsam.Values()
-    for k, key in enumerate(P.ids):
-        values.insert(int(key), _pose(P.d, R[k], t[k]))
+    insert = values.insert
+    if P.d == 3:
+        pose, rot = gtsam.Pose3, gtsam.Rot3
+        for key, Rk, tk in zip(P.ids.tolist(), R, t):
+            insert(key, pose(rot(Rk), tk))
+    else:
+        theta = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+        for key, (x, y), th in zip(P.ids.tolist(), t.tolist(), theta.tolist()):
+            insert(key, gtsam.Pose2(x, y, th))
     return values
 
 
@@ -322,51 +357,124 @@ def chordal_initialization(P: SESyncProblem, R0=None, t0=None) -> tuple[np.ndarr
     ``min sum kappa ||R_j - R_i R~||_F^2`` over unconstrained d x d matrices with pose 0 held at ``R0``
     (linear least squares), each block projected to SO(d), then the optimal translations
     ``min sum tau ||t_j - t_i - R_i t~||^2`` with pose 0 at ``t0``. Both linear problems are solved by
-    GTSAM (a Gaussian factor graph, one factor per edge, multifrontal elimination)."""
+    GTSAM (a Gaussian factor graph, one factor per edge, multifrontal elimination).
+
+    The rows of the unknown matrices do not interact (``R_j - R_i R~`` acts on each row alone): row
+    ``r`` of every ``R_k`` solves the same sparse system with d x d blocks (``R~^T`` and ``I``), whose
+    only right-hand side is pose 0's row ``r``. So in 3D one graph of 3 x 3 blocks is built and solved
+    three times, one anchor row at a time (a third of the cost of one solve with the 9 x 9 blocks of
+    ``vec(R_k)``, as measured on torus3D); in 2D the second row of the solution is the first times
+    ``[[0, 1], [-1, 0]]`` (2D rotations commute, and pose 0's second row is its first times that
+    matrix), so one solve gives both. The solution is the same as the joint solve's."""
     d, n, m = P.d, P.n, P.m
     R0 = np.eye(d) if R0 is None else np.asarray(R0, float)
     t0 = np.zeros(d) if t0 is None else np.asarray(t0, float)
-    keys = [int(k) for k in P.ids]
-    I, J = P.i.tolist(), P.j.tolist()
-    # Rotations: unknown vec(R_k) (column-major, d^2); residual sqrt(kappa) (vec R_j - (R~^T kron I) vec R_i).
+    if n <= DENSE_CHORDAL_MAX_POSES:
+        return _chordal_dense(P, R0, t0)
+    keys = P.ids.tolist()
+    ki, kj = P.ids[P.i].tolist(), P.ids[P.j].tolist()
     sk = np.sqrt(P.kappa)
-    Aj = sk[:, None, None] * np.eye(d * d)
-    Ai = -sk[:, None, None] * np.einsum("eba,cd->eacbd", P.R, np.eye(d)).reshape(m, d * d, d * d)
-    zero = np.zeros(d * d)
-    unit = gtsam.noiseModel.Unit.Create(d * d)
-    gfg = gtsam.GaussianFactorGraph()
-    for e in range(m):
-        gfg.add(gtsam.JacobianFactor(keys[I[e]], Ai[e], keys[J[e]], Aj[e], zero, unit))
-    w = 1e6 * float(P.kappa.max())
-    gfg.add(gtsam.JacobianFactor(keys[0], np.sqrt(w) * np.eye(d * d), np.sqrt(w) * R0.T.ravel(), unit))
-    sol = gfg.optimize()
-    R = project_to_SOd(np.array([sol.at(k) for k in keys]).reshape(n, d, d).transpose(0, 2, 1))
+    # Row r of every R_k (as a column y_k): residual sqrt(kappa) (y_j - R~^T y_i), y_0 = row r of R0.
+    Ai = -sk[:, None, None] * P.R.transpose(0, 2, 1)
+    Aj = sk[:, None, None] * np.eye(d)
+    w = np.sqrt(1e6 * float(P.kappa.max()))
+    base, order = _pair_graph(ki, kj, Ai, Aj, np.zeros((m, d)))
+    rows = range(d) if d == 3 else range(1)
+    Y = np.stack([_solve_anchored(base, order, keys[0], w, R0[r]).reshape(n, d) for r in rows], axis=1)
+    if d == 2:
+        Y = np.concatenate([Y, (Y[:, 0, ::-1] * [-1.0, 1.0])[:, None, :]], axis=1)
+    R = project_to_SOd(Y)
     R[0] = R0
     # Translations: residual sqrt(tau) (t_j - t_i - R_i t~).
     st = np.sqrt(P.tau)
     b = st[:, None] * np.einsum("eab,eb->ea", R[P.i], P.t)
-    Id = np.eye(d)
-    unit = gtsam.noiseModel.Unit.Create(d)
-    gfg = gtsam.GaussianFactorGraph()
-    for e in range(m):
-        gfg.add(gtsam.JacobianFactor(keys[I[e]], -st[e] * Id, keys[J[e]], st[e] * Id, b[e], unit))
-    w = 1e6 * float(P.tau.max())
-    gfg.add(gtsam.JacobianFactor(keys[0], np.sqrt(w) * Id, np.sqrt(w) * t0, unit))
-    sol = gfg.optimize()
-    t = np.array([sol.at(k) for k in keys])
+    I = np.eye(d)
+    w = np.sqrt(1e6 * float(P.tau.max()))
+    base, order = _pair_graph(ki, kj, -st[:, None, None] * I, st[:, None, None] * I, b)
+    t = _solve_anchored(base, order, keys[0], w, t0).reshape(n, d)
     t += t0 - t[0]
     return R, t
+
+
+#: Up to this many poses :func:`chordal_initialization` solves its normal equations densely with
+#: numpy (3n x 3n at most: a millisecond) instead of building GTSAM factor graphs (relnav's maps and
+#: smallGrid3D are this small; the GTSAM set-up costs more than the solve there).
+DENSE_CHORDAL_MAX_POSES = 200
+
+
+def _chordal_dense(P: SESyncProblem, R0: np.ndarray, t0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`chordal_initialization` by dense normal equations (same least-squares problems).
+
+    Rotations: with ``B = R~^T``, edge ``e`` adds ``kappa I`` to blocks (i, i) and (j, j), ``-kappa R~``
+    to (i, j) and ``-kappa R~^T`` to (j, i) (the Hessian of ``kappa ||y_j - B y_i||^2`` over the
+    stacked rows ``y``); the anchor adds ``w I`` at (0, 0) with right-hand side ``w R0^T``, whose
+    column r is pose 0's row r: one solve gives every row, ``R_k = Y_k^T``. Translations: the
+    weighted Laplacian ``sum tau`` with right-hand side ``+tau R_i t~`` at j and ``-tau R_i t~`` at i."""
+    d, n = P.d, P.n
+    k = P.kappa[:, None, None]
+    Hb = np.zeros((n, n, d, d))
+    I = np.eye(d)
+    np.add.at(Hb, (P.i, P.i), k * I)
+    np.add.at(Hb, (P.j, P.j), k * I)
+    np.add.at(Hb, (P.i, P.j), -k * P.R)
+    np.add.at(Hb, (P.j, P.i), -k * P.R.transpose(0, 2, 1))
+    w = 1e6 * float(P.kappa.max())
+    Hb[0, 0] += w * I
+    H = Hb.transpose(0, 2, 1, 3).reshape(n * d, n * d)
+    rhs = np.zeros((n * d, d))
+    rhs[:d] = w * R0.T
+    Y = np.linalg.solve(H, rhs).reshape(n, d, d)
+    R = project_to_SOd(Y.transpose(0, 2, 1))
+    R[0] = R0
+    L = np.zeros((n, n))
+    np.add.at(L, (P.i, P.i), P.tau)
+    np.add.at(L, (P.j, P.j), P.tau)
+    np.add.at(L, (P.i, P.j), -P.tau)
+    np.add.at(L, (P.j, P.i), -P.tau)
+    b = P.tau[:, None] * np.einsum("eab,eb->ea", R[P.i], P.t)
+    rhs = np.zeros((n, d))
+    np.add.at(rhs, P.j, b)
+    np.add.at(rhs, P.i, -b)
+    wt = 1e6 * float(P.tau.max())
+    L[0, 0] += wt
+    rhs[0] += wt * t0
+    t = np.linalg.solve(L, rhs)
+    t += t0 - t[0]
+    return R, t
+
+
+def _pair_graph(ki, kj, Ai, Aj, b) -> tuple[gtsam.GaussianFactorGraph, gtsam.Ordering]:
+    """The Gaussian factor graph ``sum_e ||Ai[e] x_ki[e] + Aj[e] x_kj[e] - b[e]||^2`` (one
+    JacobianFactor per pair) and its COLAMD ordering."""
+    unit = gtsam.noiseModel.Unit.Create(b.shape[1])
+    gfg = gtsam.GaussianFactorGraph()
+    add, factor = gfg.add, gtsam.JacobianFactor
+    for i, j, A, B, r in zip(ki, kj, Ai, Aj, b):
+        add(factor(i, A, j, B, r, unit))
+    return gfg, gtsam.Ordering.ColamdGaussianFactorGraph(gfg)
+
+
+def _solve_anchored(base, order, k0, w0, x0) -> np.ndarray:
+    """Least squares of ``base`` plus ``w0^2 ||x_k0 - x0||^2`` (multifrontal Cholesky in ``order``):
+    the solution stacked in key order."""
+    q = len(x0)
+    gfg = gtsam.GaussianFactorGraph()
+    gfg.push_back(base)
+    gfg.add(gtsam.JacobianFactor(k0, w0 * np.eye(q), w0 * np.asarray(x0, float), gtsam.noiseModel.Unit.Create(q)))
+    return gfg.optimize(order).vector()
 
 
 # ---------------------------------------------------------------------------------------------
 # Local optimisation of f with GTSAM
 # ---------------------------------------------------------------------------------------------
 def anchored_sesync_graph(P: SESyncProblem, values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
-    """:func:`sesync_graph` plus a tight prior on pose 0 at its value in ``values`` (the gauge; its
-    residual is zero at every optimum, so it does not change f*)."""
+    """:func:`sesync_graph` plus a prior on pose 0 at its value in ``values`` (the gauge; its residual
+    is zero at every optimum, so it does not change f*). Its precision is ``P.scale()``, the largest
+    per-pose weight of the problem: enough to fix the gauge, and no more (a prior 1e6 times stiffer
+    made the Newton systems of long chains, ais2klinik, too ill-conditioned for Cholesky)."""
     g = sesync_graph(P)
     k0 = int(P.ids[0])
-    w = 1e6 * P.scale()
+    w = P.scale()
     if P.d == 3:
         g.add(gtsam.PriorFactorPose3(k0, values.atPose3(k0), gtsam.noiseModel.Isotropic.Precision(6, w)))
     else:
@@ -382,27 +490,38 @@ def riemannian_gradient(P: SESyncProblem, R: np.ndarray, t: np.ndarray) -> tuple
 
 
 def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
-           graph: gtsam.NonlinearFactorGraph | None = None, gtol: float = 1e-7,
+           graph: gtsam.NonlinearFactorGraph | None = None, gtol: float = 1e-7, ftol: float = 1e-7,
            verbose: bool = False) -> tuple[gtsam.Values, int]:
-    """Minimise SE-Sync's objective from ``values`` to a precise first-order critical point (the
-    certificate needs one): damped Riemannian Newton with GTSAM's linear algebra. Each step solves
-    GTSAM's Gauss-Newton system of :func:`anchored_sesync_graph` plus, per pose, the curvature of the
-    rotation retraction that Gauss-Newton leaves out (f is quadratic in the matrix entries; along
-    ``R Exp(w)`` its second-order term is ``0.5 <df/dR, R [w]^2>``, i.e. the Hessian block
-    ``A - tr(A) I`` with ``A = Sym(R^T df/dR)`` in 3D, ``-tr(A)`` in 2D), plus ``mu I`` (Levenberg).
-    Pure Newton converges quadratically (3-4 steps on the benchmarks) where GTSAM's Gauss-Newton on
-    these factors converges only linearly. Stops when ``||grad f|| <= gtol * scale``, or when a step
-    no longer lowers f by more than 1e-13 of it (rounding)."""
+    """Minimise SE-Sync's objective from ``values`` towards a first-order critical point (the
+    certificate is valid at any point, and tight at a critical one): damped Riemannian Newton with
+    GTSAM's linear algebra. Each step solves GTSAM's Gauss-Newton system of
+    :func:`anchored_sesync_graph` plus, per pose, the curvature of the rotation retraction that
+    Gauss-Newton leaves out (f is quadratic in the matrix entries; along ``R Exp(w)`` its second-order
+    term is ``0.5 <df/dR, R [w]^2>``, i.e. the Hessian block ``A - tr(A) I`` with
+    ``A = Sym(R^T df/dR)`` in 3D, ``-tr(A)`` in 2D), plus ``mu I`` (Levenberg) when the Newton system is
+    not positive definite or its step does not lower f. Pure Newton converges quadratically (2-4 steps
+    on most benchmarks) where GTSAM's Gauss-Newton on these factors converges only linearly.
+
+    Damping: none while pure Newton works; else from ``1e-16 * scale``, eight times more per failed
+    attempt, a quarter on success (not back to none: the next pure attempt would fail again, one
+    solve wasted per iteration). Stops when ``||grad f|| <= gtol * scale``; when f has converged to
+    rounding (a step lowering it by less than 1e-13 of it, or none changing it by more); when a step
+    that was hardly damped (``mu <= 1e-10 scale``) lowered f by less than ``ftol`` of it (Newton's
+    progress has become linear: ais2klinik's nearly flat directions, where each further digit of f
+    costs several solves); or after ``max_iterations``. The elimination ordering (COLAMD) is computed
+    once."""
     g = anchored_sesync_graph(P, values) if graph is None else graph
     d = P.d
     q = 6 if d == 3 else 3
     scale = P.scale()
+    floor = 1e-16 * scale
     f = g.error(values)
     mu = 0.0
     it = 0
     eye = np.eye(q)
-    keys = [int(k) for k in P.ids]
+    keys = P.ids.tolist()
     zero = np.zeros(q)
+    order = None
     for it in range(1, max_iterations + 1):
         R, t = poses_to_arrays(P, values)
         rg, gt = riemannian_gradient(P, R, t)
@@ -415,29 +534,35 @@ def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
         A = 0.5 * (A + A.transpose(0, 2, 1))
         tr = np.trace(A, axis1=1, axis2=2)
         lin = g.linearize(values)
+        if order is None:
+            order = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
         H = np.zeros((P.n, q, q))
         if d == 3:
             H[:, :3, :3] = A - tr[:, None, None] * np.eye(3)
         else:
             H[:, 2, 2] = -tr
+        rounding = 1e-13 * abs(f)
         while True:
             gfg = lin.clone()
-            Hmu = H + mu * eye
-            for k in range(P.n):
-                gfg.add(gtsam.HessianFactor(keys[k], Hmu[k], zero, 0.0))
+            add, hessian = gfg.add, gtsam.HessianFactor
+            for k, Hk in zip(keys, H + mu * eye):
+                add(hessian(k, Hk, zero, 0.0))
             try:
-                new = values.retract(gfg.optimize())
+                new = values.retract(gfg.optimize(order))
                 f_new = g.error(new)
             except RuntimeError:  # indefinite Newton system: damp more
                 f_new = np.inf
             if f_new <= f:
-                done = f - f_new <= 1e-13 * f
+                decrease = f - f_new
                 values, f = new, f_new
-                mu = 0.0 if mu <= 1e-12 * scale else mu / 4.0
-                if done:
+                if decrease <= rounding or (decrease <= ftol * abs(f) and mu <= 1e-10 * scale):
                     return values, it
+                if mu > 4.0 * floor:
+                    mu /= 4.0
                 break
-            mu = max(8.0 * mu, 1e-12 * scale)
+            if f_new <= f + rounding:  # f at its minimum to rounding
+                return values, it
+            mu = max(8.0 * mu, floor)
             if mu > 1e-2 * scale:  # no step lowers f: at a critical point up to rounding
                 return values, it
     return values, it
@@ -446,7 +571,6 @@ def refine(P: SESyncProblem, values: gtsam.Values, max_iterations: int = 30,
 # ---------------------------------------------------------------------------------------------
 # The certificate
 # ---------------------------------------------------------------------------------------------
-@dataclass
 class Certificate:
     """Result of the optimality check at rotations ``R`` (translations eliminated).
 
@@ -455,18 +579,21 @@ class Certificate:
     ``duality_gap`` = objective - tr(Lambda) (SE-Sync's; zero up to rounding since tr(Lambda) = F(R));
     ``gradient_norm`` = ||grad F(R)||_F = ||2 R S||_F (zero at a critical point)."""
 
-    certified: bool
-    objective: float
-    lambda_min: float
-    tolerance: float
-    scale: float
-    trace_lambda: float
-    lower_bound: float
-    suboptimality_bound: float
-    duality_gap: float
-    gradient_norm: float
-    eigenvector: np.ndarray | None
-    time_s: float
+    def __init__(self, certified: bool, objective: float, lambda_min: float, tolerance: float, scale: float,
+                 trace_lambda: float, lower_bound: float, suboptimality_bound: float, duality_gap: float,
+                 gradient_norm: float, eigenvector: np.ndarray | None, time_s: float):
+        self.certified = certified
+        self.objective = objective
+        self.lambda_min = lambda_min
+        self.tolerance = tolerance
+        self.scale = scale
+        self.trace_lambda = trace_lambda
+        self.lower_bound = lower_bound
+        self.suboptimality_bound = suboptimality_bound
+        self.duality_gap = duality_gap
+        self.gradient_norm = gradient_norm
+        self.eigenvector = eigenvector
+        self.time_s = time_s
 
     @property
     def relative_suboptimality(self) -> float:
@@ -614,30 +741,40 @@ def shonan_rotations(P: SESyncProblem, p_max: int = 10) -> np.ndarray:
     return R[0].T[None] @ R
 
 
-@dataclass
 class CertifyResult:
     """``values``: the SE-Sync critical point that was checked (poses ``P.ids``); ``certificate``: its
     check; ``start_objective``: f at the given poses; ``escaped``: whether the Shonan escape was needed
     and gave the certified point; ``attempts``: every check made, in order."""
 
-    values: gtsam.Values
-    certificate: Certificate
-    start_objective: float
-    iterations: int
-    escaped: bool
-    attempts: list[Certificate]
-    time_s: float
+    def __init__(self, values: gtsam.Values, certificate: Certificate, start_objective: float, iterations: int,
+                 escaped: bool, attempts: list[Certificate], time_s: float):
+        self.values = values
+        self.certificate = certificate
+        self.start_objective = start_objective
+        self.iterations = iterations
+        self.escaped = escaped
+        self.attempts = attempts
+        self.time_s = time_s
 
 
-def certify(P: SESyncProblem, values: gtsam.Values, escape: bool = True, eta: float = ETA) -> CertifyResult:
+def certify(P: SESyncProblem, values: gtsam.Values, escape: bool = True, eta: float = ETA,
+            starts=()) -> CertifyResult:
     """Minimise SE-Sync's objective from ``values`` (:func:`refine`) and check the critical point
     (:func:`certificate`); when it is not certified and ``escape``, restart from Shonan-averaged
     rotations (:func:`shonan_rotations`) with their optimal translations, pose 0 where it was, and
-    check again. The lower of the two is returned."""
+    check again. The lower of the two is returned. ``starts``: other candidate poses (e.g. the
+    chordal initialisation, which is SE-Sync's own); the refinement starts from the candidate with
+    the lowest SE-Sync objective (cubicle: the chordal initialisation, 835 against 2568 at the
+    result of LM on the file's anisotropic weights, f* = 717: 4 Newton steps instead of 11)."""
     t0 = time.perf_counter()
     R0, tr0 = poses_to_arrays(P, values)
     f0 = objective(P, R0, tr0)
-    vals, iters = refine(P, values)
+    start, f_start = values, f0
+    for v in starts:
+        fv = objective(P, *poses_to_arrays(P, v))
+        if fv < f_start:
+            start, f_start = v, fv
+    vals, iters = refine(P, start)
     R, _ = poses_to_arrays(P, vals)
     cert = certificate(P, R, eta)
     attempts = [cert]

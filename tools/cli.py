@@ -169,7 +169,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv or os.environ.get("RELNAV_DEBUG", "") not in ("", "0")
     argv = [a for a in argv if a != "--debug"]
-    parser = build_parser()
     if argv and argv[0] in {c for c, _, _ in COMMANDS}:
         name = argv[0]
         module_name = next(m for c, m, _ in COMMANDS if c == name)
@@ -195,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"relnav {name}: unexpected error: {type(e).__name__}: {msg} "
                   "(run with --debug or RELNAV_DEBUG=1 for the traceback)", file=sys.stderr)
             return 1
+    parser = build_parser()  # only for the top level (--help, no or unknown command)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
