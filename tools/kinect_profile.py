@@ -715,7 +715,7 @@ def report(out: dict, profile=None) -> str:
     row("depth sigma / z^2 without quantisation (1/m)", _fmt(*out["depth_sigma_z2_noise"]), _fmt(p.depth_noise_z2))
     ac = out["depth_residual_autocorr_lag_1_2_4"]
     row("depth residual autocorrelation lag 1 / 2 / 4 px", " / ".join(f"{a:.2f}" for a, _ in ac),
-        f"{p.depth_noise_corr_px:g} px blob")
+        f"{p.depth_noise_corr:g} in 4x4 px")
     row("hole fraction (whole image)", _fmt(*out["hole_fraction"]), "see holes(z)")
     bl = out["depth_border_px_lrtb"]
     W0 = 640.0
@@ -727,7 +727,7 @@ def report(out: dict, profile=None) -> str:
     el, er = out["edge_holes_left"], out["edge_holes_right"]
     row("holes beside a jump, background left, 1..4 px", " ".join(f"{x:.2f}" for x in el[:4]), "")
     row("holes beside a jump, background right, 1..4 px", " ".join(f"{x:.2f}" for x in er[:4]),
-        f"shadow {p.depth_shadow_px:g} px")
+        f"p {p.depth_edge_hole_prob:g}; shadow b {p.depth_shadow_baseline_m:g} m")
     for ch in "RGB":
         n0, k = out["colour_noise_fit"][ch]
         sc = p.image_noise_rgb_scale["RGB".index(ch)]
