@@ -303,3 +303,37 @@ def test_image_blur_matches_rendered_subframes():
     assert d_ab < 0.2 * d_sharp and d_sharp > 5, (d_ab, d_sharp)
     with pytest.raises(ValueError, match="blur"):
         r.render_sensor_at(poses_at, 0.0, np.random.default_rng(0), blur="smear")
+
+
+# --------------------------------------------------------------------------------------------
+def test_kinect_profile_is_the_fit_on_the_real_kinect_and_the_report_shows_both():
+    """The profile's directly fitted values lie within 2 standard errors of what
+    ``tools.kinect_profile`` measured on TUM fr1_rpy (tests/data/kinect_profile/fr1_rpy_fit.json);
+    the report prints every row with the profile's value beside the measured one."""
+    import json
+    from pathlib import Path
+
+    from tools.kinect_profile import _fmt, report
+
+    fit = json.loads((Path(__file__).parent / "data" / "kinect_profile" / "fr1_rpy_fit.json").read_text())
+    q, q_se = fit["disparity_step_inv_m"]
+    assert abs(KINECT.depth_disparity_step - q) <= 2 * q_se
+    for key, value in (("T_exp", KINECT.exposure_s), ("t_ro", KINECT.rolling_shutter_s),
+                       ("depth_colour_offset", KINECT.depth_time_offset_s)):
+        v, se = fit[key][-3:-1] if key == "depth_colour_offset" else fit[key]
+        assert abs(value - v) <= 2 * se, (key, value, v, se)
+    for i, ch in enumerate("RGB"):  # flat colour noise n0 (grey levels), fitted on thousands of patches
+        n0 = fit["colour_noise_fit"][ch][0]
+        assert abs(KINECT.image_noise_std * KINECT.image_noise_rgb_scale[i] - n0) < 0.03, ch
+    border_px = [f * n for f, n in zip(KINECT.depth_border_frac, (640, 640, 480, 480))]
+    assert np.allclose(border_px, [v for v, _ in fit["depth_border_px_lrtb"]], atol=0.5)
+
+    text = report(fit)
+    rows = {line[:52].strip(): line[52:] for line in text.splitlines()}
+    assert _fmt(KINECT.depth_disparity_step) in rows["depth step q: 1/z levels spacing (1/m)"]
+    assert _fmt(KINECT.exposure_s) in rows["exposure time T (s)"]
+    assert _fmt(KINECT.rolling_shutter_s) in rows["rolling-shutter read-out, top to bottom (s)"]
+    assert _fmt(KINECT.depth_flying_prob) in rows["flying pixels among pixels at a depth jump"]
+    assert f"{KINECT.depth_noise_corr:g} in 4x4 px" in rows["depth residual autocorrelation lag 1 / 2 / 4 px"]
+    sigma = rows["depth sigma / z^2, total incl. quantisation (1/m)"]
+    assert _fmt(math.sqrt(KINECT.depth_noise_z2 ** 2 + KINECT.depth_disparity_step ** 2 / 12)) in sigma
