@@ -14,6 +14,18 @@ right-perturbed (``T = T_ij Exp(xi)``). To first order,
 the measured pose, i.e. node j's orientation). Roll and pitch between nodes are held by a tight
 sigma (:data:`SIGMA_ROLL_PITCH`), which makes the graph effectively 4-DoF while every standard
 Pose3 tool (chordal initialisation, Marginals, g2o files, iSAM2) still applies.
+
+Correlated consecutive edges (``Edge.cross_covariance``, ``E[e_c e_p^T]`` with the previous edge
+``p`` into this edge's from-node): the joint density of the edge errors is factorised as
+``p(e_1) prod_c p(e_c | e_p)`` (first-order Markov, :mod:`backend.correlated`). The first edge, and
+every edge without a cross-covariance (or whose previous edge is not in the graph), is the
+``BetweenFactorPose3`` above with its marginal covariance, exactly as without correlations; an edge
+with one is a factor over the three nodes ``(h, i, j)`` with the conditional covariance ``Q_c``, a
+``gtsam.LinearContainerFactor`` that this graph relinearises (:meth:`PoseGraph.relinearize`;
+:meth:`PoseGraph.optimize` iterates LM and relinearisation to a fixed point,
+:meth:`PoseGraph.marginals` relinearises at the estimate). A cross-covariance that does not fit the
+two covariances (joint not positive definite) leaves the edge independent, with a line in
+``PoseGraph.warnings``.
 """
 
 from __future__ import annotations
@@ -23,6 +35,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from backend.correlated import CorrelatedEdge, CorrelationError, build_containers, moved, pose_arrays
 from shared import pose4
 from shared.geometry import rot_z
 from shared.messages import Edge, LoopClosure
@@ -30,6 +43,7 @@ from shared.messages import Edge, LoopClosure
 __all__ = [
     "SIGMA_ROLL_PITCH", "GraphError", "edge_pose3", "pose3_cov_from_edge_cov", "edge_cov_from_pose3_cov",
     "pose4_of", "pose3_from_pose4", "make_noise", "between_factor", "PoseGraph", "FactorRecord",
+    "cov4_world_from_pose3_cov",
 ]
 
 #: Standard deviation (rad) of roll and pitch between two gravity-aligned nodes: zero by
@@ -78,6 +92,17 @@ def edge_cov_from_pose3_cov(cov6, yaw: float) -> np.ndarray:
     return M @ Cs @ M.T
 
 
+def cov4_world_from_pose3_cov(cov6, R_WN) -> np.ndarray:
+    """6x6 marginal of a node pose in GTSAM's tangent (``[omega, v]`` right-perturbed, ``v`` in the
+    node's frame) -> 4x4 over ``[x, y, z, yaw]`` in W: ``dp_W = R_WN v``, ``dyaw = omega_z`` (exact
+    for a level node; relnav's nodes are level to ``SIGMA_ROLL_PITCH``). Roll and pitch dropped."""
+    M = np.zeros((4, 6))
+    M[:3, 3:] = np.asarray(R_WN, float)
+    M[3, 2] = 1.0
+    C = M @ np.asarray(cov6, float).reshape(6, 6) @ M.T
+    return 0.5 * (C + C.T)
+
+
 def pose4_of(pose: gtsam.Pose3) -> np.ndarray:
     """``gtsam.Pose3`` -> ``[x, y, z, yaw]`` (yaw ZYX)."""
     return pose4.from_matrix(pose.matrix())
@@ -103,6 +128,11 @@ def make_noise(cov6, robust: str | None = None, robust_k: float | None = None):
     return gtsam.noiseModel.Robust.Create(est, base)
 
 
+def T_ij_matrix(edge) -> np.ndarray:
+    """4x4 ``(Rz(yaw), t)`` of an Edge or LoopClosure."""
+    return pose4.to_matrix([*edge.translation, edge.yaw])
+
+
 def between_factor(i: int, j: int, translation, yaw: float, cov4, robust: str | None = None,
                    sigma_rp: float = SIGMA_ROLL_PITCH) -> gtsam.BetweenFactorPose3:
     """One 4-DoF edge ``i -> j`` as a GTSAM factor (keys are the node ids)."""
@@ -122,6 +152,7 @@ class FactorRecord:
     cov4: np.ndarray
     source: str = ""
     lc_id: int = -1
+    cross4: np.ndarray | None = None  # odometry: E[e e_prev^T] in use (a correlated factor), else None
 
 
 @dataclass
@@ -131,6 +162,8 @@ class PoseGraph:
     Odometry edges (from the front end) are known inliers; loop closures may be screened and
     down-weighted (``backend/outliers.py``). Re-sent edges (same ``from_node -> to_node``) and
     loop closures (same id) are ignored, so the front end may resend whatever was not acknowledged.
+    Edges with a cross-covariance become correlated factors (module docstring): ``correlated``
+    maps their factor index to the :class:`backend.correlated.CorrelatedEdge`.
     """
 
     sigma_rp: float = SIGMA_ROLL_PITCH
@@ -141,6 +174,10 @@ class PoseGraph:
     lc_ids: set = field(default_factory=set)
     pending: list[Edge] = field(default_factory=list)  # edges whose from_node is not known yet
     first_node: int | None = None
+    correlated: dict = field(default_factory=dict)  # factor index -> CorrelatedEdge
+    warnings: list[str] = field(default_factory=list)  # cross-covariances not used, and why
+    _into: dict = field(default_factory=dict)  # node -> factor index of the odometry edge into it
+    _lin: dict = field(default_factory=dict)  # factor index -> (3, 4, 4) poses it is linearised at
 
     # -------------------------------------------------------------------- building
     def nodes(self) -> list[int]:
@@ -159,9 +196,11 @@ class PoseGraph:
         self.graph.add(gtsam.PriorFactorPose3(int(node), pose, gtsam.noiseModel.Isotropic.Sigma(6, SIGMA_ANCHOR)))
         self.records.append(None)
 
-    def add_edge(self, edge: Edge) -> list[int]:
+    def add_edge(self, edge: Edge, pose_of=None) -> list[int]:
         """Add an odometry edge; returns the indices of the factors added (empty if it was a
-        duplicate or is pending until its ``from_node`` is known)."""
+        duplicate or is pending until its ``from_node`` is known). ``pose_of(node) -> gtsam.Pose3``:
+        where a correlated factor is linearised (default: this graph's estimate); the new node
+        at ``pose_of(from_node)`` composed with the edge."""
         key = (edge.from_node, edge.to_node)
         if key in self.odometry_keys or any((e.from_node, e.to_node) == key for e in self.pending):
             return []
@@ -172,7 +211,7 @@ class PoseGraph:
                 raise GraphError(f"edge {edge.from_node}->{edge.to_node}: only the new node is known")
             self.pending.append(edge)
             return []
-        added = [self._add_odometry(edge)]
+        added = [self._add_odometry(edge, pose_of)]
         # Edges that were waiting for this node.
         progress = True
         while progress and self.pending:
@@ -180,21 +219,55 @@ class PoseGraph:
             for e in list(self.pending):
                 if self.has_node(e.from_node):
                     self.pending.remove(e)
-                    added.append(self._add_odometry(e))
+                    added.append(self._add_odometry(e, pose_of))
                     progress = True
         return added
 
-    def _add_odometry(self, edge: Edge) -> int:
+    def _add_odometry(self, edge: Edge, pose_of=None) -> int:
         cov4 = edge.matrix()
         T_ij = edge_pose3(edge.translation, edge.yaw)
         if not self.has_node(edge.to_node):
             self.estimate.insert(edge.to_node, self.estimate.atPose3(edge.from_node).compose(T_ij))
-        self.graph.add(between_factor(edge.from_node, edge.to_node, edge.translation, edge.yaw, cov4,
-                                      sigma_rp=self.sigma_rp))
+        ce = self._correlated_edge(edge, cov4)
+        k = self.graph.size()
+        if ce is None:
+            self.graph.add(between_factor(edge.from_node, edge.to_node, edge.translation, edge.yaw, cov4,
+                                          sigma_rp=self.sigma_rp))
+        else:
+            at = pose_of or self.estimate.atPose3
+            lin = gtsam.Values()
+            lin.insert(ce.h, at(ce.h))
+            lin.insert(ce.i, at(ce.i))
+            lin.insert(ce.j, lin.atPose3(ce.i).compose(T_ij))
+            self.graph.add(ce.container(lin))
+            self.correlated[k] = ce
+            self._lin[k] = np.array([lin.atPose3(n).matrix() for n in ce.keys])
         self.records.append(FactorRecord("odometry", edge.from_node, edge.to_node,
-                                         np.asarray(edge.translation, float), float(edge.yaw), cov4))
+                                         np.asarray(edge.translation, float), float(edge.yaw), cov4,
+                                         cross4=None if ce is None else edge.cross_matrix().copy()))
         self.odometry_keys.add((edge.from_node, edge.to_node))
-        return self.graph.size() - 1
+        self._into[edge.to_node] = k
+        return k
+
+    def _correlated_edge(self, edge: Edge, cov4) -> CorrelatedEdge | None:
+        """The Markov factor of ``edge`` given the odometry edge into its from-node, or None (no
+        cross-covariance, no previous edge, or one that does not fit: a warning)."""
+        cross = edge.cross_matrix()
+        if cross is None:
+            return None
+        prev = self._into.get(edge.from_node)
+        if prev is None:
+            if np.any(cross != 0):
+                self.warnings.append(f"edge {edge.from_node}->{edge.to_node}: cross-covariance given but no "
+                                     f"edge into node {edge.from_node} in the graph: taken as independent")
+            return None
+        p = self.records[prev]
+        try:
+            return CorrelatedEdge.build(p.i, p.j, edge.to_node, edge_pose3(p.translation, p.yaw).matrix(), p.cov4,
+                                        T_ij_matrix(edge), cov4, cross, self.sigma_rp)
+        except CorrelationError as e:
+            self.warnings.append(f"edge {edge.from_node}->{edge.to_node}: {e}: taken as independent")
+            return None
 
     def add_loop_closure(self, lc: LoopClosure, robust: str | None = None) -> int | None:
         """Add a loop closure between two known nodes; returns its factor index (None if duplicate)."""
@@ -230,12 +303,50 @@ class PoseGraph:
         """GTSAM's objective ``0.5 sum ||r||^2_Sigma`` at ``values`` (default: the current estimate)."""
         return float(self.graph.error(self.estimate if values is None else values))
 
-    def optimize(self, max_iterations: int = 100) -> gtsam.Values:
-        """Batch Levenberg-Marquardt from the current estimate; the estimate is replaced."""
+    def relinearize(self, values: gtsam.Values | None = None, threshold: float | None = None) -> list[int]:
+        """Rebuild the correlated factors at ``values`` (default: the estimate): all of them, or with
+        ``threshold`` only those whose poses moved more than that from their linearisation point
+        (:func:`backend.correlated.moved`, rad / m). Returns the factor indices replaced."""
+        values = self.estimate if values is None else values
+        ks = list(self.correlated)
+        if threshold is not None:
+            ks = [k for k, d in zip(ks, self.correlated_motion(values)) if d > threshold]
+        for k, f in zip(ks, build_containers([self.correlated[k] for k in ks], values)):
+            self.graph.replace(k, f)
+            self._lin[k] = np.array([values.atPose3(n).matrix() for n in self.correlated[k].keys])
+        return ks
+
+    def correlated_motion(self, values: gtsam.Values | None = None) -> np.ndarray:
+        """For each correlated factor (in ``correlated``'s order), how far its three poses in
+        ``values`` are from where it was linearised (the largest of the three, rad / m)."""
+        if not self.correlated:
+            return np.zeros(0)
+        values = self.estimate if values is None else values
+        row, R, t = pose_arrays(values)
+        L = np.array([self._lin[k] for k in self.correlated])  # (m, 3, 4, 4)
+        idx = np.array([[row[n] for n in ce.keys] for ce in self.correlated.values()])
+        d = moved(L[:, :, :3, :3].reshape(-1, 3, 3), L[:, :, :3, 3].reshape(-1, 3), R[idx.ravel()], t[idx.ravel()])
+        return d.reshape(-1, 3).max(axis=1)
+
+    def optimize(self, max_iterations: int = 100, initial: gtsam.Values | None = None,
+                 tol: float = 1e-6, max_relinearizations: int = 10) -> gtsam.Values:
+        """Batch Levenberg-Marquardt from ``initial`` (default: the current estimate); the estimate is
+        replaced. With correlated factors, LM and :meth:`relinearize` alternate until no factor's
+        poses moved more than ``tol`` (rad / m) from its linearisation point: a stationary point of
+        the nonlinear cost (the factors are exact in value and Jacobian where they are linearised)."""
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
         params.setRelativeErrorTol(1e-8)
-        self.estimate = gtsam.LevenbergMarquardtOptimizer(self.graph, self.estimate, params).optimize()
+        vals = self.estimate if initial is None else initial
+        if self.correlated and self.correlated_motion(vals).max() > tol:
+            self.relinearize(vals)
+        vals = gtsam.LevenbergMarquardtOptimizer(self.graph, vals, params).optimize()
+        for _ in range(max_relinearizations if self.correlated else 0):
+            if self.correlated_motion(vals).max() <= tol:
+                break
+            self.relinearize(vals)
+            vals = gtsam.LevenbergMarquardtOptimizer(self.graph, vals, params).optimize()
+        self.estimate = vals
         return self.estimate
 
     def T_WN(self, node: int, values: gtsam.Values | None = None) -> np.ndarray:
@@ -246,6 +357,25 @@ class PoseGraph:
         v = self.estimate if values is None else values
         return {n: v.atPose3(n).translation() for n in self.nodes()}
 
+    def marginals(self, values: gtsam.Values | None = None) -> gtsam.Marginals:
+        """``gtsam.Marginals`` at ``values`` (default: the estimate); correlated factors are
+        relinearised there first, so the marginals are those of the nonlinear model."""
+        values = self.estimate if values is None else values
+        if self.correlated:
+            self.relinearize(values, threshold=0.0)
+        return gtsam.Marginals(self.graph, values)
+
     def marginal_covariance(self, node: int) -> np.ndarray:
         """6x6 marginal of node ``node`` in GTSAM's tangent (``[omega, v]``, right-perturbed)."""
-        return gtsam.Marginals(self.graph, self.estimate).marginalCovariance(int(node))
+        return self.marginals().marginalCovariance(int(node))
+
+    def node_covariances(self, nodes=None, values: gtsam.Values | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(nodes (K,), C (K, 4, 4))``: each node's marginal covariance over ``[x, y, z, yaw]`` in
+        the graph's world frame (:func:`cov4_world_from_pose3_cov`), from one ``gtsam.Marginals``
+        (measured: 0.1 s to factor 5,000 nodes, then 0.1 ms per node)."""
+        values = self.estimate if values is None else values
+        nodes = np.asarray(self.nodes() if nodes is None else nodes, dtype=np.int64)
+        m = self.marginals(values)
+        C = np.array([cov4_world_from_pose3_cov(m.marginalCovariance(int(n)), values.atPose3(int(n)).rotation().matrix())
+                      for n in nodes]).reshape(-1, 4, 4)
+        return nodes, C

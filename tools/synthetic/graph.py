@@ -3,9 +3,27 @@
 A truth trajectory of gravity-aligned keyframe poses ``[x, y, z, yaw]`` in W, odometry edges drawn
 from their own 4x4 covariances (the front end's noise model: additive on x, y, z in the from-node
 frame and on yaw), and loop closures between nodes that revisit a place, true or deliberately wrong.
+
+Correlated odometry (:class:`EdgeNoise`): the relative filter's consecutive edge errors are
+correlated (velocity, bias and roll/pitch errors carry over a reset). Two generators with a known
+joint covariance of all edge errors:
+
+- :func:`markov_noise`: ``e_j = A_j e_{j-1} + w_j`` (first order, time-varying covariances):
+  exactly the back end's model (:mod:`backend.correlated`);
+- :func:`state_space_noise`: a hidden filter-like error state (velocity and yaw-rate errors, AR(1)
+  between keyframes) seen through the keyframe interval plus white VO noise: consecutive edges
+  correlated like the filter's, but not first order (lags beyond one decay more slowly than the
+  Markov completion of the lag-one blocks), so it measures the Markov approximation.
+
+Edges carry each error's marginal covariance and ``cross_covariance = E[e_j e_{j-1}^T]``
+(:func:`correlated_edges`); the true covariance of any chained node is
+:func:`chained_covariance` (first order, with the chain's Jacobian by finite differences of the
+composition, independent of the back end's analytic Jacobians).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -82,3 +100,161 @@ def dead_reckon(edges: list[Edge], start=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
 
 
 __all__.append("revisit_pairs")
+
+
+# ---------------------------------------------------------------------------------------------
+# Correlated odometry
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class EdgeNoise:
+    """Errors of n consecutive edges: ``cov`` (n, 4, 4) marginal covariances, ``cross`` (n, 4, 4)
+    ``E[e_j e_{j-1}^T]`` (``cross[0]`` = 0: the first edge has no predecessor) and ``joint``
+    (4n, 4n), the true joint covariance of all of them (edge-major, ``[x, y, z, yaw]``)."""
+
+    cov: np.ndarray
+    cross: np.ndarray
+    joint: np.ndarray
+    kind: str = ""
+
+    def __len__(self):
+        return len(self.cov)
+
+    def sample(self, rng, size: int | None = None) -> np.ndarray:
+        """Errors drawn from ``joint``: (n, 4), or (size, n, 4)."""
+        if not hasattr(self, "_L"):
+            self._L = np.linalg.cholesky(self.joint)
+        m = 1 if size is None else int(size)
+        e = (self._L @ rng.normal(size=(self._L.shape[0], m))).T.reshape(m, -1, 4)
+        return e[0] if size is None else e
+
+    def lag_correlation(self, lag: int) -> np.ndarray:
+        """Mean over the chain of the per-axis correlation of ``e_j`` and ``e_{j-lag}`` (4,)."""
+        n = len(self.cov)
+        d = np.sqrt(np.diagonal(self.joint))
+        c = [self.joint[4 * j:4 * j + 4, 4 * (j - lag):4 * (j - lag) + 4].diagonal() / (d[4 * j:4 * j + 4] * d[4 * (j - lag):4 * (j - lag) + 4])
+             for j in range(lag, n)]
+        return np.mean(c, axis=0)
+
+
+def _sqrtm(S):
+    w, V = np.linalg.eigh(S)
+    return (V * np.sqrt(w)) @ V.T
+
+
+def _base_cov(sig_xy, sig_z, sig_yaw, k_xyaw: float = 0.3):
+    C = np.diag([sig_xy**2, sig_xy**2, sig_z**2, sig_yaw**2])
+    C[1, 3] = C[3, 1] = k_xyaw * sig_xy * sig_yaw  # lateral position and yaw errors go together
+    return C
+
+
+def markov_noise(n: int, rng=None, sig_xy=0.01, sig_z=0.005, sig_yaw=np.radians(0.5),
+                 rho=(0.7, 0.65, 0.5, 0.6), vary: float = 0.3, coupling: float = 0.1) -> EdgeNoise:
+    """First-order correlated edge errors: ``e_j = A_j e_{j-1} + w_j``.
+
+    ``Sigma_j`` = the base covariance (sigmas, lateral-yaw correlation 0.3) scaled by a factor drawn in
+    ``[1 - vary, 1 + vary]`` (``rng``; constant without one); the normalised lag-one correlation
+    ``R = Sigma_j^-1/2 C_j Sigma_{j-1}^-1/2`` has ``rho`` (x, y, z, yaw; the filter's measured lag-one
+    correlations are 0.51-0.76) on its diagonal and ``coupling`` from yaw into x and y (a yaw error
+    carried over a reset turns the next edge's translation). ``A_j = C_j Sigma_{j-1}^-1``,
+    ``Q_j = Sigma_j - A_j Sigma_{j-1} A_j^T``; ``joint`` blocks ``E[e_m e_k^T] = A_m ... A_{k+1} Sigma_k``."""
+    base = _base_cov(sig_xy, sig_z, sig_yaw)
+    s = np.ones(n) if rng is None or vary == 0 else rng.uniform(1 - vary, 1 + vary, n)
+    cov = s[:, None, None] * base
+    R = np.diag(np.asarray(rho, float))
+    R[0, 3] = coupling
+    R[1, 3] = -coupling
+    if np.linalg.norm(R, 2) >= 1:
+        raise ValueError(f"lag-one correlation matrix has norm {np.linalg.norm(R, 2):.3f} >= 1")
+    sq = np.array([_sqrtm(c) for c in cov])
+    cross = np.zeros((n, 4, 4))
+    A = np.zeros((n, 4, 4))
+    for j in range(1, n):
+        cross[j] = sq[j] @ R @ sq[j - 1]
+        A[j] = cross[j] @ np.linalg.inv(cov[j - 1])
+    joint = np.zeros((4 * n, 4 * n))
+    row = np.zeros((0, 4, 4))  # blocks E[e_{m} e_k^T], k < m
+    for m in range(n):
+        row = np.einsum("ij,kjl->kil", A[m], np.concatenate([row, cov[m - 1][None]]) if m else row)
+        for k in range(m):
+            joint[4 * m:4 * m + 4, 4 * k:4 * k + 4] = row[k]
+            joint[4 * k:4 * k + 4, 4 * m:4 * m + 4] = row[k].T
+        joint[4 * m:4 * m + 4, 4 * m:4 * m + 4] = cov[m]
+    return EdgeNoise(cov, cross, joint, "markov")
+
+
+def state_space_noise(n: int, dt: float = 0.6, phi: float = 0.85, sig_v=0.012, sig_r=np.radians(0.6),
+                      white=(0.006, 0.006, 0.004, np.radians(0.3))) -> EdgeNoise:
+    """Filter-like edge errors: a hidden error state ``s = [dv (3, m/s), db (1, rad/s)]`` (velocity and
+    yaw-rate errors that survive a reset) with ``s_j = phi s_{j-1} + u_j`` (stationary sigmas
+    ``sig_v``, ``sig_r``), seen over the keyframe interval ``dt`` plus white noise of sigmas ``white``
+    (the VO's own part): ``e_j = dt s_j + n_j``. Lag-k blocks ``dt^2 phi^k P_s``: not first order."""
+    Ps = np.diag([sig_v**2, sig_v**2, sig_v**2, sig_r**2])
+    Rw = np.diag(np.square(white))
+    cov = np.repeat((dt**2 * Ps + Rw)[None], n, axis=0)
+    cross = np.repeat((dt**2 * phi * Ps)[None], n, axis=0)
+    cross[0] = 0.0
+    joint = np.zeros((4 * n, 4 * n))
+    for m in range(n):
+        for k in range(m + 1):
+            B = cov[m] if k == m else dt**2 * phi ** (m - k) * Ps
+            joint[4 * m:4 * m + 4, 4 * k:4 * k + 4] = B
+            joint[4 * k:4 * k + 4, 4 * m:4 * m + 4] = B.T
+    return EdgeNoise(cov, cross, joint, "state_space")
+
+
+def correlated_edges(truth: np.ndarray, noise: EdgeNoise, errors: np.ndarray, with_cross: bool = True) -> list[Edge]:
+    """Edges j -> j+1 of ``truth`` (n+1 poses) with the errors ``errors`` (n, 4) added, each with its
+    covariance and (``with_cross``) ``cross_covariance`` (the first edge has none)."""
+    edges = []
+    for j in range(len(truth) - 1):
+        rel = relative4(truth[j], truth[j + 1]) + errors[j]
+        edges.append(Edge(from_node=j, to_node=j + 1, t=float(j), translation=rel[:3].tolist(), yaw=float(rel[3]),
+                          covariance=noise.cov[j].ravel().tolist(),
+                          cross_covariance=noise.cross[j].ravel().tolist() if with_cross and j > 0 else []))
+    return edges
+
+
+def _compose_v(a, b):
+    c, s = np.cos(a[:, 3]), np.sin(a[:, 3])
+    x = a[:, 0] + c * b[:, 0] - s * b[:, 1]
+    y = a[:, 1] + s * b[:, 0] + c * b[:, 1]
+    return np.column_stack([x, y, a[:, 2] + b[:, 2], a[:, 3] + b[:, 3]])
+
+
+def _relative_v(a, b):
+    c, s = np.cos(a[:, 3]), np.sin(a[:, 3])
+    d = b[:, :3] - a[:, :3]
+    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2], b[:, 3] - a[:, 3]])
+
+
+def chain_jacobian(z: np.ndarray, b: int, start=(0.0, 0.0, 0.0, 0.0), h: float = 1e-6) -> np.ndarray:
+    """d(node b's pose in W) / d(edge values) (4, 4n) for edges ``z`` (n, 4: ``[x, y, z, yaw]``) chained
+    from ``start``: central finite differences of the composition (edge m perturbed, the rest of the
+    chain carried along rigidly)."""
+    z = np.asarray(z, float)
+    n = len(z)
+    P = np.zeros((n + 1, 4))
+    P[0] = start
+    for m in range(n):
+        P[m + 1] = compose4(P[m], z[m])
+    J = np.zeros((4, 4 * n))
+    m = np.arange(b)
+    rest = _relative_v(P[m + 1], np.repeat(P[b][None], b, axis=0))  # node b in node m+1
+    for k in range(4):
+        d = np.zeros(4)
+        d[k] = h
+        hi = _compose_v(_compose_v(P[m], z[m] + d), rest)
+        lo = _compose_v(_compose_v(P[m], z[m] - d), rest)
+        J[:, 4 * m + k] = ((hi - lo) / (2 * h)).T
+    return J
+
+
+def chained_covariance(z: np.ndarray, joint: np.ndarray, b: int, start=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    """True first-order covariance (4x4, W) of node b chained from ``start`` through edges ``z`` whose
+    errors have the joint covariance ``joint``."""
+    J = chain_jacobian(z, b, start)
+    return J @ joint @ J.T
+
+
+__all__ += ["EdgeNoise", "markov_noise", "state_space_noise", "correlated_edges", "chain_jacobian",
+            "chained_covariance"]
