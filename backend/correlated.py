@@ -49,7 +49,7 @@ import numpy as np
 
 from shared.geometry import rot_z, se3_inv, se3_log
 
-__all__ = ["CorrelationError", "markov_terms", "tangent_map", "tangent_pinv", "tangent_terms", "between_error",
+__all__ = ["CorrelationError", "markov_terms", "markov_terms_batch", "tangent_map", "tangent_pinv", "tangent_terms", "between_error",
            "residual", "CorrelatedEdge", "build_containers", "pose_arrays", "moved"]
 
 #: Smallest eigenvalue allowed for ``Sigma_c^-1/2 Q_c Sigma_c^-1/2`` (1 - the largest squared
@@ -61,29 +61,50 @@ class CorrelationError(ValueError):
     """A cross-covariance that does not fit the two edges' covariances (the reason is in the text)."""
 
 
-def markov_terms(cov_prev, cov, cross, min_conditional: float = MIN_CONDITIONAL) -> tuple[np.ndarray, np.ndarray]:
-    """``(A, Q)`` of ``e = A e_prev + w``, ``w ~ N(0, Q)`` from ``Sigma_prev``, ``Sigma`` and
-    ``C = E[e e_prev^T]`` (4x4 each). Raises :class:`CorrelationError` when the joint covariance
-    ``[[Sigma_prev, C^T], [C, Sigma]]`` is not positive definite (to ``min_conditional``)."""
-    Sp = np.asarray(cov_prev, float).reshape(4, 4)
-    S = np.asarray(cov, float).reshape(4, 4)
-    C = np.asarray(cross, float).reshape(4, 4)
-    try:
-        Lp = np.linalg.cholesky(0.5 * (Sp + Sp.T))
-        L = np.linalg.cholesky(0.5 * (S + S.T))
-    except np.linalg.LinAlgError:
-        raise CorrelationError("an edge covariance is not positive definite") from None
-    A = np.linalg.solve(Sp.T, C.T).T  # C Sigma_p^-1 (Sigma_p symmetric)
-    Q = S - A @ C.T
-    Q = 0.5 * (Q + Q.T)
-    # Normalised: I - R R^T with R = L^-1 C Lp^-T, the canonical correlations' complement.
-    R = np.linalg.solve(L, np.linalg.solve(Lp, C.T).T)
-    lam = float(np.linalg.eigvalsh(np.eye(4) - R @ R.T).min())
+def markov_terms_batch(cov_prev, cov, cross, min_conditional: float = MIN_CONDITIONAL):
+    """Vectorised :func:`markov_terms` over (k, 4, 4) stacks: ``(A, Q, lam)`` with ``lam`` (k,) the
+    smallest eigenvalue of ``Sigma^-1/2 Q Sigma^-1/2`` (``-inf`` where a covariance is not positive
+    definite); the pair is usable where ``lam >= min_conditional``."""
+    Sp = np.asarray(cov_prev, float).reshape(-1, 4, 4)
+    S = np.asarray(cov, float).reshape(-1, 4, 4)
+    C = np.asarray(cross, float).reshape(-1, 4, 4)
+    Sp = 0.5 * (Sp + np.swapaxes(Sp, 1, 2))
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    k = len(S)
+    lam = np.full(k, -np.inf)
+    A = np.zeros((k, 4, 4))
+    Q = S.copy()
+    pd = (np.linalg.eigvalsh(Sp)[:, 0] > 0) & (np.linalg.eigvalsh(S)[:, 0] > 0)
+    if pd.any():
+        Lp = np.linalg.cholesky(Sp[pd])
+        L = np.linalg.cholesky(S[pd])
+        Ct = np.swapaxes(C[pd], 1, 2)
+        A[pd] = np.swapaxes(np.linalg.solve(Sp[pd], Ct), 1, 2)  # C Sigma_p^-1 (Sigma_p symmetric)
+        Qp = S[pd] - A[pd] @ Ct
+        Q[pd] = 0.5 * (Qp + np.swapaxes(Qp, 1, 2))
+        # R = L^-1 C Lp^-T: its singular values are the canonical correlations; I - R R^T = L^-1 Q L^-T
+        R = np.linalg.solve(L, np.swapaxes(np.linalg.solve(Lp, Ct), 1, 2))
+        lam[pd] = np.linalg.eigvalsh(np.eye(4) - R @ np.swapaxes(R, 1, 2))[:, 0]
+    return A, Q, lam
+
+
+def _check(lam: float, min_conditional: float = MIN_CONDITIONAL) -> None:
+    if lam == -np.inf:
+        raise CorrelationError("an edge covariance is not positive definite")
     if not lam >= min_conditional:
         rho = float(np.sqrt(max(0.0, 1.0 - lam)))
         raise CorrelationError(f"cross-covariance with the previous edge has canonical correlation {rho:.6g} "
                                f"(joint covariance not positive definite at 1 - rho^2 >= {min_conditional:g})")
-    return A, Q
+
+
+def markov_terms(cov_prev, cov, cross, min_conditional: float = MIN_CONDITIONAL) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, Q)`` of ``e = A e_prev + w``, ``w ~ N(0, Q)`` from ``Sigma_prev``, ``Sigma`` and
+    ``C = E[e e_prev^T]`` (4x4 each): ``A = C Sigma_prev^-1``, ``Q = Sigma - C Sigma_prev^-1 C^T``.
+    Raises :class:`CorrelationError` when the joint covariance ``[[Sigma_prev, C^T], [C, Sigma]]``
+    is not positive definite (to ``min_conditional``)."""
+    A, Q, lam = markov_terms_batch(cov_prev, cov, cross, min_conditional)
+    _check(float(lam[0]), min_conditional)
+    return A[0], Q[0]
 
 
 def tangent_map(yaw: float) -> np.ndarray:
@@ -112,6 +133,16 @@ def tangent_terms(A, Q, yaw_prev: float, yaw: float, sigma_rp: float) -> tuple[n
     Q6[0, 0] += sigma_rp**2
     Q6[1, 1] += sigma_rp**2
     return B, 0.5 * (Q6 + Q6.T)
+
+
+def _tangent_maps(yaw) -> np.ndarray:
+    """:func:`tangent_map` for an array of yaws: (k, 6, 4)."""
+    yaw = np.asarray(yaw, float).reshape(-1)
+    J = np.zeros((len(yaw), 6, 4))
+    c, s = np.cos(yaw), np.sin(yaw)
+    J[:, 2, 3] = 1.0
+    J[:, 3, 0], J[:, 3, 1], J[:, 4, 0], J[:, 4, 1], J[:, 5, 2] = c, s, -s, c, 1.0  # Rz(yaw)^T
+    return J
 
 
 def between_error(T_a, T_b, Z) -> np.ndarray:
@@ -151,16 +182,43 @@ class CorrelatedEdge:
     @classmethod
     def build(cls, h: int, i: int, j: int, Z_p, cov_p, Z_c, cov_c, cross, sigma_rp: float) -> "CorrelatedEdge":
         """Raises :class:`CorrelationError` when ``cross`` does not fit ``cov_p`` and ``cov_c``."""
-        Z_p = np.asarray(Z_p, float)
-        Z_c = np.asarray(Z_c, float)
-        A, Q = markov_terms(cov_p, cov_c, cross)
-        yaw_p = float(np.arctan2(Z_p[1, 0], Z_p[0, 0]))
-        yaw_c = float(np.arctan2(Z_c[1, 0], Z_c[0, 0]))
-        B, Q6 = tangent_terms(A, Q, yaw_p, yaw_c, sigma_rp)
-        W = np.linalg.inv(np.linalg.cholesky(Q6))
-        return cls(int(h), int(i), int(j), Z_p, Z_c, A, Q, B, Q6, W,
-                   gtsam.BetweenFactorPose3(int(h), int(i), gtsam.Pose3(Z_p), _UNIT6),
-                   gtsam.BetweenFactorPose3(int(i), int(j), gtsam.Pose3(Z_c), _UNIT6))
+        out = cls.build_many([h], [i], [j], [Z_p], [cov_p], [Z_c], [cov_c], [cross], sigma_rp)[0]
+        if isinstance(out, CorrelationError):
+            raise out
+        return out
+
+    @classmethod
+    def build_many(cls, h, i, j, Z_p, cov_p, Z_c, cov_c, cross, sigma_rp: float) -> list:
+        """:meth:`build` for many edges at once (vectorised); a :class:`CorrelationError` in place
+        of each edge whose cross-covariance does not fit."""
+        Z_p = np.asarray(Z_p, float).reshape(-1, 4, 4)
+        Z_c = np.asarray(Z_c, float).reshape(-1, 4, 4)
+        A, Q, lam = markov_terms_batch(cov_p, cov_c, cross)
+        yaw_p = np.arctan2(Z_p[:, 1, 0], Z_p[:, 0, 0])
+        yaw_c = np.arctan2(Z_c[:, 1, 0], Z_c[:, 0, 0])
+        Jc = _tangent_maps(yaw_c)
+        B = Jc @ A @ np.swapaxes(_tangent_maps(yaw_p), 1, 2)  # J_p^+ = J_p^T (J_p has orthonormal columns)
+        Q6 = Jc @ Q @ np.swapaxes(Jc, 1, 2)
+        Q6[:, 0, 0] += sigma_rp**2
+        Q6[:, 1, 1] += sigma_rp**2
+        Q6 = 0.5 * (Q6 + np.swapaxes(Q6, 1, 2))
+        out = []
+        ok = lam >= MIN_CONDITIONAL
+        W = np.zeros_like(Q6)
+        if ok.any():
+            W[ok] = np.linalg.inv(np.linalg.cholesky(Q6[ok]))
+        for k in range(len(Z_p)):
+            if not ok[k]:
+                try:
+                    _check(float(lam[k]))
+                except CorrelationError as e:
+                    out.append(e)
+                continue
+            hk, ik, jk = int(h[k]), int(i[k]), int(j[k])
+            out.append(cls(hk, ik, jk, Z_p[k], Z_c[k], A[k], Q[k], B[k], Q6[k], W[k],
+                           gtsam.BetweenFactorPose3(hk, ik, gtsam.Pose3(Z_p[k]), _UNIT6),
+                           gtsam.BetweenFactorPose3(ik, jk, gtsam.Pose3(Z_c[k]), _UNIT6)))
+        return out
 
     @property
     def keys(self) -> tuple[int, int, int]:
@@ -211,19 +269,49 @@ class CorrelatedEdge:
         return gtsam.CustomFactor(noise, [self.h, self.i, self.j], err)
 
 
+def _stacked_jacobians(factors, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians (k, 6, 12) (columns: the factor's two keys in order) and ``b = -error`` (k, 6) of
+    k two-key unit-noise factors at ``values``, from one GTSAM linearisation (``sparseJacobian_``,
+    columns in sorted key order)."""
+    g = gtsam.NonlinearFactorGraph()
+    for f in factors:
+        g.add(f)
+    lin = g.linearize(values)
+    keys = np.array([[f.keys()[0], f.keys()[1]] for f in factors], dtype=np.int64)
+    ordered = np.unique(keys)
+    S = lin.sparseJacobian_()
+    r = S[0].astype(np.int64) - 1
+    c = S[1].astype(np.int64) - 1
+    v = S[2]
+    f, row = r // 6, r % 6
+    is_b = c == 6 * len(ordered)
+    J = np.zeros((len(factors), 6, 12))
+    b = np.zeros((len(factors), 6))
+    b[f[is_b], row[is_b]] = v[is_b]
+    f, row, c, v = f[~is_b], row[~is_b], c[~is_b], v[~is_b]
+    key = ordered[c // 6]
+    slot = (key == keys[f, 1]).astype(np.int64)
+    J[f, row, 6 * slot + c % 6] = v
+    return J, b
+
+
 def build_containers(edges: list[CorrelatedEdge], values: gtsam.Values) -> list[gtsam.LinearContainerFactor]:
     """:meth:`CorrelatedEdge.container` for many edges at once: the between factors are linearised in
-    one GTSAM call and the containers made by ``LinearContainerFactor.ConvertLinearGraph``."""
+    one GTSAM call, combined and whitened vectorised, and the containers made by
+    ``LinearContainerFactor.ConvertLinearGraph``."""
     if not edges:
         return []
-    g = gtsam.NonlinearFactorGraph()
-    for ce in edges:
-        g.add(ce.between_p)
-        g.add(ce.between_c)
-    lin = g.linearize(values)
+    J, b = _stacked_jacobians([f for ce in edges for f in (ce.between_p, ce.between_c)], values)
+    Jp, Jc, bp, bc = J[0::2], J[1::2], b[0::2], b[1::2]
+    B = np.array([ce.B for ce in edges])
+    W = np.array([ce.W for ce in edges])
+    A_h = W @ (-B @ Jp[:, :, :6])
+    A_i = W @ (Jc[:, :, :6] - B @ Jp[:, :, 6:])
+    A_j = W @ Jc[:, :, 6:]
+    bw = np.einsum("kij,kj->ki", W, bc - np.einsum("kij,kj->ki", B, bp))
     gfg = gtsam.GaussianFactorGraph()
     for k, ce in enumerate(edges):
-        gfg.push_back(ce._combine(lin.at(2 * k).jacobian(), lin.at(2 * k + 1).jacobian()))
+        gfg.push_back(gtsam.JacobianFactor(ce.h, A_h[k], ce.i, A_i[k], ce.j, A_j[k], bw[k], _UNIT6))
     conv = gtsam.LinearContainerFactor.ConvertLinearGraph(gfg, values)
     return [conv.at(k) for k in range(conv.size())]
 

@@ -8,6 +8,12 @@ the whole graph with Levenberg-Marquardt and restarts iSAM2 from that solution.
 never waits for an optimisation: :meth:`~IncrementalOptimizer.add` only appends to a queue (O(1)).
 The worker drains everything queued, runs one iSAM2 update and publishes the estimate.
 
+Correlated odometry factors (``backend/correlated.py``: linear containers over three nodes) are
+linearised where iSAM2's estimate puts their nodes when they arrive; iSAM2 shifts them as it
+relinearises, and when the worker is idle (:meth:`Isam2Core.relinearize`) the ones whose nodes moved
+more than the relinearisation threshold are rebuilt there and swapped in (``removeFactorIndices``).
+``batch_lm()`` solves with every correlated factor relinearised to a fixed point.
+
 Two worker kinds. ``"process"`` (default): a child process. GTSAM's Python bindings hold the GIL
 for the whole of an update (measured: a 0.47 s LM call stalls every other Python thread for
 0.46 s), so only a separate process keeps the accept path under a millisecond while an update runs.
@@ -90,6 +96,8 @@ class Isam2Core:
         self._last = gtsam.Values()
         self.isam = gtsam.ISAM2(self.params)
         self.graph = PoseGraph()
+        self.container_threshold = float(relinearize_threshold)  # rad / m, for correlated factors
+        self._isam_idx: list[int] = []  # graph factor k -> its index in iSAM2
         self._sent_factors = 0
         self._new_values = gtsam.Values()
         self.seq = 0  # sequence number of the last input taken
@@ -101,18 +109,18 @@ class Isam2Core:
             return self._new_values.atPose3(node)
         return self.isam.calculateEstimatePose3(node)
 
+    def _lin_pose(self, node: int) -> gtsam.Pose3:
+        """Where a new correlated factor is linearised: the latest estimate (a node added by the
+        same call, when waiting edges join: the graph's dead-reckoned pose)."""
+        if self._new_values.exists(node) or self.isam.valueExists(node):
+            return self._pose(node)
+        return self.graph.estimate.atPose3(node)
+
     def add(self, item, seq: int | None = None) -> None:
         """Take one Edge or LoopClosure (not yet optimised: call :meth:`update`)."""
         try:
             if isinstance(item, Edge):
-                idx = self.graph.add_edge(item)
-                first = self.graph.first_node
-                if first is not None and not self.isam.valueExists(first) and not self._new_values.exists(first):
-                    self._new_values.insert(first, self.graph.estimate.atPose3(first))
-                for k in idx:  # new nodes start from the latest estimate of their parent
-                    r = self.graph.records[k]
-                    if not self._new_values.exists(r.j) and not self.isam.valueExists(r.j):
-                        self._new_values.insert(r.j, self._pose(r.i).compose(edge_pose3(r.translation, r.yaw)))
+                self._insert_new(self.graph.add_edge(item, pose_of=self._lin_pose))
             elif isinstance(item, LoopClosure):
                 self.graph.add_loop_closure(item)
             else:
@@ -121,6 +129,35 @@ class Isam2Core:
             self.rejected.append(str(e))
         if seq is not None:
             self.seq = seq
+
+    def add_many(self, items, seqs=None) -> None:
+        """:meth:`add` for many inputs in order; runs of edges go in one vectorised pass
+        (:meth:`backend.graph.PoseGraph.add_edges`)."""
+        items = list(items)
+        seqs = [None] * len(items) if seqs is None else list(seqs)
+        k = 0
+        while k < len(items):
+            if not isinstance(items[k], Edge):
+                self.add(items[k], seqs[k])
+                k += 1
+                continue
+            m = k
+            while m < len(items) and isinstance(items[m], Edge):
+                m += 1
+            self._insert_new(self.graph.add_edges(items[k:m], pose_of=self._lin_pose, errors=self.rejected))
+            for s in seqs[k:m]:
+                if s is not None:
+                    self.seq = s
+            k = m
+
+    def _insert_new(self, idx) -> None:
+        first = self.graph.first_node
+        if first is not None and not self.isam.valueExists(first) and not self._new_values.exists(first):
+            self._new_values.insert(first, self.graph.estimate.atPose3(first))
+        for k in idx:  # new nodes start from the latest estimate of their parent
+            r = self.graph.records[k]
+            if not self._new_values.exists(r.j) and not self.isam.valueExists(r.j):
+                self._new_values.insert(r.j, self._pose(r.i).compose(edge_pose3(r.translation, r.yaw)))
 
     def update(self) -> bool:
         """One iSAM2 update with everything added since the last one. Returns False if nothing new."""
@@ -131,7 +168,8 @@ class Isam2Core:
         for k in range(self._sent_factors, n):
             new.add(self.graph.graph.at(k))
         try:
-            self.isam.update(new, self._new_values)
+            r = self.isam.update(new, self._new_values)
+            self._isam_idx += [int(k) for k in r.getNewFactorsIndices()]
         except RuntimeError:
             # Cholesky declared the system indeterminate. This happens on long chains without loop
             # closures: yaw, and so position, uncertainty grows to tens of degrees / metres while
@@ -157,15 +195,32 @@ class Isam2Core:
                 vals.insert(k, self._last.atPose3(k))
             else:
                 vals.insert(k, self.graph.estimate.atPose3(k))
+        self._restart(vals)
+
+    def _restart(self, vals: gtsam.Values) -> None:
+        """A new iSAM2 over the whole graph from ``vals`` (factor indices are the graph's again)."""
         self.isam = gtsam.ISAM2(self.params)
         self.isam.update(self.graph.graph, vals)
+        self._isam_idx = list(range(self.graph.graph.size()))
 
     def relinearize(self) -> int:
         """Relinearise every variable whose delta exceeds the threshold, now (regardless of
-        ``relinearize_skip``): what the worker does when it is idle. Returns how many were."""
+        ``relinearize_skip``), and rebuild the correlated factors whose nodes moved more than
+        ``container_threshold`` from where they were linearised: what the worker does when it is
+        idle. Returns how many variables and factors were."""
         try:
             r = self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             n = int(r.getVariablesRelinearized())
+            if self.graph.correlated:
+                ks = self.graph.relinearize(self.isam.calculateEstimate(), threshold=self.container_threshold)
+                if ks:
+                    new = gtsam.NonlinearFactorGraph()
+                    for k in ks:
+                        new.add(self.graph.graph.at(k))
+                    r = self.isam.update(new, gtsam.Values(), [self._isam_idx[k] for k in ks])
+                    for k, i in zip(ks, r.getNewFactorsIndices()):
+                        self._isam_idx[k] = int(i)
+                    n += len(ks)
         except RuntimeError:
             if self.params.getFactorization() == "QR":
                 raise
@@ -183,13 +238,12 @@ class Isam2Core:
         return Snapshot(self.seq, nodes, pose4, self.version, settled)
 
     def batch_lm(self) -> None:
-        """Levenberg-Marquardt on the whole graph from the current estimate, then restart iSAM2 there."""
+        """Levenberg-Marquardt on the whole graph from the current estimate (correlated factors
+        relinearised to a fixed point, :meth:`backend.graph.PoseGraph.optimize`), then restart
+        iSAM2 there."""
         self.update()
-        params = gtsam.LevenbergMarquardtParams()
-        params.setRelativeErrorTol(1e-8)
-        vals = gtsam.LevenbergMarquardtOptimizer(self.graph.graph, self.estimate(), params).optimize()
-        self.isam = gtsam.ISAM2(self.params)
-        self.isam.update(self.graph.graph, vals)
+        vals = self.graph.optimize(initial=self.estimate())
+        self._restart(vals)
         self.version += 1
 
 
@@ -263,18 +317,28 @@ def _worker_loop(get_all, publish, core_kwargs, idle=None):
             continue
         items = get_all(True)
         batch = quit_ = False
+        run: list = []  # consecutive inputs, added in one pass (edges vectorised)
+
+        def flush():
+            if run:
+                core.add_many([m for m, _ in run], [s for _, s in run])
+                run.clear()
+
         for seq, tag, payload in items:
+            if tag == _EDGE:
+                run.append((decode(payload), seq))
+                continue
+            flush()
             if tag == _RESET:  # start over (the inputs that follow rebuild the graph)
                 core = Isam2Core(**kwargs)
                 core.seq = seq
                 batch = True
-            elif tag == _EDGE:
-                core.add(decode(payload), seq)
             elif tag == _BATCH:
                 batch = True
                 core.seq = max(core.seq, seq)
             elif tag == _QUIT:
                 quit_ = True
+        flush()
         changed = core.update()
         if batch:
             core.batch_lm()

@@ -23,7 +23,7 @@ import numpy as np
 
 from backend.config import BackendConfig
 from backend.goals import GoalError, GoalManager
-from backend.graph import GraphError, PoseGraph
+from backend.graph import GraphError, PoseGraph, pose4_of
 from backend.incremental import SyncOptimizer
 from backend.loop_closure import LoopClosureManager, candidates_from_estimate
 from backend.outliers import gnc_optimize
@@ -78,11 +78,13 @@ class BackEnd:
 
     def _edge(self, e: Edge, replay: bool = False) -> list:
         waiting = list(self.odometry.pending)
+        n_warn = len(self.odometry.warnings)
         try:
             added = self.odometry.add_edge(e)
         except GraphError as err:
             self.errors.append(str(err))
             return [] if replay else [ack_for(e)]  # acknowledged so the front end stops resending it
+        self.errors += self.odometry.warnings[n_warn:]  # a cross-covariance not used (edge kept, independent)
         out = [] if replay else self._store(e)
         if not added:
             # a resend (already stored before a restart), or an edge waiting in the graph for the
@@ -147,8 +149,7 @@ class BackEnd:
     def _graph(self) -> PoseGraph:
         """Odometry plus the loop closures given to the optimiser, as one batch graph (unsolved)."""
         pg = PoseGraph()
-        for e in self.edges:
-            pg.add_edge(e)
+        pg.add_edges(self.edges)
         for lc in self.in_graph.values():
             pg.add_loop_closure(lc)
         return pg
@@ -178,6 +179,18 @@ class BackEnd:
         pg = self._graph()
         pg.optimize()
         return pg
+
+    def node_marginals(self, pg: PoseGraph | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(nodes (K,), pose4 (K, 4), C (K, 4, 4))``: each node of the batch map (``pg``, default
+        :meth:`batch_graph`) with its pose ``[x, y, z, yaw]`` and marginal covariance over it, in the
+        map's frame (first node at the identity), from one ``gtsam.Marginals``
+        (:meth:`backend.graph.PoseGraph.node_covariances`). None before the first edge."""
+        pg = self.batch_graph() if pg is None else pg
+        if pg is None:
+            return None
+        nodes, C = pg.node_covariances()
+        P = np.array([pose4_of(pg.estimate.atPose3(int(n))) for n in nodes]).reshape(-1, 4)
+        return nodes, P, C
 
     def keyframe_candidates(self, node: int) -> list[int]:
         """Earlier nodes that the odometry cannot tell apart from ``node``'s position

@@ -11,7 +11,10 @@ truncated away; a bad record with valid data after it is corruption and raises
 Map directory (:func:`save_map` / :func:`load_map`)::
 
     graph.g2o          the graph as standard g2o (VERTEX_SE3:QUAT, EDGE_SE3:QUAT)
-    metadata.json      format and software versions, counts, the kind of each edge
+    metadata.json      format and software versions, counts, the kind of each edge (and, for an
+                       odometry edge correlated with the one before it, its ``cross_covariance``:
+                       16 numbers row-major, ``E[e e_prev^T]`` over [x, y, z, yaw]; the g2o file
+                       holds each edge's marginal information, as other tools expect)
     keyframes/NNNNNNNN.msgpack   each Keyframe message (images included)
     keyframes/NNNNNNNN.png       its colour image, for people and other tools
 
@@ -186,7 +189,8 @@ def _graph_to_g2o(pg: PoseGraph) -> tuple[G2oGraph, list[dict]]:
         T[:3, 3] = r.translation
         info = np.linalg.inv(pose3_cov_from_edge_cov(r.cov4, r.yaw, pg.sigma_rp))
         g.edges.append((r.i, r.j, T, 0.5 * (info + info.T)))
-        kinds.append({"kind": r.kind, "source": r.source, "id": r.lc_id})
+        kinds.append({"kind": r.kind, "source": r.source, "id": r.lc_id,
+                      **({} if r.cross4 is None else {"cross_covariance": np.asarray(r.cross4).ravel().tolist()})})
     return g, kinds
 
 
@@ -268,19 +272,28 @@ def load_map(directory) -> tuple[PoseGraph, dict[int, Keyframe], dict]:
     first = meta.get("first_node")
     first = min(g.poses) if first is None else int(first)
     pg.anchor(first, g.poses[first])
+    odometry, loops = [], []
     for (i, j, T, info), k in zip(g.edges, kinds):
         yaw = yaw_of(T[:3, :3])
         cov4 = edge_cov_from_pose3_cov(np.linalg.inv(info), yaw)
         cov4 = (0.5 * (cov4 + cov4.T)).ravel().tolist()
-        if k["kind"] == "odometry":
-            pg.add_edge(Edge(from_node=i, to_node=j, t=0.0, translation=T[:3, 3].tolist(), yaw=yaw, covariance=cov4))
-        else:
-            pg.add_loop_closure(LoopClosure(from_node=i, to_node=j, translation=T[:3, 3].tolist(), yaw=yaw,
-                                            covariance=cov4, source=k.get("source", ""), id=int(k.get("id", 0))))
+        try:
+            if k["kind"] == "odometry":
+                odometry.append(Edge(from_node=i, to_node=j, t=0.0, translation=T[:3, 3].tolist(), yaw=yaw,
+                                     covariance=cov4, cross_covariance=list(k.get("cross_covariance", []))))
+            else:
+                loops.append(LoopClosure(from_node=i, to_node=j, translation=T[:3, 3].tolist(), yaw=yaw,
+                                         covariance=cov4, source=k.get("source", ""), id=int(k.get("id", 0))))
+        except (ValueError, TypeError) as e:
+            raise StoreError(f"{meta_path}: edge {i}->{j}: {e}") from None
+    pg.add_edges(odometry)
+    for lc in loops:
+        pg.add_loop_closure(lc)
     vals = gtsam.Values()
     for n, T in g.poses.items():
         vals.insert(n, gtsam.Pose3(T))
     pg.estimate = vals
+    pg.relinearize()  # correlated factors at the saved estimate
     keyframes = {}
     for node in meta.get("keyframes", []):
         f = directory / "keyframes" / f"{int(node):08d}.msgpack"

@@ -237,3 +237,64 @@ def test_camera_extrinsics_states_are_written(rec, tmp_path):
     cam = read_vehicle(rec).camera
     assert np.linalg.norm(d["p_BC"][-1] - cam.p_BC) < 0.01
     assert np.linalg.norm(quat_log(quat_mul(quat_conj(cam.q_BC_xyzw), d["q_BC_xyzw"][-1]))) < np.radians(0.5)
+
+
+def _read_nodes_csv(path):
+    lines = path.read_text().strip().splitlines()
+    head = lines[0].split(",")
+    assert head == ["node", "t", "x", "y", "z", "yaw"] + [f"c{i}{j}" for i in range(4) for j in range(4)], head
+    N = np.array([[float(v) for v in r.split(",")] for r in lines[1:]])
+    assert N.shape[1] == 22
+    return N[:, 0].astype(int), N[:, 1], N[:, 2:6], N[:, 6:].reshape(-1, 4, 4)
+
+
+def _true_node_pose4(truth, t):
+    """True node frames at the node times, independently of tools.evaluate: the truth's body pose at
+    each time with roll and pitch removed (node 0: the start, as the run places it)."""
+    from shared.geometry import quat_slerp
+
+    p = np.array([np.interp(t, truth["t"], truth["p_W"][:, i]) for i in range(3)]).T
+    k = np.clip(np.searchsorted(truth["t"], t) - 1, 0, len(truth["t"]) - 2)
+    s = (t - truth["t"][k]) / (truth["t"][k + 1] - truth["t"][k])
+    q = quat_slerp(truth["q_WB_xyzw"][k], truth["q_WB_xyzw"][k + 1], s)
+    return np.column_stack([p, [yaw_of(quat_to_rot(x)) for x in q]])
+
+
+def test_nodes_csv_columns_covariances_and_node_nees_against_the_truth(rec, result, tmp_path):
+    """``nodes.csv``: one row per node in W with an SPD 4x4 marginal; the same poses as
+    optimized.tum. NEES of the back end's nodes against the simulator's truth (x, y, z, yaw, 4 dof):
+    with synthetic VO (the filter's VO model exactly) the last node's NEES averaged over 6 seeds lies
+    inside the 99% chi-square interval of that mean, and no node of any run exceeds the 99.9%
+    point of chi-square(4) shared among all of them (Bonferroni: the nodes of a chain are correlated).
+    The real-VO run's file is checked for its form (its VO covariance is optimistic; the NEES goes to
+    metrics.json and the report)."""
+    from scipy.stats import chi2
+
+    from shared.pose4 import wrap
+
+    truth = read_truth(rec)
+    nodes, t, P, C = _read_nodes_csv(result / "nodes.csv")
+    d = np.load(result / "states.npz")
+    assert np.array_equal(nodes, d["node_id"]) and np.allclose(t, d["node_t"])
+    assert np.allclose(C, C.transpose(0, 2, 1)) and np.all(np.linalg.eigvalsh(C) > 0)
+    O = np.loadtxt(result / "optimized.tum", ndmin=2)
+    assert np.allclose(O[:, 1:4], P[:, :3], atol=1e-9)
+    m = json.loads((result / "metrics.json").read_text())
+    assert m["backend_node_nees"]["nodes"] == len(nodes) - 1 and "node NEES" in (result / "report.md").read_text()
+    last, every = [], []
+    for seed in range(6):
+        out = tmp_path / f"syn{seed}"
+        assert run.main(args(rec, out, vo="synthetic", seed=seed)) == 0
+        nodes, t, P, C = _read_nodes_csv(out / "nodes.csv")
+        assert np.all(np.linalg.eigvalsh(C[1:]) > 0) and len(nodes) >= 5
+        e = _true_node_pose4(truth, t) - P
+        e[:, 3] = wrap(e[:, 3])
+        nees = np.einsum("ki,ki->k", e[1:], np.linalg.solve(C[1:], e[1:, :, None])[..., 0])  # node 0: the gauge
+        last.append(nees[-1])
+        every += nees.tolist()
+        saved = json.loads((out / "metrics.json").read_text())["backend_node_nees"]
+        assert np.allclose(saved["per_node"], nees, rtol=1e-6)
+    S = len(last)
+    lo, hi = chi2.ppf(0.005, 4 * S) / S, chi2.ppf(0.995, 4 * S) / S
+    assert lo < np.mean(last) < hi, (np.mean(last), lo, hi, last)
+    assert max(every) < chi2.ppf(1 - 0.001 / len(every), 4), max(every)

@@ -28,7 +28,7 @@ from tools.replay import RunOutput, interp_poses
 from tools.synthetic.vo import node_frames, relative_truth
 
 __all__ = ["PAPER_TABLE_I", "TABLE_I_ROWS", "true_node_frames", "truth_at_outputs", "errors", "nees_series",
-           "trajectory_errors", "metrics", "report_md", "plots"]
+           "trajectory_errors", "metrics", "node_nees", "report_md", "plots"]
 
 #: Leishman & McLain, Table I (manual flight, RMS).
 PAPER_TABLE_I = {
@@ -193,9 +193,34 @@ def rms_table(err: dict[str, np.ndarray], sel: np.ndarray) -> dict[str, list[flo
     return {name: np.sqrt(np.mean(err[k][sel] ** 2, axis=0)).tolist() for name, k in RMS_ROWS.items()}
 
 
-def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple | None = None) -> dict:
+def node_nees(out: RunOutput, truth: dict, node_cov: tuple) -> dict:
+    """The back end's node NEES against the truth: ``node_cov = (nodes (K,), pose4_W (K, 4),
+    C_W (K, 4, 4))`` as in ``nodes.csv``; each node's error ``[x, y, z, yaw]`` (true node frame minus
+    estimate, yaw wrapped) against its marginal covariance, 4 dof. Node 0 (the gauge: it is placed at
+    the true start) is left out. The mean over nodes is not chi-square with 4K dof (the nodes of one
+    chain are correlated); the bounds given are those of a single node."""
+    nodes, P, C = node_cov
+    T_true = true_node_frames(out, truth)
+    idx = {int(j): i for i, j in enumerate(out.node_id)}
+    sel = [k for k, n in enumerate(nodes) if int(n) in idx and int(n) != int(out.node_id[0])]
+    if not sel:
+        return {"nodes": 0}
+    tr = np.array([[*T_true[idx[int(nodes[k])]][:3, 3], np.arctan2(T_true[idx[int(nodes[k])]][1, 0],
+                                                                  T_true[idx[int(nodes[k])]][0, 0])] for k in sel])
+    e = tr - P[sel]
+    e[:, 3] = wrap(e[:, 3])
+    nees = np.einsum("ki,ki->k", e, np.linalg.solve(C[sel], e[..., None])[..., 0])
+    lo, hi = chi2.ppf(0.025, 4), chi2.ppf(0.975, 4)
+    return {"nodes": len(sel), "dof": 4, "mean": float(nees.mean()), "median": float(np.median(nees)),
+            "max": float(nees.max()), "last": float(nees[-1]), "chi2_95_one_node": [float(lo), float(hi)],
+            "fraction_inside_95": float(np.mean((nees > lo) & (nees < hi))), "per_node": nees.tolist()}
+
+
+def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple | None = None,
+            node_cov: tuple | None = None) -> dict:
     """Everything ``metrics.json`` holds. ``optimized``: ``(nodes (K,), T_WN (K, 4, 4))`` from the
-    back end (``tools.replay.node_poses``), compared with the true node frames."""
+    back end (``tools.replay.node_poses``), compared with the true node frames; ``node_cov``: the
+    back end's node marginals (:func:`node_nees`)."""
     err = errors(out, truth)
     sel = out.t >= out.t[0] + skip_s
     nees = nees_series(err, out.P)
@@ -216,6 +241,7 @@ def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple |
         if len(k) >= 2:
             t_n = out.node_t[[idx[int(nodes_o[i])] for i in k]]
             traj["optimized.tum"] = trajectory_errors(t_n, T_o[k], T_WN_true[[idx[int(nodes_o[i])] for i in k]])
+    extra = {} if node_cov is None else {"backend_node_nees": node_nees(out, truth, node_cov)}
     return {
         "duration_s": float(out.t[-1] - out.t[0]),
         "nodes": int(out.node_id.size - 1),
@@ -228,6 +254,7 @@ def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple |
         "trajectory": traj,
         "vo_stats": out.vo_stats,
         "counts": out.counts,
+        **extra,
     }
 
 
@@ -272,6 +299,13 @@ def report_md(m: dict, figures: list[tuple[str, str]] | None = None, title: str 
               "| block | mean NEES | dof |", "|---|---|---|"]
     for k, v in m["nees_mean"].items():
         lines.append(f"| {k} | {v:.2f} | {m['nees_dof'][k]} |")
+    bn = m.get("backend_node_nees")
+    if bn and bn.get("nodes"):
+        lo, hi = bn["chi2_95_one_node"]
+        lines += ["", f"Back end's node NEES (x, y, z, yaw in W against the true node frames, 4 dof, "
+                      f"`nodes.csv`): mean {bn['mean']:.2f}, median {bn['median']:.2f}, last node {bn['last']:.2f} "
+                      f"over {bn['nodes']} nodes; {100 * bn['fraction_inside_95']:.0f}% of the nodes inside one "
+                      f"node's 95% interval [{lo:.2f}, {hi:.2f}]."]
     if m.get("trajectory"):
         lines += ["", "## Trajectory errors (evo, no alignment)", "",
                   "| trajectory | poses | ATE RMSE (m) | ATE max (m) | ATE rot RMSE (deg) | RPE delta (m) "

@@ -9,7 +9,10 @@
 - ``global.tum``: ``t x y z qx qy qz qw`` dead-reckoned body pose in W (NED);
 - ``config.toml``: the effective configuration;
 - with the back end: ``map/`` (:func:`backend.store.save_map`) and ``optimized.tum`` (node poses after
-  optimisation, at each node's image time);
+  optimisation, at each node's image time); ``nodes.csv``: ``node,t,x,y,z,yaw,c00..c33``, each node's
+  optimised pose in W (m, rad) and the back end's marginal covariance over ``[x, y, z, yaw]`` in W
+  (row-major; from GTSAM's Pose3 marginal, translation tangent rotated out of the node frame, roll and
+  pitch dropped: :meth:`backend.service.BackEnd.node_marginals`);
 - ``report.md``; with truth also ``metrics.json`` and the figures ``fig5..fig8*.png``.
 """
 
@@ -22,7 +25,7 @@ import numpy as np
 
 from frontend.mekf.state import XBA, XBG, XP, XPC, XQ, XQC, XV
 
-__all__ = ["write_states", "write_edges_csv", "write_outputs"]
+__all__ = ["write_states", "write_edges_csv", "write_nodes_csv", "write_outputs"]
 
 
 def write_states(path: Path, out, extrinsics: bool) -> None:
@@ -40,6 +43,27 @@ def write_edges_csv(path: Path, edges) -> None:
         for e in edges:
             f.write(",".join([str(e.from_node), str(e.to_node), f"{e.t:.9f}"]
                              + [f"{v:.12g}" for v in (*e.translation, e.yaw, *e.covariance)]) + "\n")
+
+
+def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``nodes.csv`` (see the module docstring) from the back end's batch map ``pg``, placed in W by
+    node 0's pose ``T_WN0`` (gravity-aligned: ``p_W = R_WN0 p + t_WN0``, ``yaw_W = yaw_WN0 + yaw``,
+    ``C_W = M C M^T``, ``M = blkdiag(R_WN0, 1)``); nodes without an image time in ``t_of`` are left
+    out. Returns ``(nodes (K,), pose4_W (K, 4), C_W (K, 4, 4))``."""
+    nodes, P, C = be.node_marginals(pg)
+    T0 = np.asarray(T_WN0, float)
+    keep = np.array([int(n) in t_of for n in nodes], bool)
+    nodes, P, C = nodes[keep], P[keep], C[keep]
+    M = np.eye(4)
+    M[:3, :3] = T0[:3, :3]
+    P_W = np.column_stack([P[:, :3] @ T0[:3, :3].T + T0[:3, 3], P[:, 3] + np.arctan2(T0[1, 0], T0[0, 0])])
+    P_W[:, 3] = (P_W[:, 3] + np.pi) % (2 * np.pi) - np.pi
+    C_W = np.einsum("ij,kjl,ml->kim", M, C, M)
+    with open(path, "w") as f:
+        f.write("node,t,x,y,z,yaw," + ",".join(f"c{i}{j}" for i in range(4) for j in range(4)) + "\n")
+        for n, p, c in zip(nodes, P_W, C_W):
+            f.write(",".join([str(int(n)), f"{t_of[int(n)]:.9f}"] + [f"{v:.12g}" for v in (*p, *c.ravel())]) + "\n")
+    return nodes, P_W, C_W
 
 
 def write_outputs(out_dir: Path, out, cfg, truth, title: str = "relnav run") -> dict | None:
@@ -71,12 +95,13 @@ def write_outputs(out_dir: Path, out, cfg, truth, title: str = "relnav run") -> 
         write_tum(out_dir / "optimized.tum", [t_of[int(n)] for n in nodes], T_WN[:, :3, 3],
                   np.array([quat_from_rot(R) for R in T_WN[:, :3, :3]]).reshape(-1, 4))
         optimized = (nodes, T_WN)
+        node_cov = write_nodes_csv(out_dir / "nodes.csv", be, pg, out.T_WN0, t_of)
     from tools.evaluate import metrics, plots, report_md, summary_md
 
     if truth is None or truth["t"].size == 0:
         (out_dir / "report.md").write_text(summary_md(out, title))
         return None
-    m = metrics(out, truth, optimized=optimized)
+    m = metrics(out, truth, optimized=optimized, node_cov=node_cov if pg is not None else None)
     if pg is not None:
         m["backend"] = {"loop_closures_accepted": len(be.in_graph),
                         "loop_closure_candidates": len(be.loops.candidates),

@@ -262,7 +262,8 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     ``"synthetic"`` as its default for the existing callers): the keyframe VO on the images;
     ``backend=True`` also runs the back end (synchronous optimiser, ``cfg.backend``;
     ``place_recognition=True`` searches keyframes for loop closures), available as
-    ``output.backend``. ``vo="synthetic"``: VO drawn from the truth with ``seed`` (``cfg.synthetic_vo``).
+    ``output.backend``. ``vo="synthetic"``: VO drawn from the truth with ``seed`` (``cfg.synthetic_vo``);
+    with ``backend=True`` the back end takes the filter's edges (no keyframes).
     ``edit_messages(iterable) -> iterable``: applied to the recording's message stream before the
     run (tests inject bad frames with it).
 
@@ -356,6 +357,13 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
             svo = draw_vo(img_t, T_WB_img, vehicle.camera.T_BC, cfg.synthetic_vo, rng)
             vo_events = sorted(zip(svo.arrivals.tolist(), svo.results), key=lambda e: e[0])
             out = replay_filter(msgs, vehicle, cfg.frontend(), vo_events, T_WN0=T_WN0, progress=cb, x0=x0)
+            if backend:  # the back end on the filter's edges (no keyframe images: no place recognition)
+                from backend.incremental import SyncOptimizer
+                from backend.service import BackEnd
+
+                out.backend = BackEnd(optimizer=SyncOptimizer(), cfg=cfg.backend)
+                for e in out.edges:
+                    out.backend.handle(e)
     finally:
         if bar is not None:
             bar.close()

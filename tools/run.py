@@ -7,7 +7,7 @@
 reaches the filter ``vo_delay_s`` after its image), and the back end (GTSAM pose graph, synchronous
 optimiser; ``--place-recognition`` searches keyframes for loop closures) on every edge and
 keyframe, in one process. ``--no-backend`` runs the front end only. ``--vo synthetic`` draws the VO
-results from the truth instead (images unused; no back end).
+results from the truth instead (images unused; the back end takes the edges, without keyframes).
 
 Writes into DIR the files of :mod:`tools.outputs` (states, edges, global trajectory, configuration,
 the map and report; with truth also metrics and figures).
@@ -44,7 +44,7 @@ def main(args: argparse.Namespace) -> int:
     from tools.outputs import write_outputs
     from tools.replay import RunConfig, run_recording
 
-    backend = not getattr(args, "no_backend", False) and args.vo == "real"
+    backend = not getattr(args, "no_backend", False)
     t_wall = time.perf_counter()
     try:
         cfg = load(args.config, RunConfig) if args.config else RunConfig()

@@ -108,24 +108,56 @@ __all__.append("revisit_pairs")
 @dataclass
 class EdgeNoise:
     """Errors of n consecutive edges: ``cov`` (n, 4, 4) marginal covariances, ``cross`` (n, 4, 4)
-    ``E[e_j e_{j-1}^T]`` (``cross[0]`` = 0: the first edge has no predecessor) and ``joint``
-    (4n, 4n), the true joint covariance of all of them (edge-major, ``[x, y, z, yaw]``)."""
+    ``E[e_j e_{j-1}^T]`` (``cross[0]`` = 0: the first edge has no predecessor) and :attr:`joint`
+    (4n, 4n), the true joint covariance of all of them (edge-major, ``[x, y, z, yaw]``). First-order
+    noise also has ``A``, ``Q`` (n, 4, 4; ``e_j = A_j e_{j-1} + w_j``, ``w_j ~ N(0, Q_j)``): it is
+    sampled by that recursion and its joint is built only when asked for (n <= a few thousand)."""
 
     cov: np.ndarray
     cross: np.ndarray
-    joint: np.ndarray
+    joint_: np.ndarray | None = None
     kind: str = ""
+    A: np.ndarray | None = None
+    Q: np.ndarray | None = None
 
     def __len__(self):
         return len(self.cov)
 
+    @property
+    def joint(self) -> np.ndarray:
+        if self.joint_ is None:
+            n = len(self.cov)
+            J = np.zeros((4 * n, 4 * n))
+            row = np.zeros((0, 4, 4))  # blocks E[e_m e_k^T], k < m
+            for m in range(n):
+                if m:
+                    row = np.einsum("ij,kjl->kil", self.A[m], np.concatenate([row, self.cov[m - 1][None]]))
+                    blk = np.transpose(row, (1, 0, 2)).reshape(4, 4 * m)
+                    J[4 * m:4 * m + 4, :4 * m] = blk
+                    J[:4 * m, 4 * m:4 * m + 4] = blk.T
+                J[4 * m:4 * m + 4, 4 * m:4 * m + 4] = self.cov[m]
+            self.joint_ = J
+        return self.joint_
+
     def sample(self, rng, size: int | None = None) -> np.ndarray:
-        """Errors drawn from ``joint``: (n, 4), or (size, n, 4)."""
-        if not hasattr(self, "_L"):
-            self._L = np.linalg.cholesky(self.joint)
+        """Errors (n, 4), or (size, n, 4): by the recursion (first order) or from ``joint``."""
         m = 1 if size is None else int(size)
-        e = (self._L @ rng.normal(size=(self._L.shape[0], m))).T.reshape(m, -1, 4)
+        n = len(self.cov)
+        if self.A is not None:
+            e = np.zeros((m, n, 4))
+            e[:, 0] = rng.normal(size=(m, 4)) @ np.linalg.cholesky(self.cov[0]).T
+            for j in range(1, n):
+                e[:, j] = e[:, j - 1] @ self.A[j].T + rng.normal(size=(m, 4)) @ self._Lq[j].T
+        else:
+            if not hasattr(self, "_L"):
+                self._L = np.linalg.cholesky(self.joint)
+            e = (self._L @ rng.normal(size=(self._L.shape[0], m))).T.reshape(m, -1, 4)
         return e[0] if size is None else e
+
+    def __post_init__(self):
+        if self.A is not None:
+            self._Lq = np.zeros_like(self.Q)
+            self._Lq[1:] = np.linalg.cholesky(self.Q[1:])
 
     def lag_correlation(self, lag: int) -> np.ndarray:
         """Mean over the chain of the per-axis correlation of ``e_j`` and ``e_{j-lag}`` (4,)."""
@@ -167,19 +199,13 @@ def markov_noise(n: int, rng=None, sig_xy=0.01, sig_z=0.005, sig_yaw=np.radians(
         raise ValueError(f"lag-one correlation matrix has norm {np.linalg.norm(R, 2):.3f} >= 1")
     sq = np.array([_sqrtm(c) for c in cov])
     cross = np.zeros((n, 4, 4))
+    cross[1:] = sq[1:] @ R @ sq[:-1]
     A = np.zeros((n, 4, 4))
-    for j in range(1, n):
-        cross[j] = sq[j] @ R @ sq[j - 1]
-        A[j] = cross[j] @ np.linalg.inv(cov[j - 1])
-    joint = np.zeros((4 * n, 4 * n))
-    row = np.zeros((0, 4, 4))  # blocks E[e_{m} e_k^T], k < m
-    for m in range(n):
-        row = np.einsum("ij,kjl->kil", A[m], np.concatenate([row, cov[m - 1][None]]) if m else row)
-        for k in range(m):
-            joint[4 * m:4 * m + 4, 4 * k:4 * k + 4] = row[k]
-            joint[4 * k:4 * k + 4, 4 * m:4 * m + 4] = row[k].T
-        joint[4 * m:4 * m + 4, 4 * m:4 * m + 4] = cov[m]
-    return EdgeNoise(cov, cross, joint, "markov")
+    A[1:] = cross[1:] @ np.linalg.inv(cov[:-1])
+    Q = cov.copy()
+    Q[1:] = cov[1:] - A[1:] @ np.swapaxes(cross[1:], 1, 2)
+    Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
+    return EdgeNoise(cov, cross, None, "markov", A, Q)
 
 
 def state_space_noise(n: int, dt: float = 0.6, phi: float = 0.85, sig_v=0.012, sig_r=np.radians(0.6),
