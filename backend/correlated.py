@@ -74,7 +74,12 @@ def markov_terms_batch(cov_prev, cov, cross, min_conditional: float = MIN_CONDIT
     lam = np.full(k, -np.inf)
     A = np.zeros((k, 4, 4))
     Q = S.copy()
-    pd = (np.linalg.eigvalsh(Sp)[:, 0] > 0) & (np.linalg.eigvalsh(S)[:, 0] > 0)
+    try:  # the common case: every covariance positive definite
+        np.linalg.cholesky(Sp)
+        np.linalg.cholesky(S)
+        pd = np.ones(k, bool)
+    except np.linalg.LinAlgError:
+        pd = (np.linalg.eigvalsh(Sp)[:, 0] > 0) & (np.linalg.eigvalsh(S)[:, 0] > 0)
     if pd.any():
         Lp = np.linalg.cholesky(Sp[pd])
         L = np.linalg.cholesky(S[pd])

@@ -376,8 +376,8 @@ class PoseGraph:
 
     def relinearize(self, values: gtsam.Values | None = None, threshold: float | None = None) -> list[int]:
         """Rebuild the correlated factors at ``values`` (default: the estimate): all of them, or with
-        ``threshold`` only those whose poses moved more than that from their linearisation point
-        (:func:`backend.correlated.moved`, rad / m). Returns the factor indices replaced."""
+        ``threshold`` only those with a pose that moved more than that (:func:`backend.correlated.moved`,
+        rad / m) from their linearisation point. Returns the factor indices replaced."""
         values = self.estimate if values is None else values
         ks = list(self.correlated)
         if threshold is not None:

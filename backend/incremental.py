@@ -212,7 +212,10 @@ class Isam2Core:
             r = self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             n = int(r.getVariablesRelinearized())
             if self.graph.correlated:
-                ks = self.graph.relinearize(self.isam.calculateEstimate(), threshold=self.container_threshold)
+                # Rebuilt at iSAM2's new linearisation point, where iSAM2 linearises them (exact there),
+                # and swapped in by a second update. (Swapping them in the relinearising update itself,
+                # built at the estimate, is half the cost but does not converge: measured.)
+                ks = self.graph.relinearize(self.isam.getLinearizationPoint(), threshold=1e-9)
                 if ks:
                     new = gtsam.NonlinearFactorGraph()
                     for k in ks:

@@ -237,7 +237,9 @@ def _nees_runs(n, runs, with_lc, seed):
     (32 dof), optimised node poses against the truth with the graph's joint marginal."""
     rng = np.random.default_rng(seed)
     truth = _truth(n)
-    noise = S.markov_noise(n, rng)
+    # 1 cm / 0.2 degree edges: the chained yaw stays within a few degrees (first order holds; with
+    # 0.5 degree the 130-node chain's yaw reaches 11 degrees and the 32-dof NEES grows by 8%)
+    noise = S.markov_noise(n, rng, sig_yaw=np.radians(0.2))
     pairs = S.revisit_pairs(truth, every=10, max_dist=0.5, min_gap=30) if with_lc else []
     sel = np.linspace(n // 8, n, 8).astype(int)
     out = {"independent": [], "correlated": []}
@@ -417,3 +419,57 @@ def test_candidate_search_region_holds_the_true_place_at_its_probability():
             hits[name] += 50 in candidates_from_estimate(pg, 110, probability=0.99, max_candidates=200)
     # measured: 99 / 100 and 71 / 100
     assert hits["correlated"] >= 0.95 * runs and hits["independent"] < 0.85 * runs, hits
+
+
+# ------------------------------------------------------------------ saved maps, the back end
+def test_saved_map_keeps_the_correlations_and_optimize_still_runs(tmp_path):
+    """The g2o file keeps one EDGE_SE3:QUAT per edge with its marginal information (for other
+    tools, and ``relnav optimize``); metadata.json carries each cross-covariance, and load_map
+    rebuilds the correlated factors: the same marginals as before saving."""
+    from backend.offline import load_input, optimize_graph
+    from backend.store import load_map, save_map
+
+    truth, noise, edges, lcs = _loop_case(3, n=40)
+    pg = _graph(edges, lcs[:3])
+    pg.optimize()
+    save_map(tmp_path / "map", pg)
+    text = (tmp_path / "map" / "graph.g2o").read_text()
+    assert text.count("EDGE_SE3:QUAT") == len(edges) + 3
+    back, _, meta = load_map(tmp_path / "map")
+    assert sum("cross_covariance" in k for k in meta["edges"]) == len(edges) - 1
+    assert sorted(back.correlated) == sorted(pg.correlated)
+    for k in pg.correlated:
+        np.testing.assert_allclose(back.records[k].cross4, pg.records[k].cross4, rtol=1e-12, atol=1e-18)
+    last = pg.nodes()[-1]
+    np.testing.assert_allclose(back.marginal_covariance(last)[2:, 2:], pg.marginal_covariance(last)[2:, 2:],
+                               rtol=1e-6, atol=1e-15)
+    # relnav optimize reads graph.g2o alone (the edges' marginal information): it still runs
+    res = optimize_graph(load_input(tmp_path / "map"))
+    assert res.values.size() == len(pg.nodes())
+
+
+def test_back_end_reports_an_unusable_cross_covariance_and_gives_node_marginals():
+    from backend.service import BackEnd
+
+    rng = np.random.default_rng(5)
+    truth = _truth(12)
+    noise = S.markov_noise(12, rng)
+    edges = S.correlated_edges(truth, noise, noise.sample(rng))
+    bad = edges[5]
+    edges[5] = Edge(from_node=bad.from_node, to_node=bad.to_node, t=bad.t, translation=bad.translation, yaw=bad.yaw,
+                    covariance=bad.covariance, cross_covariance=(5.0 * np.asarray(bad.cross_covariance)).tolist())
+    be = BackEnd()
+    for e in edges:
+        out = be.handle(e)
+        assert out and out[0].kind == "edge" and out[0].key == e.to_node  # acknowledged either way
+    assert len(be.errors) == 1 and be.errors[0].startswith("edge 5->6: cross-covariance")
+    nodes, P, C = be.node_marginals()
+    assert list(nodes) == list(range(13)) and np.all(np.linalg.eigvalsh(C[1:]) > 0)
+    dr = S.dead_reckon(edges)
+    dr[:, 3] = pose4.wrap(dr[:, 3])
+    np.testing.assert_allclose(P, dr, atol=1e-9)  # odometry only: the chained edges
+    # node marginals = the chain's covariance of each node relative to node 0 (GTSAM's also has the
+    # roll/pitch held at 1e-5 rad per edge: 1e-10 m^2 of lever-arm terms)
+    chain = OdometryChain.from_graph(be.batch_graph())
+    for n in (3, 8, 12):
+        np.testing.assert_allclose(C[n], chain.relative(0, n)[1], rtol=1e-4, atol=1e-9)

@@ -119,3 +119,48 @@ def test_cholesky_failure_on_a_long_chain_falls_back_to_qr():
     v = pg.optimize()
     ref = gtsam.utilities.extractPose3(v)[:, 9:]
     assert np.abs(core.snapshot().pose4[:, :3] - ref).max() < 1e-3
+
+
+def _correlated_flight(n=240, seed=0):
+    rng = np.random.default_rng(seed)
+    truth = S.loop_trajectory(n)
+    truth = np.array([pose4.relative(truth[0], t) for t in truth])
+    noise = S.markov_noise(n - 1, rng, sig_xy=0.03, sig_yaw=np.radians(1.0))
+    edges = S.correlated_edges(truth, noise, noise.sample(rng))
+    lcs = S.loop_closures(truth, S.revisit_pairs(truth), rng)
+    return truth, edges, lcs
+
+
+def test_core_with_correlated_edges_matches_batch_after_idle_relinearisation():
+    """Correlated edges (linear-container factors) through iSAM2: after the idle relinearisations
+    (moved factors rebuilt and swapped in) within iSAM2's own tolerance of the exact batch solution,
+    and exactly it after batch_lm (measured 0.012 m and 1e-7 m on this flight)."""
+    truth, edges, lcs = _correlated_flight()
+    ref = _batch_reference(edges, lcs)
+    core = Isam2Core()
+    lc_at = {lc.to_node: lc for lc in lcs}
+    for e in edges:
+        core.add(e)
+        if e.to_node in lc_at:
+            core.add(lc_at[e.to_node])
+        core.update()
+    assert len(core.graph.correlated) == len(edges) - 1
+    for _ in range(3):
+        core.relinearize()
+    assert np.abs(core.snapshot().pose4[:, :3] - ref).max() < 0.05
+    core.batch_lm()
+    assert np.abs(core.snapshot().pose4[:, :3] - ref).max() < 1e-5
+
+
+def test_process_worker_takes_correlated_edges_and_rebuilds():
+    truth, edges, lcs = _correlated_flight(n=200, seed=1)
+    ref = _batch_reference(edges, lcs)
+    with IncrementalOptimizer("process") as opt:
+        for e in edges:
+            opt.add(e)
+        for lc in lcs:
+            opt.add(lc)
+        opt.wait_for(timeout=120)
+        opt.rebuild([*edges, *lcs])  # one vectorised pass in the worker, then batch LM
+        snap = opt.wait_for(timeout=120)
+        assert np.abs(snap.pose4[:, :3] - ref).max() < 1e-5
