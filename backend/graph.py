@@ -140,6 +140,52 @@ def between_factor(i: int, j: int, translation, yaw: float, cov4, robust: str | 
     return gtsam.BetweenFactorPose3(int(i), int(j), edge_pose3(translation, yaw), make_noise(cov6, robust))
 
 
+class _LinPoints:
+    """Where each correlated factor is linearised, in growing arrays (the motion check is
+    vectorised: it runs after every iSAM2 relinearisation)."""
+
+    def __init__(self):
+        self.slot: dict[int, int] = {}  # factor index -> row
+        self.keys = np.zeros((0, 3), np.int64)
+        self.R = np.zeros((0, 3, 3, 3))
+        self.t = np.zeros((0, 3, 3))
+        self.n = 0
+
+    def _row(self, k: int) -> int:
+        if k not in self.slot:
+            if self.n == len(self.keys):
+                m = max(64, 2 * self.n)
+                self.keys = np.resize(self.keys, (m, 3))
+                self.R = np.resize(self.R, (m, 3, 3, 3))
+                self.t = np.resize(self.t, (m, 3, 3))
+            self.slot[k] = self.n
+            self.n += 1
+        return self.slot[k]
+
+    def set(self, k: int, keys, T) -> None:
+        r = self._row(k)
+        T = np.asarray(T, float)
+        self.keys[r], self.R[r], self.t[r] = keys, T[:, :3, :3], T[:, :3, 3]
+
+    def set_many(self, ks, row: dict, R, t) -> None:
+        rows = [self._row(k) for k in ks]
+        idx = np.array([[row[int(n)] for n in self.keys[r]] for r in rows]).reshape(-1, 3)
+        self.R[rows], self.t[rows] = R[idx], t[idx]
+
+    def motion(self, values: gtsam.Values, ks) -> np.ndarray:
+        """For factors ``ks``: the largest motion of their three poses from the linearisation point."""
+        rows = np.array([self.slot[k] for k in ks], np.int64)
+        keys = np.array(list(values.keys()), np.int64)
+        order = np.argsort(keys)
+        M = gtsam.utilities.extractPose3(values)
+        nk = self.keys[rows]
+        pos = order[np.searchsorted(keys[order], nk.ravel())]
+        R = M[pos, :9].reshape(-1, 3, 3)
+        t = M[pos, 9:12]
+        d = moved(self.R[rows].reshape(-1, 3, 3), self.t[rows].reshape(-1, 3), R, t)
+        return d.reshape(-1, 3).max(axis=1)
+
+
 @dataclass
 class FactorRecord:
     """What the graph knows about one factor besides GTSAM: its kind and the 4-DoF measurement."""
@@ -177,7 +223,7 @@ class PoseGraph:
     correlated: dict = field(default_factory=dict)  # factor index -> CorrelatedEdge
     warnings: list[str] = field(default_factory=list)  # cross-covariances not used, and why
     _into: dict = field(default_factory=dict)  # node -> factor index of the odometry edge into it
-    _lin: dict = field(default_factory=dict)  # factor index -> (3, 4, 4) poses it is linearised at
+    _lin: "_LinPoints" = field(default_factory=lambda: _LinPoints())  # where each correlated factor is linearised
 
     # -------------------------------------------------------------------- building
     def nodes(self) -> list[int]:
@@ -282,7 +328,7 @@ class PoseGraph:
             vals.insert(n, lin[n] if n in lin else (pose_of(n) if pose_of else self.estimate.atPose3(n)))
         for k, f in zip(ok, build_containers([self.correlated[k] for k in ok], vals)):
             self.graph.replace(k, f)
-            self._lin[k] = np.array([vals.atPose3(n).matrix() for n in self.correlated[k].keys])
+            self._lin.set(k, self.correlated[k].keys, [vals.atPose3(n).matrix() for n in self.correlated[k].keys])
 
     def _add_odometry(self, edge: Edge, pose_of=None, deferred=None) -> int:
         cov4 = edge.matrix()
@@ -312,7 +358,7 @@ class PoseGraph:
             lin.insert(ce.j, lin.atPose3(ce.i).compose(T_ij))
             self.graph.add(ce.container(lin))
             self.correlated[k] = ce
-            self._lin[k] = np.array([lin.atPose3(n).matrix() for n in ce.keys])
+            self._lin.set(k, ce.keys, [lin.atPose3(n).matrix() for n in ce.keys])
         self.records.append(FactorRecord("odometry", edge.from_node, edge.to_node,
                                          np.asarray(edge.translation, float), float(edge.yaw), cov4,
                                          cross4=None if ce is None else edge.cross_matrix().copy()))
@@ -387,10 +433,7 @@ class PoseGraph:
         row, R, t = pose_arrays(values)
         for k, f in zip(ks, build_containers([self.correlated[k] for k in ks], values)):
             self.graph.replace(k, f)
-            idx = [row[n] for n in self.correlated[k].keys]
-            L = np.zeros((3, 4, 4))
-            L[:, :3, :3], L[:, :3, 3], L[:, 3, 3] = R[idx], t[idx], 1.0
-            self._lin[k] = L
+        self._lin.set_many(ks, row, R, t)
         return ks
 
     def correlated_motion(self, values: gtsam.Values | None = None) -> np.ndarray:
@@ -399,11 +442,7 @@ class PoseGraph:
         if not self.correlated:
             return np.zeros(0)
         values = self.estimate if values is None else values
-        row, R, t = pose_arrays(values)
-        L = np.array([self._lin[k] for k in self.correlated])  # (m, 3, 4, 4)
-        idx = np.array([[row[n] for n in ce.keys] for ce in self.correlated.values()])
-        d = moved(L[:, :, :3, :3].reshape(-1, 3, 3), L[:, :, :3, 3].reshape(-1, 3), R[idx.ravel()], t[idx.ravel()])
-        return d.reshape(-1, 3).max(axis=1)
+        return self._lin.motion(values, list(self.correlated))
 
     def optimize(self, max_iterations: int = 100, initial: gtsam.Values | None = None,
                  tol: float = 1e-6, max_relinearizations: int = 10) -> gtsam.Values:
@@ -420,24 +459,24 @@ class PoseGraph:
             return self.estimate
         # 1. the large moves with exact nonlinear factors: each correlated edge as a between factor
         #    with its marginal covariance (the optimum differs from the correlated one by a fraction of
-        #    the edges' sigmas); 2. Gauss-Newton steps on the correlated factors, each relinearised at
-        #    the current point (a container's Jacobian is exact only where it was built).
+        #    the edges' sigmas); 2. Gauss-Newton steps (full steps: LM's damping crawls along weakly
+        #    determined directions, measured) with the correlated factors relinearised at the current
+        #    point each time (a container's Jacobian is exact only where it was built).
         plain = gtsam.NonlinearFactorGraph()
         for k in range(self.graph.size()):
             r = self.records[k]
             plain.add(between_factor(r.i, r.j, r.translation, r.yaw, r.cov4, sigma_rp=self.sigma_rp)
                       if k in self.correlated else self.graph.at(k))
         vals = gtsam.LevenbergMarquardtOptimizer(plain, vals, params).optimize()
-        step = gtsam.LevenbergMarquardtParams()
-        step.setMaxIterations(2)
-        step.setRelativeErrorTol(1e-8)
+        step = gtsam.GaussNewtonParams()
+        step.setMaxIterations(1)
         for it in range(max_relinearizations):
             motion = self.correlated_motion(vals).max()
             if it and motion <= tol:
                 break
             if motion > 0:
                 self.relinearize(vals)
-            vals = gtsam.LevenbergMarquardtOptimizer(self.graph, vals, step).optimize()
+            vals = gtsam.GaussNewtonOptimizer(self.graph, vals, step).optimize()
         self.estimate = vals
         return self.estimate
 

@@ -9,10 +9,15 @@ never waits for an optimisation: :meth:`~IncrementalOptimizer.add` only appends 
 The worker drains everything queued, runs one iSAM2 update and publishes the estimate.
 
 Correlated odometry factors (``backend/correlated.py``: linear containers over three nodes) are
-linearised where iSAM2's estimate puts their nodes when they arrive; iSAM2 shifts them as it
-relinearises, and when the worker is idle (:meth:`Isam2Core.relinearize`) the ones whose nodes moved
-more than the relinearisation threshold are rebuilt there and swapped in (``removeFactorIndices``).
-``batch_lm()`` solves with every correlated factor relinearised to a fixed point.
+linearised where iSAM2's estimate puts their nodes when they arrive. Whenever iSAM2 relinearises
+variables, the correlated factors whose linearisation point is then more than the relinearisation
+threshold from iSAM2's are rebuilt there and swapped in (``removeFactorIndices``), as iSAM2
+relinearises its own factors: with the next update (:meth:`Isam2Core.update`: no update of its own,
+which would re-eliminate and count towards ``relinearize_skip``), or at once when the worker is idle
+(:meth:`Isam2Core.relinearize`). (A ``gtsam.CustomFactor`` instead: its Python callback receives a copy of the whole
+``Values`` in these bindings, so each call grows with the graph: 36 s for one relinearisation pass
+at 2,000 nodes, measured.) ``batch_lm()`` solves with every correlated factor relinearised to a
+fixed point.
 
 Two worker kinds. ``"process"`` (default): a child process. GTSAM's Python bindings hold the GIL
 for the whole of an update (measured: a 0.47 s LM call stalls every other Python thread for
@@ -98,6 +103,7 @@ class Isam2Core:
         self.graph = PoseGraph()
         self.container_threshold = float(relinearize_threshold)  # rad / m, for correlated factors
         self._isam_idx: list[int] = []  # graph factor k -> its index in iSAM2
+        self._swap: list[int] = []  # correlated factors rebuilt, to replace theirs in iSAM2 next update
         self._sent_factors = 0
         self._new_values = gtsam.Values()
         self.seq = 0  # sequence number of the last input taken
@@ -110,10 +116,14 @@ class Isam2Core:
         return self.isam.calculateEstimatePose3(node)
 
     def _lin_pose(self, node: int) -> gtsam.Pose3:
-        """Where a new correlated factor is linearised: the latest estimate (a node added by the
-        same call, when waiting edges join: the graph's dead-reckoned pose)."""
-        if self._new_values.exists(node) or self.isam.valueExists(node):
-            return self._pose(node)
+        """Where a new correlated factor is linearised: iSAM2's linearisation point (where iSAM2
+        linearises it), a new node's initial value, or (a node added by the same call, when waiting
+        edges join) the graph's dead-reckoned pose."""
+        if self._new_values.exists(node):
+            return self._new_values.atPose3(node)
+        theta = self.isam.getLinearizationPoint()
+        if theta.exists(node):
+            return theta.atPose3(node)
         return self.graph.estimate.atPose3(node)
 
     def add(self, item, seq: int | None = None) -> None:
@@ -162,14 +172,24 @@ class Isam2Core:
     def update(self) -> bool:
         """One iSAM2 update with everything added since the last one. Returns False if nothing new."""
         n = self.graph.graph.size()
-        if n == self._sent_factors and self._new_values.size() == 0:
+        if n == self._sent_factors and self._new_values.size() == 0 and not self._swap:
             return False
         new = gtsam.NonlinearFactorGraph()
+        swap, self._swap = self._swap, []  # correlated factors rebuilt after the last relinearisation
+        for k in swap:
+            new.add(self.graph.graph.at(k))
         for k in range(self._sent_factors, n):
             new.add(self.graph.graph.at(k))
         try:
-            r = self.isam.update(new, self._new_values)
-            self._isam_idx += [int(k) for k in r.getNewFactorsIndices()]
+            r = self.isam.update(new, self._new_values, [self._isam_idx[k] for k in swap])
+            idx = [int(k) for k in r.getNewFactorsIndices()]
+            for k, i in zip(swap, idx):
+                self._isam_idx[k] = i
+            self._isam_idx += idx[len(swap):]
+            if r.getVariablesRelinearized() and self.graph.correlated:
+                # rebuilt now at iSAM2's new linearisation point, swapped in with the next update
+                self._swap = self.graph.relinearize(self.isam.getLinearizationPoint(),
+                                                    threshold=self.container_threshold)
         except RuntimeError:
             # Cholesky declared the system indeterminate. This happens on long chains without loop
             # closures: yaw, and so position, uncertainty grows to tens of degrees / metres while
@@ -202,28 +222,18 @@ class Isam2Core:
         self.isam = gtsam.ISAM2(self.params)
         self.isam.update(self.graph.graph, vals)
         self._isam_idx = list(range(self.graph.graph.size()))
+        self._swap = []
 
     def relinearize(self) -> int:
         """Relinearise every variable whose delta exceeds the threshold, now (regardless of
-        ``relinearize_skip``), and rebuild the correlated factors whose nodes moved more than
-        ``container_threshold`` from where they were linearised: what the worker does when it is
-        idle. Returns how many variables and factors were."""
+        ``relinearize_skip``), and swap in the correlated factors that moved with them
+        (:meth:`_swap_correlated`): what the worker does when it is idle. Returns how many
+        variables and factors were."""
         try:
             r = self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             n = int(r.getVariablesRelinearized())
-            if self.graph.correlated:
-                # Rebuilt at iSAM2's new linearisation point, where iSAM2 linearises them (exact there),
-                # and swapped in by a second update. (Swapping them in the relinearising update itself,
-                # built at the estimate, is half the cost but does not converge: measured.)
-                ks = self.graph.relinearize(self.isam.getLinearizationPoint(), threshold=1e-9)
-                if ks:
-                    new = gtsam.NonlinearFactorGraph()
-                    for k in ks:
-                        new.add(self.graph.graph.at(k))
-                    r = self.isam.update(new, gtsam.Values(), [self._isam_idx[k] for k in ks])
-                    for k, i in zip(ks, r.getNewFactorsIndices()):
-                        self._isam_idx[k] = int(i)
-                    n += len(ks)
+            if n and self.graph.correlated:
+                n += self._swap_correlated()
         except RuntimeError:
             if self.params.getFactorization() == "QR":
                 raise
@@ -231,6 +241,25 @@ class Isam2Core:
             n = 0
         self.version += 1
         return n
+
+    def _swap_correlated(self) -> int:
+        """After iSAM2 relinearised variables: the correlated factors whose linearisation point is
+        now more than the relinearisation threshold from iSAM2's are rebuilt at iSAM2's (where
+        iSAM2 linearises them: exact there) and swapped in by a second update, as iSAM2 relinearises
+        its own factors. (Swapping them into the relinearising update itself, built at the
+        estimate, does not converge; rebuilding every factor whose point moved at all costs a
+        re-elimination per update: measured.) Returns how many were swapped."""
+        ks = sorted(set(self._swap) | set(self.graph.relinearize(self.isam.getLinearizationPoint(),
+                                                                 threshold=self.container_threshold)))
+        self._swap = []
+        if ks:
+            new = gtsam.NonlinearFactorGraph()
+            for k in ks:
+                new.add(self.graph.graph.at(k))
+            r = self.isam.update(new, gtsam.Values(), [self._isam_idx[k] for k in ks])
+            for k, i in zip(ks, r.getNewFactorsIndices()):
+                self._isam_idx[k] = int(i)
+        return len(ks)
 
     def estimate(self) -> gtsam.Values:
         self._last = self.isam.calculateEstimate()
