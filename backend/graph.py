@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from backend.correlated import CorrelatedEdge, CorrelationError, build_containers, moved, pose_arrays
+from backend.correlated import CorrelatedEdge, CorrelationError, build_containers, moved
 from shared import pose4
 from shared.geometry import rot_z
 from shared.messages import Edge, LoopClosure
@@ -167,21 +167,28 @@ class _LinPoints:
         T = np.asarray(T, float)
         self.keys[r], self.R[r], self.t[r] = keys, T[:, :3, :3], T[:, :3, 3]
 
-    def set_many(self, ks, row: dict, R, t) -> None:
+    @staticmethod
+    def _poses(values: gtsam.Values, nodes) -> tuple[np.ndarray, np.ndarray]:
+        """``R (k, 3, 3), t (k, 3)`` of ``nodes`` in ``values`` (a few: one by one; many: extracted)."""
+        nodes = np.asarray(nodes, np.int64).ravel()
+        if len(nodes) < 300:
+            T = np.array([values.atPose3(int(n)).matrix() for n in nodes]).reshape(-1, 4, 4)
+            return T[:, :3, :3], T[:, :3, 3]
+        keys = np.array(list(values.keys()), np.int64)
+        order = np.argsort(keys)
+        M = gtsam.utilities.extractPose3(values)
+        pos = order[np.searchsorted(keys[order], nodes)]
+        return M[pos, :9].reshape(-1, 3, 3), M[pos, 9:12]
+
+    def set_many(self, ks, values: gtsam.Values) -> None:
         rows = [self._row(k) for k in ks]
-        idx = np.array([[row[int(n)] for n in self.keys[r]] for r in rows]).reshape(-1, 3)
-        self.R[rows], self.t[rows] = R[idx], t[idx]
+        R, t = self._poses(values, self.keys[rows])
+        self.R[rows], self.t[rows] = R.reshape(-1, 3, 3, 3), t.reshape(-1, 3, 3)
 
     def motion(self, values: gtsam.Values, ks) -> np.ndarray:
         """For factors ``ks``: the largest motion of their three poses from the linearisation point."""
         rows = np.array([self.slot[k] for k in ks], np.int64)
-        keys = np.array(list(values.keys()), np.int64)
-        order = np.argsort(keys)
-        M = gtsam.utilities.extractPose3(values)
-        nk = self.keys[rows]
-        pos = order[np.searchsorted(keys[order], nk.ravel())]
-        R = M[pos, :9].reshape(-1, 3, 3)
-        t = M[pos, 9:12]
+        R, t = self._poses(values, self.keys[rows])
         d = moved(self.R[rows].reshape(-1, 3, 3), self.t[rows].reshape(-1, 3), R, t)
         return d.reshape(-1, 3).max(axis=1)
 
@@ -224,6 +231,7 @@ class PoseGraph:
     warnings: list[str] = field(default_factory=list)  # cross-covariances not used, and why
     _into: dict = field(default_factory=dict)  # node -> factor index of the odometry edge into it
     _lin: "_LinPoints" = field(default_factory=lambda: _LinPoints())  # where each correlated factor is linearised
+    _on_node: dict = field(default_factory=dict)  # node -> correlated factor indices on it
 
     # -------------------------------------------------------------------- building
     def nodes(self) -> list[int]:
@@ -329,6 +337,8 @@ class PoseGraph:
         for k, f in zip(ok, build_containers([self.correlated[k] for k in ok], vals)):
             self.graph.replace(k, f)
             self._lin.set(k, self.correlated[k].keys, [vals.atPose3(n).matrix() for n in self.correlated[k].keys])
+            for n in self.correlated[k].keys:
+                self._on_node.setdefault(n, []).append(k)
 
     def _add_odometry(self, edge: Edge, pose_of=None, deferred=None) -> int:
         cov4 = edge.matrix()
@@ -359,6 +369,8 @@ class PoseGraph:
             self.graph.add(ce.container(lin))
             self.correlated[k] = ce
             self._lin.set(k, ce.keys, [lin.atPose3(n).matrix() for n in ce.keys])
+            for n in ce.keys:
+                self._on_node.setdefault(n, []).append(k)
         self.records.append(FactorRecord("odometry", edge.from_node, edge.to_node,
                                          np.asarray(edge.translation, float), float(edge.yaw), cov4,
                                          cross4=None if ce is None else edge.cross_matrix().copy()))
@@ -420,20 +432,24 @@ class PoseGraph:
         """GTSAM's objective ``0.5 sum ||r||^2_Sigma`` at ``values`` (default: the current estimate)."""
         return float(self.graph.error(self.estimate if values is None else values))
 
-    def relinearize(self, values: gtsam.Values | None = None, threshold: float | None = None) -> list[int]:
-        """Rebuild the correlated factors at ``values`` (default: the estimate): all of them, or with
-        ``threshold`` only those with a pose that moved more than that (:func:`backend.correlated.moved`,
-        rad / m) from their linearisation point. Returns the factor indices replaced."""
+    def relinearize(self, values: gtsam.Values | None = None, threshold: float | None = None,
+                    nodes=None) -> list[int]:
+        """Rebuild the correlated factors at ``values`` (default: the estimate): all of them (or those
+        on ``nodes``), with ``threshold`` only those with a pose that moved more than that
+        (:func:`backend.correlated.moved`, rad / m) from their linearisation point. Returns the
+        factor indices replaced."""
         values = self.estimate if values is None else values
-        ks = list(self.correlated)
-        if threshold is not None:
-            ks = [k for k, d in zip(ks, self.correlated_motion(values)) if d > threshold]
+        if nodes is None:
+            ks = list(self.correlated)
+        else:
+            ks = sorted({k for n in nodes for k in self._on_node.get(int(n), ())})
+        if threshold is not None and ks:
+            ks = [k for k, d in zip(ks, self._lin.motion(values, ks)) if d > threshold]
         if not ks:
             return ks
-        row, R, t = pose_arrays(values)
         for k, f in zip(ks, build_containers([self.correlated[k] for k in ks], values)):
             self.graph.replace(k, f)
-        self._lin.set_many(ks, row, R, t)
+        self._lin.set_many(ks, values)
         return ks
 
     def correlated_motion(self, values: gtsam.Values | None = None) -> np.ndarray:

@@ -188,8 +188,8 @@ class Isam2Core:
             self._isam_idx += idx[len(swap):]
             if r.getVariablesRelinearized() and self.graph.correlated:
                 # rebuilt now at iSAM2's new linearisation point, swapped in with the next update
-                self._swap = self.graph.relinearize(self.isam.getLinearizationPoint(),
-                                                    threshold=self.container_threshold)
+                self._swap = self.graph.relinearize(self.isam.getLinearizationPoint(), self.container_threshold,
+                                                    nodes=r.getMarkedKeys())
         except RuntimeError:
             # Cholesky declared the system indeterminate. This happens on long chains without loop
             # closures: yaw, and so position, uncertainty grows to tens of degrees / metres while
@@ -233,7 +233,7 @@ class Isam2Core:
             r = self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             n = int(r.getVariablesRelinearized())
             if n and self.graph.correlated:
-                n += self._swap_correlated()
+                n += self._swap_correlated(r.getMarkedKeys())
         except RuntimeError:
             if self.params.getFactorization() == "QR":
                 raise
@@ -242,7 +242,7 @@ class Isam2Core:
         self.version += 1
         return n
 
-    def _swap_correlated(self) -> int:
+    def _swap_correlated(self, nodes=None) -> int:
         """After iSAM2 relinearised variables: the correlated factors whose linearisation point is
         now more than the relinearisation threshold from iSAM2's are rebuilt at iSAM2's (where
         iSAM2 linearises them: exact there) and swapped in by a second update, as iSAM2 relinearises
@@ -250,7 +250,7 @@ class Isam2Core:
         estimate, does not converge; rebuilding every factor whose point moved at all costs a
         re-elimination per update: measured.) Returns how many were swapped."""
         ks = sorted(set(self._swap) | set(self.graph.relinearize(self.isam.getLinearizationPoint(),
-                                                                 threshold=self.container_threshold)))
+                                                                 self.container_threshold, nodes=nodes)))
         self._swap = []
         if ks:
             new = gtsam.NonlinearFactorGraph()

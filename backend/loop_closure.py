@@ -8,8 +8,14 @@ wrong loop closure that slips through PCM is still down-weighted.
 
 Candidates from the graph's own estimate (:func:`candidates_from_estimate`): earlier nodes whose
 position is within the joint uncertainty (chi-square gate on the 3-DoF position difference, with
-the dead-reckoned relative covariance along the chain) of the current node: where the place
-recogniser should look first.
+the dead-reckoned relative covariance along the chain, consecutive edges' correlations included) of
+the current node: where the place recogniser should look first.
+
+Both use :class:`backend.outliers.OdometryChain`: with edges that carry their cross-covariance
+(``Edge.cross_covariance``) the chain's covariances follow the back end's Markov model of the
+correlated edge errors (``backend/correlated.py``); ignoring the correlations made them 3-4x too
+small on the filter's edges (the search region missed the true place and PCM rejected true loop
+closures: ``tests/test_backend_correlated.py``).
 """
 
 from __future__ import annotations
@@ -77,8 +83,14 @@ class LoopClosureManager:
 def candidates_from_estimate(pg: PoseGraph, node: int, probability: float = 0.99, min_gap: int = 20,
                              max_candidates: int = 5) -> list[int]:
     """Earlier nodes (at least ``min_gap`` back along the chain) that the current estimate cannot
-    tell apart from ``node``'s position: ``d^T (C_rel)^-1 d < chi2(probability, 3)`` with ``C_rel``
-    the dead-reckoned covariance of the relative position (an upper bound on the optimised one)."""
+    tell apart from ``node``'s position: ``d^T (C_rel)^-1 d < chi2(probability, 3)`` with ``d`` the
+    position difference in ``pg``'s estimate and ``C_rel`` the dead-reckoned covariance of the
+    relative position along the odometry chain (:class:`backend.outliers.OdometryChain`; consecutive
+    edges' correlations included when the edges carry them). For the dead-reckoned estimate this is
+    the covariance of ``d`` itself (to first order); loop closures can only shrink it, so under the
+    back end's edge model it bounds the optimised relative covariance from above. Without the
+    correlations it bounded neither: on correlated edges it is 3-4x too small (measured), and the
+    true place fell outside the 99% region in about 30% of the runs."""
     chain = OdometryChain.from_graph(pg)
     earlier = np.arange(chain.first, node - min_gap + 1)
     if len(earlier) == 0:

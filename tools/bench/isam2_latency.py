@@ -199,8 +199,8 @@ def main(argv=None) -> int:
     for corr in kinds:
         res = batch_run(bsizes, 1000, rng, corr)
         print(f"{name_of[corr]:6s} " + "  ".join(f"{n}: {b:.2f} / {o:.2f} / {m:.2f}" for n, (b, o, m) in res.items()), flush=True)
-    if True in kinds:
-        res = batch_run(bsizes, 1000, rng, True, custom=True)
+    if True in kinds:  # its Python callback gets a copy of the whole Values: quadratic, so 1,000 nodes at most
+        res = batch_run([s for s in bsizes if s <= 1000] or [min(bsizes)], 1000, rng, True, custom=True)
         print("corr, exact CustomFactor + LM (reference): " + "  ".join(f"{n}: {o:.2f}" for n, (_, o, _) in res.items()))
     return 0
 
