@@ -473,3 +473,18 @@ def test_back_end_reports_an_unusable_cross_covariance_and_gives_node_marginals(
     chain = OdometryChain.from_graph(be.batch_graph())
     for n in (3, 8, 12):
         np.testing.assert_allclose(C[n], chain.relative(0, n)[1], rtol=1e-4, atol=1e-9)
+
+
+def test_a_corrupt_cross_covariance_in_a_saved_map_is_a_clear_error(tmp_path):
+    import json
+
+    from backend.store import StoreError, load_map, save_map
+
+    truth, noise, edges, lcs = _loop_case(4, n=10)
+    save_map(tmp_path / "map", _graph(edges))
+    meta_path = tmp_path / "map" / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    meta["edges"][3]["cross_covariance"] = meta["edges"][3]["cross_covariance"][:15]
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(StoreError, match=r"metadata.json: edge 3->4: cross_covariance must have 16 numbers"):
+        load_map(tmp_path / "map")
