@@ -99,6 +99,7 @@ class Isam2Core:
         self.params.relinearizeSkip = relinearize_skip
         self.fallbacks = 0
         self._last = gtsam.Values()
+        self._last_version = -1
         self.isam = gtsam.ISAM2(self.params)
         self.graph = PoseGraph()
         self.container_threshold = float(relinearize_threshold)  # rad / m, for correlated factors
@@ -113,6 +114,8 @@ class Isam2Core:
     def _pose(self, node: int) -> gtsam.Pose3:
         if self._new_values.exists(node):
             return self._new_values.atPose3(node)
+        if self._last_version == self.version and self._last.exists(node):
+            return self._last.atPose3(node)  # the estimate of the last published map: the current one
         return self.isam.calculateEstimatePose3(node)
 
     def _lin_pose(self, node: int) -> gtsam.Pose3:
@@ -263,6 +266,7 @@ class Isam2Core:
 
     def estimate(self) -> gtsam.Values:
         self._last = self.isam.calculateEstimate()
+        self._last_version = self.version
         return self._last
 
     def snapshot(self, settled: bool = True) -> Snapshot:
