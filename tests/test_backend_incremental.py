@@ -161,6 +161,9 @@ def test_process_worker_takes_correlated_edges_and_rebuilds():
         for lc in lcs:
             opt.add(lc)
         opt.wait_for(timeout=120)
-        opt.rebuild([*edges, *lcs])  # one vectorised pass in the worker, then batch LM
+        opt.rebuild([*edges, *lcs])  # vectorised passes in the worker, then batch LM
+        snap = opt.wait_for(timeout=120)
+        assert len(snap.nodes) == len(truth) and np.abs(snap.pose4[:, :3] - ref).max() < 0.05
+        opt.request_batch()  # (the rebuild's inputs may reach the worker in more than one batch)
         snap = opt.wait_for(timeout=120)
         assert np.abs(snap.pose4[:, :3] - ref).max() < 1e-5
