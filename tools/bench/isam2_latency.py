@@ -171,20 +171,23 @@ def main(argv=None) -> int:
     ap.add_argument("--live", type=int, default=100, help="edges fed at 5 Hz in part 2")
     ap.add_argument("--edges", default="both", choices=["both", "independent", "correlated"],
                     help="edge noise: independent (no cross-covariances), correlated, or both side by side")
+    ap.add_argument("--parts", default="1,2,3", help="which parts to run")
     args = ap.parse_args(argv)
+    parts = {int(p) for p in args.parts.split(",")}
     sizes = [int(s) for s in args.sizes.split(",")]
     kinds = {"both": (False, True), "independent": (False,), "correlated": (True,)}[args.edges]
     rng = np.random.default_rng(0)
     name_of = {False: "indep", True: "corr"}
-    print("Part 1: iSAM2 update time per new node (ms), Isam2Core, one core")
-    print(f"{'loops':6s} {'LC':4s} {'edges':6s} " + " ".join(f"{f'{s} med':>10s} {f'{s} p99':>10s}" for s in sizes))
-    for lap, name, lc_window in ((30, "short", -1), (1000, "long", -1), (30, "room", None)):
+    if 1 in parts:
+        print("Part 1: iSAM2 update time per new node (ms), Isam2Core, one core")
+        print(f"{'loops':6s} {'LC':4s} {'edges':6s} " + " ".join(f"{f'{s} med':>10s} {f'{s} p99':>10s}" for s in sizes))
+    for lap, name, lc_window in ((30, "short", -1), (1000, "long", -1), (30, "room", None)) if 1 in parts else ():
         for with_lc in ((False, True) if name != "room" else (True,)):
             for corr in kinds:
                 res = per_update(sizes, args.window, lap, with_lc, rng, lc_window, corr)
                 print(f"{name:6s} {'yes' if with_lc else 'no':4s} {name_of[corr]:6s} " +
                       " ".join(f"{ms(res[s], 50):10.2f} {ms(res[s], 99):10.2f}" for s in sizes), flush=True)
-    for corr in kinds:
+    for corr in kinds if 2 in parts else ():
         print(f"\nPart 2: process worker at 5,000 nodes, long loops, loop closures, edges at 5 Hz, {name_of[corr]} edges")
         accept, lags, burst, base, (t_first, t_settle, moved) = worker_run(5000, args.live, 5.0, 1000, rng, corr)
         print(f"accept (add) at 5 Hz : median {ms(accept, 50):.3f} ms, p99 {ms(accept, 99):.3f} ms, max {1e3 * accept.max():.3f} ms")
@@ -194,6 +197,8 @@ def main(argv=None) -> int:
               f"max {1e3 * lags.max():.1f} ms over {len(lags)} maps")
         print(f"after the last edge: in a map after {1e3 * t_first:.1f} ms, relinearised (settled) after "
               f"{1e3 * t_settle:.1f} ms; settling moved nodes by at most {100 * moved:.1f} cm", flush=True)
+    if 3 not in parts:
+        return 0
     print("\nPart 3: batch graph (long loops, loop closures): build / PoseGraph.optimize / all node marginals (s)")
     bsizes = [s for s in sizes if s <= 5000]
     for corr in kinds:
