@@ -250,14 +250,15 @@ class PoseGraph:
         self.graph.add(gtsam.PriorFactorPose3(int(node), pose, gtsam.noiseModel.Isotropic.Sigma(6, SIGMA_ANCHOR)))
         self.records.append(None)
 
-    def add_edge(self, edge: Edge, pose_of=None) -> list[int]:
+    def add_edge(self, edge: Edge, pose_of=None, parent_of=None) -> list[int]:
         """Add an odometry edge; returns the indices of the factors added (empty if it was a
         duplicate or is pending until its ``from_node`` is known). ``pose_of(node) -> gtsam.Pose3``:
-        where a correlated factor is linearised (default: this graph's estimate); the new node
-        at ``pose_of(from_node)`` composed with the edge."""
-        return self._add_edge_impl(edge, pose_of, None)
+        where a correlated factor is linearised at its known nodes (default: this graph's estimate);
+        at the new node: ``parent_of(from_node)`` (default ``pose_of``) composed with the edge, which
+        is where an optimiser that places new nodes that way evaluates it (``backend/incremental.py``)."""
+        return self._add_edge_impl(edge, pose_of, None, parent_of)
 
-    def _add_edge_impl(self, edge: Edge, pose_of, deferred) -> list[int]:
+    def _add_edge_impl(self, edge: Edge, pose_of, deferred, parent_of=None) -> list[int]:
         key = (edge.from_node, edge.to_node)
         if key in self.odometry_keys or any((e.from_node, e.to_node) == key for e in self.pending):
             return []
@@ -268,7 +269,7 @@ class PoseGraph:
                 raise GraphError(f"edge {edge.from_node}->{edge.to_node}: only the new node is known")
             self.pending.append(edge)
             return []
-        added = [self._add_odometry(edge, pose_of, deferred)]
+        added = [self._add_odometry(edge, pose_of, deferred, parent_of)]
         # Edges that were waiting for this node.
         progress = True
         while progress and self.pending:
@@ -276,11 +277,11 @@ class PoseGraph:
             for e in list(self.pending):
                 if self.has_node(e.from_node):
                     self.pending.remove(e)
-                    added.append(self._add_odometry(e, pose_of, deferred))
+                    added.append(self._add_odometry(e, pose_of, deferred, parent_of))
                     progress = True
         return added
 
-    def add_edges(self, edges, pose_of=None, errors: list | None = None) -> list[int]:
+    def add_edges(self, edges, pose_of=None, errors: list | None = None, parent_of=None) -> list[int]:
         """:meth:`add_edge` for many edges, with the correlated factors built in one vectorised pass
         (measured 3-4x faster than one by one). Linearisation points: ``pose_of`` for nodes known
         before, the edges chained from them for the new ones. An edge the graph cannot take is
@@ -292,7 +293,7 @@ class PoseGraph:
         first_error = None
         for e in edges:
             try:
-                added += self._add_edge(e, pose_of, deferred, lin)
+                added += self._add_edge(e, pose_of, deferred, lin, parent_of)
             except GraphError as err:
                 if errors is not None:
                     errors.append(str(err))
@@ -303,11 +304,12 @@ class PoseGraph:
             raise first_error
         return added
 
-    def _add_edge(self, edge, pose_of, deferred, lin) -> list[int]:
-        ks = self._add_edge_impl(edge, pose_of, deferred)
+    def _add_edge(self, edge, pose_of, deferred, lin, parent_of=None) -> list[int]:
+        ks = self._add_edge_impl(edge, pose_of, deferred, parent_of)
+        parent = parent_of or pose_of
         for k in ks:
             r = self.records[k]
-            base = lin[r.i] if r.i in lin else (pose_of(r.i) if pose_of else self.estimate.atPose3(r.i))
+            base = lin[r.i] if r.i in lin else (parent(r.i) if parent else self.estimate.atPose3(r.i))
             lin[r.j] = base.compose(edge_pose3(r.translation, r.yaw))
         return ks
 
@@ -340,7 +342,7 @@ class PoseGraph:
             for n in self.correlated[k].keys:
                 self._on_node.setdefault(n, []).append(k)
 
-    def _add_odometry(self, edge: Edge, pose_of=None, deferred=None) -> int:
+    def _add_odometry(self, edge: Edge, pose_of=None, deferred=None, parent_of=None) -> int:
         cov4 = edge.matrix()
         T_ij = edge_pose3(edge.translation, edge.yaw)
         if not self.has_node(edge.to_node):
@@ -365,7 +367,7 @@ class PoseGraph:
             lin = gtsam.Values()
             lin.insert(ce.h, at(ce.h))
             lin.insert(ce.i, at(ce.i))
-            lin.insert(ce.j, lin.atPose3(ce.i).compose(T_ij))
+            lin.insert(ce.j, (parent_of or at)(ce.i).compose(T_ij))
             self.graph.add(ce.container(lin))
             self.correlated[k] = ce
             self._lin.set(k, ce.keys, [lin.atPose3(n).matrix() for n in ce.keys])

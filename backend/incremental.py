@@ -118,10 +118,17 @@ class Isam2Core:
             return self._last.atPose3(node)  # the estimate of the last published map: the current one
         return self.isam.calculateEstimatePose3(node)
 
+    def _parent_pose(self, node: int) -> gtsam.Pose3:
+        """:meth:`_pose`, or the graph's dead-reckoned pose of a node added by the same call."""
+        if self._new_values.exists(node) or self.isam.valueExists(node):
+            return self._pose(node)
+        return self.graph.estimate.atPose3(node)
+
     def _lin_pose(self, node: int) -> gtsam.Pose3:
         """Where a new correlated factor is linearised: iSAM2's linearisation point (where iSAM2
         linearises it), a new node's initial value, or (a node added by the same call, when waiting
-        edges join) the graph's dead-reckoned pose."""
+        edges join) the graph's dead-reckoned pose; its new node where :meth:`_insert_new` puts it
+        (the parent's estimate composed with the edge)."""
         if self._new_values.exists(node):
             return self._new_values.atPose3(node)
         theta = self.isam.getLinearizationPoint()
@@ -133,7 +140,7 @@ class Isam2Core:
         """Take one Edge or LoopClosure (not yet optimised: call :meth:`update`)."""
         try:
             if isinstance(item, Edge):
-                self._insert_new(self.graph.add_edge(item, pose_of=self._lin_pose))
+                self._insert_new(self.graph.add_edge(item, pose_of=self._lin_pose, parent_of=self._parent_pose))
             elif isinstance(item, LoopClosure):
                 self.graph.add_loop_closure(item)
             else:
@@ -157,7 +164,8 @@ class Isam2Core:
             m = k
             while m < len(items) and isinstance(items[m], Edge):
                 m += 1
-            self._insert_new(self.graph.add_edges(items[k:m], pose_of=self._lin_pose, errors=self.rejected))
+            self._insert_new(self.graph.add_edges(items[k:m], pose_of=self._lin_pose, errors=self.rejected,
+                                                  parent_of=self._parent_pose))
             for s in seqs[k:m]:
                 if s is not None:
                     self.seq = s
