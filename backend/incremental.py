@@ -229,7 +229,10 @@ class Isam2Core:
         self._restart(vals)
 
     def _restart(self, vals: gtsam.Values) -> None:
-        """A new iSAM2 over the whole graph from ``vals`` (factor indices are the graph's again)."""
+        """A new iSAM2 over the whole graph from ``vals`` (factor indices are the graph's again;
+        correlated factors not linearised at ``vals`` are rebuilt there first)."""
+        if self.graph.correlated:
+            self.graph.relinearize(vals, threshold=1e-9)
         self.isam = gtsam.ISAM2(self.params)
         self.isam.update(self.graph.graph, vals)
         self._isam_idx = list(range(self.graph.graph.size()))
