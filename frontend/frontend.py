@@ -30,6 +30,7 @@ Bad input is counted in :attr:`counts` (with the filter's and the VO's counts) a
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 from collections import Counter
@@ -42,7 +43,7 @@ from shared.config import VehicleConfig
 from shared.geometry import yaw_of
 from shared.messages import Edge, FilterState, Goal, ImuSample, Keyframe, RgbdFrame, SonarSample
 from frontend.config import FrontendConfig
-from frontend.mekf.filter import RelativeMekf, VoMeasurement
+from frontend.mekf.filter import KEEP_NODES, RelativeMekf, VoMeasurement
 from frontend.mekf.measurements import vo_predict
 from frontend.mekf.recorder import FilterRecorder, NodeInfo
 from frontend.vo.odometry import KeyframeVO, VoResult
@@ -54,9 +55,14 @@ log = logging.getLogger(__name__)
 
 def keyframe_message(node: int, kf, roll: float, pitch: float, vehicle: VehicleConfig,
                      images: bool = True) -> Keyframe:
-    """A :class:`shared.messages.Keyframe` from a VO keyframe (features with depth, and images)."""
+    """A :class:`shared.messages.Keyframe` from a VO keyframe (features with depth, and images).
+
+    The keypoints are ``(u, v, z)`` in *ideal* pixels (``kf.feats.ideal``: undistorted, the
+    pinhole ``fx, fy, cx, cy`` the message carries; the raw pixels for a camera without
+    distortion), with ``z`` the depth of the keyframe point ``P_Cr``, so that
+    ``z [(u - cx) / fx, (v - cy) / fy, 1] = P_Cr``. The images are the raw ones, as recorded."""
     cam = vehicle.camera
-    uv = np.asarray(kf.feats.uv, float).reshape(-1, 2)
+    uv = np.asarray(kf.feats.ideal, float).reshape(-1, 2)
     z = np.asarray(kf.P_Cr, float).reshape(-1, 3)[:, 2]
     kps = np.column_stack([uv, z]).ravel().tolist()
     desc = np.ascontiguousarray(kf.feats.desc, dtype=np.uint8).tobytes()
@@ -122,7 +128,7 @@ class FrontEnd:
         if kf is None or not self.mekf.initialised or self._node_of_seq.get(kf.seq) != self.mekf.node:
             return None, -1  # the VO is on a keyframe the filter has not reached yet: no prior
         x, _ = self.mekf.state()
-        return vo_predict(x, self.T_BC)[0], kf.seq  # with the estimated extrinsics when the filter has them
+        return vo_predict(x, self.T_BC, self.mekf.L)[0], kf.seq  # with the estimated extrinsics when the filter has them
 
     def _run_vo(self, frame: RgbdFrame, prior, prior_seq: int) -> _Pending:
         kf = self.vo.keyframe
@@ -151,6 +157,17 @@ class FrontEnd:
                 self._pending.append(p)
 
     def _on_frame(self, frame: RgbdFrame) -> None:
+        # Time sanity: a frame stamped far ahead of the IMU clock would become a keyframe the filter
+        # never reaches (and hold every later result back); drop it, counted, logged once.
+        t = float(frame.t)
+        ahead = t - self.mekf.t if self.mekf.initialised else 0.0
+        if not (math.isfinite(t) and ahead <= self.mekf.horizon_s):
+            self.counts["frame_time_bad"] += 1
+            if self.counts["frame_time_bad"] == 1:
+                log.warning("image at t=%.6f is %s; dropped (further cases are only counted under "
+                            "'frame_time_bad')", t, "not finite" if not math.isfinite(t) else
+                            f"{ahead:.6g} s ahead of the IMU clock")
+            return
         prior, seq = self._prior()
         if not self._threaded:
             try:
@@ -194,11 +211,25 @@ class FrontEnd:
             if self.mekf.node == before + 1:
                 self._node_of_seq[p.keyframe.seq] = self.mekf.node
                 self._kf_by_node[self.mekf.node] = p.keyframe
+                self._prune()
             else:
                 # The filter could not use this keyframe (too old for its history, ...): make the VO
                 # start a new keyframe with its next image, so VO and filter agree again.
                 self.counts["vo_keyframe_rejected"] += 1
                 self._request_vo_reset()
+
+    def _prune(self) -> None:
+        """Bounded memory on long flights: VO results refer to the current node's keyframe (older
+        ones are rejected), so only the newest few keyframe seqs are kept; edges are kept for the
+        last KEEP_NODES nodes, for goals the back end sends about a recent node (an older one is
+        counted as goal_node_unknown). The recorder, when there is one, keeps everything."""
+        if len(self._node_of_seq) > 16:
+            for seq in sorted(self._node_of_seq)[:-8]:
+                del self._node_of_seq[seq]
+        if len(self._edges) > KEEP_NODES:
+            lo = self.mekf.node - KEEP_NODES
+            for j in [j for j in self._edges if j <= lo]:
+                del self._edges[j]
 
     def _request_vo_reset(self) -> None:
         if self._threaded:
@@ -242,7 +273,8 @@ class FrontEnd:
 
     @property
     def nodes(self) -> list[NodeInfo]:
-        """Every node the filter created (node 0 first)."""
+        """The newest nodes the filter created (at most ``KEEP_NODES``, oldest first; a
+        FilterRecorder keeps every one)."""
         return list(self.mekf.nodes)
 
     def state(self) -> FilterState:
@@ -254,7 +286,7 @@ class FrontEnd:
         out: list = []
         if isinstance(msg, ImuSample):
             self.mekf.on_imu(msg)
-            self._deliver(msg.t)
+            self._deliver(self.mekf.t)  # the filter's clock (an outlier stamp is not "now")
             self._imu_n += 1
             if self.mekf.initialised and self._imu_n % self.state_every == 0:
                 out.append(self.mekf.filter_state())

@@ -23,7 +23,7 @@ from backend.loop_closure import candidates_from_estimate
 from backend.outliers import OdometryChain, cycle_covariance, cycle_distance2
 from shared import pose4
 from shared.geometry import rot_from_euler_zyx, rot_z, se3, se3_exp
-from shared.messages import Edge
+from shared.messages import Edge, LoopClosure
 from tools.synthetic import graph as S
 
 
@@ -448,31 +448,116 @@ def test_saved_map_keeps_the_correlations_and_optimize_still_runs(tmp_path):
     assert res.values.size() == len(pg.nodes())
 
 
-def test_back_end_reports_an_unusable_cross_covariance_and_gives_node_marginals():
+def _flight(n, seed, session=0):
+    import msgspec
+
+    rng = np.random.default_rng(seed)
+    truth = _truth(n)
+    noise = S.markov_noise(n, rng)
+    return [msgspec.structs.replace(e, session=session) for e in S.correlated_edges(truth, noise, noise.sample(rng))]
+
+
+def _check_marginals_against_chain(be, nodes, P, C, seg, edges):
+    """Poses of ``seg``'s nodes = its edges chained from the identity at its first node; marginals =
+    the chain's covariance relative to that node (OdometryChain, independent of GTSAM's marginals;
+    GTSAM's also has the roll/pitch held at 1e-5 rad per edge: 1e-10 m^2 of lever-arm terms)."""
+    from backend.validation import NODE_STRIDE
+
+    row = {int(n): k for k, n in enumerate(nodes)}
+    keys = list(seg.keys())
+    dr = S.dead_reckon(edges)
+    dr[:, 3] = pose4.wrap(dr[:, 3])
+    np.testing.assert_allclose(P[[row[k] for k in keys]], dr, atol=1e-9)
+    chain = OdometryChain.from_graph(seg.graph)
+    for k in keys[2::4] + [keys[-1]]:
+        np.testing.assert_allclose(C[row[k]], chain.relative(keys[0], k)[1], rtol=1e-4, atol=1e-9)
+    assert all(k // NODE_STRIDE == keys[0] // NODE_STRIDE for k in keys)
+
+
+def test_back_end_keeps_an_edge_whose_joint_covariance_is_not_positive_definite_as_independent():
     from backend.service import BackEnd
 
-    rng = np.random.default_rng(5)
-    truth = _truth(12)
-    noise = S.markov_noise(12, rng)
-    edges = S.correlated_edges(truth, noise, noise.sample(rng))
+    edges = _flight(12, 5)
+    bad = edges[5]
+    # within Cauchy-Schwarz entry by entry (the back end's check), but canonical correlation > 1
+    dc, dp = np.sqrt(np.diag(bad.matrix())), np.sqrt(np.diag(edges[4].matrix()))
+    cross = 0.9 * np.outer(dc, dp)
+    edges[5] = Edge(from_node=bad.from_node, to_node=bad.to_node, t=bad.t, translation=bad.translation, yaw=bad.yaw,
+                    covariance=bad.covariance, cross_covariance=cross.ravel().tolist())
+    be = BackEnd()
+    for e in edges:
+        out = be.handle(e)
+        assert out and type(out[0]).__name__ == "Ack" and out[0].key == e.to_node  # kept: nothing lost
+    assert len(be.errors) == 1 and be.errors[0].startswith("edge 5->6: cross-covariance")
+    assert "canonical correlation" in be.errors[0] and be.counts["cross_covariance_unused"] == 1
+    pg = be.batch_graph()
+    assert sorted(ce.keys for ce in pg.correlated.values()) == [(h, h + 1, h + 2) for h in range(11) if h != 4]
+    nodes, P, C = be.node_marginals()
+    assert list(nodes) == list(range(13)) and np.all(np.linalg.eigvalsh(C[1:]) > 0)
+    _check_marginals_against_chain(be, nodes, P, C, be.segments[0], edges)
+
+
+def test_a_refused_cross_covariance_restarts_the_chain_and_its_correlations():
+    from backend.service import BackEnd
+
+    edges = _flight(12, 5)
     bad = edges[5]
     edges[5] = Edge(from_node=bad.from_node, to_node=bad.to_node, t=bad.t, translation=bad.translation, yaw=bad.yaw,
                     covariance=bad.covariance, cross_covariance=(5.0 * np.asarray(bad.cross_covariance)).tolist())
     be = BackEnd()
     for e in edges:
         out = be.handle(e)
-        assert out and out[0].kind == "edge" and out[0].key == e.to_node  # acknowledged either way
-    assert len(be.errors) == 1 and be.errors[0].startswith("edge 5->6: cross-covariance")
+        if e is edges[5]:
+            assert (type(out[0]).__name__, out[0].code, out[0].key) == ("Reject", "cross_covariance", 6)
+        else:
+            assert type(out[0]).__name__ == "Ack" and out[0].key == e.to_node
+    # two chains, 0..5 and 6..12 (its own part, anchored at node 6); the edge 6->7 is the first of its
+    # chain: its cross-covariance (with the refused 5->6) is dropped, so it is independent, and
+    # correlations start again with 7->8
+    assert [(s.start, s.end) for s in be.segments] == [(0, 5), (6, 12)]
+    pg = be.batch_graph()
+    assert sorted(ce.keys for ce in pg.correlated.values()) == (
+        [(h, h + 1, h + 2) for h in range(4)] + [(h, h + 1, h + 2) for h in range(6, 11)])
+    r67 = next(r for r in pg.records if r is not None and (r.i, r.j) == (6, 7))
+    assert r67.cross4 is None and not any(r is not None and (r.i, r.j) == (5, 6) for r in pg.records)
     nodes, P, C = be.node_marginals()
-    assert list(nodes) == list(range(13)) and np.all(np.linalg.eigvalsh(C[1:]) > 0)
-    dr = S.dead_reckon(edges)
-    dr[:, 3] = pose4.wrap(dr[:, 3])
-    np.testing.assert_allclose(P, dr, atol=1e-9)  # odometry only: the chained edges
-    # node marginals = the chain's covariance of each node relative to node 0 (GTSAM's also has the
-    # roll/pitch held at 1e-5 rad per edge: 1e-10 m^2 of lever-arm terms)
-    chain = OdometryChain.from_graph(be.batch_graph())
-    for n in (3, 8, 12):
-        np.testing.assert_allclose(C[n], chain.relative(0, n)[1], rtol=1e-4, atol=1e-9)
+    assert list(nodes) == list(range(13))
+    _check_marginals_against_chain(be, nodes, P, C, be.segments[0], edges[:5])
+    _check_marginals_against_chain(be, nodes, P, C, be.segments[1], edges[6:])
+    assert np.all(np.abs(C[6]) < 1e-10)  # the second part's anchor
+
+
+def test_correlated_edges_of_two_flights_stay_in_their_own_chains_and_isam2_matches_the_batch():
+    from backend.service import BackEnd
+    from backend.validation import NODE_STRIDE
+
+    A, B = _flight(14, 7, session=0xA), _flight(10, 8, session=0xB)
+    be = BackEnd()
+    for e in A + B:
+        assert type(be.handle(e)[0]).__name__ == "Ack"
+    pg = be.batch_graph()
+    keys = sorted(ce.keys for ce in pg.correlated.values())
+    assert keys == ([(h, h + 1, h + 2) for h in range(13)]
+                    + [(NODE_STRIDE + h, NODE_STRIDE + h + 1, NODE_STRIDE + h + 2) for h in range(9)])
+    nodes, P, C = be.node_marginals()
+    _check_marginals_against_chain(be, nodes, P, C, be.segments[0], A)
+    _check_marginals_against_chain(be, nodes, P, C, be.segments[1], B)
+    # a loop closure joins the flights: one part, the optimiser rebuilt; iSAM2 (its batch LM with the
+    # correlated factors relinearised) and the batch map agree
+    lc = LoopClosure(from_node=3, to_node=NODE_STRIDE + 2, translation=[0.3, -0.2, 0.0], yaw=0.1,
+                     covariance=np.diag([0.05**2, 0.05**2, 0.02**2, np.radians(2.0)**2]).ravel().tolist(),
+                     source="test", id=1)
+    be.handle(lc)
+    assert list(be.in_graph) == [1]
+    pg = be.batch_graph()
+    assert len(pg.correlated) == 22
+    poses = be.poses()
+    for n in pg.nodes():
+        p = pose4_of(pg.estimate.atPose3(n))
+        assert np.max(np.abs(pose4.wrap(np.asarray(poses[n]) - p))) < 1e-6
+    p_b = poses[NODE_STRIDE + 2]
+    want = pose4.compose(poses[3], [0.3, -0.2, 0.0, 0.1])  # the only relation: the loop closure itself
+    assert np.max(np.abs(pose4.wrap(p_b - want))) < 1e-6
 
 
 def test_a_corrupt_cross_covariance_in_a_saved_map_is_a_clear_error(tmp_path):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from shared.config import VehicleConfig
-from shared.geometry import quat_to_rot, rot_z, se3, se3_inv, so3_log
+from shared.geometry import quat_to_rot, se3, se3_inv, so3_log
 from shared.messages import Edge, ImuSample, SonarSample
 from frontend.config import FilterConfig
 from tools.synthetic import modelsim
@@ -29,7 +29,7 @@ def scenario(seed, duration, vo_cfg=None, **fly):
 
 def make(fl, rng=None, recorder=None, **kw):
     f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]), recorder=recorder)
-    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, VEH.camera if f.cfg.use_extrinsics else None))
+    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, VEH.camera if f.cfg.use_extrinsics else None, L=f.L))
     return f
 
 
@@ -39,14 +39,16 @@ def short():
 
 
 # ------------------------------------------------------------------ fast path == reference
-@pytest.mark.parametrize("ext", [False, True])
-def test_numba_kernels_equal_numpy_reference(short, ext):
+@pytest.mark.parametrize("ext,extra", [(False, {}), (True, {}),
+                                       (True, dict(estimate_time_offset=True, global_covariance=True, drag_decimation=3)),
+                                       (False, dict(accel_bias_z=False, edge_cross_covariance=False))])
+def test_numba_kernels_equal_numpy_reference(short, ext, extra):
     fl, vo, _ = short
     ev = [e for e in modelsim.merge_events(fl, vo) if e[0] <= 3.0]
     outs = []
     for kernels in ("numba", "numpy"):
         rec = FilterRecorder()
-        f = make(fl, kernels=kernels, use_extrinsics=ext, recorder=rec)
+        f = make(fl, kernels=kernels, use_extrinsics=ext, recorder=rec, **extra)
         modelsim.run_filter(f, ev)
         r = rec.arrays()
         outs.append((r.x, r.P, r.node, f))
@@ -166,26 +168,44 @@ def test_goal_reexpressed_at_each_new_node_matches_truth(short):
     assert np.allclose(g2, [-1.0, -1.0, 0]) and abs(y2 + np.pi / 2) < 1e-12
 
 
-def test_global_chain_composes_edges_and_tracks_truth(short):
-    fl, vo, _ = short
-    f = make(fl)
-    edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
-    chain = GlobalChain(T_WN0=node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)[0])
-    for e in edges:
-        chain.add_edge(e)
-    T_WN = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
-    T = chain.T_WN[0]
-    for e in edges:
-        T = T @ se3(rot_z(e.yaw), e.translation)
-    assert np.allclose(T, chain.T_WN[len(edges)])
-    err = np.linalg.norm(chain.T_WN[len(edges)][:3, 3] - T_WN[len(edges)][:3, 3])
-    sig = np.sqrt(np.trace(chain.cov[len(edges)][:3, :3]))
-    assert err < 4 * sig + 0.01 and sig > 0
-    assert all(isinstance(e, Edge) and e.to_node == e.from_node + 1 for e in edges)
+def test_global_chain_against_truth_with_the_filters_own_covariance():
+    """GlobalChain's node poses (edges chained) against the TRUE node frames of the flight, with a
+    bound from the filter itself: the covariance of each node's global pose from the filter's
+    global consider states (not slack). Mean NEES over every node of 4 flights in [0.5, 1.7] x 4
+    (a factor-2 over- or under-confidence fails)."""
+    from shared import pose4
+
+    vals = []
+    for seed in range(4):
+        fl, vo, rng = scenario(30 + seed, 15.0, SyntheticVoConfig(std=[0.005, 0.005, 0.005, 0.05, 0.05, 0.05]))
+        rec = FilterRecorder()
+        T_true = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
+        f = RelativeMekf(FilterConfig(global_covariance=True), VEH, d_node0=float(fl.p_W[0, 2]), recorder=rec,
+                         yaw_WN0=float(pose4.from_matrix(T_true[0])[3]))
+        f.set_initial_state(modelsim.initial_state(fl, f.P, rng, L=f.L))
+        edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
+        assert all(isinstance(e, Edge) and e.to_node == e.from_node + 1 for e in edges)
+        chain = GlobalChain(T_WN0=T_true[0])
+        for e in edges:
+            chain.add_edge(e)
+        r = rec.arrays()
+        g = f.L.eglob
+        for e in edges[2:]:
+            j = e.to_node
+            k = np.flatnonzero(r.node == j)
+            if not k.size:
+                continue
+            C = r.P[k[0]][g:g + 4, g:g + 4]  # node j's global pose covariance, right after its reset
+            d = pose4.from_matrix(T_true[j]) - pose4.from_matrix(chain.T_WN[j])
+            d[3] = pose4.wrap(d[3])
+            vals.append(d @ np.linalg.solve(C, d))
+    m = float(np.mean(vals))
+    assert len(vals) > 60
+    assert 0.5 * 4 < m < 1.7 * 4, m
 
 
 # ------------------------------------------------------------------ consistency on the own model
-def nees_blocks(fl, vo, ts, nodes, xs, Ps, skip=2.0):
+def nees_blocks(fl, vo, ts, nodes, xs, Ps, skip=2.0, L=None):
     T_WN = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
     T_NB = relative_truth(nodes, fl.T_WB(fl.imu_idx), T_WN)
     sel = ts > skip
@@ -194,13 +214,16 @@ def nees_blocks(fl, vo, ts, nodes, xs, Ps, skip=2.0):
         "attitude": np.array([so3_log(quat_to_rot(x[3:7]).T @ T[:3, :3]) for x, T in zip(xs, T_NB)]),
         "velocity": fl.v_B[fl.imu_idx] - xs[:, 7:10],
         "gyro bias": fl.b_g[fl.imu_idx] - xs[:, 10:13],
-        "accel bias": fl.b_a[fl.imu_idx] - xs[:, 13:15],
+        "accel bias": fl.b_a[fl.imu_idx][:, :2] - xs[:, 13:15],
     }
-    sl = {"position": slice(0, 3), "attitude": slice(3, 6), "velocity": slice(6, 9),
-          "gyro bias": slice(9, 12), "accel bias": slice(12, 14)}
+    sl = {"position": [0, 1, 2], "attitude": [3, 4, 5], "velocity": [6, 7, 8],
+          "gyro bias": [9, 10, 11], "accel bias": [12, 13]}
+    if L is not None and L.baz:
+        e["accel bias"] = np.column_stack([e["accel bias"], fl.b_a[fl.imu_idx][:, 2] - xs[:, L.xbaz]])
+        sl["accel bias"] = L.accel_bias()
     out = {}
     for k, ek in e.items():
-        P = Ps[sel][:, sl[k], sl[k]]
+        P = Ps[sel][:, sl[k]][:, :, sl[k]]
         out[k] = float(np.mean(np.einsum("ti,ti->t", ek[sel], np.linalg.solve(P, ek[sel][..., None])[..., 0])))
     return out
 
@@ -218,13 +241,13 @@ def weak_vo_runs():
             f = make(fl, rng, recorder=rec, keyframe_clone=clone, global_covariance=clone)
             modelsim.run_filter(f, modelsim.merge_events(fl, vo))
             r = rec.arrays()
-            vals.append(nees_blocks(fl, vo, r.t, r.node, r.x, r.P))
+            vals.append(nees_blocks(fl, vo, r.t, r.node, r.x, r.P, L=f.L))
         res[clone] = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
     return res
 
 
 def test_consistent_on_its_own_model_with_keyframe_clone(weak_vo_runs):
-    dof = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 2}
+    dof = {"position": 3, "attitude": 3, "velocity": 3, "gyro bias": 3, "accel bias": 3}
     for k, v in weak_vo_runs[True].items():
         assert 0.4 * dof[k] < v < 1.8 * dof[k], (k, v, weak_vo_runs[True])
 
@@ -246,7 +269,10 @@ def test_monte_carlo_consistency_on_simulated_flights(tmp_path):
     res = monte_carlo(range(1, 51), 10.0, workdir=tmp_path / "mc", progress=False)
     plot(res, tmp_path / "nees.png")
     assert (tmp_path / "nees.png").stat().st_size > 10_000
-    for b in BLOCKS:
+    # the default filter's blocks (the time offset and the extrinsics are states only when configured)
+    assert list(res["bounds"]) == [b for b in BLOCKS if b not in ("time offset", "extrinsic rotation",
+                                                                  "extrinsic position")], list(res["bounds"])
+    for b in res["bounds"]:
         lo, hi = res["bounds"][b]
         assert lo <= res["mean"][b] <= hi, (b, res["mean"][b], (lo, hi))
         assert res["inside"][b] > 0.6, (b, res["inside"][b])

@@ -12,7 +12,14 @@ S with the truth attitude). Both signals are averaged over a window (the IMU car
 vibration far above the drag's bandwidth); the fit is reported per window length, with the
 fraction of lateral specific-force variance the model explains (R^2) and RMS before and after.
 
-``relnav euroc-drag [DIR]`` prints the table (DIR defaults to ../shared/datasets/euroc-v1_01-imu).
+Rotor vibration is coloured, not white at the IMU rate: :func:`vibration_noise_table` fits the
+drag measurement's noise model the filter uses (``[filter] drag_decimation``, ``drag_noise_std``):
+the residual of the fit at the IMU rate, averaged over non-overlapping blocks of m samples, per m
+its standard deviation and the lag-1 correlation of consecutive block means; the smallest m whose
+block means are close to white (lag-1 correlation below 0.2) is recommended, with that std.
+
+``relnav euroc-drag [DIR]`` prints both tables (DIR defaults to ../shared/datasets/euroc-v1_01-imu beside
+the repository).
 """
 
 from __future__ import annotations
@@ -26,7 +33,21 @@ import numpy as np
 from shared.datasets import read_euroc_imu, read_tum
 from shared.geometry import quat_to_rot
 
+#: ``../shared/datasets/euroc-v1_01-imu`` beside the repository (the workspace's data sets); a
+#: 70 s slice of the same files is in tests/data/euroc-v1_01-imu.
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "euroc-v1_01-imu"
+
+
+def check_folder(folder: Path) -> None:
+    """A readable EuRoC folder (imu0.csv, groundtruth-200hz.tum), else a ValueError naming what is missing."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: no such folder (give the EuRoC V1_01 folder with imu0.csv and "
+                         "groundtruth-200hz.tum)")
+    missing = [f for f in ("imu0.csv", "groundtruth-200hz.tum") if not (folder / f).is_file()]
+    if missing:
+        raise ValueError(f"{folder}: no {' or '.join(missing)} (expected EuRoC V1_01's imu0.csv and "
+                         "groundtruth-200hz.tum)")
 
 
 @dataclass(frozen=True)
@@ -79,11 +100,16 @@ def fit_drag(a_lat: np.ndarray, v_lat: np.ndarray, window: int = 1, window_s: fl
                    float(np.sqrt(np.mean(res**2))), n)
 
 
-def euroc_lateral_signals(folder: Path, trim_s: float = 5.0):
-    """Lateral specific force and lateral body velocity at the truth's times (200 Hz)."""
+def euroc_lateral_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None):
+    """Lateral specific force and lateral body velocity at the truth's times (200 Hz), ``trim_s``
+    inside the IMU's span (and inside ``t_range``, absolute seconds, when given)."""
     t_imu, _, acc = read_euroc_imu(folder / "imu0.csv")
     t_gt, p_W, q_WS = read_tum(folder / "groundtruth-200hz.tum")
     keep = (t_gt > t_imu[0] + trim_s) & (t_gt < t_imu[-1] - trim_s)
+    if t_range is not None:
+        keep &= (t_gt >= t_range[0]) & (t_gt <= t_range[1])
+    if keep.sum() < 10:
+        raise ValueError(f"{folder}: too little overlap of IMU and truth for the drag fit")
     v_W = np.gradient(p_W, t_gt, axis=0)
     R_WS = np.array([quat_to_rot(q) for q in q_WS])
     v_S = np.einsum("kji,kj->ki", R_WS, v_W)
@@ -93,9 +119,74 @@ def euroc_lateral_signals(folder: Path, trim_s: float = 5.0):
     return acc_gt @ E.T, v_S @ E.T, float(np.median(np.diff(t_gt)))
 
 
-def euroc_drag_table(folder: Path = DEFAULT_DIR, windows_s=(0.005, 0.1, 0.25, 0.5, 1.0)) -> list[DragFit]:
-    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder))
+def euroc_drag_table(folder: Path = DEFAULT_DIR, windows_s=(0.005, 0.1, 0.25, 0.5, 1.0),
+                     t_range: tuple[float, float] | None = None) -> list[DragFit]:
+    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder), t_range=t_range)
     return [fit_drag(a_lat, v_lat, max(1, int(round(w / dt))), w) for w in windows_s]
+
+
+@dataclass(frozen=True)
+class NoiseFit:
+    decimation: int  # m: IMU samples per drag update
+    std: float  # m/s^2, standard deviation of one m-sample mean of the residual (per axis)
+    white_std: float  # m/s^2, what white noise of the same per-sample variance would give: std_1 / sqrt(m)
+    lag1: float  # correlation of consecutive m-sample means (both axes pooled)
+    rate_hz: float = 200.0  # IMU rate
+
+    @property
+    def update_std(self) -> float:
+        """m/s^2: the std to give one update so that a run of correlated updates carries no more
+        information than it has: ``std sqrt((1 + rho) / (1 - rho))`` (AR(1) long-run variance)."""
+        r = min(max(self.lag1, -0.9), 0.9)
+        return self.std * float(np.sqrt((1 + r) / (1 - r)))
+
+    @property
+    def long_run_density(self) -> float:
+        """(m/s^2)^2/Hz: the low-frequency noise density this row implies, update_std^2 m / rate."""
+        return self.update_std ** 2 * self.decimation / self.rate_hz
+
+
+def vibration_noise_table(folder: Path = DEFAULT_DIR, decimations=(1, 2, 5, 10, 20, 40, 80),
+                          window_s: float = 0.5, t_range: tuple[float, float] | None = None) -> list[NoiseFit]:
+    """The drag residual's noise per decimation m (see the module docstring), with mu/m and the
+    biases of the ``window_s`` fit (over ``t_range``, absolute seconds, when given)."""
+    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder), t_range=t_range)
+    f = fit_drag(a_lat, v_lat, max(1, int(round(window_s / dt))), window_s)
+    res = a_lat - (-f.mu_over_m * v_lat + np.asarray(f.bias))
+    return noise_fits(res, decimations)
+
+
+def noise_fits(res: np.ndarray, decimations) -> list[NoiseFit]:
+    """:class:`NoiseFit` rows of a residual (K, 2) sampled at the IMU rate."""
+    res = np.asarray(res, float)
+    s1 = float(np.sqrt(np.mean(res ** 2)))
+    out = []
+    for m in decimations:
+        k = res.shape[0] // m
+        b = res[: k * m].reshape(k, m, -1).mean(axis=1)
+        b = b - b.mean(axis=0)
+        lag = float(np.sum(b[1:] * b[:-1]) / np.sum(b * b))
+        out.append(NoiseFit(int(m), float(np.sqrt(np.mean(b ** 2))), s1 / np.sqrt(m), lag))
+    return out
+
+
+def recommended_noise(fits: list[NoiseFit]) -> NoiseFit:
+    """The row with the largest long-run noise density (the drag model's error is largest at low
+    frequency, where it matters for the velocity): its decimation and update_std are the
+    filter's ``drag_decimation`` and ``drag_noise_std``."""
+    return max(fits, key=lambda f: f.long_run_density)
+
+
+def format_noise_table(fits: list[NoiseFit]) -> str:
+    rec = recommended_noise(fits)
+    lines = ["| drag decimation m | update rate (Hz) | std of the m-sample mean (m/s^2) | "
+             "white-noise prediction std_1/sqrt(m) | lag-1 correlation | update std (m/s^2) | "
+             "long-run density ((m/s^2)^2/Hz) |", "|---|---|---|---|---|---|---|"]
+    for f in fits:
+        mark = " (recommended)" if f is rec else ""
+        lines.append(f"| {f.decimation}{mark} | {f.rate_hz / f.decimation:.1f} | {f.std:.3f} | {f.white_std:.3f} | "
+                     f"{f.lag1:.2f} | {f.update_std:.3f} | {f.long_run_density:.2e} |")
+    return "\n".join(lines)
 
 
 def format_table(fits: list[DragFit]) -> str:
@@ -115,10 +206,13 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     folder = Path(args.folder)
     try:
+        check_folder(folder)
         fits = euroc_drag_table(folder)
     except (OSError, ValueError) as e:
-        print(f"relnav euroc-drag: {e}", file=sys.stderr)
+        print(f"relnav euroc-drag: error: {e}", file=sys.stderr)
         return 2
     print(f"rotor-drag fit on {folder} (lateral plane perpendicular to the mean thrust axis)")
     print(format_table(fits))
+    print("\nvibration noise of the drag measurement (residual of the 0.5 s fit, block means of m samples):")
+    print(format_noise_table(vibration_noise_table(folder)))
     return 0

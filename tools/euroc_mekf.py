@@ -7,9 +7,12 @@ from the IMU frame S: ``z_B`` opposite the mean specific force (the thrust axis)
 in the lateral plane (the drag model is isotropic there). The accelerometer's lateral white-noise
 density is set from the measured lateral vibration and the gyro's from its residual against the
 mocap body rate (both ~10-20x the datasheet in flight), ``mu/m`` from the rotor-drag fit
-(:mod:`tools.euroc_drag`). Compared: the full filter, the filter without the x/y accelerometer
-(drag) updates, and both without VO (IMU + sonar only, where the drag model is what bounds the
-body velocity and the roll/pitch). Metrics: RMS body-velocity and roll/pitch errors.
+(:mod:`tools.euroc_drag`), all over the samples used (the first ``--duration`` seconds). Compared: the full filter with the drag update at the IMU rate as white
+noise (the vibration's variance), with the coloured-noise model fitted on the same flight
+(:func:`tools.euroc_drag.vibration_noise_table`: one update per ``drag_decimation`` samples with the
+mean of those samples and ``drag_noise_std``), the filter without the x/y accelerometer (drag)
+updates, and the same without VO (IMU + sonar only, where the drag model is what bounds the body
+velocity and the roll/pitch). Metrics: RMS body-velocity and roll/pitch errors.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from shared.datasets import read_euroc_imu, read_tum
 from shared.geometry import R_ENU_NED, quat_from_rot, quat_to_rot
 from shared.messages import ImuSample, SonarSample
 
-DEFAULT_DIR = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "euroc-v1_01-imu"
+from tools.euroc_drag import DEFAULT_DIR, check_folder  # one default folder, one check
 
 
 def body_frame(accel_S: np.ndarray) -> np.ndarray:
@@ -40,13 +43,22 @@ def body_frame(accel_S: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def load(folder: Path, trim_s: float = 2.0):
-    """IMU in B and truth in W (NED, floor 0.1 m below the lowest truth point)."""
+def load(folder: Path, trim_s: float = 2.0, duration_s: float | None = None):
+    """IMU in B and truth in W (NED, floor 0.1 m below the lowest truth point), over the IMU
+    samples used: ``trim_s`` inside the truth's span, the first ``duration_s`` of them (all: None).
+    Everything (the body frame, the floor) comes from those samples only, so a longer recording of
+    the same flight gives the same answer."""
     t_imu, gyro_S, acc_S = read_euroc_imu(folder / "imu0.csv")
     t_gt, p_E, q_ES = read_tum(folder / "groundtruth-200hz.tum")
-    R_SB = body_frame(acc_S)
     keep = (t_imu > t_gt[0] + trim_s) & (t_imu < t_gt[-1] - trim_s)
+    if duration_s is not None and keep.any():
+        keep &= t_imu < t_imu[keep][0] + duration_s
+    if keep.sum() < 2:
+        raise ValueError(f"{folder}: the IMU and the truth overlap by less than {2 * trim_s:g} s")
+    R_SB = body_frame(acc_S[keep])
     t_imu, gyro_B, acc_B = t_imu[keep], gyro_S[keep] @ R_SB, acc_S[keep] @ R_SB
+    used = (t_gt >= t_imu[0] - trim_s) & (t_gt <= t_imu[-1] + trim_s)
+    t_gt, p_E, q_ES = t_gt[used], p_E[used], q_ES[used]
     floor = p_E[:, 2].min() - 0.1
     p_W = (p_E - [0.0, 0.0, floor]) @ R_ENU_NED.T  # E is z-up: map to a z-down world
     R_WB = np.einsum("ij,kjl,lm->kim", R_ENU_NED, np.array([quat_to_rot(q) for q in q_ES]), R_SB)
@@ -88,11 +100,11 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     from tools.euroc_drag import euroc_drag_table
     from tools.evaluate import errors
 
-    mu = euroc_drag_table(folder, windows_s=(0.5,))[0].mu_over_m
-    t_imu, gyro_B, acc_B, truth = load(folder)
-    if duration_s is not None:
-        keep = t_imu < t_imu[0] + duration_s
-        t_imu, gyro_B, acc_B = t_imu[keep], gyro_B[keep], acc_B[keep]
+    from tools.euroc_drag import recommended_noise, vibration_noise_table
+
+    t_imu, gyro_B, acc_B, truth = load(folder, duration_s=duration_s)
+    mu = euroc_drag_table(folder, windows_s=(0.5,), t_range=(t_imu[0], t_imu[-1]))[0].mu_over_m  # same span
+    noise = recommended_noise(vibration_noise_table(folder, t_range=(t_imu[0], t_imu[-1])))
     veh = euroc_vehicle(acc_B, 200.0, mu, gyro_vibration_density(t_imu, gyro_B, truth, 200.0))
     rng = np.random.default_rng(seed)
     imu = [ImuSample(t=float(t), gyro=g.tolist(), accel=a.tolist()) for t, g, a in zip(t_imu, gyro_B, acc_B)]
@@ -113,11 +125,22 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     R_rel = T_WN0[:3, :3].T @ T0[:3, :3]
     x0 = make_state(q_NB_xyzw=quat_from_rot(R_rel), v_B=truth["v_B"][i0])
     res = {"mu_over_m": mu, "accel_density": veh.imu.accel_noise_density,
-           "gyro_density": veh.imu.gyro_noise_density, "duration_s": float(t_imu[-1] - t_imu[0])}
-    for name, use_vo, drag in (("VO + sonar + drag", True, True), ("VO + sonar, no drag", True, False),
-                               ("sonar + drag (no VO)", False, True), ("sonar only (no VO, no drag)", False, False)):
+           "gyro_density": veh.imu.gyro_noise_density, "duration_s": float(t_imu[-1] - t_imu[0]),
+           "drag_decimation": noise.decimation, "drag_noise_std": noise.update_std}
+    coloured = dict(drag_decimation=noise.decimation, drag_noise_std=noise.update_std,
+                    history_s=max(0.5, 1.5 * noise.decimation / veh.imu.rate_hz))
+    for name, use_vo, drag, kw in (("VO + sonar + drag, coloured-noise model", True, True, coloured),
+                                   ("VO + sonar + drag", True, True, {}),  # white at the IMU rate
+                                   ("VO + sonar, no drag", True, False, {}),
+                                   ("sonar + drag, coloured-noise model (no VO)", False, True, coloured),
+                                   ("sonar + drag (no VO)", False, True, {}),
+                                   # neither VO nor drag: nothing observes roll/pitch or the vertical
+                                   # channel but the sonar; the paper's dead reckoning, without b_az
+                                   ("sonar only (no VO, no drag)", False, False, {"accel_bias_z": False})):
+        # b_az: the ADIS16448's z bias after its factory calibration is of the order of 1 mg
         cfg = FrontendConfig(filter=FilterConfig(use_accel_drag=drag, init_std_gyro_bias=0.1,
-                                                 init_std_accel_bias=0.3, init_std_vel=0.1))
+                                                 init_std_accel_bias=0.3, init_std_accel_bias_z=0.01,
+                                                 init_std_vel=0.1, **kw))
         out = replay_filter(msgs, veh, cfg, vo_events if use_vo else [], T_WN0=T_WN0, x0=x0)
         err = errors(out, truth)
         res[name] = {
@@ -135,14 +158,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    def error(msg) -> int:
+        print(f"relnav euroc-mekf: error: {msg}", file=sys.stderr)
+        return 2
+
+    if args.seed < 0:
+        return error(f"--seed must be >= 0, got {args.seed}")
+    if args.duration is not None and not args.duration >= 5.0:
+        return error(f"--duration must be at least 5 s, got {args.duration}")
     try:
+        check_folder(Path(args.folder))
         res = run_variants(Path(args.folder), args.seed, args.duration)
     except (OSError, ValueError) as e:
         print(f"relnav euroc-mekf: error: {e}", file=sys.stderr)
         return 2
     print(f"EuRoC V1_01, {res['duration_s']:.0f} s of real IMU at 200 Hz; sonar and VO synthesised from mocap; "
           f"mu/m = {res['mu_over_m']:.3f} 1/s; in-flight noise (vibration) gyro {res['gyro_density']:.3g} rad/s/sqrt(Hz), "
-          f"lateral accel {res['accel_density']:.3g} m/s^2/sqrt(Hz)")
+          f"lateral accel {res['accel_density']:.3g} m/s^2/sqrt(Hz); coloured-noise drag model: one update per "
+          f"{res['drag_decimation']} samples, std {res['drag_noise_std']:.3f} m/s^2 (relnav euroc-drag)")
     print("| filter | body velocity RMS u/v/w (m/s) | roll/pitch RMS (rad) | nodes |")
     print("|---|---|---|---|")
     for k, v in res.items():

@@ -3,8 +3,9 @@
 - ``states.npz``: ``t`` (T,) filter output times (every IMU sample, s), ``node`` (T,) the node each
   state is in, ``p_NB`` (T, 3) m, ``q_NB_xyzw`` (T, 4), ``v_B`` (T, 3) m/s, ``b_g`` (T, 3) rad/s,
   ``b_a`` (T, 2) m/s^2, ``P`` (T, n, n) error-state covariance (n = 14, or 20 with extrinsics, which
-  add ``q_BC_xyzw`` (T, 4) and ``p_BC`` (T, 3)), ``node_id`` (K,) and ``node_t`` (K,) each node's
-  keyframe image time (node 0: the filter start);
+  add ``q_BC_xyzw`` (T, 4) and ``p_BC`` (T, 3)), ``b_az`` (T,) m/s^2 the z accelerometer bias and
+  ``t_d`` (T,) s the camera-IMU time offset when they are states, ``node_id`` (K,) and ``node_t``
+  (K,) each node's keyframe image time (node 0: the filter start);
 - ``edges.csv``: ``from,to,t,x,y,z,yaw,c00..c33`` (one row per new node, 4x4 covariance row-major);
 - ``global.tum``: ``t x y z qx qy qz qw`` dead-reckoned body pose in W (NED);
 - ``config.toml``: the effective configuration;
@@ -19,19 +20,82 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from frontend.mekf.state import XBA, XBG, XP, XPC, XQ, XQC, XV
 
-__all__ = ["write_states", "write_edges_csv", "write_nodes_csv", "write_outputs"]
+__all__ = ["OutputError", "check_out_dir", "staged_out_dir", "write_states", "write_edges_csv",
+           "write_nodes_csv", "write_outputs", "write_vo_only_outputs"]
+
+
+class OutputError(ValueError):
+    """An output directory that cannot be used; the message names it and says what to do."""
+
+
+def check_out_dir(out_dir: Path, force: bool = False) -> None:
+    """Before any work: ``out_dir`` must be new, an empty directory, or (``force``) a directory to
+    replace; and its parent writable (a probe directory is made and removed there)."""
+    out_dir = Path(out_dir)
+    try:
+        if out_dir.exists() or out_dir.is_symlink():
+            if not out_dir.is_dir():
+                raise OutputError(f"{out_dir}: exists and is not a directory; give a new directory for --out")
+            if any(out_dir.iterdir()) and not force:
+                raise OutputError(f"{out_dir}: directory exists and is not empty; nothing was written "
+                                  "(give a new directory, or --force to replace it)")
+        out_dir.absolute().parent.mkdir(parents=True, exist_ok=True)
+        probe = out_dir.absolute().parent / f".{out_dir.name}.probe-{os.getpid()}"
+        probe.mkdir()
+        probe.rmdir()
+    except OSError as e:
+        raise OutputError(f"{out_dir}: cannot write there ({e.strerror or e}); give a writable --out") from None
+
+
+@contextmanager
+def staged_out_dir(out_dir: Path, force: bool = False):
+    """Yield a fresh staging directory beside ``out_dir``; when the block succeeds the staging
+    directory becomes ``out_dir`` (an old one, with ``force``, is moved aside first and removed
+    after), so ``out_dir`` never holds a mix of two runs. On an error nothing is left behind."""
+    out_dir = Path(out_dir).absolute()
+    check_out_dir(out_dir, force)
+    staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
+    old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        staging.mkdir()
+        yield staging
+        if out_dir.exists():
+            out_dir.rename(old)
+        staging.rename(out_dir)
+    except OSError as e:
+        if old.exists() and not out_dir.exists():
+            old.rename(out_dir)  # put the previous run back
+        raise OutputError(f"{out_dir}: writing the outputs failed ({e.strerror or e}); the previous "
+                          "contents are unchanged") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def write_states(path: Path, out, extrinsics: bool) -> None:
     """``states.npz`` of a :class:`tools.replay.RunOutput` (see the module docstring)."""
     x = out.x
     ext = dict(q_BC_xyzw=x[:, XQC], p_BC=x[:, XPC]) if extrinsics else {}
+    fc = getattr(getattr(out, "config", None), "filter", None)
+    if fc is not None:  # relnav's states (shared/MODEL.md Part II): z accelerometer bias, time offset
+        from frontend.mekf.state import layout_of
+
+        L = layout_of(fc)
+        if x.shape[1] == L.nx:
+            if L.baz:
+                ext["b_az"] = x[:, L.xbaz]
+            if L.td:
+                ext["t_d"] = x[:, L.xtd]
     np.savez_compressed(path, t=out.t, node=out.node, p_NB=x[:, XP], q_NB_xyzw=x[:, XQ], v_B=x[:, XV],
                         b_g=x[:, XBG], b_a=x[:, XBA], P=out.P, node_id=out.node_id, node_t=out.node_t, **ext)
 
@@ -110,3 +174,92 @@ def write_outputs(out_dir: Path, out, cfg, truth, title: str = "relnav run") -> 
     figs = plots(out, truth, out_dir, optimized)
     (out_dir / "report.md").write_text(report_md(m, figs, title))
     return m
+
+
+# ---------------------------------------------------------------------------------------------
+# VO-only runs (tools/vo_only.py: a recording without IMU)
+# ---------------------------------------------------------------------------------------------
+def _write_T_tum(path: Path, t, T, header: str) -> None:
+    from shared.datasets import write_tum
+    from shared.geometry import quat_from_rot
+
+    T = np.asarray(T, float).reshape(-1, 4, 4)
+    write_tum(path, t, T[:, :3, 3], np.array([quat_from_rot(R) for R in T[:, :3, :3]]).reshape(-1, 4), header=header)
+
+
+def _pose_fields(T) -> list[str]:
+    from shared.geometry import quat_from_rot
+
+    return [f"{v:.9g}" for v in (*np.asarray(T)[:3, 3], *quat_from_rot(np.asarray(T)[:3, :3]))]
+
+
+def write_vo_only_outputs(out_dir: Path, out, metrics: dict | None, report: str) -> None:
+    """The files of a VO-only run (:class:`tools.vo_only.VoOnlyOutput`) into ``out_dir``:
+
+    - ``keyframes_vo.tum`` / ``keyframes_optimized.tum``: ``t x y z qx qy qz qw`` keyframe camera
+      poses T_WC before (chained VO) and after optimisation; W = the first keyframe's camera (OpenCV
+      optical axes), which is the identity;
+    - ``trajectory_vo.tum`` / ``trajectory_optimized.tum``: every frame (each frame's VO pose in its
+      keyframe, re-anchored at the keyframe's optimised pose);
+    - ``vo.csv``: the VO per frame (:func:`tools.vo.write_vo_csv`);
+    - ``edges6.csv``: the graph's edges ``kind, from, to, source, x, y, z, qx, qy, qz, qw`` (T_CiCj) and
+      ``c00 .. c55`` (6x6 covariance, ``[omega, v]``, right perturbation, row-major): odometry and
+      the accepted loop closures;
+    - ``loop_closures.csv``: every candidate ``id, from, to, sources, status, d2, bow``, the VO's
+      measurement (empty if none) and, with truth, ``err_trans_m, err_rot_deg, nees``;
+    - ``map/``: :func:`backend.graph6.save_map6` (``relnav view DIR`` shows it);
+    - ``config.toml``, ``report.md`` and with truth ``metrics.json``."""
+    import json
+
+    from backend.graph6 import save_map6
+    from frontend.frontend import keyframe_message
+    from shared.config import VehicleConfig, dump
+    from tools.vo import write_vo_csv
+    import msgspec
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    hdr = "t x y z qx qy qz qw: camera pose T_WC (OpenCV optical axes), W = the first keyframe's camera"
+    for opt, name in ((False, "vo"), (True, "optimized")):
+        _write_T_tum(out_dir / f"keyframes_{name}.tum", *out.keyframe_poses(opt), header=f"keyframes, {name}: {hdr}")
+        _write_T_tum(out_dir / f"trajectory_{name}.tum", *out.frame_poses(opt), header=f"every frame, {name}: {hdr}")
+    write_vo_csv(out_dir / "vo.csv", out.records)
+    cov_cols = [f"c{i}{j}" for i in range(6) for j in range(6)]
+    with open(out_dir / "edges6.csv", "w") as f:
+        f.write(",".join(["kind", "from", "to", "source", "x", "y", "z", "qx", "qy", "qz", "qw"] + cov_cols) + "\n")
+        edge_of = {n.node: n.edge for n in out.nodes}
+        for r in out.graph.records:
+            if r is None:
+                continue
+            src = edge_of.get(r.j, "") if r.kind == "odometry" else r.source
+            f.write(",".join([r.kind, str(r.i), str(r.j), src] + _pose_fields(r.T)
+                             + [f"{v:.9g}" for v in np.asarray(r.cov).ravel()]) + "\n")
+    errs = {d["id"]: d for d in (metrics or {}).get("loop_closure_errors", [])}
+    with open(out_dir / "loop_closures.csv", "w") as f:
+        f.write("id,from,to,sources,status,d2,bow,x,y,z,qx,qy,qz,qw,err_trans_m,err_rot_deg,nees\n")
+        for r in out.loops:
+            pose = _pose_fields(r.T) if r.T is not None else [""] * 7
+            e = errs.get(r.lc_id, {})
+            f.write(",".join([str(r.lc_id), str(r.i), str(r.j), "+".join(r.sources), r.status, f"{r.d2:.6g}",
+                              f"{r.bow:.4f}"] + pose + [f"{e[k]:.6g}" if k in e else ""
+                                                         for k in ("err_trans_m", "err_rot_deg", "nees")]) + "\n")
+    cam = msgspec.structs.replace(out.camera, p_BC=[0.0, 0.0, 0.0], q_BC_xyzw=[0.0, 0.0, 0.0, 1.0])
+    vehicle = VehicleConfig(camera=cam)  # body = camera: T_BC = identity, roll = pitch = 0
+    kfs = {}
+    for n in out.nodes:
+        import dataclasses
+
+        kf = dataclasses.replace(n.vo_kf, rgb=n.rgbd.color_array(), depth_m=n.rgbd.depth_m())
+        kfs[n.node] = keyframe_message(n.node, kf, 0.0, 0.0, vehicle, images=True)
+    acc = sum(r.kind == "loop_closure" for r in out.graph.records if r is not None)
+    save_map6(out_dir / "map", out.graph, kfs,
+              extra={"camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width,
+                                "height": cam.height, "distortion": list(cam.distortion)},
+                     "loop_closures": acc, "source": str(out.path)})
+    dump(out.config, out_dir / "config.toml")
+    (out_dir / "report.md").write_text(report)
+    if metrics is not None:
+        from tools.vo_only import counts
+
+        (out_dir / "metrics.json").write_text(json.dumps({**metrics, "counts": counts(out), "timing": out.timing},
+                                                         indent=2, default=float))
