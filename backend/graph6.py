@@ -35,6 +35,19 @@ over the kept set with the odometry and the anchor as known inliers (:meth:`Pose
 Candidates from the graph's estimate (:func:`pose_candidates`): earlier nodes that the estimate,
 within the chained covariance, cannot tell from a pose whose view overlaps the current one.
 
+Per-image errors (``image_cov``, optional, on in VO-only runs on the Kinect): the errors of the VO's
+relative poses against the motion capture are mostly each **image's own** pose error ``a_k``
+(timing jitter, rolling shutter, depth; the truth's own ~1 mm is a small part), shared by every
+edge that touches the image: an edge measures ``X_i^-1 X_j Exp(n_ij)`` of the image poses
+``X_k = T_k Exp(a_k)``, ``a_k ~ N(0, image_cov)``, with independent ``n_ij``. Counted once per
+edge as independent noise, loop closures "average" them away and the graph is overconfident
+(shared/MODEL.md, "VO-only runs"). So each node has two variables: the camera ``T_k`` (key
+``k``) and the image ``X_k`` (key :func:`image_key`), joined by ``BetweenFactorPose3(k, X_k,
+I, image_cov)``; the edges join the image variables. The optimum has ``T_k = X_k`` (nothing else
+touches ``T_k``); the camera's marginal includes ``a_k`` and, relative to the anchored first
+camera, ``a_first``. The image errors cancel in every cycle (each image variable appears in
+both directions), so the screening's chained covariance is that of the edges alone.
+
 Saved maps (:func:`save_map6`, :func:`load_map6`): a folder with ``graph.g2o`` (``VERTEX_SE3:QUAT``
 camera poses T_WC and ``EDGE_SE3:QUAT`` edges with their full information matrices, g2o's order;
 ``relnav optimize`` reads it), ``keyframes/NNNNNNNN.msgpack`` (+ ``.png``) and ``metadata.json``
@@ -55,11 +68,21 @@ from scipy.stats import chi2
 from backend.outliers import max_clique
 from shared.geometry import se3_adjoint, se3_inv, se3_log
 
-__all__ = ["SIGMA_ANCHOR", "Graph6Error", "Factor6", "PoseGraph6", "Chain6", "cycle_distance2",
+__all__ = ["SIGMA_ANCHOR", "image_key", "Graph6Error", "Factor6", "PoseGraph6", "Chain6", "cycle_distance2",
            "LoopScreen6", "pairwise_d2", "view_overlap", "pose_candidates", "check_cov6", "MAP6_FORMAT", "save_map6", "load_map6", "is_map6"]
 
 #: Prior on the first node (it fixes the gauge: all six degrees of freedom).
 SIGMA_ANCHOR = 1e-6
+
+
+#: Keys of the image variables X_k (module docstring): gtsam.Symbol('i', k); node keys are the
+#: plain node numbers, all below this.
+_IMAGE_KEY0 = gtsam.symbol("i", 0)
+
+
+def image_key(node: int) -> int:
+    """GTSAM key of node ``node``'s image pose ``X_k`` (graphs with ``image_cov``)."""
+    return gtsam.symbol("i", int(node))
 
 
 class Graph6Error(ValueError):
@@ -91,7 +114,8 @@ def _check_pose(T, what: str) -> np.ndarray:
 
 @dataclass
 class Factor6:
-    """One factor besides the anchor: ``kind`` ("odometry" or "loop_closure"), nodes ``i -> j``,
+    """One factor besides the anchor: ``kind`` ("odometry", "loop_closure", or "image": camera
+    ``i`` to its image pose, ``i == j``), nodes ``i -> j``,
     measurement ``T`` = T_CiCj (4x4), covariance ``cov`` (6x6, ``[omega, v]``, right perturbation),
     and for loop closures ``source`` and ``lc_id``."""
 
@@ -109,7 +133,8 @@ class PoseGraph6:
     """Keyframe camera poses ``T_WC`` and 6-DoF edges in GTSAM. Factor 0 is the anchor prior.
 
     The odometry must form one chain ``first, first+1, ...`` (what the VO gives); loop closures
-    join any two nodes of it. ``estimate`` starts as the dead-reckoned chain."""
+    join any two nodes of it. ``estimate`` starts as the dead-reckoned chain. ``image_cov``: the
+    per-image error's 6x6 covariance (module docstring), None for none (edges join the cameras)."""
 
     graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
     estimate: gtsam.Values = field(default_factory=gtsam.Values)
@@ -117,6 +142,30 @@ class PoseGraph6:
     first_node: int | None = None
     last_node: int | None = None
     lc_ids: set = field(default_factory=set)
+    image_cov: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.image_cov is not None:
+            self.image_cov = check_cov6(self.image_cov, "image_cov")
+
+    def _key(self, node: int) -> int:
+        """The key the edges join: the image variable, or the camera without ``image_cov``."""
+        return int(node) if self.image_cov is None else image_key(node)
+
+    def _insert(self, node: int, pose: gtsam.Pose3) -> None:
+        self.estimate.insert(int(node), pose)
+        if self.image_cov is not None:
+            self.estimate.insert(image_key(node), pose)
+            self.graph.add(gtsam.BetweenFactorPose3(int(node), image_key(node), gtsam.Pose3(),
+                                                    gtsam.noiseModel.Gaussian.Covariance(self.image_cov)))
+            self.records.append(Factor6("image", int(node), int(node), np.eye(4), self.image_cov))
+
+    def set_pose(self, node: int, T_WC) -> None:
+        """Set node's estimate (its camera and image variables) to ``T_WC``."""
+        pose = gtsam.Pose3(np.asarray(T_WC, float))
+        self.estimate.update(int(node), pose)
+        if self.image_cov is not None:
+            self.estimate.update(image_key(node), pose)
 
     def anchor(self, node: int, T_WC: np.ndarray | None = None) -> None:
         """Start the graph at ``node`` with pose ``T_WC`` (identity by default)."""
@@ -124,12 +173,12 @@ class PoseGraph6:
             raise Graph6Error(f"graph already anchored at node {self.first_node}")
         pose = gtsam.Pose3() if T_WC is None else gtsam.Pose3(_check_pose(T_WC, "anchor"))
         self.first_node = self.last_node = int(node)
-        self.estimate.insert(int(node), pose)
         self.graph.add(gtsam.PriorFactorPose3(int(node), pose, gtsam.noiseModel.Isotropic.Sigma(6, SIGMA_ANCHOR)))
         self.records.append(None)
+        self._insert(int(node), pose)
 
     def nodes(self) -> list[int]:
-        return sorted(int(k) for k in self.estimate.keys())
+        return sorted(int(k) for k in self.estimate.keys() if int(k) < _IMAGE_KEY0)
 
     def has_node(self, node: int) -> bool:
         return self.estimate.exists(int(node))
@@ -142,8 +191,9 @@ class PoseGraph6:
             raise Graph6Error(f"odometry edge {i}->{j}: the chain ends at node {self.last_node}")
         T = _check_pose(T_ij, f"edge {i}->{j}")
         C = check_cov6(cov, f"edge {i}->{j}")
-        self.estimate.insert(int(j), self.estimate.atPose3(int(i)).compose(gtsam.Pose3(T)))
-        self.graph.add(gtsam.BetweenFactorPose3(int(i), int(j), gtsam.Pose3(T), gtsam.noiseModel.Gaussian.Covariance(C)))
+        self._insert(int(j), self.estimate.atPose3(int(i)).compose(gtsam.Pose3(T)))
+        self.graph.add(gtsam.BetweenFactorPose3(self._key(i), self._key(j), gtsam.Pose3(T),
+                                                gtsam.noiseModel.Gaussian.Covariance(C)))
         self.records.append(Factor6("odometry", int(i), int(j), T, C))
         self.last_node = int(j)
         return self.graph.size() - 1
@@ -157,7 +207,8 @@ class PoseGraph6:
                 raise Graph6Error(f"loop closure {lc_id}: node {n} is not in the graph")
         T = _check_pose(T_ij, f"loop closure {i}->{j}")
         C = check_cov6(cov, f"loop closure {i}->{j}")
-        self.graph.add(gtsam.BetweenFactorPose3(int(i), int(j), gtsam.Pose3(T), gtsam.noiseModel.Gaussian.Covariance(C)))
+        self.graph.add(gtsam.BetweenFactorPose3(self._key(i), self._key(j), gtsam.Pose3(T),
+                                                gtsam.noiseModel.Gaussian.Covariance(C)))
         self.records.append(Factor6("loop_closure", int(i), int(j), T, C, source, int(lc_id)))
         self.lc_ids.add(int(lc_id))
         return self.graph.size() - 1
@@ -166,7 +217,7 @@ class PoseGraph6:
         """A copy with the anchor, the odometry and only the loop closures whose id is in ``keep_ids``
         (the current estimate as its starting point)."""
         keep = set(int(k) for k in keep_ids)
-        g = PoseGraph6()
+        g = PoseGraph6(image_cov=self.image_cov)
         g.anchor(self.first_node, self.T_WC(self.first_node))
         for r in self.records:
             if r is not None and r.kind == "odometry":
@@ -191,7 +242,7 @@ class PoseGraph6:
             return np.ones(self.graph.size())
         params = gtsam.GncLMParams(_lm(max_iterations))
         params.setLossType(gtsam.GncLossType.TLS)
-        params.setKnownInliers([k for k, r in enumerate(self.records) if r is None or r.kind == "odometry"])
+        params.setKnownInliers([k for k, r in enumerate(self.records) if r is None or r.kind != "loop_closure"])
         opt = gtsam.GncLMOptimizer(self.graph, self.estimate, params)
         opt.setInlierCostThresholdsAtProbability(probability)
         self.estimate = opt.optimize()
@@ -210,7 +261,8 @@ class PoseGraph6:
         return np.array(n, int), np.array([self.T_WC(k) for k in n]).reshape(-1, 4, 4)
 
     def marginal_covariance(self, node: int) -> np.ndarray:
-        """6x6 marginal of ``node`` in GTSAM's tangent (``[omega, v]``, right perturbation)."""
+        """6x6 marginal of ``node``'s camera in GTSAM's tangent (``[omega, v]``, right perturbation;
+        with ``image_cov`` it includes the image's own error)."""
         return gtsam.Marginals(self.graph, self.estimate).marginalCovariance(int(node))
 
     def chain(self) -> "Chain6":
@@ -564,7 +616,7 @@ def save_map6(directory, pg: PoseGraph6, keyframes: dict | None = None, extra: d
             g.poses[n] = pg.T_WC(n)
         kinds = []
         for r in pg.records:
-            if r is None:
+            if r is None or r.kind == "image":  # the image errors: image_cov in metadata.json
                 continue
             info = np.linalg.inv(r.cov)
             g.edges.append((r.i, r.j, r.T, 0.5 * (info + info.T)))
@@ -584,7 +636,8 @@ def save_map6(directory, pg: PoseGraph6, keyframes: dict | None = None, extra: d
         meta = {"format": MAP6_FORMAT, "format_version": 1, "frame": "W = the first keyframe's camera "
                 "(OpenCV optical axes); nodes are keyframe camera poses T_WC", "first_node": pg.first_node,
                 "n_nodes": len(g.poses), "n_edges": len(g.edges), "edges": kinds,
-                "keyframes": sorted(int(k) for k in (keyframes or {})), **(extra or {})}
+                "keyframes": sorted(int(k) for k in (keyframes or {})),
+                "image_cov": None if pg.image_cov is None else np.asarray(pg.image_cov).tolist(), **(extra or {})}
         (tmp / "metadata.json").write_text(json.dumps(meta, indent=1))
         backup = None
         if directory.exists():
@@ -625,7 +678,10 @@ def load_map6(directory) -> tuple[PoseGraph6, dict, dict]:
     if len(kinds) != len(g.edges) or meta.get("n_nodes") != len(g.poses) or not g.poses:
         raise Graph6Error(f"{directory / 'graph.g2o'}: {len(g.poses)} vertices / {len(g.edges)} edges, but "
                           f"{mp.name} says {meta.get('n_nodes')} / {len(kinds)} (truncated?)")
-    pg = PoseGraph6()
+    try:
+        pg = PoseGraph6(image_cov=None if meta.get("image_cov") is None else np.asarray(meta["image_cov"], float))
+    except (Graph6Error, ValueError, TypeError) as e:
+        raise Graph6Error(f"{mp}: image_cov: {e}") from None
     first = int(meta.get("first_node", min(g.poses)))
     pg.anchor(first, g.poses[first])
     try:
@@ -637,10 +693,10 @@ def load_map6(directory) -> tuple[PoseGraph6, dict, dict]:
                 pg.add_loop_closure(i, j, T, cov, int(k.get("id", -1)), str(k.get("source", "")))
     except (KeyError, TypeError, np.linalg.LinAlgError) as e:
         raise Graph6Error(f"{mp}: corrupt edge list: {e}") from None
-    vals = gtsam.Values()
     for n, T in g.poses.items():
-        vals.insert(int(n), gtsam.Pose3(T))
-    pg.estimate = vals
+        if not pg.has_node(n):
+            raise Graph6Error(f"{directory / 'graph.g2o'}: vertex {n} has no edge")
+        pg.set_pose(n, T)
     keyframes = {}
     for node in meta.get("keyframes", []):
         f = directory / "keyframes" / f"{int(node):08d}.msgpack"

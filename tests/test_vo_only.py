@@ -432,7 +432,7 @@ def test_vo_only_bad_input_is_one_line_exit_2(tmp_path, capsys, case):
     code = main(["run", str(FIXTURE), "--out", str(out), "--quiet", *extra])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("relnav run: error:") and "\n" not in err, err
-    words = {"synthetic": "IMU", "bad_config": "min_gap", "filter_section": "[vo] and [loops]",
+    words = {"synthetic": "IMU", "bad_config": "min_gap", "filter_section": "[vo], [graph] and [loops]",
              "not_empty": "not empty"}[case]
     assert words in err, err
     if case == "not_empty":

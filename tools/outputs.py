@@ -204,7 +204,7 @@ def write_vo_only_outputs(out_dir: Path, out, metrics: dict | None, report: str)
         f.write(",".join(["kind", "from", "to", "source", "x", "y", "z", "qx", "qy", "qz", "qw"] + cov_cols) + "\n")
         edge_of = {n.node: n.edge for n in out.nodes}
         for r in out.graph.records:
-            if r is None:
+            if r is None or r.kind == "image":
                 continue
             src = edge_of.get(r.j, "") if r.kind == "odometry" else r.source
             f.write(",".join([r.kind, str(r.i), str(r.j), src] + _pose_fields(r.T)

@@ -112,7 +112,7 @@ def _map_folder_view(folder: Path, max_points: int = 200_000) -> MapView:
     T = {n: pg.T_WN(n) for n in nodes}
     odo, loops = [], []
     for r in pg.records:
-        if r is not None:
+        if r is not None and r.kind in ("odometry", "loop_closure"):
             (odo if r.kind == "odometry" else loops).append((index[r.i], index[r.j]))
     pts, cols = [], []
     per_kf = max(200, max_points // max(1, len(keyframes)))
@@ -169,7 +169,7 @@ def _vo_map_view(folder: Path, max_points: int = 200_000) -> MapView:
         T[n][:3] = R_VIEW_OPTICAL @ T[n][:3]
     odo, loops = [], []
     for r in pg.records:
-        if r is not None:
+        if r is not None and r.kind in ("odometry", "loop_closure"):
             (odo if r.kind == "odometry" else loops).append((index[r.i], index[r.j]))
     D = np.asarray(meta.get("camera", {}).get("distortion", [0.0] * 5), float)
     pts, cols = [], []

@@ -61,7 +61,7 @@ import numpy as np
 
 from frontend.vo_config import VoConfig
 
-__all__ = ["LoopConfig", "VoOnlyConfig", "VoOnlyOutput", "LoopRecord", "is_vo_only_input", "load_config",
+__all__ = ["LoopConfig", "GraphConfig", "kinect_graph_profile", "VoOnlyConfig", "VoOnlyOutput", "LoopRecord", "is_vo_only_input", "load_config",
            "VoOnlySlam", "run_vo_only", "evaluate_vo_only", "report_md", "run_command"]
 
 _PosInt = Annotated[int, msgspec.Meta(ge=1)]
@@ -89,13 +89,80 @@ class LoopConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     lost_sigma_trans: _Pos = 0.1  # m per axis, likewise
 
 
+_NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
+
+
+class GraphConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """``[graph]`` of a VO-only run's ``--config``: the covariance model of the 6-DoF graph
+    (:mod:`backend.graph6`, shared/MODEL.md "VO-only runs"). An edge measured by the VO gets
+    ``residual_scale (C - F_vo - Ad F_vo Ad^T)``: the VO's covariance C without its own per-image
+    floor ``F_vo`` (``[vo] image_sigma_rot / _trans``, which counts each image's error as if it
+    were independent per estimate), scaled; each node gets the per-image error ``image_sigma_rot``
+    (rad per axis) / ``image_sigma_trans`` (m per axis), shared by all its edges. Defaults: the
+    VO's covariance unchanged and no image error; TUM folders: :func:`kinect_graph_profile`."""
+
+    residual_scale: _Pos = 1.0
+    image_sigma_rot: _NonNeg = 0.0
+    image_sigma_trans: _NonNeg = 0.0
+
+    def image_cov(self) -> np.ndarray | None:
+        """The per-image error's 6x6 covariance (``[omega, v]``), None if zero."""
+        if self.image_sigma_rot == 0.0 and self.image_sigma_trans == 0.0:
+            return None
+        sr, st = max(self.image_sigma_rot, 1e-7), max(self.image_sigma_trans, 1e-7)
+        return np.diag([sr * sr] * 3 + [st * st] * 3)
+
+
+def kinect_graph_profile() -> GraphConfig:
+    """The graph's covariance model for the Kinect VO (:func:`frontend.vo_config.kinect_profile`),
+    fitted by maximum likelihood on the FIRST half of tum-rgbd-fr1-rpy-15hz (keyframes 0-66 of a
+    VO-only run: 65 odometry edges and the accepted loop closures between them, errors against
+    the motion capture at -10 ms, ``e_ij = a_j - Ad(Z_ij^-1) a_i + n_ij`` jointly, the image
+    errors ``a_k`` shared by every edge of image k) and checked on the second half: joint NEES
+    0.98 per dof over 1278 dof (the VO's covariance as it is, its floor counted per edge: 1.68).
+    The model explains the errors far better than independent per-edge floors (log-likelihood
+    +739 on the first half, +1557 on all, same number of parameters). Per-axis fit: 6.1 / 6.2 /
+    5.8 mm, isotropic here. The motion capture's own ~1 mm is inside ``image_sigma_trans``
+    (1 mm^2 of 37 mm^2). ``python -m tools.bench.vo_only_cov`` re-fits it."""
+    return GraphConfig(residual_scale=0.432, image_sigma_rot=4.61e-3, image_sigma_trans=6.06e-3)
+
+
 class VoOnlyConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """The ``--config`` TOML of a VO-only run: ``[vo]`` (:class:`frontend.vo_config.VoConfig` keys,
-    over the Kinect profile for TUM folders, the defaults otherwise) and ``[loops]``
+    over the Kinect profile for TUM folders, the defaults otherwise), ``[graph]``
+    (:class:`GraphConfig`, over :func:`kinect_graph_profile` for TUM folders) and ``[loops]``
     (:class:`LoopConfig`). Written as ``config.toml`` with every run."""
 
     vo: VoConfig = msgspec.field(default_factory=VoConfig)
     loops: LoopConfig = msgspec.field(default_factory=LoopConfig)
+    graph: GraphConfig = msgspec.field(default_factory=GraphConfig)
+
+    def edge_cov(self, T_ij, cov) -> np.ndarray:
+        """The graph's covariance of an edge the VO measured as ``(T_ij, cov)`` (:class:`GraphConfig`)."""
+        from shared.geometry import se3_adjoint, se3_inv
+
+        C = np.asarray(cov, float)
+        sr, st = self.vo.image_sigma_rot, self.vo.image_sigma_trans
+        if sr or st:
+            F = np.diag([sr * sr] * 3 + [st * st] * 3)
+            Ad = se3_adjoint(se3_inv(np.asarray(T_ij, float)))
+            R = C - F - Ad @ F @ Ad.T
+            if np.linalg.eigvalsh(0.5 * (R + R.T))[0] > 0:
+                C = R
+        C = self.graph.residual_scale * C
+        return 0.5 * (C + C.T)
+
+    def truth_cov(self, T_ij, edge_cov) -> np.ndarray:
+        """Covariance of an edge's error against the truth: the graph's edge covariance plus the two
+        images' own errors (``F + Ad(T_ij^-1) F Ad^T``)."""
+        from shared.geometry import se3_adjoint, se3_inv
+
+        F = self.graph.image_cov()
+        C = np.asarray(edge_cov, float)
+        if F is None:
+            return C
+        Ad = se3_adjoint(se3_inv(np.asarray(T_ij, float)))
+        return C + F + Ad @ F @ Ad.T
 
 
 def load_config(path: str | Path | None, tum: bool) -> VoOnlyConfig:
@@ -106,8 +173,9 @@ def load_config(path: str | Path | None, tum: bool) -> VoOnlyConfig:
     from frontend.vo_config import kinect_profile
 
     base = kinect_profile() if tum else VoConfig()
+    gbase = kinect_graph_profile() if tum else GraphConfig()
     if path is None:
-        return VoOnlyConfig(vo=base)
+        return VoOnlyConfig(vo=base, graph=gbase)
     path = Path(path)
     try:
         raw = msgspec.toml.decode(path.read_bytes())
@@ -115,15 +183,16 @@ def load_config(path: str | Path | None, tum: bool) -> VoOnlyConfig:
         raise ConfigError(f"{path}: cannot read configuration: {e.strerror}") from None
     except msgspec.DecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    extra = sorted(set(raw) - {"vo", "loops"})
+    extra = sorted(set(raw) - {"vo", "loops", "graph"})
     if extra:
-        raise ConfigError(f"{path}: a VO-only run (no IMU) takes only [vo] and [loops], not {', '.join(extra)}")
-    vo = msgspec.to_builtins(base)
-    if not isinstance(raw.get("vo", {}), dict) or not isinstance(raw.get("loops", {}), dict):
-        raise ConfigError(f"{path}: [vo] and [loops] must be tables")
+        raise ConfigError(f"{path}: a VO-only run (no IMU) takes only [vo], [graph] and [loops], not {', '.join(extra)}")
+    vo, graph = msgspec.to_builtins(base), msgspec.to_builtins(gbase)
+    if not all(isinstance(raw.get(k, {}), dict) for k in ("vo", "loops", "graph")):
+        raise ConfigError(f"{path}: [vo], [graph] and [loops] must be tables")
     vo.update(raw.get("vo", {}))
+    graph.update(raw.get("graph", {}))
     try:
-        return msgspec.convert({"vo": vo, "loops": raw.get("loops", {})}, VoOnlyConfig)
+        return msgspec.convert({"vo": vo, "loops": raw.get("loops", {}), "graph": graph}, VoOnlyConfig)
     except msgspec.ValidationError as e:
         raise ConfigError(f"{path}: {e}") from None
 
@@ -165,8 +234,8 @@ class Node:
 class LoopRecord:
     """One loop-closure candidate ``i -> j`` and what became of it. ``sources``: "appearance"
     and/or "pose"; ``status``: "accepted", or why not ("not verified", "not measured",
-    "odometry check", "PCM", "GNC"); ``T``, ``cov``: the VO's measurement T_CiCj (None if not
-    measured); ``d2``: squared Mahalanobis distance against the odometry; ``bow``: appearance
+    "odometry check", "PCM", "GNC"); ``T``, ``cov``: the VO's measurement T_CiCj and its
+    covariance in the graph (:meth:`VoOnlyConfig.edge_cov`; None if not measured); ``d2``: squared Mahalanobis distance against the odometry; ``bow``: appearance
     score."""
 
     lc_id: int
@@ -250,8 +319,9 @@ class VoOnlySlam:
         self.cfg = cfg
         self.lc = cfg.loops
         self.nodes: list[Node] = []
-        self.all = PoseGraph6()  # anchor, odometry and every closure that passed the odometry check
-        self.graph = PoseGraph6()  # anchor, odometry and the accepted closures (optimised)
+        icov = cfg.graph.image_cov()
+        self.all = PoseGraph6(image_cov=icov)  # anchor, odometry and every closure that passed the odometry check
+        self.graph = PoseGraph6(image_cov=icov)  # anchor, odometry and the accepted closures (optimised)
         self.chain = None
         self.screen = LoopScreen6(self.lc.probability, self.lc.unary_probability)
         self.loops: list[LoopRecord] = []
@@ -319,7 +389,8 @@ class VoOnlySlam:
 
         prev = self.nodes[node.node - 1]
         if record.status == "ok" and record.T_KC is not None and record.cov is not None:
-            return np.asarray(record.T_KC, float), np.asarray(record.cov, float), "vo"
+            T = np.asarray(record.T_KC, float)
+            return T, self.cfg.edge_cov(T, record.cov), "vo"
         # lost: measure the edge again, seeded by the prediction, then by place recognition
         T_pred = se3_inv(prev.T_WC_vo) @ node.T_WC_vo
         res = self._measure(prev, node, T_pred)
@@ -328,7 +399,7 @@ class VoOnlySlam:
             if v is not None:
                 res = self._measure(prev, node, v.T_CiCj)
         if res is not None:
-            return res[0], res[1], "relocalised"
+            return res[0], self.cfg.edge_cov(*res), "relocalised"
         sr, st = self.lc.lost_sigma_rot, self.lc.lost_sigma_trans
         return T_pred, np.diag([sr * sr] * 3 + [st * st] * 3), "prediction"
 
@@ -439,7 +510,7 @@ class VoOnlySlam:
                 rec.ms_measure += 1e3 * (time.process_time() - c0)
             if m is None:
                 continue
-            rec.T, rec.cov = m
+            rec.T, rec.cov = m[0], self.cfg.edge_cov(*m)
             ok, rec.d2 = self.screen.submit(self.chain, i, j, rec.T, rec.cov, rec.lc_id)
             if not ok:
                 rec.status = "odometry check"
@@ -451,8 +522,6 @@ class VoOnlySlam:
             self._update_accepted()
 
     def _update_accepted(self, final: bool = False) -> None:
-        import gtsam
-
         t0 = time.process_time()
         acc = set(self.screen.accepted())
         changed = acc != self._accepted
@@ -462,10 +531,8 @@ class VoOnlySlam:
                 r.status = "accepted" if r.lc_id in acc else "PCM"
         if changed or final:
             g = self.all.without_loop_closures(acc)
-            vals = g.estimate
             for n, T in self._estimate.items():  # start from the last optimum
-                vals.update(n, gtsam.Pose3(T))
-            g.estimate = vals
+                g.set_pose(n, T)
             if final and self.lc.gnc:
                 w = g.gnc(self.lc.probability)
                 out = [g.records[k].lc_id for k in range(len(w)) if g.records[k] is not None
@@ -575,7 +642,7 @@ def evaluate_vo_only(out: VoOnlyOutput, truth_offset_s: float = 0.0) -> dict:
             T_ij = se3_inv(T_true_k[r.i]) @ T_true_k[r.j]
             e = _err(T_ij, r.T)
             d.update(err_trans_m=float(np.linalg.norm(e[3:])), err_rot_deg=float(np.degrees(np.linalg.norm(e[:3]))),
-                     nees=float(e @ np.linalg.solve(r.cov, e)))
+                     nees=float(e @ np.linalg.solve(out.config.truth_cov(r.T, r.cov), e)))
             if r.T_verify is not None:
                 ev = _err(T_ij, r.T_verify)
                 d.update(verify_err_trans_m=float(np.linalg.norm(ev[3:])),
@@ -605,7 +672,7 @@ def evaluate_vo_only(out: VoOnlyOutput, truth_offset_s: float = 0.0) -> dict:
             continue
         r = next(x for x in out.graph.records if x is not None and x.kind == "odometry" and x.j == n.node)
         e = _err(se3_inv(T_true_k[n.node - 1]) @ T_true_k[n.node], r.T)
-        odo.append((np.linalg.norm(e[3:]), np.degrees(np.linalg.norm(e[:3])), float(e @ np.linalg.solve(r.cov, e))))
+        odo.append((np.linalg.norm(e[3:]), np.degrees(np.linalg.norm(e[:3])), float(e @ np.linalg.solve(out.config.truth_cov(r.T, r.cov), e))))
     if odo:
         o = np.array(odo)
         m["odometry_edge_errors"] = {"n": len(o), "trans_median_m": float(np.median(o[:, 0])),
@@ -659,7 +726,7 @@ def report_md(out: VoOnlyOutput, m: dict | None, title: str) -> str:
         L.append(f"| {name} | {f(k.get('ate_m'))} | {f(fr.get('ate_m'))} | {f(fr.get('rpe_trans_m_s'))} | "
                  f"{'-' if fr.get('rpe_rot_deg_s') is None else format(fr['rpe_rot_deg_s'], '.3f')} |")
     L.append("")
-    L += ["Loop closures against the truth (error = Log(T_true^-1 T), NEES with the VO's covariance, 6 dof):", "",
+    L += ["Loop closures against the truth (error = Log(T_true^-1 T), NEES with the graph's edge covariance plus both images' own errors, 6 dof):", "",
           "| closures | n | trans median / p90 / max (m) | rot median / p90 / max (deg) | NEES mean | beyond chi2 99.9% |",
           "|---|---|---|---|---|---|"]
     for name, s in m["loop_closure_summary"].items():
