@@ -42,7 +42,6 @@ re-weighting), see :mod:`backend.certify`.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -538,6 +537,8 @@ def summary(result: OptimizeResult) -> dict:
 
 
 def summary_json(result: OptimizeResult) -> str:
+    import json  # here: the only use
+
     return json.dumps(summary(result), indent=2)
 
 

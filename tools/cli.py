@@ -16,7 +16,6 @@ import argparse
 import importlib
 import math
 import os
-import socket
 import sys
 from pathlib import Path
 
@@ -59,6 +58,8 @@ def check_port(port: int, option: str = "--port", allow_zero: bool = False) -> N
 
 
 def _resolve(host: str, option: str) -> list:
+    import socket  # here, not at the top: only the commands with network options need it
+
     try:
         return socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError, ValueError) as e:
@@ -67,6 +68,8 @@ def _resolve(host: str, option: str) -> list:
 
 def check_host(host: str, option: str = "--host") -> None:
     """``host`` must be an address of this machine (it can listen there)."""
+    import socket
+
     infos = _resolve(host, option)
     err = None
     for family, _, _, _, addr in infos:
@@ -95,6 +98,8 @@ def check_endpoint(ep: str, option: str, listen: bool = False) -> None:
     check_port(int(port), f"{option} {ep!r}: port", allow_zero=listen)
     _resolve(host, f"{option} {ep!r}: host")
     if listen and proto == "tcp":
+        import socket
+
         err = None
         for family, _, _, _, a in _resolve(host, option):
             try:
@@ -165,7 +170,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _exit_now(rc: int) -> None:
+    """End the process with ``rc`` without the interpreter's teardown (``os._exit`` after flushing
+    stdout and stderr): for commands whose work is done and whose files are closed when ``main``
+    returns (``EXIT_WITHOUT_TEARDOWN = True`` in their module). Tearing down gtsam's and numpy's
+    modules costs ~60 ms of CPU, a fifth of ``relnav optimize`` on a small graph."""
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except (OSError, ValueError):  # closed pipe or stream: nothing more can be said there
+            pass
+    os._exit(rc)
+
+
 def main(argv: list[str] | None = None) -> int:
+    process = argv is None  # the program itself (python -m tools.cli, the relnav script), not a caller
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv or os.environ.get("RELNAV_DEBUG", "") not in ("", "0")
     argv = [a for a in argv if a != "--debug"]
@@ -183,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"relnav {name}: error: {e}", file=sys.stderr)
             return 2
         try:
-            return int(module.main(args) or 0)
+            rc = int(module.main(args) or 0)
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             return 130
@@ -194,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"relnav {name}: unexpected error: {type(e).__name__}: {msg} "
                   "(run with --debug or RELNAV_DEBUG=1 for the traceback)", file=sys.stderr)
             return 1
+        if process and getattr(module, "EXIT_WITHOUT_TEARDOWN", False):
+            _exit_now(rc)
+        return rc
     parser = build_parser()  # only for the top level (--help, no or unknown command)
     args = parser.parse_args(argv)
     if args.command is None:

@@ -21,6 +21,11 @@ from pathlib import Path
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+#: ``relnav`` ends this command's process without the interpreter's teardown (see
+#: ``tools.cli._exit_now``): its outputs are written and closed when :func:`main` returns, and
+#: unloading gtsam and numpy would cost ~60 ms of CPU (a fifth of the process on a small graph).
+EXIT_WITHOUT_TEARDOWN = True
+
 
 def add_arguments(parser) -> None:
     parser.add_argument("input", metavar="IN", help="a map directory (with graph.g2o) or a .g2o file")
