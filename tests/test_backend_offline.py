@@ -5,6 +5,7 @@ certified optimum f* for intel (Rosen et al. 2019, Table 2); a map saved by reln
 chordal initialisation throws. Data: small copies in ``tests/data`` (nothing outside the repository).
 """
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -123,6 +124,10 @@ def test_cli_optimizes_and_writes(tmp_path):
                        capture_output=True, text=True, cwd=Path(__file__).parents[1])
     assert p.returncode == 0, p.stderr
     assert "final error" in p.stdout and "iterations" in p.stdout
+    # The process ends with os._exit (no teardown): its last line must still reach the pipe, and
+    # the JSON summary must be complete.
+    assert p.stdout.splitlines()[-1] == f"wrote {out} and grid_opt.json"
+    assert json.loads(out.with_suffix(".json").read_text())["error_final"] > 0
     g = read_g2o(out)
     graph, values = to_gtsam(g)
     ref = _gtsam_reference_optimum(DATA / "smallGrid3D.g2o", True)
