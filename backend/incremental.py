@@ -8,6 +8,17 @@ the whole graph with Levenberg-Marquardt and restarts iSAM2 from that solution.
 never waits for an optimisation: :meth:`~IncrementalOptimizer.add` only appends to a queue (O(1)).
 The worker drains everything queued, runs one iSAM2 update and publishes the estimate.
 
+Correlated odometry factors (``backend/correlated.py``: linear containers over three nodes) are
+linearised where iSAM2's estimate puts their nodes when they arrive. Whenever iSAM2 relinearises
+variables, the correlated factors whose linearisation point is then more than the relinearisation
+threshold from iSAM2's are rebuilt there and swapped in (``removeFactorIndices``), as iSAM2
+relinearises its own factors: with the next update (:meth:`Isam2Core.update`: no update of its own,
+which would re-eliminate and count towards ``relinearize_skip``), or at once when the worker is idle
+(:meth:`Isam2Core.relinearize`). (A ``gtsam.CustomFactor`` instead: its Python callback receives a copy of the whole
+``Values`` in these bindings, so each call grows with the graph: 36 s for one relinearisation pass
+at 2,000 nodes, measured.) ``batch_lm()`` solves with every correlated factor relinearised to a
+fixed point.
+
 Two worker kinds. ``"process"`` (default): a child process. GTSAM's Python bindings hold the GIL
 for the whole of an update (measured: a 0.47 s LM call stalls every other Python thread for
 0.46 s), so only a separate process keeps the accept path under a millisecond while an update runs.
@@ -88,8 +99,12 @@ class Isam2Core:
         self.params.relinearizeSkip = relinearize_skip
         self.fallbacks = 0
         self._last = gtsam.Values()
+        self._last_version = -1
         self.isam = gtsam.ISAM2(self.params)
         self.graph = PoseGraph()
+        self.container_threshold = float(relinearize_threshold)  # rad / m, for correlated factors
+        self._isam_idx: list[int] = []  # graph factor k -> its index in iSAM2
+        self._swap: list[int] = []  # correlated factors rebuilt, to replace theirs in iSAM2 next update
         self._sent_factors = 0
         self._new_values = gtsam.Values()
         self.seq = 0  # sequence number of the last input taken
@@ -99,7 +114,27 @@ class Isam2Core:
     def _pose(self, node: int) -> gtsam.Pose3:
         if self._new_values.exists(node):
             return self._new_values.atPose3(node)
+        if self._last_version == self.version and self._last.exists(node):
+            return self._last.atPose3(node)  # the estimate of the last published map: the current one
         return self.isam.calculateEstimatePose3(node)
+
+    def _parent_pose(self, node: int) -> gtsam.Pose3:
+        """:meth:`_pose`, or the graph's dead-reckoned pose of a node added by the same call."""
+        if self._new_values.exists(node) or self.isam.valueExists(node):
+            return self._pose(node)
+        return self.graph.estimate.atPose3(node)
+
+    def _lin_pose(self, node: int) -> gtsam.Pose3:
+        """Where a new correlated factor is linearised: iSAM2's linearisation point (where iSAM2
+        linearises it), a new node's initial value, or (a node added by the same call, when waiting
+        edges join) the graph's dead-reckoned pose; its new node where :meth:`_insert_new` puts it
+        (the parent's estimate composed with the edge)."""
+        if self._new_values.exists(node):
+            return self._new_values.atPose3(node)
+        theta = self.isam.getLinearizationPoint()
+        if theta.exists(node):
+            return theta.atPose3(node)
+        return self.graph.estimate.atPose3(node)
 
     def add(self, item, seq: int | None = None) -> None:
         """Take one Edge, LoopClosure or NodeGuess (the first node of a part of the map that no
@@ -111,14 +146,7 @@ class Isam2Core:
                 if add_node_guess(self.graph, item.node, item.pose, item.anchor):
                     self._new_values.insert(item.node, self.graph.estimate.atPose3(item.node))
             elif isinstance(item, Edge):
-                idx = self.graph.add_edge(item)
-                first = self.graph.first_node
-                if first is not None and not self.isam.valueExists(first) and not self._new_values.exists(first):
-                    self._new_values.insert(first, self.graph.estimate.atPose3(first))
-                for k in idx:  # new nodes start from the latest estimate of their parent
-                    r = self.graph.records[k]
-                    if not self._new_values.exists(r.j) and not self.isam.valueExists(r.j):
-                        self._new_values.insert(r.j, self._pose(r.i).compose(edge_pose3(r.translation, r.yaw)))
+                self._insert_new(self.graph.add_edge(item, pose_of=self._lin_pose, parent_of=self._parent_pose))
             elif isinstance(item, LoopClosure):
                 self.graph.add_loop_closure(item)
             else:
@@ -128,16 +156,57 @@ class Isam2Core:
         if seq is not None:
             self.seq = seq
 
+    def add_many(self, items, seqs=None) -> None:
+        """:meth:`add` for many inputs in order; runs of edges go in one vectorised pass
+        (:meth:`backend.graph.PoseGraph.add_edges`)."""
+        items = list(items)
+        seqs = [None] * len(items) if seqs is None else list(seqs)
+        k = 0
+        while k < len(items):
+            if not isinstance(items[k], Edge):
+                self.add(items[k], seqs[k])
+                k += 1
+                continue
+            m = k
+            while m < len(items) and isinstance(items[m], Edge):
+                m += 1
+            self._insert_new(self.graph.add_edges(items[k:m], pose_of=self._lin_pose, errors=self.rejected,
+                                                  parent_of=self._parent_pose))
+            for s in seqs[k:m]:
+                if s is not None:
+                    self.seq = s
+            k = m
+
+    def _insert_new(self, idx) -> None:
+        first = self.graph.first_node
+        if first is not None and not self.isam.valueExists(first) and not self._new_values.exists(first):
+            self._new_values.insert(first, self.graph.estimate.atPose3(first))
+        for k in idx:  # new nodes start from the latest estimate of their parent
+            r = self.graph.records[k]
+            if not self._new_values.exists(r.j) and not self.isam.valueExists(r.j):
+                self._new_values.insert(r.j, self._pose(r.i).compose(edge_pose3(r.translation, r.yaw)))
+
     def update(self) -> bool:
         """One iSAM2 update with everything added since the last one. Returns False if nothing new."""
         n = self.graph.graph.size()
-        if n == self._sent_factors and self._new_values.size() == 0:
+        if n == self._sent_factors and self._new_values.size() == 0 and not self._swap:
             return False
         new = gtsam.NonlinearFactorGraph()
+        swap, self._swap = self._swap, []  # correlated factors rebuilt after the last relinearisation
+        for k in swap:
+            new.add(self.graph.graph.at(k))
         for k in range(self._sent_factors, n):
             new.add(self.graph.graph.at(k))
         try:
-            self.isam.update(new, self._new_values)
+            r = self.isam.update(new, self._new_values, [self._isam_idx[k] for k in swap])
+            idx = [int(k) for k in r.getNewFactorsIndices()]
+            for k, i in zip(swap, idx):
+                self._isam_idx[k] = i
+            self._isam_idx += idx[len(swap):]
+            if r.getVariablesRelinearized() and self.graph.correlated:
+                # rebuilt now at iSAM2's new linearisation point, swapped in with the next update
+                self._swap = self.graph.relinearize(self.isam.getLinearizationPoint(), self.container_threshold,
+                                                    nodes=r.getMarkedKeys())
         except RuntimeError:
             # Cholesky declared the system indeterminate. This happens on long chains without loop
             # closures: yaw, and so position, uncertainty grows to tens of degrees / metres while
@@ -163,15 +232,28 @@ class Isam2Core:
                 vals.insert(k, self._last.atPose3(k))
             else:
                 vals.insert(k, self.graph.estimate.atPose3(k))
+        self._restart(vals)
+
+    def _restart(self, vals: gtsam.Values) -> None:
+        """A new iSAM2 over the whole graph from ``vals`` (factor indices are the graph's again;
+        correlated factors not linearised at ``vals`` are rebuilt there first)."""
+        if self.graph.correlated:
+            self.graph.relinearize(vals, threshold=1e-9)
         self.isam = gtsam.ISAM2(self.params)
         self.isam.update(self.graph.graph, vals)
+        self._isam_idx = list(range(self.graph.graph.size()))
+        self._swap = []
 
     def relinearize(self) -> int:
         """Relinearise every variable whose delta exceeds the threshold, now (regardless of
-        ``relinearize_skip``): what the worker does when it is idle. Returns how many were."""
+        ``relinearize_skip``), and swap in the correlated factors that moved with them
+        (:meth:`_swap_correlated`): what the worker does when it is idle. Returns how many
+        variables and factors were."""
         try:
             r = self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             n = int(r.getVariablesRelinearized())
+            if n and self.graph.correlated:
+                n += self._swap_correlated(r.getMarkedKeys())
         except RuntimeError:
             if self.params.getFactorization() == "QR":
                 raise
@@ -180,8 +262,28 @@ class Isam2Core:
         self.version += 1
         return n
 
+    def _swap_correlated(self, nodes=None) -> int:
+        """After iSAM2 relinearised variables: the correlated factors whose linearisation point is
+        now more than the relinearisation threshold from iSAM2's are rebuilt at iSAM2's (where
+        iSAM2 linearises them: exact there) and swapped in by a second update, as iSAM2 relinearises
+        its own factors. (Swapping them into the relinearising update itself, built at the
+        estimate, does not converge; rebuilding every factor whose point moved at all costs a
+        re-elimination per update: measured.) Returns how many were swapped."""
+        ks = sorted(set(self._swap) | set(self.graph.relinearize(self.isam.getLinearizationPoint(),
+                                                                 self.container_threshold, nodes=nodes)))
+        self._swap = []
+        if ks:
+            new = gtsam.NonlinearFactorGraph()
+            for k in ks:
+                new.add(self.graph.graph.at(k))
+            r = self.isam.update(new, gtsam.Values(), [self._isam_idx[k] for k in ks])
+            for k, i in zip(ks, r.getNewFactorsIndices()):
+                self._isam_idx[k] = int(i)
+        return len(ks)
+
     def estimate(self) -> gtsam.Values:
         self._last = self.isam.calculateEstimate()
+        self._last_version = self.version
         return self._last
 
     def snapshot(self, settled: bool = True) -> Snapshot:
@@ -189,13 +291,12 @@ class Isam2Core:
         return Snapshot(self.seq, nodes, pose4, self.version, settled)
 
     def batch_lm(self) -> None:
-        """Levenberg-Marquardt on the whole graph from the current estimate, then restart iSAM2 there."""
+        """Levenberg-Marquardt on the whole graph from the current estimate (correlated factors
+        relinearised to a fixed point, :meth:`backend.graph.PoseGraph.optimize`), then restart
+        iSAM2 there."""
         self.update()
-        params = gtsam.LevenbergMarquardtParams()
-        params.setRelativeErrorTol(1e-8)
-        vals = gtsam.LevenbergMarquardtOptimizer(self.graph.graph, self.estimate(), params).optimize()
-        self.isam = gtsam.ISAM2(self.params)
-        self.isam.update(self.graph.graph, vals)
+        vals = self.graph.optimize(initial=self.estimate())
+        self._restart(vals)
         self.version += 1
 
 
@@ -218,9 +319,9 @@ class SyncOptimizer:
 
     def rebuild(self, items) -> int:
         self.core = Isam2Core(**self._kw)
-        for m in items:
-            self._seq += 1
-            self.core.add(m, self._seq)
+        items = list(items)
+        self.core.add_many(items, range(self._seq + 1, self._seq + 1 + len(items)))  # edges vectorised
+        self._seq += len(items)
         self.core.update()
         self.core.batch_lm()
         self._snap = None
@@ -271,18 +372,28 @@ def _worker_loop(get_all, publish, core_kwargs, idle=None):
             continue
         items = get_all(True)
         batch = quit_ = False
+        run: list = []  # consecutive inputs, added in one pass (edges vectorised)
+
+        def flush():
+            if run:
+                core.add_many([m for m, _ in run], [s for _, s in run])
+                run.clear()
+
         for seq, tag, payload in items:
+            if tag == _EDGE:
+                run.append((decode(payload), seq))
+                continue
+            flush()
             if tag == _RESET:  # start over (the inputs that follow rebuild the graph)
                 core = Isam2Core(**kwargs)
                 core.seq = seq
                 batch = True
-            elif tag == _EDGE:
-                core.add(decode(payload), seq)
             elif tag == _BATCH:
                 batch = True
                 core.seq = max(core.seq, seq)
             elif tag == _QUIT:
                 quit_ = True
+        flush()
         changed = core.update()
         if batch:
             core.batch_lm()

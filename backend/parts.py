@@ -43,16 +43,24 @@ def add_node_guess(pg: PoseGraph, node: int, pose4, anchor: bool = False) -> boo
 
 
 def apply_items(pg: PoseGraph, items) -> PoseGraph:
-    """Add ``items`` (NodeGuess, Edge, LoopClosure) to ``pg`` in order; returns ``pg``."""
+    """Add ``items`` (NodeGuess, Edge, LoopClosure) to ``pg`` in order; returns ``pg``. Runs of
+    edges go in one :meth:`backend.graph.PoseGraph.add_edges` call (correlated factors vectorised)."""
+    run: list = []
     for it in items:
+        if isinstance(it, Edge):
+            run.append(it)
+            continue
+        if run:
+            pg.add_edges(run)
+            run = []
         if isinstance(it, NodeGuess):
             add_node_guess(pg, it.node, it.pose, it.anchor)
-        elif isinstance(it, Edge):
-            pg.add_edge(it)
         elif isinstance(it, LoopClosure):
             pg.add_loop_closure(it)
         else:
             raise TypeError(f"cannot add {type(it).__name__} to a pose graph")
+    if run:
+        pg.add_edges(run)
     return pg
 
 

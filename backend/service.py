@@ -179,8 +179,12 @@ class _Candidates:
         self.candidates = candidates
 
 
-def _rekey(e: Edge, base: int) -> Edge:
-    return msgspec.structs.replace(e, from_node=base + e.from_node, to_node=base + e.to_node)
+def _rekey(e: Edge, base: int, correlated: bool = True) -> Edge:
+    """``e`` in map keys; without ``correlated`` its cross-covariance is dropped (the edge before it
+    is not the one before it in the graph: the first edge of a chain, or an edge between chains)."""
+    if correlated or not e.cross_covariance:
+        return msgspec.structs.replace(e, from_node=base + e.from_node, to_node=base + e.to_node)
+    return msgspec.structs.replace(e, from_node=base + e.from_node, to_node=base + e.to_node, cross_covariance=[])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -377,10 +381,13 @@ class BackEnd:
 
     def _join(self, S: Session, e: Edge, replay: bool) -> None:
         j, t = e.from_node, e.to_node
-        ek = _rekey(e, S.base)
         X = S.seg_of_end.get(j)
         Y = S.seg_of_start.get(t)
         new_part = X is None
+        # Correlated consecutive edges (backend/correlated.py) only along one chain: the first edge of
+        # a chain (the flight's first, or the one after a refused edge) and an edge joining two chains
+        # are taken as independent, in every graph built from the plan alike.
+        ek = _rekey(e, S.base, correlated=not new_part and Y is None)
         if X is None:  # the flight's first node, or a node whose incoming edge was refused
             X = Segment(S, j, len(self.segments), self.cfg.pcm_probability)
             self.segments.append(X)
@@ -393,7 +400,12 @@ class BackEnd:
             if not replay:
                 self.opt.rebuild(self._plan())
         else:
+            n_warn = len(X.graph.warnings)
             X.graph.add_edge(ek)
+            for w in X.graph.warnings[n_warn:]:  # a cross-covariance that does not fit: edge kept, independent
+                self.counts["cross_covariance_unused"] += 1
+                self.errors.append(w)
+                self.refusals.note(("cross_covariance_unused",), f"{S.name()}: {w}")
             X.edges.append(ek)
             del S.seg_of_end[j]
             X.end = t
@@ -616,6 +628,18 @@ class BackEnd:
         pg = self._graph()
         pg.optimize()
         return pg
+
+    def node_marginals(self, pg: PoseGraph | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(nodes (K,), pose4 (K, 4), C (K, 4, 4))``: each node of the batch map (``pg``, default
+        :meth:`batch_graph`) with its pose ``[x, y, z, yaw]`` and marginal covariance over it, in the
+        map's frame (the first node of each part at the identity), from one ``gtsam.Marginals``
+        (:meth:`backend.graph.PoseGraph.node_covariances`). None before the first edge."""
+        pg = self.batch_graph() if pg is None else pg
+        if pg is None:
+            return None
+        nodes, C = pg.node_covariances()
+        P = np.array([pose4_of(pg.estimate.atPose3(int(n))) for n in nodes]).reshape(-1, 4)
+        return nodes, P, C
 
     def keyframe_candidates(self, node: int) -> list[int]:
         """Earlier nodes of ``node``'s chain that the odometry cannot tell apart from ``node``'s
