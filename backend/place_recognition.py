@@ -183,6 +183,7 @@ VOCAB_PATH = Path(__file__).with_name("data") / "orb_vocab.npz"
 ROLL_PITCH_SIGMA = 5e-4
 _POP = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
 _ORB_SCALE = 1.2
+chi2_1_median = 0.45493642311957283  # median of chi-square with 1 dof
 
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -230,6 +231,12 @@ class VerifyConfig:
     max_position_sigma: float = 0.1  # m, largest position 1-sigma of a closure (else too degenerate)
     max_yaw_sigma: float = np.radians(2.0)  # rad
     depth: DepthNoise = field(default_factory=DepthNoise)
+    # Per-image error that no residual shows (rad / m per axis, 1-sigma, in each camera's tangent):
+    # 0 for rendered images. A real camera's colour/depth misregistration, rolling shutter,
+    # calibration and time stamps move each image's whole pose; the Kinect's (TUM fr1, fitted on a
+    # VO-only run's edges: tools.vo_only.kinect_graph_profile) is 4.6 mrad / 6.1 mm.
+    image_sigma_rot: float = 0.0
+    image_sigma_trans: float = 0.0
     iterations: int = 25
     assoc_iterations: int = 10  # dense association re-made in the first iterations only (module docstring)
 
@@ -522,6 +529,7 @@ class DensePlanes:
     covn: np.ndarray = field(default=None, repr=False)
     Sn: np.ndarray = field(default=None, repr=False)
     PpC: np.ndarray = field(default=None, repr=False)  # (I - n n^T) covn
+    corr: float = 1.0  # the fit covariance's factor for correlated pixel errors (from_depth), in cov
 
     def __post_init__(self):
         th = self.theta.reshape(-1, 3)
@@ -591,20 +599,45 @@ class DensePlanes:
         mc = np.stack([xc, yc, np.ones_like(xc)], axis=-1)
         w_own = np.einsum("...i,...i->...", theta, mc)
         v_own = np.einsum("...i,...ij,...j->...", mc, cov, mc)
+
+        def predictions(off):
+            """(neighbour exists, squared difference of its prediction of each window's centre
+            from the window's own over their variances) for the four neighbours ``off`` cells away."""
+            out = []
+            for dr, dc in ((0, off), (0, -off), (off, 0), (-off, 0)):
+                rs, rd_ = slice(max(0, -dr), Hg - max(0, dr)), slice(max(0, dr), Hg - max(0, -dr))
+                cs, cd = slice(max(0, -dc), Wg - max(0, dc)), slice(max(0, dc), Wg - max(0, -dc))
+                nb_ok = np.zeros_like(good)
+                nb_th = np.zeros_like(theta)
+                nb_cov = np.zeros_like(cov)
+                nb_ok[rs, cs] = good[rd_, cd]
+                nb_th[rs, cs] = theta[rd_, cd]
+                nb_cov[rs, cs] = cov[rd_, cd]
+                diff = np.einsum("...i,...i->...", nb_th, mc) - w_own
+                var = np.einsum("...i,...ij,...j->...", mc, nb_cov, mc) + v_own
+                out.append((nb_ok, diff * diff / np.where(var > 0, var, np.inf)))
+            return out
+
+        # The fit's covariance assumes independent pixels. A real sensor's depth errors are
+        # correlated within a window (a Kinect's disparity comes from a correlation window and is
+        # quantised to 1/8 px: a staircase over the whole window), so a window's plane errs more
+        # than that. The factor is estimated from the image itself: the neighbours' predictions of
+        # a window's centre, normalised, are chi-square(1) (median 0.455) where the covariance is
+        # right; their median over all planar neighbours (edges are a minority) gives the factor,
+        # floored at 1 (never below the model; 1.00-1.02 on rendered images and data drawn from
+        # the model). It is a lower bound: neighbours' errors are correlated too, and the
+        # prediction weighs the slope more than the offset (for depth errors correlated over 5 x
+        # 5 px, the plane's offset still errs 1.5 times more in sigma than its covariance says).
+        diffs = predictions(o)
+        q = np.concatenate([d[good & nb] for nb, d in diffs])
+        corr = float(max(1.0, np.median(q) / chi2_1_median)) if len(q) >= 20 else 1.0
+        cov = cov * corr
         interior = good.copy()
-        for dr, dc in ((0, o), (0, -o), (o, 0), (-o, 0)):
-            rs, rd_ = slice(max(0, -dr), Hg - max(0, dr)), slice(max(0, dr), Hg - max(0, -dr))
-            cs, cd = slice(max(0, -dc), Wg - max(0, dc)), slice(max(0, dc), Wg - max(0, -dc))
-            nb_ok = np.zeros_like(good)
-            nb_th = np.zeros_like(theta)
-            nb_cov = np.zeros_like(cov)
-            nb_ok[rs, cs] = good[rd_, cd]
-            nb_th[rs, cs] = theta[rd_, cd]
-            nb_cov[rs, cs] = cov[rd_, cd]
-            diff = np.einsum("...i,...i->...", nb_th, mc) - w_own
-            var = np.einsum("...i,...ij,...j->...", mc, nb_cov, mc) + v_own
-            interior &= nb_ok & (diff * diff < 9.0 * var)
-        return cls(theta, cov, interior, step, np.asarray(K, float), (h, w))
+        for nb_ok, d in diffs:  # d from the covariances before the factor
+            interior &= nb_ok & (d < 9.0 * corr)
+        out = cls(theta, cov, interior, step, np.asarray(K, float), (h, w))
+        out.corr = corr
+        return out
 
     def _cells(self, u: np.ndarray, v: np.ndarray):
         """The four grid planes around pixel positions (u, v): flat indices (n, 4), bilinear
@@ -996,13 +1029,26 @@ def depth_overlap(T: np.ndarray, src: DenseSource, depth_i: np.ndarray, K_i: np.
         return float(np.mean(np.abs(zi - z) < max_dist)) if len(Y) else 0.0
 
 
-def combination_chi2(T_F: np.ndarray, H_F: np.ndarray, T_D: np.ndarray, H_D: np.ndarray, T_J: np.ndarray) -> float:
+def image_pair_cov(T: np.ndarray, sigma_rot: float, sigma_trans: float) -> np.ndarray | None:
+    """Covariance of ``Log(T_true^-1 T)`` for ``T = T_CiCj`` from both images' own pose errors
+    (``a_i``, ``a_j``, each ``diag(sigma_rot^2 I, sigma_trans^2 I)`` in its camera's tangent):
+    ``S + Ad(T^-1) S Ad(T^-1)^T``; None when both sigmas are 0."""
+    if sigma_rot == 0.0 and sigma_trans == 0.0:
+        return None
+    S = np.diag([sigma_rot ** 2] * 3 + [sigma_trans ** 2] * 3)
+    Ad = se3_adjoint(se3_inv(T))
+    return S + Ad @ S @ Ad.T
+
+
+def combination_chi2(T_F: np.ndarray, H_F: np.ndarray, T_D: np.ndarray, H_D: np.ndarray, T_J: np.ndarray,
+                     S: np.ndarray | None = None) -> float:
     """How far the joint estimate ``T_J`` is from the information-weighted combination of the two
     separate ones, ``T_D Exp((H_F + H_D)^-1 H_F Log(T_D^-1 T_F))``, in the combined information
     (squared Mahalanobis distance). Near 0 when the problem is linear on the scale of the
     estimates' differences; large when the joint problem went somewhere neither part points to
     (a weakly constrained direction, a different association basin): its covariance then does
-    not describe its error."""
+    not describe its error. With ``S`` (:func:`image_pair_cov`) the distance is measured in
+    ``((H_F + H_D)^-1 + S)^-1``, the covariance the estimate is reported with."""
     from shared.geometry import se3_log
 
     Hs = H_F + H_D
@@ -1011,6 +1057,11 @@ def combination_chi2(T_F: np.ndarray, H_F: np.ndarray, T_D: np.ndarray, H_D: np.
     except np.linalg.LinAlgError:
         return np.inf
     dd = se3_log(se3_inv(T_D @ se3_exp(d)) @ T_J)
+    if S is not None:
+        try:
+            return float(dd @ np.linalg.solve(np.linalg.inv(Hs) + S, dd))
+        except np.linalg.LinAlgError:
+            return np.inf
     return float(dd @ Hs @ dd)
 
 
@@ -1070,10 +1121,19 @@ def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFe
     uv_in, qj_in, ti_in = f_i.uv[ti][inl], qj[inl], ti[inl]
     z_pl, sz_pl = planes.depth_at(uv_in)
     on = np.isfinite(z_pl)
-    if on.sum() < cfg.min_plane_features:
-        return _reject(reasons, "few_planar_features")
     s_i = f_i.scale[ti_in] if f_i.scale is not None else np.ones(len(ti_in))
     s_j = f_j.scale[qj_in] if f_j.scale is not None else np.ones(len(qj_in))
+    notes = []
+    if on.sum() < cfg.min_plane_features:
+        # A real camera's depth has few interior planes at the keypoints (holes, quantisation,
+        # clutter; a Kinect desk scene: 0-15 of ~300 inliers): refine on every inlier with its
+        # pixel depth instead (bilinear, variance from the depth model); F against D still checks it.
+        if f_i.depth_var_factor is None or cfg.image_sigma_rot == 0.0 and cfg.image_sigma_trans == 0.0:
+            return _reject(reasons, "few_planar_features")
+        z_pl = f_i.depth[ti_in]
+        sz_pl = noise.sigma(z_pl) * np.sqrt(f_i.depth_var_factor[ti_in])
+        on = np.isfinite(z_pl)
+        notes.append("features at their pixel depth (too few inside planes)")
     fm = FeatureMatches.from_keypoints(uv_in[on], z_pl[on], s_i[on], sz_pl[on], K_i, f_j.uv[qj_in][on], s_j[on], K_j)
     F = refine(T0, fm, None, None, cfg)
     if F is None or F.n_feat < cfg.min_plane_features:
@@ -1087,17 +1147,26 @@ def verify_pair(kf_i: Keyframe, f_i: PlaceFeatures, kf_j: Keyframe, f_j: PlaceFe
     overlap = depth_overlap(J.T, src, d_i, K_i, cfg.icp_max_dist)
     if overlap < cfg.min_overlap:
         return _reject(reasons, "small_overlap")
-    chi2_fd = agreement_chi2(F.T, F.H, D.T, D.H)
+    # the images' own errors (VerifyConfig.image_sigma_*): in F's covariance for the agreement
+    # test (F - D then has covariance C_F + S + H_D^-1), and in the estimate's
+    S = image_pair_cov(F.T, cfg.image_sigma_rot, cfg.image_sigma_trans)
+    H_F = F.H
+    if S is not None:
+        if F.cov is None:
+            return _reject(reasons, "degenerate")
+        H_F = np.linalg.inv(F.cov + S)
+    chi2_fd = agreement_chi2(F.T, H_F, D.T, D.H)
     if not np.isfinite(chi2_fd) or chi2_fd > chi2.ppf(cfg.agreement_probability, 6):
         return _reject(reasons, "disagree")
-    if combination_chi2(F.T, F.H, D.T, D.H, J.T) > chi2.ppf(cfg.agreement_probability, 6):
+    if combination_chi2(F.T, F.H, D.T, D.H, J.T, S) > chi2.ppf(cfg.agreement_probability, 6):
         return _reject(reasons, "nonlinear")
     cov = J.cov
     if cov is None:
         return _reject(reasons, "degenerate")
+    if S is not None:
+        cov = cov + image_pair_cov(J.T, cfg.image_sigma_rot, cfg.image_sigma_trans)
     if not np.all(np.isfinite(cov)) or np.any(np.linalg.eigvalsh(0.5 * (cov + cov.T)) <= 0):
         return _reject(reasons, "degenerate")
-    notes = []
     ev = np.linalg.eigvalsh(D.H)
     if ev[0] < 1e-6 * ev[-1]:
         notes.append("depth degenerate in some direction (the features constrain it)")
@@ -1245,5 +1314,5 @@ class PlaceRecognizer:
 
 
 __all__ += ["Verification", "RefineResult", "keyframe_images", "orb", "bilinear_depth", "agreement_chi2",
-            "combination_chi2", "depth_overlap", "shrink_dense", "dense_normal_noise_information",
+            "combination_chi2", "image_pair_cov", "depth_overlap", "shrink_dense", "dense_normal_noise_information",
             "correlation_factor"]

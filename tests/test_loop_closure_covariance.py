@@ -403,3 +403,46 @@ def test_loop_closure_nees_over_many_rendered_pairs():
     assert lo < np.mean(nees) < hi, (np.mean(nees), lo, hi, n)
     assert np.mean(np.array(nees) > chi2.ppf(0.99, 4)) <= 0.03, sorted(nees)[-5:]
     assert gross == 0
+
+
+def test_plane_fit_covariance_factor_for_correlated_depth_errors():
+    """A wall 1.5 m away seen obliquely, depth noise of the model's sigma per pixel: independent
+    (as rendered) or correlated over 5 x 5 pixels (as a Kinect's). The planes' centre inverse
+    depths against the true plane, normalised by the reported covariance: mean square 1
+    (chi-square interval of the count, 99.9%) for independent errors, where the factor is ~1;
+    the factor is large for correlated and large for correlated ones, where without it the covariance is too small by it.
+    For correlated errors the factor is a lower bound (DensePlanes.from_depth): the mean square
+    left is about 2 (measured 2.1), bounded here at 3 (without the factor: about 14)."""
+    import cv2
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(3)
+    n_W, d_W = np.array([0.3, 0.0, 1.0]) / np.linalg.norm([0.3, 0.0, 1.0]), 1.5  # plane n^T X = d in C
+    vv, uu = np.mgrid[0:H, 0:W].astype(float)
+    m = np.stack([(uu - CX) / F, (vv - CY) / F, np.ones_like(uu)], axis=-1)
+    z_true = d_W / (m @ n_W)
+    sig = NOISE.sigma(z_true)
+    for correlated in (False, True):
+        e2, factors = [], []
+        for _ in range(3):
+            g = rng.normal(size=(H, W))
+            if correlated:
+                g = cv2.blur(g, (5, 5), borderType=cv2.BORDER_REFLECT) * 5.0  # unit variance, 5 x 5 correlated
+            pl = PR.DensePlanes.from_depth(z_true + sig * g, K, 7, NOISE)
+            factors.append(pl.corr)
+            ok = pl.ok
+            c = pl.step // 2
+            mc = m[c::pl.step, c::pl.step][: ok.shape[0], : ok.shape[1]][ok]
+            w_true = mc @ n_W / d_W
+            w_fit = np.einsum("ni,ni->n", pl.theta[ok], mc)
+            var = np.einsum("ni,nij,nj->n", mc, pl.cov[ok], mc)
+            e2.append((w_fit - w_true) ** 2 / var)
+        e2 = np.concatenate(e2)
+        lo, hi = chi2.ppf([0.0005, 0.9995], len(e2)) / len(e2)
+        assert len(e2) > 1500
+        if correlated:
+            assert min(factors) > 3.0, factors
+            assert 1.0 < e2.mean() < 3.0 and e2.mean() * np.mean(factors) > 6.0, (e2.mean(), factors)
+        else:
+            assert max(factors) < 1.1, factors
+            assert lo < e2.mean() < hi, (e2.mean(), factors)

@@ -338,6 +338,11 @@ class VoOnlySlam:
             self._vocab = Vocabulary.load()
             self._db = PlaceDatabase()
         self._mvo = None  # the VO that measures loop closures (keyframe = the old node)
+        from backend.place_recognition import VerifyConfig
+
+        # place recognition with the graph's per-image error (the Kinect's, for TUM folders)
+        self._verify_cfg = VerifyConfig(image_sigma_rot=cfg.graph.image_sigma_rot,
+                                        image_sigma_trans=cfg.graph.image_sigma_trans)
         self.appearance_gated = 0
 
     # ------------------------------------------------------------------ per frame
@@ -434,7 +439,7 @@ class VoOnlySlam:
 
         t0 = time.process_time()
         try:
-            return verify_pair(self._pinhole_keyframe(a), a.place, self._pinhole_keyframe(b), b.place)
+            return verify_pair(self._pinhole_keyframe(a), a.place, self._pinhole_keyframe(b), b.place, self._verify_cfg)
         finally:
             self.timing["verify_s"] += time.process_time() - t0
             self.timing["verify_n"] += 1
