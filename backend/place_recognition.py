@@ -151,6 +151,13 @@ congruences; the closure's roll and pitch (zero for the truth) must be zero with
 loop closure; rejected when its position or yaw sigma is above ``max_position_sigma`` /
 ``max_yaw_sigma`` (too degenerate to be useful).
 
+Real cameras (shared/MODEL.md, "On a real Kinect"): the planes' fit covariance is multiplied by a
+factor for correlated pixel errors estimated from the image (:meth:`DensePlanes.from_depth`);
+with a per-image error configured (``VerifyConfig.image_sigma_rot / _trans``, for each image in
+its camera's tangent, :func:`image_pair_cov`) it is added to F's covariance in the agreement test,
+to the combination test's metric and to the estimate's covariance, and when too few PnP inliers
+lie inside planes the features are refined at their pixel depth instead.
+
 Checked in tests/test_loop_closure_covariance.py: every Jacobian against finite differences of
 independently written functions, the residual covariances and the plane fit by Monte Carlo, the
 estimator's NEES on data drawn from its model, and the NEES over many rendered keyframe pairs
