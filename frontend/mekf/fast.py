@@ -29,18 +29,6 @@ PENDING, ACCEPTED, GATED, SKIPPED = 0, 1, 2, 3
 
 
 @njit(cache=True)
-def _rot(q):
-    x, y, z, w = q[0], q[1], q[2], q[3]
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
-    R = np.empty((3, 3))
-    R[0, 0] = 1 - 2 * (y * y + z * z); R[0, 1] = 2 * (x * y - z * w); R[0, 2] = 2 * (x * z + y * w)
-    R[1, 0] = 2 * (x * y + z * w); R[1, 1] = 1 - 2 * (x * x + z * z); R[1, 2] = 2 * (y * z - x * w)
-    R[2, 0] = 2 * (x * z - y * w); R[2, 1] = 2 * (y * z + x * w); R[2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-@njit(cache=True)
 def _deriv(x, u, mu, g, ibaz, out):
     """Twin of dynamics.state_derivative (no allocation: R_NB's entries as scalars); ``ibaz``:
     index of b_az in x (-1: none)."""
@@ -70,9 +58,36 @@ def _deriv(x, u, mu, g, ibaz, out):
 
 
 @njit(cache=True)
-def _rk4(x, u0, um, u1, dt, mu, g, ibaz):
+def _workspace(nx, n):
+    """Scratch arrays of the kernels, allocated once per call from Python (``process_intervals``
+    reuses them for every interval of its run): a propagation step and a scalar update then
+    allocate nothing. Entries: 0 RK4 stages ``k1..k4, y, x_next`` (6 x nx); 1 R_NB (3x3);
+    2..5 the 9 x 10 blocks As, Ad, Ad2, E of A and Phi - I; 6 Bs (6x4); 7 Qb (6x6); 8 E M (9 x n);
+    9 interpolated inputs u0, um, u1, ua, ub (5 x 4); 10 H (2 x n); 11 H P (2 x n); 12 K^T (2 x n);
+    13 (K S)^T (2 x n); 14 dx (n); 15 S, S^-1, R (3 x 2 x 2); 16 r (2)."""
+    return (np.empty((6, nx)), np.empty((3, 3)), np.empty((9, 10)), np.empty((9, 10)),
+            np.empty((9, 10)), np.empty((9, 10)), np.empty((6, 4)), np.empty((6, 6)), np.empty((9, n)),
+            np.empty((5, 4)), np.empty((2, n)), np.empty((2, n)), np.empty((2, n)), np.empty((2, n)),
+            np.empty(n), np.empty((3, 2, 2)), np.empty(2))
+
+
+@njit(cache=True)
+def _rot_into(x, o, R):
+    """R_NB (3x3, into ``R``) of the quaternion x[o:o+4] (xyzw, normalised here first)."""
+    qx, qy, qz, qw = x[o], x[o + 1], x[o + 2], x[o + 3]
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
+    R[0, 0] = 1 - 2 * (qy * qy + qz * qz); R[0, 1] = 2 * (qx * qy - qz * qw); R[0, 2] = 2 * (qx * qz + qy * qw)
+    R[1, 0] = 2 * (qx * qy + qz * qw); R[1, 1] = 1 - 2 * (qx * qx + qz * qz); R[1, 2] = 2 * (qy * qz - qx * qw)
+    R[2, 0] = 2 * (qx * qz - qy * qw); R[2, 1] = 2 * (qy * qz + qx * qw); R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+
+
+@njit(cache=True)
+def _rk4(x, u0, um, u1, dt, mu, g, ibaz, kb):
+    """One RK4 step of the true state; ``kb`` (6 x nx) holds the stages; returns ``kb[5]`` (the
+    next state, quaternion renormalised)."""
     nx = x.size
-    k1 = np.empty(nx); k2 = np.empty(nx); k3 = np.empty(nx); k4 = np.empty(nx); y = np.empty(nx)
+    k1 = kb[0]; k2 = kb[1]; k3 = kb[2]; k4 = kb[3]; y = kb[4]; xn = kb[5]
     _deriv(x, u0, mu, g, ibaz, k1)
     for i in range(nx):
         y[i] = x[i] + 0.5 * dt * k1[i]
@@ -83,7 +98,6 @@ def _rk4(x, u0, um, u1, dt, mu, g, ibaz):
     for i in range(nx):
         y[i] = x[i] + dt * k3[i]
     _deriv(y, u1, mu, g, ibaz, k4)
-    xn = np.empty(nx)
     for i in range(nx):
         xn[i] = x[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     n = math.sqrt(xn[3] ** 2 + xn[4] ** 2 + xn[5] ** 2 + xn[6] ** 2)
@@ -94,23 +108,23 @@ def _rk4(x, u0, um, u1, dt, mu, g, ibaz):
 
 
 @njit(cache=True)
-def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
-    """One propagation step (dynamics.propagate_step); x, P in place. A is nonzero only in rows
-    0..8 and columns 3..11 (and the b_az column), so products with A use that 9 x nc block
-    ``As[i, j] = A[i, cols[j]]``, ``cols = [3..11, e_baz]``; only columns 3..8 are also rows."""
+def _step(x, P, u0, um, u1, dt, prm, Qd, Gd, ws):
+    """One propagation step (dynamics.propagate_step); x, P in place; ``ws`` from
+    :func:`_workspace`. A is nonzero only in rows 0..8 and columns 3..11 (and the b_az column), so
+    products with A use that 9 x nc block ``As[i, j] = A[i, cols[j]]``, ``cols = [3..11, e_baz]``;
+    only columns 3..8 are also rows. Rows and columns of the consider states (no dynamics, no
+    noise: Phi is the identity there) change only through E M, i.e. ``P_xc <- Phi P_xc``."""
     n = P.shape[0]
     mu, g, gam = prm[MU], prm[GRAV], prm[GAMMA]
     ebaz = int(prm[EBAZ])
     nc = 10 if ebaz >= 0 else 9
-    cols = np.empty(nc, np.int64)
-    for j in range(9):
-        cols[j] = j + 3
-    if nc == 10:
-        cols[9] = ebaz
-    R = _rot(x[3:7])
+    R, As, Ad, Ad2, E, Bs, Qb, EM = ws[1], ws[2], ws[3], ws[4], ws[5], ws[6], ws[7], ws[8]
+    _rot_into(x, 3, R)
     vx, vy, vz = x[7], x[8], x[9]
     wx, wy, wz = um[0] - x[10], um[1] - x[11], um[2] - x[12]
-    As = np.zeros((9, nc))  # As[i, j] = A[i, cols[j]]
+    for i in range(9):  # As[i, j] = A[i, cols[j]]
+        for j in range(nc):
+            As[i, j] = 0.0
     if nc == 10:
         As[8, 9] = -1.0  # dv_z' = ... - db_az
     # dp row: -R [v]x on dth, R on dv
@@ -130,21 +144,27 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
     As[8, 3] = wy; As[8, 4] = -wx
     As[6, 7] = vz; As[6, 8] = -vy; As[7, 6] = -vz; As[7, 8] = vx; As[8, 6] = vy; As[8, 7] = -vx
     # Qc = gamma (B G B^T + Q), B rows 3..8: [-I | 0; -[v]x | -e_z]
-    Bs = np.zeros((6, 4))
+    for i in range(6):
+        for j in range(4):
+            Bs[i, j] = 0.0
     Bs[0, 0] = -1.0; Bs[1, 1] = -1.0; Bs[2, 2] = -1.0
     Bs[3, 1] = vz; Bs[3, 2] = -vy; Bs[4, 0] = -vz; Bs[4, 2] = vx; Bs[5, 0] = vy; Bs[5, 1] = -vx
     Bs[5, 3] = -1.0
     # Phi = I + E, E = A dt + (A dt)^2/2 + (A dt)^3/6. A (hence E) is nonzero only in rows 0..8 and
     # columns cols; with Ad = As dt, powers are As-block products (inner index over cols 3..8).
-    Ad = As * dt
-    Ad2 = np.zeros((9, nc))  # (A dt)^2 block: sum over k in 3..8 of A[i, k] A[k, cols[j]]
+    for i in range(9):
+        for j in range(nc):
+            Ad[i, j] = As[i, j] * dt
+            Ad2[i, j] = 0.0  # (A dt)^2 block: sum over k in 3..8 of A[i, k] A[k, cols[j]]
     for i in range(9):
         for k in range(6):
             a = Ad[i, k]
             if a != 0.0:
                 for j in range(nc):
                     Ad2[i, j] += a * Ad[k + 3, j]
-    E = Ad + 0.5 * Ad2
+    for i in range(9):
+        for j in range(nc):
+            E[i, j] = Ad[i, j] + 0.5 * Ad2[i, j]
     for i in range(9):
         for k in range(6):
             a = Ad2[i, k]
@@ -152,7 +172,6 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
                 for j in range(nc):
                     E[i, j] += a * Ad[k + 3, j] / 6.0
     # Qc = gamma (B G B^T + Q): block 3..8 plus the diagonal
-    Qb = np.zeros((6, 6))
     for i in range(6):
         for j in range(6):
             s = 0.0
@@ -168,12 +187,13 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
             P[i + 3, j + 3] += h * Qb[i, j]
     for i in range(n):
         P[i, i] += h * gam * Qd[i]
-    EM = np.zeros((9, n))  # E (9 x cols) times M rows cols
-    for i in range(9):
+    for i in range(9):  # E (9 x cols) times M rows cols
+        for j in range(n):
+            EM[i, j] = 0.0
         for k in range(nc):
             a = E[i, k]
             if a != 0.0:
-                ck = cols[k]
+                ck = 3 + k if k < 9 else ebaz
                 for j in range(n):
                     EM[i, j] += a * P[ck, j]
     for i in range(9):
@@ -184,7 +204,7 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
         for j in range(9):
             s = 0.0
             for k in range(nc):
-                s += EM[i, cols[k]] * E[j, k]
+                s += EM[i, 3 + k if k < 9 else ebaz] * E[j, k]
             P[i, j] += s
     for i in range(6):
         for j in range(6):
@@ -198,8 +218,9 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd):
             v = 0.5 * (P[i, j] + P[j, i])
             P[i, j] = v
             P[j, i] = v
-    xn = _rk4(x, u0, um, u1, dt, mu, g, int(prm[XBAZ]))
-    x[:] = xn
+    xn = _rk4(x, u0, um, u1, dt, mu, g, int(prm[XBAZ]), ws[0])
+    for i in range(x.size):
+        x[i] = xn[i]
 
 
 @njit(cache=True)
@@ -213,6 +234,11 @@ def _lerp(t, ta, ua, tb, ub):
 @njit(cache=True)
 def propagate(x, P, t0, t1, ta, ua, tb, ub, prm, Qd, Gd):
     """Twin of dynamics.propagate (in place). ``ua``, ``ub``: 4-vectors [w_m, a_z]."""
+    _propagate(x, P, t0, t1, ta, ua, tb, ub, prm, Qd, Gd, _workspace(x.size, P.shape[0]))
+
+
+@njit(cache=True)
+def _propagate(x, P, t0, t1, ta, ua, tb, ub, prm, Qd, Gd, ws):
     span = t1 - t0
     if span <= 0.0:
         return
@@ -220,13 +246,14 @@ def propagate(x, P, t0, t1, ta, ua, tb, ub, prm, Qd, Gd):
     if m < 1:
         m = 1
     h = span / m
-    u0 = np.empty(4); um = np.empty(4); u1 = np.empty(4)
+    U = ws[9]
+    u0 = U[0]; um = U[1]; u1 = U[2]
     for i in range(m):
         s0 = t0 + i * h
         _lerp_into(u0, s0, ta, ua, tb, ub)
         _lerp_into(um, s0 + 0.5 * h, ta, ua, tb, ub)
         _lerp_into(u1, s0 + h, ta, ua, tb, ub)
-        _step(x, P, u0, um, u1, h, prm, Qd, Gd)
+        _step(x, P, u0, um, u1, h, prm, Qd, Gd, ws)
 
 
 @njit(cache=True)
@@ -285,28 +312,38 @@ def _qright(x, o, a, b, c):
 @njit(cache=True)
 def kalman_update(x, P, r, H, R, gate, nc, prm):
     """Twin of update.kalman_update (in place) for m = 1 or 2 measurements; the last ``nc`` states
-    are consider states (zero gain rows). Returns (accepted, d2).
+    are consider states (zero gain rows). Returns (accepted, d2)."""
+    return _kalman(x, P, r, H, R, gate, nc, prm, _workspace(x.size, P.shape[0]))
+
+
+@njit(cache=True)
+def _kalman(x, P, r, H, R, gate, nc, prm, ws):
+    """:func:`kalman_update` with the scratch arrays of ``ws``.
 
     Joseph form in rank-m arithmetic: ``P <- P - K (H P) - (K (H P))^T + K S K^T``, which is
-    exactly ``(I - K H) P (I - K H)^T + K R K^T`` for any K (``S = H P H^T + R``).
+    exactly ``(I - K H) P (I - K H)^T + K R K^T`` for any K (``S = H P H^T + R``). The consider
+    states' gain rows are zero, so their block of P is unchanged (only their correlations move):
+    the rows of the consider states are not visited.
     """
     n = P.shape[0]
     m = r.size
-    HP = np.zeros((m, n))
+    nk = n - int(nc)  # states with a gain
+    HP, Kt, KSt, dx, SS = ws[11], ws[12], ws[13], ws[14], ws[15]
+    S = SS[0]; Si = SS[1]
     for i in range(m):
+        for j in range(n):
+            HP[i, j] = 0.0
         for k in range(n):
             a = H[i, k]
             if a != 0.0:
                 for j in range(n):
                     HP[i, j] += a * P[k, j]
-    S = np.empty((m, m))
     for i in range(m):
         for j in range(m):
             s = R[i, j]
             for k in range(n):
                 s += HP[i, k] * H[j, k]
             S[i, j] = s
-    Si = np.empty((m, m))
     if m == 1:
         Si[0, 0] = 1.0 / S[0, 0]
     else:
@@ -320,34 +357,37 @@ def kalman_update(x, P, r, H, R, gate, nc, prm):
             d2 += r[i] * Si[i, j] * r[j]
     if not np.isfinite(d2) or d2 > gate:
         return False, d2
-    K = np.zeros((n, m))  # P H^T S^-1
-    for i in range(n - int(nc)):
-        for j in range(m):
+    for j in range(m):  # K^T: K = P H^T S^-1, zero on the consider rows
+        for i in range(n):
+            Kt[j, i] = 0.0
+        for i in range(nk):
             s = 0.0
             for k in range(m):
                 s += HP[k, i] * Si[k, j]
-            K[i, j] = s
-    # (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T for any gain K (the
-    # consider rows of K are zero): upper triangle, then mirrored.
-    KS = np.zeros((n, m))
-    for i in range(n):
-        for j in range(m):
+            Kt[j, i] = s
+    for j in range(m):  # (K S)^T
+        for i in range(n):
             s = 0.0
             for k in range(m):
-                s += K[i, k] * S[k, j]
-            KS[i, j] = s
+                s += Kt[k, i] * S[k, j]
+            KSt[j, i] = s
+    # (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T for any gain K: upper
+    # triangle (rows with a gain; the consider block is unchanged), term by term in the order of
+    # the measurement index k, then mirrored.
+    for i in range(nk):
+        for k in range(m):
+            a = Kt[k, i]
+            c = HP[k, i]
+            d = KSt[k, i]
+            for j in range(i, n):
+                P[i, j] += -a * HP[k, j] - Kt[k, j] * c + d * Kt[k, j]
     for i in range(n):
-        for j in range(i, n):
-            v = P[i, j]
-            for k in range(m):
-                v += -K[i, k] * HP[k, j] - K[j, k] * HP[k, i] + KS[i, k] * K[j, k]
-            P[i, j] = v
-            P[j, i] = v
-    dx = np.zeros(n)
+        for j in range(i + 1, n):
+            P[j, i] = P[i, j]
     for i in range(n):
         s = 0.0
         for k in range(m):
-            s += K[i, k] * r[k]
+            s += Kt[k, i] * r[k]
         dx[i] = s
     _inject(x, dx, prm)
     return True, d2
@@ -356,13 +396,21 @@ def kalman_update(x, P, r, H, R, gate, nc, prm):
 @njit(cache=True)
 def sonar_update(x, P, z, prm):
     """Twin of measurements.sonar + kalman_update. Returns a status code."""
+    return _sonar(x, P, z, prm, _workspace(x.size, P.shape[0]))
+
+
+@njit(cache=True)
+def _sonar(x, P, z, prm, ws):
     n = P.shape[0]
-    R = _rot(x[3:7])
+    R = ws[1]
+    _rot_into(x, 3, R)
     c = R[2, 2]
     if c < prm[MINCOS]:
         return SKIPPED
     alt = -(x[2] + x[x.size - 1])
-    H = np.zeros((1, n))
+    H = ws[10][0:1]
+    for j in range(n):
+        H[0, j] = 0.0
     H[0, 2] = -1.0 / c
     ec = int(prm[ECLONE])
     if ec >= 0:
@@ -371,23 +419,36 @@ def sonar_update(x, P, z, prm):
     # r3^T [e3]x = [R[2,1], -R[2,0], 0]
     H[0, 3] = k * R[2, 1]
     H[0, 4] = -k * R[2, 0]
-    r = np.array([z - alt / c])
-    Rm = np.array([[prm[SONVAR]]])
-    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE1], prm[NCONS], prm)
+    r = ws[16][0:1]
+    r[0] = z - alt / c
+    Rm = ws[15][2][0:1, 0:1]
+    Rm[0, 0] = prm[SONVAR]
+    ok, d2 = _kalman(x, P, r, H, Rm, prm[GATE1], prm[NCONS], prm, ws)
     return ACCEPTED if ok else GATED
 
 
 @njit(cache=True)
 def accel_update(x, P, ax, ay, prm):
     """Twin of measurements.accel_xy + kalman_update. Returns a status code."""
+    return _accel(x, P, ax, ay, prm, _workspace(x.size, P.shape[0]))
+
+
+@njit(cache=True)
+def _accel(x, P, ax, ay, prm, ws):
     n = P.shape[0]
     mu = prm[MU]
-    H = np.zeros((2, n))
+    H = ws[10]
+    for i in range(2):
+        for j in range(n):
+            H[i, j] = 0.0
     H[0, 6] = -mu; H[1, 7] = -mu; H[0, 12] = 1.0; H[1, 13] = 1.0
-    r = np.array([ax - (-mu * x[7] + x[13]), ay - (-mu * x[8] + x[14])])
-    Rm = np.zeros((2, 2))
+    r = ws[16]
+    r[0] = ax - (-mu * x[7] + x[13])
+    r[1] = ay - (-mu * x[8] + x[14])
+    Rm = ws[15][2]
     Rm[0, 0] = prm[ACCVAR]; Rm[1, 1] = prm[ACCVAR]
-    ok, d2 = kalman_update(x, P, r, H, Rm, prm[GATE2], prm[NCONS], prm)
+    Rm[0, 1] = 0.0; Rm[1, 0] = 0.0
+    ok, d2 = _kalman(x, P, r, H, Rm, prm[GATE2], prm[NCONS], prm, ws)
     return ACCEPTED if ok else GATED
 
 
@@ -401,13 +462,15 @@ def process_intervals(k0, k1, x, P, imu_t, imu_u, cap, son_t, son_z, son_first, 
     only when k % m == 0, with the mean of samples k-m+1..k; otherwise SKIPPED), sonar samples at
     t_k. The state after
     interval k is stored in snap_x/snap_P[k % cap]. Status arrays record each measurement's outcome
-    and the counts are corrected when a replay changes it.
+    and the counts are corrected when a replay changes it. One set of scratch arrays serves every
+    interval of the run (no allocation per interval).
     """
+    ws = _workspace(x.size, P.shape[0])
+    ua = ws[9][3]; ub = ws[9][4]
     for k in range(k0, k1 + 1):
         a = (k - 1) % cap
         b = k % cap
         ta, tb = imu_t[a], imu_t[b]
-        ua = np.empty(4); ub = np.empty(4)
         ua[:3] = imu_u[a, :3]; ua[3] = imu_u[a, 5]
         ub[:3] = imu_u[b, :3]; ub[3] = imu_u[b, 5]
         t = ta
@@ -421,20 +484,20 @@ def process_intervals(k0, k1, x, P, imu_t, imu_u, cap, son_t, son_z, son_first, 
                 s = -1
                 ts = tb
             if ts >= tb and not done_accel:
-                propagate(x, P, t, tb, ta, ua, tb, ub, prm, Qd, Gd)
+                _propagate(x, P, t, tb, ta, ua, tb, ub, prm, Qd, Gd, ws)
                 t = tb
                 st = SKIPPED
                 if prm[USEACC] > 0:
                     m = int(prm[DRAGM])
                     if m <= 1:
-                        st = accel_update(x, P, imu_u[b, 3], imu_u[b, 4], prm)
+                        st = _accel(x, P, imu_u[b, 3], imu_u[b, 4], prm, ws)
                     elif k % m == 0 and k >= m - 1:
                         sx = 0.0
                         sy = 0.0
                         for i in range(m):
                             sx += imu_u[(k - i) % cap, 3]
                             sy += imu_u[(k - i) % cap, 4]
-                        st = accel_update(x, P, sx / m, sy / m, prm)
+                        st = _accel(x, P, sx / m, sy / m, prm, ws)
                 if acc_status[b] != PENDING:
                     acc_counts[acc_status[b]] -= 1
                 acc_status[b] = st
@@ -442,11 +505,11 @@ def process_intervals(k0, k1, x, P, imu_t, imu_u, cap, son_t, son_z, son_first, 
                 done_accel = True
             if s < 0:
                 break
-            propagate(x, P, t, ts, ta, ua, tb, ub, prm, Qd, Gd)
+            _propagate(x, P, t, ts, ta, ua, tb, ub, prm, Qd, Gd, ws)
             t = max(t, ts)
             st = SKIPPED
             if prm[USESON] > 0:
-                st = sonar_update(x, P, son_z[s], prm)
+                st = _sonar(x, P, son_z[s], prm, ws)
             if son_status[s] != PENDING:
                 son_counts[son_status[s]] -= 1
             son_status[s] = st

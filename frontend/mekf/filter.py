@@ -205,11 +205,14 @@ class RelativeMekf:
         self.cfg, self.vehicle = cfg, vehicle
         self.L = L = layout_of(cfg)
         self.nx, self.n = L.nx, L.n
+        self._eye = np.eye(L.n)
         self.n_consider = L.n_consider
         self._yaw_WN = float(yaw_WN0)  # global yaw of the current node (only for the global consider states)
         self.recorder = recorder
         self.n_model = L.n_model
         self.p, self.prm = build_params(cfg, vehicle, L)
+        # Mahalanobis gates of the VO updates (chi2.ppf is slow; the configuration is fixed)
+        self._vo_gates = [chi2.ppf(cfg.gate_prob, 6)] if cfg.vo_mode == "full" else [chi2.ppf(cfg.gate_prob, 3)] * 2
         self.ops = _FastOps(self.p, self.prm, L) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm, L)
         self.T_BC = vehicle.camera.T_BC
         self._x0 = None if x0 is None else self._complete_x0(x0)
@@ -374,7 +377,7 @@ class RelativeMekf:
         P = 0.5 * (self.P + self.P.T)
         try:
             # exact zeros are legitimate (dp right after a reset): test with a negligible jitter
-            np.linalg.cholesky(P + np.eye(self.n) * (1e-15 * max(1.0, float(np.max(np.diag(P))))))
+            np.linalg.cholesky(P + self._eye * (1e-15 * max(1.0, float(P.diagonal().max()))))
             self.P[:] = P
             return
         except np.linalg.LinAlgError:
@@ -871,12 +874,8 @@ class RelativeMekf:
         if vo.T_CrC is not None:
             mode = self.cfg.vo_mode
             args = (x, np.asarray(vo.T_CrC, float), self._vo_cov(vo.cov), self.T_BC, L, w_B, shift)
-            if mode == "full":
-                parts = [measurements.vo_full(*args)]
-                gates = [chi2.ppf(self.cfg.gate_prob, 6)]
-            else:
-                parts = measurements.vo_split(*args)
-                gates = [chi2.ppf(self.cfg.gate_prob, 3)] * 2
+            parts = [measurements.vo_full(*args)] if mode == "full" else measurements.vo_split(*args)
+            gates = self._vo_gates
             for i, gate in enumerate(gates):
                 if i > 0:  # split form: the attitude model at the state after the position update
                     parts = measurements.vo_split(x, *args[1:])
