@@ -396,7 +396,7 @@ class RelativeMekf:
         if self._held is not None:
             self._on_imu_held(s)
             return
-        if not self.initialised:  # the first sample starts the clock
+        if self.hist.k < 0:  # the first sample starts the clock
             self._accept_imu(s)
             return
         t, t_prev = s.t, self._t_last
@@ -506,42 +506,45 @@ class RelativeMekf:
         self._emit(k, k)
 
     def _accept_imu(self, s: ImuSample) -> None:
-        """Store an IMU sample that continues the clock (or the first one) as interval k."""
+        """Store an IMU sample that continues the clock (or the first one) as interval k (the
+        per-sample path: Python item stores through the history's memoryviews)."""
         g, a = s.gyro, s.accel
         h = self.hist
         if h.k < 0:
             self._initialise(s)
             return
         t = s.t
-        t_prev = self._t_last
-        if t - t_prev > self._max_gap:
-            self._warn("imu_gap_bridged", f"IMU gap of {t - t_prev:.3f} s at t={t:.3f} bridged")
+        if t - self._t_last > self._max_gap:
+            self._warn("imu_gap_bridged", f"IMU gap of {t - self._t_last:.3f} s at t={t:.3f} bridged")
         k = h.k + 1
         b = k % h.cap
-        h.imu_t[b] = t
-        h.imu_u[b] = (g[0], g[1], g[2], a[0], a[1], a[2])
-        h.acc_status[b] = 0  # fast.PENDING
+        h.imu_t_mv[b] = t
+        u, o = h.imu_u_mv, 6 * b
+        u[o] = g[0]; u[o + 1] = g[1]; u[o + 2] = g[2]; u[o + 3] = a[0]; u[o + 4] = a[1]; u[o + 5] = a[2]
+        h.acc_status_mv[b] = 0  # fast.PENDING
         first = self._pending_son
         cnt = 0
-        if first < h.son_n:
-            while first + cnt < h.son_n and h.son_t[(first + cnt) % h.son_cap] <= t:
+        n_son = h.son_n
+        if first < n_son:
+            son_t, son_cap = h.son_t_mv, h.son_cap
+            while first + cnt < n_son and son_t[(first + cnt) % son_cap] <= t:
                 cnt += 1
-        h.son_first[b] = first
-        h.son_count[b] = cnt
-        self._pending_son = first + cnt
+            self._pending_son = first + cnt
+        h.son_first_mv[b] = first
+        h.son_count_mv[b] = cnt
         self._t_last = t
         h.k = k
-        if self._pending_vo and self._pending_vo[0].t_a <= s.t:
+        if self._pending_vo and self._pending_vo[0].t_a <= t:
             self.flush(k - 1)
             due = []
-            while self._pending_vo and self._pending_vo[0].t_a <= s.t:  # all results inside this interval
+            while self._pending_vo and self._pending_vo[0].t_a <= t:  # all results inside this interval
                 due.append(self._pending_vo.pop(0))
             self._process_vo_interval(k, due)
             self._emit(k, k)
             self._done = k
         elif k - self._done >= h.cap // 2:
             self.flush()
-        if h.vo_interval and not k & 63:
+        if not k & 63 and h.vo_interval:
             h.forget_vo_before(h.oldest_restorable())
 
     def flush(self, upto: int | None = None) -> None:

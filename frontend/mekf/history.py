@@ -30,6 +30,14 @@ class History:
         self.son_t = np.zeros(cap)
         self.son_z = np.zeros(cap)
         self.son_status = np.zeros(cap, dtype=np.int64)
+        # memoryviews of the per-sample fields: the filter stores every IMU sample through them
+        # (an item store on a memoryview costs a fraction of a numpy scalar store)
+        self.imu_t_mv = memoryview(self.imu_t)
+        self.imu_u_mv = memoryview(self.imu_u.reshape(-1))  # row b at 6 b .. 6 b + 5
+        self.son_first_mv = memoryview(self.son_first)
+        self.son_count_mv = memoryview(self.son_count)
+        self.acc_status_mv = memoryview(self.acc_status)
+        self.son_t_mv = memoryview(self.son_t)
         self.k = -1  # index of the newest IMU sample / interval
         self.son_n = 0  # number of sonar samples ever stored
         self.vo_interval: dict[int, object] = {}  # interval index -> VO result applied in it

@@ -7,14 +7,24 @@ replay), at 100 Hz and 1 kHz IMU; the compiled (numba) path and the numpy refere
 Medians of ``--repeat`` runs; compile time excluded (one warm-up run).
 
     python tools/bench/filter_speed.py [--seconds 10] [--repeat 3] [--no-numpy] [--no-edge-cross-covariance]
+    python tools/bench/filter_speed.py --compare OTHER_CHECKOUT [--rounds 5]
 
-Before/after on one machine: run this same script with PYTHONPATH at the other checkout.
+``us/sample``: CPU microseconds per IMU sample (everything: propagation, updates, replays).
+``--compare``: before/after on one (shared, noisy) machine: this script's numba workload run in
+alternating subprocesses with PYTHONPATH at OTHER_CHECKOUT and at this checkout, ``--rounds``
+times each; medians of the rounds side by side (the same script also runs an older checkout,
+before the Layout; each checkout simulates the flights with its own tools.synthetic).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -42,7 +52,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-edge-cross-covariance", action="store_true",
                     help="[filter] edge_cross_covariance = false (its 4 consider states off)")
     ap.add_argument("--no-numpy", action="store_true", help="only the compiled kernels")
+    ap.add_argument("--compare", metavar="CHECKOUT", help="side by side with another checkout (alternating subprocesses)")
+    ap.add_argument("--rounds", type=int, default=5, help="with --compare: subprocess runs per checkout")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # (--compare's subprocess output)
     a = ap.parse_args(argv)
+    if a.compare:
+        return compare(a)
     kw = {"edge_cross_covariance": False} if a.no_edge_cross_covariance else {}
     rows = []
     for rate in (100.0, 1000.0):
@@ -61,15 +76,50 @@ def main(argv=None) -> int:
                 w, f = run_once(fl, ev, veh, kernels, **kw)
                 walls.append(w)
             wall = float(np.median(walls))
-            rows.append((rate, kernels, secs, wall, secs / wall, f.counts["vo_replayed"], f.node))
-    print(f"{'IMU Hz':>7} {'kernels':>8} {'sim s':>6} {'cpu s':>8} {'x real time':>12} {'replays':>8} {'nodes':>6}")
-    for rate, be, secs, wall, rtf, rep, nodes in rows:
-        print(f"{rate:7.0f} {be:>8} {secs:6.1f} {wall:8.3f} {rtf:12.1f} {rep:8d} {nodes:6d}")
+            n_imu = sum(1 for e in ev if type(e[2]).__name__ == "ImuSample")
+            rows.append((rate, kernels, secs, wall, secs / wall, f.counts["vo_replayed"], f.node, wall / n_imu * 1e6))
+    if a.json:
+        print(json.dumps([{"rate": r[0], "kernels": r[1], "cpu_s": r[3], "rtf": r[4], "us_per_sample": r[7]} for r in rows]))
+        return 0
+    print(f"{'IMU Hz':>7} {'kernels':>8} {'sim s':>6} {'cpu s':>8} {'x real time':>12} {'us/sample':>10} {'replays':>8} {'nodes':>6}")
+    for rate, be, secs, wall, rtf, rep, nodes, us in rows:
+        print(f"{rate:7.0f} {be:>8} {secs:6.1f} {wall:8.3f} {rtf:12.1f} {us:10.1f} {rep:8d} {nodes:6d}")
     nb = {r[0]: r[4] for r in rows if r[1] == "numba"}
     npy = {r[0]: r[4] for r in rows if r[1] == "numpy"}
     for rate in nb:
         if rate in npy:
             print(f"speed-up numba / numpy at {rate:.0f} Hz: {nb[rate] / npy[rate]:.1f}x")
+    return 0
+
+
+def compare(a) -> int:
+    """Alternate subprocesses of this script (numba only) at the other checkout and at this one."""
+    here = Path(__file__).resolve().parents[2]
+    other = Path(a.compare).resolve()
+    if not (other / "frontend" / "mekf" / "filter.py").is_file():
+        print(f"error: {other} is not a relnav checkout (no frontend/mekf/filter.py)", file=sys.stderr)
+        return 2
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--no-numpy", "--json", "--seconds", str(a.seconds),
+           "--repeat", str(a.repeat)] + (["--no-edge-cross-covariance"] if a.no_edge_cross_covariance else [])
+    res = {"other": [], "this": []}
+    for i in range(a.rounds):
+        for name, root in (("other", other), ("this", here)) if i % 2 == 0 else (("this", here), ("other", other)):
+            env = dict(os.environ, PYTHONPATH=str(root))
+            p = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True)
+            if p.returncode != 0:
+                print(f"error: the run at {root} failed:\n{p.stderr.strip().splitlines()[-1] if p.stderr.strip() else ''}",
+                      file=sys.stderr)
+                return 1
+            res[name].append(json.loads(p.stdout.strip().splitlines()[-1]))
+    print(f"numba, {a.seconds:g} s flights, medians of {a.rounds} alternating runs (each the median of {a.repeat}), CPU time")
+    print(f"  other = {other}\n  this  = {here}")
+    print(f"{'IMU Hz':>7} {'other x rt':>11} {'this x rt':>10} {'other us/sample':>16} {'this us/sample':>15} {'speed-up':>9}")
+    for j, row in enumerate(res["this"][0]):
+        o = np.median([r[j]["cpu_s"] for r in res["other"]])
+        t = np.median([r[j]["cpu_s"] for r in res["this"]])
+        uo = np.median([r[j]["us_per_sample"] for r in res["other"]])
+        ut = np.median([r[j]["us_per_sample"] for r in res["this"]])
+        print(f"{row['rate']:7.0f} {a.seconds / o:11.1f} {a.seconds / t:10.1f} {uo:16.1f} {ut:15.1f} {o / t:8.2f}x")
     return 0
 
 
