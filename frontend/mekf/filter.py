@@ -205,11 +205,14 @@ class RelativeMekf:
         self.cfg, self.vehicle = cfg, vehicle
         self.L = L = layout_of(cfg)
         self.nx, self.n = L.nx, L.n
+        self._eye = np.eye(L.n)
         self.n_consider = L.n_consider
         self._yaw_WN = float(yaw_WN0)  # global yaw of the current node (only for the global consider states)
         self.recorder = recorder
         self.n_model = L.n_model
         self.p, self.prm = build_params(cfg, vehicle, L)
+        # Mahalanobis gates of the VO updates (chi2.ppf is slow; the configuration is fixed)
+        self._vo_gates = [chi2.ppf(cfg.gate_prob, 6)] if cfg.vo_mode == "full" else [chi2.ppf(cfg.gate_prob, 3)] * 2
         self.ops = _FastOps(self.p, self.prm, L) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm, L)
         self.T_BC = vehicle.camera.T_BC
         self._x0 = None if x0 is None else self._complete_x0(x0)
@@ -374,7 +377,7 @@ class RelativeMekf:
         P = 0.5 * (self.P + self.P.T)
         try:
             # exact zeros are legitimate (dp right after a reset): test with a negligible jitter
-            np.linalg.cholesky(P + np.eye(self.n) * (1e-15 * max(1.0, float(np.max(np.diag(P))))))
+            np.linalg.cholesky(P + self._eye * (1e-15 * max(1.0, float(P.diagonal().max()))))
             self.P[:] = P
             return
         except np.linalg.LinAlgError:
@@ -393,7 +396,7 @@ class RelativeMekf:
         if self._held is not None:
             self._on_imu_held(s)
             return
-        if not self.initialised:  # the first sample starts the clock
+        if self.hist.k < 0:  # the first sample starts the clock
             self._accept_imu(s)
             return
         t, t_prev = s.t, self._t_last
@@ -503,42 +506,45 @@ class RelativeMekf:
         self._emit(k, k)
 
     def _accept_imu(self, s: ImuSample) -> None:
-        """Store an IMU sample that continues the clock (or the first one) as interval k."""
+        """Store an IMU sample that continues the clock (or the first one) as interval k (the
+        per-sample path: Python item stores through the history's memoryviews)."""
         g, a = s.gyro, s.accel
         h = self.hist
         if h.k < 0:
             self._initialise(s)
             return
         t = s.t
-        t_prev = self._t_last
-        if t - t_prev > self._max_gap:
-            self._warn("imu_gap_bridged", f"IMU gap of {t - t_prev:.3f} s at t={t:.3f} bridged")
+        if t - self._t_last > self._max_gap:
+            self._warn("imu_gap_bridged", f"IMU gap of {t - self._t_last:.3f} s at t={t:.3f} bridged")
         k = h.k + 1
         b = k % h.cap
-        h.imu_t[b] = t
-        h.imu_u[b] = (g[0], g[1], g[2], a[0], a[1], a[2])
-        h.acc_status[b] = 0  # fast.PENDING
+        h.imu_t_mv[b] = t
+        u, o = h.imu_u_mv, 6 * b
+        u[o] = g[0]; u[o + 1] = g[1]; u[o + 2] = g[2]; u[o + 3] = a[0]; u[o + 4] = a[1]; u[o + 5] = a[2]
+        h.acc_status_mv[b] = 0  # fast.PENDING
         first = self._pending_son
         cnt = 0
-        if first < h.son_n:
-            while first + cnt < h.son_n and h.son_t[(first + cnt) % h.son_cap] <= t:
+        n_son = h.son_n
+        if first < n_son:
+            son_t, son_cap = h.son_t_mv, h.son_cap
+            while first + cnt < n_son and son_t[(first + cnt) % son_cap] <= t:
                 cnt += 1
-        h.son_first[b] = first
-        h.son_count[b] = cnt
-        self._pending_son = first + cnt
+            self._pending_son = first + cnt
+        h.son_first_mv[b] = first
+        h.son_count_mv[b] = cnt
         self._t_last = t
         h.k = k
-        if self._pending_vo and self._pending_vo[0].t_a <= s.t:
+        if self._pending_vo and self._pending_vo[0].t_a <= t:
             self.flush(k - 1)
             due = []
-            while self._pending_vo and self._pending_vo[0].t_a <= s.t:  # all results inside this interval
+            while self._pending_vo and self._pending_vo[0].t_a <= t:  # all results inside this interval
                 due.append(self._pending_vo.pop(0))
             self._process_vo_interval(k, due)
             self._emit(k, k)
             self._done = k
         elif k - self._done >= h.cap // 2:
             self.flush()
-        if h.vo_interval and not k & 63:
+        if not k & 63 and h.vo_interval:
             h.forget_vo_before(h.oldest_restorable())
 
     def flush(self, upto: int | None = None) -> None:
@@ -871,12 +877,8 @@ class RelativeMekf:
         if vo.T_CrC is not None:
             mode = self.cfg.vo_mode
             args = (x, np.asarray(vo.T_CrC, float), self._vo_cov(vo.cov), self.T_BC, L, w_B, shift)
-            if mode == "full":
-                parts = [measurements.vo_full(*args)]
-                gates = [chi2.ppf(self.cfg.gate_prob, 6)]
-            else:
-                parts = measurements.vo_split(*args)
-                gates = [chi2.ppf(self.cfg.gate_prob, 3)] * 2
+            parts = [measurements.vo_full(*args)] if mode == "full" else measurements.vo_split(*args)
+            gates = self._vo_gates
             for i, gate in enumerate(gates):
                 if i > 0:  # split form: the attitude model at the state after the position update
                     parts = measurements.vo_split(x, *args[1:])
