@@ -4,7 +4,6 @@ recording without IMU."""
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import pytest
 from scipy.stats import chi2
 
 from backend.graph6 import Chain6, LoopScreen6, PoseGraph6, _cycle, pose_candidates
-from shared.geometry import se3_adjoint, se3_exp, se3_inv, se3_log
+from shared.geometry import se3_exp, se3_inv, se3_log
 
 FIXTURE = Path(__file__).parent / "data" / "tum_fr1_rpy_mini"
 OFFSET = -0.010  # tools.vo.FR1_RPY_TRUTH_OFFSET_S

@@ -709,7 +709,7 @@ def report_md(out: VoOnlyOutput, m: dict | None, title: str) -> str:
     L += [f"- {n}" for n in out.notes]
     L += [f"- {c['frames']} frames, {c['estimates']} VO estimates, {c['keyframes']} keyframes; edges: "
           + ", ".join(f"{k} {v}" for k, v in sorted(c["edges"].items())),
-          f"- VO without estimate: " + (", ".join(f"{k} {v}" for k, v in sorted(c["vo_failures"].items())) or "none"),
+          "- VO without estimate: " + (", ".join(f"{k} {v}" for k, v in sorted(c["vo_failures"].items())) or "none"),
           f"- loop-closure candidates {c['loop_candidates']} (" + ", ".join(f"{k} {v}" for k, v in
                                                                           sorted(c["candidates_by_source"].items()))
           + f"), verified by place recognition {c['verified']}, measured by the VO {c['measured']}, accepted "
