@@ -660,7 +660,7 @@ def load_map6(directory) -> tuple[PoseGraph6, dict, dict]:
     from pathlib import Path
 
     from backend.g2o import G2oError, read_g2o
-    from shared.messages import Keyframe, MessageError, decode
+    from backend.store import read_keyframes
 
     directory = Path(directory)
     mp = directory / "metadata.json"
@@ -697,16 +697,4 @@ def load_map6(directory) -> tuple[PoseGraph6, dict, dict]:
         if not pg.has_node(n):
             raise Graph6Error(f"{directory / 'graph.g2o'}: vertex {n} has no edge")
         pg.set_pose(n, T)
-    keyframes = {}
-    for node in meta.get("keyframes", []):
-        f = directory / "keyframes" / f"{int(node):08d}.msgpack"
-        try:
-            kf = decode(f.read_bytes())
-        except OSError as e:
-            raise Graph6Error(f"{f}: cannot read: {e.strerror or e}") from None
-        except MessageError as e:
-            raise Graph6Error(f"{f}: corrupt keyframe: {e}") from None
-        if not isinstance(kf, Keyframe):
-            raise Graph6Error(f"{f}: not a Keyframe")
-        keyframes[int(node)] = kf
-    return pg, keyframes, meta
+    return pg, read_keyframes(directory, meta.get("keyframes", []), Graph6Error), meta

@@ -57,7 +57,7 @@ from shared.geometry import rot_z, yaw_of
 from shared.messages import (Ack, Edge, Goal, Keyframe, LoopClosure, MessageError, Reject, decode, digest,
                              encode)
 
-__all__ = ["StoreError", "Journal", "read_journal", "ack_for", "save_map", "load_map", "MAP_FORMAT_VERSION",
+__all__ = ["StoreError", "Journal", "read_journal", "ack_for", "save_map", "load_map", "read_keyframes", "MAP_FORMAT_VERSION",
            "MapLock", "JOURNALED"]
 
 log = logging.getLogger(__name__)
@@ -368,19 +368,26 @@ def load_map(directory) -> tuple[PoseGraph, dict[int, Keyframe], dict]:
         vals.insert(n, gtsam.Pose3(T))
     pg.estimate = vals
     pg.relinearize()  # correlated factors at the saved estimate
+    return pg, read_keyframes(directory, meta.get("keyframes", [])), meta
+
+
+def read_keyframes(directory: Path, nodes, error: type[Exception] = StoreError) -> dict[int, Keyframe]:
+    """``{node: Keyframe}`` from a saved map's ``keyframes/NNNNNNNN.msgpack`` files (the 4-DoF maps
+    here and the VO-only maps of :mod:`backend.graph6`); raises ``error`` naming the file on anything
+    unreadable, corrupt or not a :class:`Keyframe`."""
     keyframes = {}
-    for node in meta.get("keyframes", []):
-        f = directory / "keyframes" / f"{int(node):08d}.msgpack"
+    for node in nodes:
+        f = Path(directory) / "keyframes" / f"{int(node):08d}.msgpack"
         try:
             kf = decode(f.read_bytes())
         except OSError as e:
-            raise StoreError(f"{f}: cannot read: {e}") from None
+            raise error(f"{f}: cannot read: {e.strerror or e}") from None
         except MessageError as e:
-            raise StoreError(f"{f}: corrupt keyframe: {e}") from None
+            raise error(f"{f}: corrupt keyframe: {e}") from None
         if not isinstance(kf, Keyframe):
-            raise StoreError(f"{f}: not a Keyframe")
+            raise error(f"{f}: not a Keyframe")
         keyframes[int(node)] = kf
-    return pg, keyframes, meta
+    return keyframes
 
 
 def _pose4_of_matrix(T) -> list[float]:
