@@ -165,12 +165,12 @@ def _step(x, P, u0, um, u1, dt, prm, Qd, Gd, ws):
     for i in range(9):
         for j in range(nc):
             E[i, j] = Ad[i, j] + 0.5 * Ad2[i, j]
-    for i in range(9):
-        for k in range(6):
-            a = Ad2[i, k]
-            if a != 0.0:
-                for j in range(nc):
-                    E[i, j] += a * Ad[k + 3, j] / 6.0
+    for i in range(9):  # + (A dt)^3 / 6: the sum, then one division (dynamics.transition's order)
+        for j in range(nc):
+            s = 0.0
+            for k in range(6):
+                s += Ad2[i, k] * Ad[k + 3, j]
+            E[i, j] += s / 6.0
     # Qc = gamma (B G B^T + Q): block 3..8 plus the diagonal
     for i in range(6):
         for j in range(6):
@@ -374,13 +374,21 @@ def _kalman(x, P, r, H, R, gate, nc, prm, ws):
     # (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T for any gain K: upper
     # triangle (rows with a gain; the consider block is unchanged), term by term in the order of
     # the measurement index k, then mirrored.
-    for i in range(nk):
-        for k in range(m):
-            a = Kt[k, i]
-            c = HP[k, i]
-            d = KSt[k, i]
+    if m == 2:  # both terms in one pass over the row (the same additions in the same order)
+        for i in range(nk):
+            a0, c0, d0 = Kt[0, i], HP[0, i], KSt[0, i]
+            a1, c1, d1 = Kt[1, i], HP[1, i], KSt[1, i]
             for j in range(i, n):
-                P[i, j] += -a * HP[k, j] - Kt[k, j] * c + d * Kt[k, j]
+                P[i, j] = (P[i, j] + (-a0 * HP[0, j] - Kt[0, j] * c0 + d0 * Kt[0, j])) + (
+                    -a1 * HP[1, j] - Kt[1, j] * c1 + d1 * Kt[1, j])
+    else:
+        for i in range(nk):
+            for k in range(m):
+                a = Kt[k, i]
+                c = HP[k, i]
+                d = KSt[k, i]
+                for j in range(i, n):
+                    P[i, j] += -a * HP[k, j] - Kt[k, j] * c + d * Kt[k, j]
     for i in range(n):
         for j in range(i + 1, n):
             P[j, i] = P[i, j]

@@ -77,12 +77,13 @@ def main(argv=None) -> int:
                 walls.append(w)
             wall = float(np.median(walls))
             n_imu = sum(1 for e in ev if type(e[2]).__name__ == "ImuSample")
-            rows.append((rate, kernels, secs, wall, secs / wall, f.counts["vo_replayed"], f.node, wall / n_imu * 1e6))
+            rows.append((rate, kernels, secs, wall, secs / wall, f.counts["vo_replayed"], f.node, wall / n_imu * 1e6,
+                         min(walls), n_imu))
     if a.json:
-        print(json.dumps([{"rate": r[0], "kernels": r[1], "cpu_s": r[3], "rtf": r[4], "us_per_sample": r[7]} for r in rows]))
+        print(json.dumps([{"rate": r[0], "kernels": r[1], "cpu_s": r[3], "cpu_s_min": r[8], "n_imu": r[9]} for r in rows]))
         return 0
     print(f"{'IMU Hz':>7} {'kernels':>8} {'sim s':>6} {'cpu s':>8} {'x real time':>12} {'us/sample':>10} {'replays':>8} {'nodes':>6}")
-    for rate, be, secs, wall, rtf, rep, nodes, us in rows:
+    for rate, be, secs, wall, rtf, rep, nodes, us, _, _ in rows:
         print(f"{rate:7.0f} {be:>8} {secs:6.1f} {wall:8.3f} {rtf:12.1f} {us:10.1f} {rep:8d} {nodes:6d}")
     nb = {r[0]: r[4] for r in rows if r[1] == "numba"}
     npy = {r[0]: r[4] for r in rows if r[1] == "numpy"}
@@ -111,14 +112,14 @@ def compare(a) -> int:
                       file=sys.stderr)
                 return 1
             res[name].append(json.loads(p.stdout.strip().splitlines()[-1]))
-    print(f"numba, {a.seconds:g} s flights, medians of {a.rounds} alternating runs (each the median of {a.repeat}), CPU time")
+    print(f"numba, {a.seconds:g} s flights, CPU time: median over {a.rounds} alternating subprocess runs of the "
+          f"best of {a.repeat} repeats (the least disturbed by other load)")
     print(f"  other = {other}\n  this  = {here}")
     print(f"{'IMU Hz':>7} {'other x rt':>11} {'this x rt':>10} {'other us/sample':>16} {'this us/sample':>15} {'speed-up':>9}")
     for j, row in enumerate(res["this"][0]):
-        o = np.median([r[j]["cpu_s"] for r in res["other"]])
-        t = np.median([r[j]["cpu_s"] for r in res["this"]])
-        uo = np.median([r[j]["us_per_sample"] for r in res["other"]])
-        ut = np.median([r[j]["us_per_sample"] for r in res["this"]])
+        o = np.median([r[j]["cpu_s_min"] for r in res["other"]])
+        t = np.median([r[j]["cpu_s_min"] for r in res["this"]])
+        uo, ut = o / row["n_imu"] * 1e6, t / row["n_imu"] * 1e6
         print(f"{row['rate']:7.0f} {a.seconds / o:11.1f} {a.seconds / t:10.1f} {uo:16.1f} {ut:15.1f} {o / t:8.2f}x")
     return 0
 
