@@ -73,10 +73,11 @@ def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float
     also ``s Ad(T_CB) [-db_g; dv]`` to first order.
     """
     T_hat, T_BC = vo_predict(x, T_BC_fixed, L, shift_s, w_B)
-    r = se3_log(se3_inv(T_hat) @ T_CrC_meas)
+    T_hat_inv = se3_inv(T_hat)
+    r = se3_log(T_hat_inv @ T_CrC_meas)
     R_NB = quat_to_rot(x[XQ])
     Ad_CB = se3_adjoint(se3_inv(T_BC))
-    Ad_inv = se3_adjoint(se3_inv(T_hat))
+    Ad_inv = se3_adjoint(T_hat_inv)
     M = Ad_CB
     if shift_s != 0.0:
         M = Ad_CB @ se3_adjoint(se3_exp(-shift_s * body_twist(x, w_B)))

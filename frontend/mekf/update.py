@@ -19,13 +19,14 @@ def kalman_update(x, P, r, H, R, gate_chi2: float, L: Layout):
     so they are never corrected but their correlations are (the Joseph form holds for any gain).
     Returns ``(x, P, accepted, d2)``.
     """
-    S = H @ P @ H.T + R
+    HP = H @ P
+    S = HP @ H.T + R
     S = 0.5 * (S + S.T)
     Sinv_r = np.linalg.solve(S, r)
     d2 = float(r @ Sinv_r)
     if not np.isfinite(d2) or d2 > gate_chi2:
         return x, P, False, d2
-    K = np.linalg.solve(S, H @ P).T  # = P H^T S^-1 (S, P symmetric)
+    K = np.linalg.solve(S, HP).T  # = P H^T S^-1 (S, P symmetric)
     if L.n_consider:
         K[-L.n_consider:] = 0.0
     IKH = np.eye(P.shape[0]) - K @ H

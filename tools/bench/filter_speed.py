@@ -7,13 +7,14 @@ replay), at 100 Hz and 1 kHz IMU; the compiled (numba) path and the numpy refere
 Medians of ``--repeat`` runs; compile time excluded (one warm-up run).
 
     python tools/bench/filter_speed.py [--seconds 10] [--repeat 3] [--no-numpy] [--no-edge-cross-covariance]
-    python tools/bench/filter_speed.py --compare OTHER_CHECKOUT [--rounds 5]
+    python tools/bench/filter_speed.py --compare OTHER_CHECKOUT [--compare ANOTHER] [--rounds 5]
 
 ``us/sample``: CPU microseconds per IMU sample (everything: propagation, updates, replays).
 ``--compare``: before/after on one (shared, noisy) machine: this script's numba workload run in
-alternating subprocesses with PYTHONPATH at OTHER_CHECKOUT and at this checkout, ``--rounds``
-times each; medians of the rounds side by side (the same script also runs an older checkout,
-before the Layout; each checkout simulates the flights with its own tools.synthetic).
+round-robin subprocesses with PYTHONPATH at each OTHER_CHECKOUT and at this checkout, ``--rounds``
+times each; per run the best of ``--repeat``, then the median over the rounds, side by side (the
+same script also runs an older checkout, before the Layout; each checkout simulates the flights
+with its own tools.synthetic).
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-edge-cross-covariance", action="store_true",
                     help="[filter] edge_cross_covariance = false (its 4 consider states off)")
     ap.add_argument("--no-numpy", action="store_true", help="only the compiled kernels")
-    ap.add_argument("--compare", metavar="CHECKOUT", help="side by side with another checkout (alternating subprocesses)")
+    ap.add_argument("--compare", metavar="CHECKOUT", action="append",
+                    help="side by side with another checkout (repeatable; round-robin subprocesses)")
     ap.add_argument("--rounds", type=int, default=5, help="with --compare: subprocess runs per checkout")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # (--compare's subprocess output)
     a = ap.parse_args(argv)
@@ -94,33 +96,37 @@ def main(argv=None) -> int:
 
 
 def compare(a) -> int:
-    """Alternate subprocesses of this script (numba only) at the other checkout and at this one."""
+    """Round-robin subprocesses of this script (numba only) at each other checkout and at this one
+    (the order rotates every round), so that the machine's load changes hit every checkout alike."""
     here = Path(__file__).resolve().parents[2]
-    other = Path(a.compare).resolve()
-    if not (other / "frontend" / "mekf" / "filter.py").is_file():
-        print(f"error: {other} is not a relnav checkout (no frontend/mekf/filter.py)", file=sys.stderr)
-        return 2
+    roots = [Path(c).resolve() for c in a.compare] + [here]
+    for r in roots:
+        if not (r / "frontend" / "mekf" / "filter.py").is_file():
+            print(f"error: {r} is not a relnav checkout (no frontend/mekf/filter.py)", file=sys.stderr)
+            return 2
     cmd = [sys.executable, str(Path(__file__).resolve()), "--no-numpy", "--json", "--seconds", str(a.seconds),
            "--repeat", str(a.repeat)] + (["--no-edge-cross-covariance"] if a.no_edge_cross_covariance else [])
-    res = {"other": [], "this": []}
+    res: list[list] = [[] for _ in roots]
     for i in range(a.rounds):
-        for name, root in (("other", other), ("this", here)) if i % 2 == 0 else (("this", here), ("other", other)):
-            env = dict(os.environ, PYTHONPATH=str(root))
-            p = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True)
+        for j in range(len(roots)):
+            c = (i + j) % len(roots)
+            env = dict(os.environ, PYTHONPATH=str(roots[c]))
+            p = subprocess.run(cmd, env=env, cwd=roots[c], capture_output=True, text=True)
             if p.returncode != 0:
-                print(f"error: the run at {root} failed:\n{p.stderr.strip().splitlines()[-1] if p.stderr.strip() else ''}",
-                      file=sys.stderr)
+                last = p.stderr.strip().splitlines()[-1] if p.stderr.strip() else f"exit status {p.returncode}"
+                print(f"error: the run at {roots[c]} failed: {last}", file=sys.stderr)
                 return 1
-            res[name].append(json.loads(p.stdout.strip().splitlines()[-1]))
-    print(f"numba, {a.seconds:g} s flights, CPU time: median over {a.rounds} alternating subprocess runs of the "
+            res[c].append(json.loads(p.stdout.strip().splitlines()[-1]))
+    print(f"numba, {a.seconds:g} s flights, CPU time: median over {a.rounds} round-robin subprocess runs of the "
           f"best of {a.repeat} repeats (the least disturbed by other load)")
-    print(f"  other = {other}\n  this  = {here}")
-    print(f"{'IMU Hz':>7} {'other x rt':>11} {'this x rt':>10} {'other us/sample':>16} {'this us/sample':>15} {'speed-up':>9}")
-    for j, row in enumerate(res["this"][0]):
-        o = np.median([r[j]["cpu_s_min"] for r in res["other"]])
-        t = np.median([r[j]["cpu_s_min"] for r in res["this"]])
-        uo, ut = o / row["n_imu"] * 1e6, t / row["n_imu"] * 1e6
-        print(f"{row['rate']:7.0f} {a.seconds / o:11.1f} {a.seconds / t:10.1f} {uo:16.1f} {ut:15.1f} {o / t:8.2f}x")
+    print(f"{'checkout':>28} {'IMU Hz':>7} {'x real time':>12} {'us/sample':>10} {'this is faster':>15}")
+    for k, row in enumerate(res[-1][0]):
+        t_here = np.median([r[k]["cpu_s_min"] for r in res[-1]])
+        for c, root in enumerate(roots):
+            t = np.median([r[k]["cpu_s_min"] for r in res[c]])
+            name = "this: " + str(root) if c == len(roots) - 1 else str(root)
+            print(f"{name[-28:]:>28} {row['rate']:7.0f} {a.seconds / t:12.1f} {t / row['n_imu'] * 1e6:10.1f} "
+                  f"{t / t_here:14.2f}x")
     return 0
 
 
