@@ -87,3 +87,24 @@ def test_port_and_host_checks():
         check_host("999.0.0.1")
     with pytest.raises(ArgumentError, match="cannot listen"):
         check_host("192.0.2.1")
+
+
+def test_reader_closing_the_pipe_loses_nothing(tmp_path, child_env):
+    """``relnav optimize MAP | head -1``: the reader goes after the first line; the command still
+    writes its optimised graph, prints no BrokenPipeError and exits with its own code (0)."""
+    from pathlib import Path
+
+    src = Path(__file__).parent / "data" / "intel.g2o"
+    out = tmp_path / "intel_opt.g2o"
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "optimize", str(src), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=child_env, cwd=tmp_path)
+    first = p.stdout.readline()
+    p.stdout.close()  # the reader is gone: every later line of the command hits a closed pipe
+    err = p.stderr.read().decode()
+    rc = p.wait(timeout=120)
+    assert b"intel.g2o" in first
+    assert rc == 0, err
+    assert "BrokenPipe" not in err and "Exception ignored" not in err, err
+    n_in = sum(1 for line in src.read_text().splitlines() if line.startswith("VERTEX"))
+    n_out = sum(1 for line in out.read_text().splitlines() if line.startswith("VERTEX"))
+    assert n_out == n_in > 1000

@@ -231,10 +231,11 @@ def test_cli_writes_into_empty_dir_and_prints_where(tmp_path, capsys):
     assert [round(m.t * 1e9) for m in imu] == [k * 5_000_000 for k in range(61)]
     assert cli_main(["simulate", "--scenario", "nosuch", "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert "unknown scenario" in capsys.readouterr().err
-    for bad, msg in [(["--width", "8"], "camera.width"), (["--imu-rate", "5000"], "imu-rate"), (["--seed", "-1"], "seed")]:
-        assert cli_main(["simulate", "--scenario", "hover", "--out", str(tmp_path / "x"), "--quiet", *bad]) == 2
+    for bad, msg in [(["--width", "8"], "camera.width"), (["--imu-rate", "5000"], "imu-rate"), (["--seed", "-1"], "seed"),
+                     (["--camera-profile", "foo"], "unknown camera profile")]:
+        assert cli_main(["simulate", "--scenario", "hover", "--out", str(tmp_path / "new" / "x"), "--quiet", *bad]) == 2
         assert msg in capsys.readouterr().err
-    assert not (tmp_path / "x").exists()
+    assert not (tmp_path / "x").exists() and not (tmp_path / "new").exists()  # no folder made for a mistake
 
 
 def test_default_size_frames(tmp_path):

@@ -183,9 +183,51 @@ def _exit_now(rc: int) -> None:
     os._exit(rc)
 
 
+class _StdoutReaderGone:
+    """stdout for the program itself: when its reader closes the pipe (``relnav optimize ... |
+    head -2``), what it read stays valid and the command still finishes its work (files are
+    written, nothing is lost); the rest of its printing goes to /dev/null, silently, without the
+    interpreter's BrokenPipeError at exit. The exit code stays the command's own."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.reader_gone = False
+
+    def _divert(self) -> None:
+        self.reader_gone = True
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self._stream.fileno())  # also silences the interpreter's last flush
+            os.close(devnull)
+        except (OSError, ValueError):
+            pass
+
+    def write(self, text: str) -> int:
+        if self.reader_gone:
+            return len(text)
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._divert()
+            return len(text)
+
+    def flush(self) -> None:
+        if self.reader_gone:
+            return
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._divert()
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     process = argv is None  # the program itself (python -m tools.cli, the relnav script), not a caller
     argv = sys.argv[1:] if argv is None else list(argv)
+    if process and not isinstance(sys.stdout, _StdoutReaderGone):
+        sys.stdout = _StdoutReaderGone(sys.stdout)
     debug = "--debug" in argv or os.environ.get("RELNAV_DEBUG", "") not in ("", "0")
     argv = [a for a in argv if a != "--debug"]
     if argv and argv[0] in {c for c, _, _ in COMMANDS}:

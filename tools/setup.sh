@@ -16,6 +16,9 @@ grep -q 'libusb-1.0.so.0' <<<"$libs" || need_pkgs+=(libusb-1.0-0)   # open3d nee
 if [ "$what" = test ] && ! command -v chromium >/dev/null 2>&1; then
   need_pkgs+=(chromium)   # headless browser for the viewer tests
 fi
+if [ "$what" = test ] && ! command -v openssl >/dev/null 2>&1; then
+  need_pkgs+=(openssl)    # makes the throw-away certificates of the TLS transport test
+fi
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     say "installing system packages: ${need_pkgs[*]}"

@@ -286,10 +286,11 @@ def simulate(scenario, out_dir, *, duration_s: float | None = None, seed: int | 
     from tools.sim.world import build_world
 
     out_dir = Path(out_dir).absolute()
-    check_out_dir(out_dir)
+    # the scenario and its overrides first: a mistake there must not leave an empty folder behind
     sc, vehicle = prepare(scenario, duration_s=duration_s, seed=seed, width=width, height=height,
                           imu_rate_hz=imu_rate_hz, camera_profile=camera_profile,
                           default_camera_profile=default_camera_profile)
+    check_out_dir(out_dir)
     check_disk_space(out_dir, vehicle, sc.duration_s, compress)
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
