@@ -1,10 +1,16 @@
 """Fixtures shared by the tests: free local ports and zenoh endpoints, the environment for child
-processes, and the chromium flags of the browser tests."""
+processes, a child process whose output is collected line by line (``Child``, killed at teardown
+when a test leaves it running), and the chromium flags of the browser tests."""
 
 from __future__ import annotations
 
 import os
+import signal
 import socket
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -25,6 +31,63 @@ def _free_port() -> int:
 def free_port():
     """A callable returning a TCP port on 127.0.0.1 that was free a moment ago."""
     return _free_port
+
+
+class Child:
+    """A ``relnav`` command (``Child("backend", "--map", ...)``) or a script (``script=path``) as a
+    child process from the repository root, stdout and stderr merged and collected line by line by a
+    reader thread. Every one started is killed at the end of its test (``_kill_children``), also
+    when the test fails."""
+
+    running: list[subprocess.Popen] = []
+
+    def __init__(self, *args: str, env: dict | None = None, script: str | None = None):
+        env = dict(os.environ if env is None else env, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+        cmd = [sys.executable, script, *args] if script else [sys.executable, "-m", "tools.cli", *args]
+        self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                                  cwd=ROOT)
+        Child.running.append(self.p)
+        self.lines: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip())
+
+    def wait_for(self, text: str, timeout: float) -> bool:
+        """True as soon as a line contains ``text``; False after ``timeout`` s or once the process
+        has ended without such a line (its last lines read first)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any(text in line for line in self.lines):
+                return True
+            if self.p.poll() is not None:
+                time.sleep(0.2)
+                return any(text in line for line in self.lines)
+            time.sleep(0.05)
+        return False
+
+    def stop(self, timeout: float = 60.0) -> tuple[int, float]:
+        """SIGTERM; (exit code, seconds it took to exit)."""
+        t0 = time.monotonic()
+        self.p.send_signal(signal.SIGTERM)
+        rc = self.p.wait(timeout)
+        time.sleep(0.2)  # the reader thread takes the last lines
+        return rc, time.monotonic() - t0
+
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+
+@pytest.fixture(autouse=True)
+def _kill_children():
+    """Whatever ``Child`` a test started and left running is killed when the test ends."""
+    yield
+    while Child.running:
+        p = Child.running.pop()
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
 
 
 @pytest.fixture

@@ -7,40 +7,22 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import Child
 
 
-class Demo:
+class Demo(Child):
     """``relnav demo --operator scripted`` as a child process, its output collected line by line."""
 
     def __init__(self, out: Path, env: dict, seed: int):
         self.out = out
-        self.p = subprocess.Popen([sys.executable, "-m", "tools.cli", "demo", "--operator", "scripted", "--seed",
-                                   str(seed), "--out", str(out), "--no-viewer"], stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
-        self.lines: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        for line in self.p.stdout:
-            self.lines.append(line.rstrip())
-
-    def wait_for(self, text: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end and self.p.poll() is None:
-            if any(text in x for x in self.lines):
-                return True
-            time.sleep(0.1)
-        return any(text in x for x in self.lines)
+        super().__init__("demo", "--operator", "scripted", "--seed", str(seed), "--out", str(out), "--no-viewer",
+                         env=env)
 
     def pid(self, name: str) -> int:
         return json.loads((self.out / "processes.json").read_text())[name]

@@ -19,7 +19,6 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -32,6 +31,7 @@ from backend.graph import pose4_of
 from backend.service import BackEnd
 from backend.store import Journal, MapLock, StoreError, ack_for, load_map, read_journal
 from backend.validation import NODE_STRIDE, Limits
+from conftest import Child
 from shared.messages import Ack, Edge, Goal, Keyframe, LoopClosure, Reject, digest
 from shared.pose4 import compose, relative, wrap
 from shared.transport import Bus, TransportConfig
@@ -438,53 +438,7 @@ def test_the_lock_names_its_holder_and_is_taken_over_after_a_crash(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Real processes
 # ---------------------------------------------------------------------------------------------
-_RUNNING: list = []
-
-
-@pytest.fixture(autouse=True)
-def _kill_leftovers():
-    yield
-    while _RUNNING:
-        p = _RUNNING.pop()
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
-
-
-class Proc:
-    def __init__(self, *args: str, env: dict | None = None, script: str | None = None):
-        env = dict(os.environ if env is None else env, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-        cmd = [sys.executable, script, *args] if script else [sys.executable, "-m", "tools.cli", *args]
-        self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
-        _RUNNING.append(self.p)
-        self.lines: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self):
-        for line in self.p.stdout:
-            self.lines.append(line.rstrip())
-
-    def wait_for(self, text: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if any(text in line for line in self.lines):
-                return True
-            if self.p.poll() is not None:
-                time.sleep(0.2)
-                return any(text in line for line in self.lines)
-            time.sleep(0.05)
-        return False
-
-    def stop(self, timeout: float = 60.0) -> tuple[int, float]:
-        """SIGTERM; (exit code, seconds it took to exit)."""
-        t0 = time.monotonic()
-        self.p.send_signal(signal.SIGTERM)
-        rc = self.p.wait(timeout)
-        time.sleep(0.2)  # the reader thread takes the last lines
-        return rc, time.monotonic() - t0
-
-    def output(self) -> str:
-        return "\n".join(self.lines)
+Proc = Child  # a relnav command as a child process (tests/conftest.py)
 
 
 def backend_proc(map_dir, endpoint, *extra, env=None) -> Proc:

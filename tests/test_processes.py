@@ -9,9 +9,6 @@ in current-node coordinates, and lands where the operator asked.
 import json
 import os
 import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
@@ -19,12 +16,11 @@ import numpy as np
 import pytest
 
 from backend.store import read_journal
+from conftest import Child
 from shared.geometry import rot_z, se3
 from shared.messages import Ack, Edge, Goal, Keyframe, MapUpdate
 from shared.transport import Bus, TransportConfig
 from tools.sim.simulate import simulate
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def summary_edges(proc) -> int:
@@ -32,45 +28,7 @@ def summary_edges(proc) -> int:
     return json.loads(line)["edges"] if line else -1
 
 
-_RUNNING: list = []  # every process a test started, killed at teardown even when the test fails
-
-
-@pytest.fixture(autouse=True)
-def _kill_leftovers():
-    yield
-    while _RUNNING:
-        p = _RUNNING.pop()
-        if p.poll() is None:
-            p.kill()
-            p.wait(10)
-
-
-class Proc:
-    def __init__(self, *args: str):
-        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
-        self.p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True, env=env, cwd=ROOT)
-        _RUNNING.append(self.p)
-        self.lines: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self):
-        for line in self.p.stdout:
-            self.lines.append(line.rstrip())
-
-    def wait_for(self, text: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if any(text in line for line in self.lines):
-                return True
-            if self.p.poll() is not None:
-                time.sleep(0.2)
-                return any(text in line for line in self.lines)
-            time.sleep(0.05)
-        return False
-
-    def output(self) -> str:
-        return "\n".join(self.lines)
+Proc = Child  # a relnav command as a child process (tests/conftest.py)
 
 
 @pytest.fixture(scope="module")
