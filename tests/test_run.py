@@ -65,15 +65,24 @@ def test_outputs_exist_and_parse(rec, result):
     K = d["node_id"].size
     assert np.array_equal(d["node_id"], np.arange(K)) and K >= 5
     assert np.all(np.diff(d["node_t"]) >= 0) and np.all(np.diff(d["node"]) >= 0) and d["node"][-1] <= K - 1
-    # edges.csv: one row per new node, 7 + 16 columns, consecutive nodes, times = the node times
+    # edges.csv: one row per new node, 7 + 16 + 16 columns, consecutive nodes, times = the node times
     lines = (result / "edges.csv").read_text().strip().splitlines()
-    assert lines[0].split(",")[:7] == ["from", "to", "t", "x", "y", "z", "yaw"] and len(lines[0].split(",")) == 23
+    assert lines[0].split(",")[:7] == ["from", "to", "t", "x", "y", "z", "yaw"] and len(lines[0].split(",")) == 39
+    assert lines[0].split(",")[23] == "x00" and lines[0].split(",")[-1] == "x33"
     E = np.array([[float(v) for v in r.split(",")] for r in lines[1:]])
-    assert E.shape == (K - 1, 23)
+    assert E.shape == (K - 1, 39)
     assert np.array_equal(E[:, 0], np.arange(K - 1)) and np.array_equal(E[:, 1], np.arange(1, K))
     assert np.allclose(E[:, 2], d["node_t"][1:])
-    C = E[:, 7:].reshape(-1, 4, 4)
+    C = E[:, 7:23].reshape(-1, 4, 4)
     assert np.allclose(C, C.transpose(0, 2, 1)) and np.all(np.linalg.eigvalsh(C) > 0)
+    # the cross-covariance with the previous edge: none for the flight's first edge, then a joint
+    # covariance [[C_j, X_j], [X_j^T, C_j-1]] that is positive definite (|correlations| < 1)
+    X = E[:, 23:].reshape(-1, 4, 4)
+    assert np.all(np.isnan(X[0])) and np.isfinite(X[1:]).all()
+    for j in range(1, K - 1):
+        joint = np.block([[C[j], X[j]], [X[j].T, C[j - 1]]])
+        assert np.linalg.eigvalsh(joint).min() > 0, j
+    assert np.abs(X[1:]).max() > 0  # consecutive edges are correlated (velocity, biases carry over)
     # global.tum: the states' times, unit quaternions, and close to the truth at the end
     G = np.loadtxt(result / "global.tum")
     assert G.shape == (T, 8) and np.allclose(G[:, 0], d["t"])
@@ -189,7 +198,7 @@ def test_recording_without_truth(rec, result, tmp_path):
     # the filter never sees the truth: the same edges as with truth.csv beside the bag
     E0 = np.loadtxt(result / "edges.csv", delimiter=",", skiprows=1)
     E1 = np.loadtxt(out / "edges.csv", delimiter=",", skiprows=1)
-    assert np.allclose(E0, E1, rtol=0, atol=1e-9)
+    assert np.allclose(E0, E1, rtol=0, atol=1e-9, equal_nan=True)
     # node 0 at the W origin with yaw 0: the global track is the truth's moved to start there
     truth = read_truth(rec)
     T0 = se3(quat_to_rot(truth["q_WB_xyzw"][0]), truth["p_W"][0])

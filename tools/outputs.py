@@ -6,7 +6,8 @@
   add ``q_BC_xyzw`` (T, 4) and ``p_BC`` (T, 3)), ``b_az`` (T,) m/s^2 the z accelerometer bias and
   ``t_d`` (T,) s the camera-IMU time offset when they are states, ``node_id`` (K,) and ``node_t``
   (K,) each node's keyframe image time (node 0: the filter start);
-- ``edges.csv``: ``from,to,t,x,y,z,yaw,c00..c33`` (one row per new node, 4x4 covariance row-major);
+- ``edges.csv``: ``from,to,t,x,y,z,yaw,c00..c33,x00..x33`` (one row per new node, 4x4 covariance
+  row-major, then the 4x4 cross-covariance with the previous edge, ``nan`` where there is none);
 - ``global.tum``: ``t x y z qx qy qz qw`` dead-reckoned body pose in W (NED);
 - ``config.toml``: the effective configuration;
 - with the back end: ``map/`` (:func:`backend.store.save_map`) and ``optimized.tum`` (node poses after
@@ -101,12 +102,16 @@ def write_states(path: Path, out, extrinsics: bool) -> None:
 
 
 def write_edges_csv(path: Path, edges) -> None:
-    """``edges.csv``: ``from,to,t,x,y,z,yaw,c00..c33``."""
+    """``edges.csv``: ``from,to,t,x,y,z,yaw,c00..c33,x00..x33``: the edge, its 4x4 covariance and
+    its cross-covariance with the previous edge of the chain, ``E[e e_prev^T]`` (``Edge.cross_covariance``,
+    row-major; ``nan`` where there is none: a flight's first edge, the edge after a refused one)."""
+    cells = [f"c{i}{j}" for i in range(4) for j in range(4)] + [f"x{i}{j}" for i in range(4) for j in range(4)]
     with open(path, "w") as f:
-        f.write("from,to,t,x,y,z,yaw," + ",".join(f"c{i}{j}" for i in range(4) for j in range(4)) + "\n")
+        f.write("from,to,t,x,y,z,yaw," + ",".join(cells) + "\n")
         for e in edges:
+            cross = [f"{v:.12g}" for v in e.cross_covariance] if e.cross_covariance else ["nan"] * 16
             f.write(",".join([str(e.from_node), str(e.to_node), f"{e.t:.9f}"]
-                             + [f"{v:.12g}" for v in (*e.translation, e.yaw, *e.covariance)]) + "\n")
+                             + [f"{v:.12g}" for v in (*e.translation, e.yaw, *e.covariance)] + cross) + "\n")
 
 
 def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
