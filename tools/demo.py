@@ -729,19 +729,17 @@ def report_md(m: dict, figs: list[tuple[str, str]]) -> str:
 
 def _write_nodes_csv(out: Path, run) -> str:
     """``nodes.csv`` as ``relnav run`` writes it (the saved map's nodes with their marginal
-    covariances, in W), where :mod:`tools.outputs` has its writer; returns what happened."""
+    covariances, in W); returns what happened."""
     from backend.service import BackEnd
     from tools import outputs
 
-    if not hasattr(outputs, "write_nodes_csv") or not hasattr(BackEnd, "node_marginals"):
-        return "not written: tools/outputs.py has no write_nodes_csv yet"
     try:
         from backend.store import load_map
 
         pg, _, _ = load_map(out / "map" / "map")
         pg.optimize()
         t_of = {int(n): float(t) for n, t in zip(run.node_id, run.node_t)}
-        outputs.write_nodes_csv(out / "nodes.csv", BackEnd(), pg, run.T_WN0, t_of)
+        outputs.write_nodes_csv(out / "nodes.csv", BackEnd(), pg, run.T_WN0, t_of, run.edges)
     except (OSError, ValueError, TypeError, RuntimeError) as e:
         return f"not written: {e}"
     return "written"

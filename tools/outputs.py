@@ -114,20 +114,27 @@ def write_edges_csv(path: Path, edges) -> None:
                              + [f"{v:.12g}" for v in (*e.translation, e.yaw, *e.covariance)] + cross) + "\n")
 
 
-def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``nodes.csv`` (see the module docstring) from the back end's batch map ``pg``, placed in W by
-    node 0's pose ``T_WN0`` (gravity-aligned: ``p_W = R_WN0 p + t_WN0``, ``yaw_W = yaw_WN0 + yaw``,
-    ``C_W = M C M^T``, ``M = blkdiag(R_WN0, 1)``); nodes without an image time in ``t_of`` are left
-    out. Returns ``(nodes (K,), pose4_W (K, 4), C_W (K, 4, 4))``."""
+def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict, edges=()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``nodes.csv`` (see the module docstring) from the back end's batch map ``pg``, each part placed
+    in W by its frame ``T0`` (:func:`tools.replay.part_frames`: node 0's pose ``T_WN0`` for node 0's
+    part, the front end's chain of ``edges`` for a later one; gravity-aligned: ``p_W = R0 p + t0``,
+    ``yaw_W = yaw0 + yaw``, ``C_W = M C M^T``, ``M = blkdiag(R0, 1)``; the covariance of a later part
+    is relative to its own first node); nodes without an image time in ``t_of`` are left out.
+    Returns ``(nodes (K,), pose4_W (K, 4), C_W (K, 4, 4))``."""
+    from tools.replay import part_frames
+
     nodes, P, C = be.node_marginals(pg)
-    T0 = np.asarray(T_WN0, float)
     keep = np.array([int(n) in t_of for n in nodes], bool)
     nodes, P, C = nodes[keep], P[keep], C[keep]
-    M = np.eye(4)
-    M[:3, :3] = T0[:3, :3]
-    P_W = np.column_stack([P[:, :3] @ T0[:3, :3].T + T0[:3, 3], P[:, 3] + np.arctan2(T0[1, 0], T0[0, 0])])
+    frames = part_frames(pg, T_WN0, edges)
+    T0 = np.array([frames[int(n)] for n in nodes]).reshape(-1, 4, 4)
+    M = np.zeros((len(nodes), 4, 4))
+    M[:, :3, :3] = T0[:, :3, :3]
+    M[:, 3, 3] = 1.0
+    P_W = np.column_stack([np.einsum("kij,kj->ki", T0[:, :3, :3], P[:, :3]) + T0[:, :3, 3],
+                           P[:, 3] + np.arctan2(T0[:, 1, 0], T0[:, 0, 0])]).reshape(-1, 4)
     P_W[:, 3] = (P_W[:, 3] + np.pi) % (2 * np.pi) - np.pi
-    C_W = np.einsum("ij,kjl,ml->kim", M, C, M)
+    C_W = np.einsum("kij,kjl,kml->kim", M, C, M)
     with open(path, "w") as f:
         f.write("node,t,x,y,z,yaw," + ",".join(f"c{i}{j}" for i in range(4) for j in range(4)) + "\n")
         for n, p, c in zip(nodes, P_W, C_W):
@@ -157,14 +164,14 @@ def write_outputs(out_dir: Path, out, cfg, truth, title: str = "relnav run") -> 
 
         save_map(out_dir / "map", pg, be.keyframes,
                  extra={"loop_closures": len(be.in_graph), "T_WN0": np.asarray(out.T_WN0).tolist()})
-        nodes, T_WN = node_poses(pg, out.T_WN0)
+        nodes, T_WN = node_poses(pg, out.T_WN0, out.edges)
         t_of = dict(zip(out.node_id.tolist(), out.node_t.tolist()))
         keep = [i for i, n in enumerate(nodes) if int(n) in t_of]
         nodes, T_WN = nodes[keep], T_WN[keep]
         write_tum(out_dir / "optimized.tum", [t_of[int(n)] for n in nodes], T_WN[:, :3, 3],
                   np.array([quat_from_rot(R) for R in T_WN[:, :3, :3]]).reshape(-1, 4))
         optimized = (nodes, T_WN)
-        node_cov = write_nodes_csv(out_dir / "nodes.csv", be, pg, out.T_WN0, t_of)
+        node_cov = write_nodes_csv(out_dir / "nodes.csv", be, pg, out.T_WN0, t_of, out.edges)
     from tools.evaluate import metrics, plots, report_md, summary_md
 
     if truth is None or truth["t"].size == 0:

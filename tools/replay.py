@@ -232,10 +232,36 @@ def replay_frontend(messages, vehicle: VehicleConfig, cfg: FrontendConfig, *, T_
                           backend=backend)
 
 
-def node_poses(pg, T_WN0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(nodes (K,), T_WN (K, 4, 4))``: the graph's node poses placed in W by node 0's pose."""
+def part_frames(pg, T_WN0: np.ndarray, edges=()) -> dict[int, np.ndarray]:
+    """``{node: T_W_part (4, 4)}``: where the frame of each node's part of the batch map lies in W.
+
+    The back end puts the first node of every part at the identity (``backend.parts``); node 0's part
+    lies at ``T_WN0``. A later part (the chain cut by an edge the back end refused) is placed by the
+    front end's own chain of ``edges`` (every edge it emitted, refused or not) from node 0 to the
+    part's first node: the dead-reckoned pose of that node, the best the run knows. A part the
+    chain does not reach (no edges given) is placed at ``T_WN0``."""
+    from backend.store import graph_parts
+    from shared.geometry import rot_z, se3
+
+    T_WN0 = np.asarray(T_WN0, float)
+    chain = {0: T_WN0}
+    for e in sorted(edges, key=lambda e: e.to_node):
+        if e.from_node in chain and e.to_node not in chain:
+            chain[e.to_node] = chain[e.from_node] @ se3(rot_z(e.yaw), np.asarray(e.translation, float))
+    frames: dict[int, np.ndarray] = {}
+    for part in graph_parts(pg):
+        T = T_WN0 if 0 in part else chain.get(part[0], T_WN0)
+        for n in part:
+            frames[int(n)] = T
+    return frames
+
+
+def node_poses(pg, T_WN0: np.ndarray, edges=()) -> tuple[np.ndarray, np.ndarray]:
+    """``(nodes (K,), T_WN (K, 4, 4))``: the graph's node poses in W, each part placed by
+    :func:`part_frames` (one part: node 0's pose ``T_WN0``)."""
     nodes = np.array(pg.nodes(), dtype=np.int64)
-    return nodes, np.array([T_WN0 @ pg.T_WN(int(n)) for n in nodes]).reshape(-1, 4, 4)
+    frames = part_frames(pg, T_WN0, edges)
+    return nodes, np.array([frames[int(n)] @ pg.T_WN(int(n)) for n in nodes]).reshape(-1, 4, 4)
 
 
 def replay_filter(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_events, T_WN0=None,
