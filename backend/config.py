@@ -6,16 +6,39 @@ field has a default, so a file only needs what it changes. Units: seconds, proba
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 import msgspec
 
 from shared.config import Pos
 
-__all__ = ["BackendConfig"]
+__all__ = ["BackendConfig", "Limits"]
 
 Prob01 = Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)]
 PosInt = Annotated[int, msgspec.Meta(ge=1)]
+
+
+class Limits(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, frozen=True):
+    """The content bounds of :mod:`backend.validation` (``[limits]`` of ``relnav backend --config``,
+    ``[backend.limits]`` of ``relnav run``): wide enough for any real flight; a message beyond one is
+    refused with a ``Reject`` naming it."""
+
+    min_eig: Pos = 1e-14  # m^2 / rad^2: smallest covariance eigenvalue, a sigma of 0.1 um / 0.1 urad
+    max_eig: Pos = 1e4  # m^2 / rad^2: largest, 100 m / 100 rad
+    max_cond: Pos = 1e12  # covariance condition number
+    max_step_m: Pos = 100.0  # one edge's translation
+    max_loop_m: Pos = 1e4  # one loop closure's translation
+    max_yaw_rad: Pos = 2 * math.pi  # |yaw| of an edge or loop closure
+    max_goal_m: Pos = 1e4  # a goal's distance from the map origin
+    max_pixels: PosInt = 4096 * 4096  # a keyframe image
+    max_keypoints: PosInt = 100_000  # a keyframe's keypoints
+    hold_window: PosInt = 1000  # edges / keyframes this many nodes ahead of a flight's chain are held
+    max_breaks: PosInt = 1000  # refused edges that restart a flight's chain, per flight
+
+    def __post_init__(self) -> None:
+        if self.max_eig <= self.min_eig:
+            raise ValueError("limits.max_eig must exceed limits.min_eig")
 
 
 class BackendConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -32,3 +55,4 @@ class BackendConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     poll_s: Pos = 0.1  # inbox wait; goals re-sent after an asynchronous map update this often
     map_period_s: Pos = 0.5  # viewers get the map (backend/map) at most this often
     robust_period_s: Pos = 10.0  # GNC over the whole graph at most this often (and before saving)
+    limits: Limits = msgspec.field(default_factory=Limits)  # what a message may contain (backend/validation.py)

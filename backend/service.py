@@ -194,14 +194,15 @@ class BackEnd:
     """``journal``: a ``backend.store.Journal`` (or None: nothing is stored, acks are immediate);
     ``optimizer``: ``SyncOptimizer()`` (default) or ``IncrementalOptimizer()`` (worker process);
     ``cfg``: :class:`backend.config.BackendConfig` (probabilities of the screening and the
-    candidate search); ``limits``: :class:`backend.validation.Limits`."""
+    candidate search, the content limits); ``limits``: :class:`backend.config.Limits`, overrides
+    ``cfg.limits``."""
 
     def __init__(self, journal=None, optimizer=None, cfg: BackendConfig | None = None, place_recognizer=None,
                  limits: Limits | None = None):
         """``place_recognizer``: a ``backend.place_recognition.PlaceRecognizer`` (or None): keyframes
         with images are then searched for loop closures (about 0.2 s per 320x240 keyframe)."""
         self.cfg = cfg or BackendConfig()
-        self.limits = limits or Limits()
+        self.limits = limits or self.cfg.limits
         self.journal = journal
         self.place_recognizer = place_recognizer
         #: called with each newly stored keyframe (in map keys), e.g. to search it in another thread

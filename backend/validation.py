@@ -29,10 +29,10 @@ turns every failure into a ``shared.messages.Reject`` with one of the :data:`COD
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
+from backend.config import Limits  # the bounds, settable as [limits] of the back end's TOML
 from shared.messages import Edge, Goal, Keyframe, LoopClosure
 
 __all__ = ["Limits", "Invalid", "MAX_NODE", "NODE_STRIDE", "CODES", "check_covariance", "check_edge",
@@ -53,21 +53,6 @@ class Invalid(ValueError):
     def __init__(self, code: str, text: str):
         super().__init__(text)
         self.code = code
-
-
-@dataclass(frozen=True)
-class Limits:
-    min_eig: float = 1e-14  # m^2 / rad^2: a standard deviation of 0.1 um / 0.1 urad
-    max_eig: float = 1e4  # m^2 / rad^2: 100 m / 100 rad
-    max_cond: float = 1e12
-    max_step_m: float = 100.0
-    max_loop_m: float = 1e4
-    max_yaw_rad: float = 2 * math.pi
-    max_goal_m: float = 1e4
-    max_pixels: int = 4096 * 4096
-    max_keypoints: int = 100_000
-    hold_window: int = 1000  # edges / keyframes this many nodes ahead of a flight's chain are held
-    max_breaks: int = 1000  # refused edges that restart a flight's chain, per flight
 
 
 def check_covariance(C, name: str = "covariance", lim: Limits = Limits()) -> None:

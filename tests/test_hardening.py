@@ -649,3 +649,23 @@ def test_a_refusal_reaches_the_real_frontend(short_flight, endpoint):
     said = [line for line in fe.lines if "the back end refused edge" in line]
     assert len(said) == 1 and "more of this kind are counted" in said[0], fe.output()
     assert f"the back end refused {s['edges']} edges/keyframes" in fe.output()
+
+
+def test_limits_come_from_the_back_end_config_file(tmp_path):
+    """``[limits]`` of ``relnav backend --config`` (``[backend.limits]`` of ``relnav run``) sets what
+    the back end accepts: a 5 m step limit refuses a 6 m edge the defaults take; a bad limit is a
+    configuration error naming the key."""
+    from backend.config import BackendConfig
+    from shared.config import ConfigError, loads
+
+    cfg = loads("pcm_probability = 0.95\n[limits]\nmax_step_m = 5.0\nhold_window = 3\n", BackendConfig,
+                source="backend.toml")
+    assert cfg.limits.max_step_m == 5.0 and cfg.limits.hold_window == 3 and cfg.limits.max_goal_m == Limits().max_goal_m
+    long_step = E(0, 1, translation=(6.0, 0.0, 0.0))
+    assert isinstance(BackEnd().handle(long_step)[0], Ack)
+    answer = BackEnd(cfg=cfg).handle(long_step)[0]
+    assert isinstance(answer, Reject) and "5" in answer.reason
+    for text, key in [("[limits]\nmax_step_m = -1.0\n", "max_step_m"), ("[limits]\nmax_speed = 3\n", "max_speed"),
+                      ("[limits]\nmin_eig = 1.0\nmax_eig = 0.5\n", "max_eig")]:
+        with pytest.raises(ConfigError, match=key):
+            loads(text, BackendConfig, source="backend.toml")
