@@ -604,50 +604,32 @@ def demo_plots(run, truth: dict, out: Path, layout=None, goals=()) -> list[tuple
     save(fig, "fig10_path_3d.png", "Fig. 10: the global 3D path, truth and estimate (edges chained with the current "
                                    "state), keyframes marked")
 
-    fig, ax = plt.subplots(figsize=(9, 3.5))
-    ax.plot(t, tru["T_NB"][:, 0, 3], "k-", lw=1.0, label="truth")
-    ax.plot(t, run.x[:, 0], "r--", lw=1.0, label="estimate")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("f (m)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("relative front position f (jumps at new nodes)", fontsize=10)
-    save(fig, "fig11_relative_front.png", "Fig. 11: relative front position f, truth and estimate")
+    def series(name, caption, ylabel, title, truth_y, est_y, est_label="estimate"):
+        """A time series of the truth (black) and the estimate (red dashed): Figs 11-14."""
+        fig, ax = plt.subplots(figsize=(9, 3.5))
+        ax.plot(t, truth_y, "k-", lw=1.0, label="truth")
+        ax.plot(t, est_y, "r--", lw=1.0, label=est_label)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_title(title, fontsize=10)
+        save(fig, name, caption)
 
-    fig, ax = plt.subplots(figsize=(9, 3.5))
-    ax.plot(t, tru["v_B"][:, 0], "k-", lw=1.0, label="truth")
-    ax.plot(t, run.x[:, 7], "r--", lw=1.0, label="estimate")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("u (m/s)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("body-frame forward velocity u", fontsize=10)
-    save(fig, "fig12_body_velocity_u.png", "Fig. 12: body-frame forward velocity u, truth and estimate")
-
-    fig, ax = plt.subplots(figsize=(9, 3.5))
-    ax.plot(t, tru["q_NB_xyzw"][:, 1], "k-", lw=1.0, label="truth")
-    ax.plot(t, run.x[:, 4], "r--", lw=1.0, label="estimate")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("qy")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("y component of q_NB (about the pitch)", fontsize=10)
-    save(fig, "fig13_quaternion_qy.png", "Fig. 13: y component of the attitude quaternion q_NB, truth and estimate")
-
+    series("fig11_relative_front.png", "Fig. 11: relative front position f, truth and estimate", "f (m)",
+           "relative front position f (jumps at new nodes)", tru["T_NB"][:, 0, 3], run.x[:, 0])
+    series("fig12_body_velocity_u.png", "Fig. 12: body-frame forward velocity u, truth and estimate", "u (m/s)",
+           "body-frame forward velocity u", tru["v_B"][:, 0], run.x[:, 7])
+    series("fig13_quaternion_qy.png", "Fig. 13: y component of the attitude quaternion q_NB, truth and estimate", "qy",
+           "y component of q_NB (about the pitch)", tru["q_NB_xyzw"][:, 1], run.x[:, 4])
     q_est = np.array([quat_from_rot(R) for R in T_glob[:, :3, :3]])
     q_tru = np.array([quat_from_rot(R) for R in tru["T_WB"][:, :3, :3]])
     flips = np.cumprod(np.r_[1.0, np.sign(np.sum(q_tru[1:] * q_tru[:-1], axis=1) + 1e-12)])
     q_tru *= flips[:, None]  # continuous in time (q and -q are the same attitude)
     q_est *= np.sign(np.sum(q_est * q_tru, axis=1, keepdims=True))
-    fig, ax = plt.subplots(figsize=(9, 3.5))
-    ax.plot(t, q_tru[:, 2], "k-", lw=1.0, label="truth")
-    ax.plot(t, q_est[:, 2], "r--", lw=1.0, label="estimate (global: node yaw chained)")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("qz")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("z component of the global attitude q_WB (about the yaw)", fontsize=10)
-    save(fig, "fig14_quaternion_qz.png", "Fig. 14: z component of the global attitude quaternion, truth and estimate")
+    series("fig14_quaternion_qz.png", "Fig. 14: z component of the global attitude quaternion, truth and estimate",
+           "qz", "z component of the global attitude q_WB (about the yaw)", q_tru[:, 2], q_est[:, 2],
+           "estimate (global: node yaw chained)")
 
     fig, ax = plt.subplots(figsize=(8, 6))
     if layout is not None:
