@@ -36,9 +36,19 @@ BLOCKS = ["position", "attitude", "velocity", "gyro bias", "accel bias", "time o
 
 
 def run_seed(seed: int, duration_s: float, cfg, workdir: Path, scenario: str = "manual", vo: str = "synthetic",
-             size: tuple[int, int] | None = None) -> tuple[np.ndarray, dict, dict, dict]:
-    """One flight: ``(t (T,), nees {block: (T,)}, dof {block: d}, calibration {name: (T,)})``."""
-    from tools.evaluate import dof_of, errors, nees_series
+             size: tuple[int, int] | None = None, backend: bool = True
+             ) -> tuple[np.ndarray, dict, dict, dict, dict | None]:
+    """One flight: ``(t (T,), nees {block: (T,)}, dof {block: d}, calibration {name: (T,)}, nodes)``.
+
+    ``nodes`` (None without ``backend``): the back end's node NEES, by the path ``relnav run``
+    takes (:func:`tools.replay.run_recording` with ``backend=True``: the flight's edges into a
+    :class:`backend.service.BackEnd`, its batch map placed in W by node 0's pose exactly as
+    ``nodes.csv`` is, :func:`tools.outputs.node_marginals_w`), each node's ``[x, y, z, yaw]`` error
+    against the true node frame and its 4x4 marginal (:func:`tools.evaluate.node_nees`; node 0, the
+    gauge, is left out): ``{"nees": (K,), "t": (K,) node image times from the start (s),
+    "node": (K,) ids}``."""
+    from tools.evaluate import dof_of, errors, nees_series, node_nees
+    from tools.outputs import node_marginals_w
     from tools.replay import run_recording
     from tools.sim.simulate import simulate
 
@@ -48,7 +58,8 @@ def run_seed(seed: int, duration_s: float, cfg, workdir: Path, scenario: str = "
     w, h = size or ((32, 24) if vo == "synthetic" else (320, 240))
     simulate(scenario, d, duration_s=duration_s, seed=seed, width=w, height=h, progress=False)
     try:
-        out, truth, _ = run_recording(d, cfg, seed=seed, vo=vo, progress=False, init="truth-sampled")
+        out, truth, _ = run_recording(d, cfg, seed=seed, vo=vo, progress=False, init="truth-sampled",
+                                      backend=backend)
     finally:
         shutil.rmtree(d, ignore_errors=True)
     err = errors(out, truth)
@@ -64,14 +75,66 @@ def run_seed(seed: int, duration_s: float, cfg, workdir: Path, scenario: str = "
         cal["extrinsic rotation sigma (deg)"] = np.degrees(np.sqrt(np.trace(out.P[:, 14:17, 14:17], axis1=1, axis2=2)))
         cal["extrinsic position error (mm)"] = 1e3 * np.linalg.norm(err["extrinsic position"], axis=1)
         cal["extrinsic position sigma (mm)"] = 1e3 * np.sqrt(np.trace(out.P[:, 17:20, 17:20], axis1=1, axis2=2))
-    return out.t - out.t[0], nees, dof, cal
+    nodes = None
+    be = out.backend
+    pg = be.batch_graph() if be is not None else None
+    if pg is not None:
+        t_of = dict(zip(out.node_id.tolist(), out.node_t.tolist()))
+        nn = node_nees(out, truth, node_marginals_w(be, pg, out.T_WN0, t_of))
+        ids = np.asarray(nn.get("node_ids", []), dtype=np.int64)
+        nodes = {"nees": np.asarray(nn.get("per_node", []), float), "node": ids,
+                 "t": np.array([t_of[int(n)] for n in ids]) - out.t[0], "loop_closures": len(be.in_graph)}
+    return out.t - out.t[0], nees, dof, cal, nodes
+
+
+def node_summary(node_nees: list[np.ndarray], node_t: list[np.ndarray], dof: int = 4) -> dict:
+    """The back end's node NEES over N runs (``node_nees[r]``: run r's NEES of nodes 1..K_r in order,
+    ``node_t[r]`` their times). Runs of one scenario have about the same nodes, so they are averaged
+    by node index: ``mean_k`` over the runs that have node k (n_k of them), whose 95% interval is
+    exact, ``chi2_bounds(dof, n_k)`` (the runs are independent). Returns ``{"nees": (N, Kmax)``
+    (NaN past a run's last node), ``"t"``: (N, Kmax), ``"per_index"``: (Kmax,) mean_k, ``"count"``:
+    (Kmax,) n_k, ``"lo"``/``"hi"``: (Kmax,) the intervals, ``"mean"``: the average of mean_k over the
+    indices every run has (with the interval of N runs: the nodes of a chain are correlated, so
+    this average is not chi-square with more dof; its interval is at most that of one index),
+    ``"mean_per_dof"``, ``"last"``: the mean over runs of each run's last node (exactly
+    chi-square(N dof) / N), ``"inside"``: fraction of indices inside their interval, ``"bounds"``,
+    ``"dof"``, ``"nodes"``: (min, max) K_r}``."""
+    from tools.evaluate import chi2_bounds
+
+    N = len(node_nees)
+    K = [len(a) for a in node_nees]
+    Kmax = max(K) if K else 0
+    E = np.full((N, Kmax), np.nan)
+    T = np.full((N, Kmax), np.nan)
+    for r, (a, t) in enumerate(zip(node_nees, node_t)):
+        E[r, :len(a)] = a
+        T[r, :len(t)] = t
+    cnt = np.sum(np.isfinite(E), axis=0)
+    with np.errstate(invalid="ignore"):
+        per = np.nansum(E, axis=0) / np.maximum(cnt, 1)
+    lo = np.array([chi2_bounds(dof, int(n))[0] for n in cnt]) if Kmax else np.zeros(0)
+    hi = np.array([chi2_bounds(dof, int(n))[1] for n in cnt]) if Kmax else np.zeros(0)
+    Kmin = min(K) if K else 0
+    blo, bhi = chi2_bounds(dof, N)
+    res = {"nees": E, "t": T, "per_index": per, "count": cnt, "lo": lo, "hi": hi, "dof": dof, "n_runs": N,
+           "bounds": (float(blo), float(bhi)), "nodes": (int(Kmin), int(Kmax))}
+    if Kmin == 0:
+        res.update(mean=float("nan"), mean_per_dof=float("nan"), last=float("nan"), inside=float("nan"))
+        return res
+    res["mean"] = float(per[:Kmin].mean())
+    res["mean_per_dof"] = res["mean"] / dof
+    res["last"] = float(np.mean([a[-1] for a in node_nees]))
+    res["inside"] = float(np.mean((per >= lo) & (per <= hi)))
+    return res
 
 
 def monte_carlo(seeds, duration_s: float, cfg=None, workdir: str | Path | None = None, progress: bool = True,
-                scenario: str = "manual", vo: str = "synthetic", size: tuple[int, int] | None = None) -> dict:
+                scenario: str = "manual", vo: str = "synthetic", size: tuple[int, int] | None = None,
+                backend: bool = True) -> dict:
     """Run the seeds; returns ``{"t": (T,), "nees": {block: (N, T)}, "bounds": {block: (lo, hi)},
     "mean": {block: time average of the N-run mean}, "inside": {block: fraction of times inside},
-    "dof": {block: d}, "calibration": {name: (N, T)}}`` (blocks that are not states are left out)."""
+    "dof": {block: d}, "calibration": {name: (N, T)}, "nodes": node_summary(...) or None}`` (blocks
+    that are not states are left out; ``nodes``: the back end's node NEES, :func:`node_summary`)."""
     from tools.evaluate import chi2_bounds
     from tools.replay import RunConfig
 
@@ -81,6 +144,8 @@ def monte_carlo(seeds, duration_s: float, cfg=None, workdir: str | Path | None =
     Path(tmp).mkdir(parents=True, exist_ok=True)
     series: dict[str, list] = {}
     calib: dict[str, list] = {}
+    node_e: list[np.ndarray] = []
+    node_t: list[np.ndarray] = []
     dof = None
     t_ref = None
     it = seeds
@@ -90,7 +155,10 @@ def monte_carlo(seeds, duration_s: float, cfg=None, workdir: str | Path | None =
         it = tqdm(seeds, desc="consistency", unit="run")
     try:
         for s in it:
-            t, nees, dof, cal = run_seed(s, duration_s, cfg, Path(tmp), scenario, vo, size)
+            t, nees, dof, cal, nodes = run_seed(s, duration_s, cfg, Path(tmp), scenario, vo, size, backend)
+            if nodes is not None:
+                node_e.append(nodes["nees"])
+                node_t.append(nodes["t"])
             if t_ref is None:
                 t_ref = t
             n = min(t_ref.size, t.size)
@@ -106,7 +174,8 @@ def monte_carlo(seeds, duration_s: float, cfg=None, workdir: str | Path | None =
     res = {"t": t_ref, "nees": {b: np.asarray(series[b]) for b in blocks}, "bounds": {}, "mean": {},
            "inside": {}, "n_runs": N, "dof": {b: dof[b] for b in blocks},
            "calibration": {k: np.asarray(v) for k, v in calib.items()}, "scenario": scenario, "vo": vo,
-           "duration_s": float(duration_s)}
+           "duration_s": float(duration_s),
+           "nodes": node_summary(node_e, node_t) if backend and len(node_e) == N else None}
     for b in blocks:
         lo, hi = chi2_bounds(dof[b], N)
         avg = res["nees"][b].mean(axis=0)
@@ -180,6 +249,39 @@ def plot_calibration(res: dict, path: str | Path) -> Path | None:
     return Path(path)
 
 
+def plot_nodes(res: dict, path: str | Path) -> Path | None:
+    """``nodes.png``: the back end's node NEES (4 dof) per node index, mean over the runs (against the
+    mean node time), with each index's 95% chi-square interval; the runs themselves faint."""
+    nd = res.get("nodes")
+    if not nd or nd["nodes"][1] == 0:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with np.errstate(invalid="ignore"):
+        t = np.nanmean(nd["t"], axis=0)
+    fig, ax = plt.subplots(figsize=(9, 3.4))
+    for r in range(min(nd["nees"].shape[0], 20)):
+        ax.plot(nd["t"][r], nd["nees"][r], lw=0.4, alpha=0.35, color="0.5")
+    ax.plot(t, nd["per_index"], lw=1.0, label=f"mean node NEES over {nd['n_runs']} runs")
+    ax.fill_between(t, nd["lo"], nd["hi"], color="g", alpha=0.15, step="mid", label="95% chi-square interval")
+    ax.axhline(nd["dof"], color="k", lw=0.6, ls=":")
+    ax.axhline(1.5 * nd["dof"], color="r", lw=0.6, ls="--", label="1.5 per dof (issue 11)")
+    ax.set_ylim(0, max(3 * nd["dof"], float(np.nanpercentile(nd["per_index"], 99)) * 1.1))
+    ax.set_xlabel("node time (s)")
+    ax.set_ylabel("node NEES (x, y, z, yaw in W; 4 dof)", fontsize=8)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(f"back end's node NEES from nodes.csv against the truth ({res.get('scenario')}, "
+                 f"{res.get('vo')} VO): mean {nd['mean_per_dof']:.2f} per dof, last node {nd['last'] / nd['dof']:.2f}",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
 def final_calibration(res: dict, last_s: float = 10.0) -> dict:
     """Per calibration error: the median over runs of |error| averaged over the last ``last_s``
     seconds, and the largest run's value."""
@@ -207,6 +309,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration", action="store_true",
                         help="estimate the camera extrinsics and the time offset ([filter] use_extrinsics, "
                              "estimate_time_offset)")
+    parser.add_argument("--no-backend", action="store_true",
+                        help="the filter's blocks only (no back end, no node NEES)")
     parser.add_argument("--config", metavar="FILE", help="run TOML ([filter], [synthetic_vo], ...; see relnav run)")
     parser.add_argument("--quiet", action="store_true")
 
@@ -239,15 +343,24 @@ def main(args: argparse.Namespace) -> int:
 
         load_scenario(args.scenario)
         res = monte_carlo(range(1, args.seeds + 1), args.duration, cfg, progress=not args.quiet,
-                          scenario=args.scenario, vo=args.vo, size=size)
+                          scenario=args.scenario, vo=args.vo, size=size,
+                          backend=not getattr(args, "no_backend", False))
+        nd = res.get("nodes")
         with staged_out_dir(out, force) as stage:
             plot(res, stage / "nees.png")
             cal_png = plot_calibration(res, stage / "calibration.png")
-            np.savez_compressed(stage / "nees.npz", t=res["t"],
+            nodes_png = plot_nodes(res, stage / "nodes.png")
+            node_arrays = {} if nd is None else {"node_nees": nd["nees"], "node_t": nd["t"],
+                                                 "node_nees_mean_per_index": nd["per_index"],
+                                                 "node_nees_lo": nd["lo"], "node_nees_hi": nd["hi"]}
+            np.savez_compressed(stage / "nees.npz", t=res["t"], **node_arrays,
                                 **{b.replace(" ", "_"): v for b, v in res["nees"].items()},
                                 **{"cal_" + k.split(" (")[0].replace(" ", "_"): v for k, v in res["calibration"].items()})
             summary = {k: res[k] for k in ("n_runs", "mean", "bounds", "inside", "dof", "scenario", "vo", "duration_s")}
             summary["calibration_last_10s"] = final_calibration(res)
+            if nd is not None:
+                summary["backend_nodes"] = {k: nd[k] for k in ("dof", "n_runs", "mean", "mean_per_dof", "last",
+                                                               "bounds", "inside", "nodes")}
             (stage / "consistency.json").write_text(json.dumps(summary, indent=2))
     except (ConfigError, OutputError, ValueError, OSError) as e:
         return error(e)
@@ -257,7 +370,17 @@ def main(args: argparse.Namespace) -> int:
         lo, hi = res["bounds"][b]
         print(f"{b:>20} {res['dof'][b]:4d} {res['mean'][b]:10.2f} {f'[{lo:.2f}, {hi:.2f}]':>16} "
               f"{100 * res['inside'][b]:11.0f}%")
+    if nd is not None and nd["nodes"][1]:
+        lo, hi = nd["bounds"]
+        print(f"{'backend nodes':>20} {nd['dof']:4d} {nd['mean']:10.2f} {f'[{lo:.2f}, {hi:.2f}]':>16} "
+              f"{100 * nd['inside']:11.0f}%")
+        print(f"{'backend last node':>20} {nd['dof']:4d} {nd['last']:10.2f} {f'[{lo:.2f}, {hi:.2f}]':>16} "
+              f"{'':>12}")
+        print(f"back end's node NEES per dof (x, y, z, yaw in W, node 0 the gauge; {nd['nodes'][0]}-{nd['nodes'][1]} "
+              f"nodes per run): mean {nd['mean_per_dof']:.2f}, last node {nd['last'] / nd['dof']:.2f} "
+              f"(95% interval per dof [{lo / nd['dof']:.2f}, {hi / nd['dof']:.2f}]; issue 11 asks at most 1.5)")
     for name, v in summary["calibration_last_10s"].items():
         print(f"{name} over the last 10 s: median over runs {v['median']:.3f}, worst run {v['max']:.3f}")
-    print(f"plot: {out / 'nees.png'}" + (f", {out / 'calibration.png'}" if cal_png else ""))
+    print(f"plot: {out / 'nees.png'}" + (f", {out / 'calibration.png'}" if cal_png else "")
+          + (f", {out / 'nodes.png'}" if nodes_png else ""))
     return 0

@@ -245,7 +245,8 @@ def node_nees(out: RunOutput, truth: dict, node_cov: tuple) -> dict:
     C_W (K, 4, 4))`` as in ``nodes.csv``; each node's error ``[x, y, z, yaw]`` (true node frame minus
     estimate, yaw wrapped) against its marginal covariance, 4 dof. Node 0 (the gauge: it is placed at
     the true start) is left out. The mean over nodes is not chi-square with 4K dof (the nodes of one
-    chain are correlated); the bounds given are those of a single node."""
+    chain are correlated); the bounds given are those of a single node. ``per_node`` and ``node_ids``:
+    each evaluated node's NEES and id, in ``nodes``' order."""
     nodes, P, C = node_cov
     T_true = true_node_frames(out, truth)
     idx = {int(j): i for i, j in enumerate(out.node_id)}
@@ -260,7 +261,8 @@ def node_nees(out: RunOutput, truth: dict, node_cov: tuple) -> dict:
     lo, hi = chi2.ppf(0.025, 4), chi2.ppf(0.975, 4)
     return {"nodes": len(sel), "dof": 4, "mean": float(nees.mean()), "median": float(np.median(nees)),
             "max": float(nees.max()), "last": float(nees[-1]), "chi2_95_one_node": [float(lo), float(hi)],
-            "fraction_inside_95": float(np.mean((nees > lo) & (nees < hi))), "per_node": nees.tolist()}
+            "fraction_inside_95": float(np.mean((nees > lo) & (nees < hi))), "per_node": nees.tolist(),
+            "node_ids": [int(nodes[k]) for k in sel]}
 
 
 def metrics(out: RunOutput, truth: dict, skip_s: float = 0.0, optimized: tuple | None = None,

@@ -30,7 +30,7 @@ import numpy as np
 from frontend.mekf.state import XBA, XBG, XP, XPC, XQ, XQC, XV
 
 __all__ = ["OutputError", "check_out_dir", "staged_out_dir", "write_states", "write_edges_csv",
-           "write_nodes_csv", "write_outputs", "write_vo_only_outputs"]
+           "node_marginals_w", "write_nodes_csv", "write_outputs", "write_vo_only_outputs"]
 
 
 class OutputError(ValueError):
@@ -109,11 +109,11 @@ def write_edges_csv(path: Path, edges) -> None:
                              + [f"{v:.12g}" for v in (*e.translation, e.yaw, *e.covariance)]) + "\n")
 
 
-def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``nodes.csv`` (see the module docstring) from the back end's batch map ``pg``, placed in W by
-    node 0's pose ``T_WN0`` (gravity-aligned: ``p_W = R_WN0 p + t_WN0``, ``yaw_W = yaw_WN0 + yaw``,
-    ``C_W = M C M^T``, ``M = blkdiag(R_WN0, 1)``); nodes without an image time in ``t_of`` are left
-    out. Returns ``(nodes (K,), pose4_W (K, 4), C_W (K, 4, 4))``."""
+def node_marginals_w(be, pg, T_WN0, t_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What ``nodes.csv`` holds: the back end's batch map ``pg`` placed in W by node 0's pose ``T_WN0``
+    (gravity-aligned: ``p_W = R_WN0 p + t_WN0``, ``yaw_W = yaw_WN0 + yaw``, ``C_W = M C M^T``,
+    ``M = blkdiag(R_WN0, 1)``); nodes without an image time in ``t_of`` are left out. Returns
+    ``(nodes (K,), pose4_W (K, 4), C_W (K, 4, 4))``."""
     nodes, P, C = be.node_marginals(pg)
     T0 = np.asarray(T_WN0, float)
     keep = np.array([int(n) in t_of for n in nodes], bool)
@@ -123,6 +123,12 @@ def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict) -> tuple[np.ndarray, 
     P_W = np.column_stack([P[:, :3] @ T0[:3, :3].T + T0[:3, 3], P[:, 3] + np.arctan2(T0[1, 0], T0[0, 0])])
     P_W[:, 3] = (P_W[:, 3] + np.pi) % (2 * np.pi) - np.pi
     C_W = np.einsum("ij,kjl,ml->kim", M, C, M)
+    return nodes, P_W, C_W
+
+
+def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``nodes.csv`` (see the module docstring) of :func:`node_marginals_w`; returns its arrays."""
+    nodes, P_W, C_W = node_marginals_w(be, pg, T_WN0, t_of)
     with open(path, "w") as f:
         f.write("node,t,x,y,z,yaw," + ",".join(f"c{i}{j}" for i in range(4) for j in range(4)) + "\n")
         for n, p, c in zip(nodes, P_W, C_W):
