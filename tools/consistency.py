@@ -15,9 +15,20 @@ NEES of each block (relative position, attitude, velocity, gyro bias, accel bias
 bias state), the time offset and the camera extrinsics when they are states (``--calibration``
 turns both on), and the chained global position) at every filter output. Averaged over the N runs
 at each time, a consistent filter stays inside the two-sided 95% chi-square interval
-``[chi2(0.025, N d) / N, chi2(0.975, N d) / N]``. Writes ``nees.png`` (curves with bounds),
+``[chi2(0.025, N d) / N, chi2(0.975, N d) / N]``.
+
+The back end (``--no-backend`` leaves it out): each flight's edges go through the back end as in
+``relnav run`` (synthetic VO: the filter's edges, no keyframes, so no loop closures), and each node
+of its batch map, placed in W by node 0's pose exactly as ``nodes.csv`` is, is compared with the
+true node frame: NEES over ``[x, y, z, yaw]`` against the node's 4x4 marginal (4 dof; node 0 is the
+gauge, at the true start, and left out). Over the runs it is averaged by node index (the runs are
+independent, so index k's mean over its n_k runs has the exact interval ``chi2(., 4 n_k) / n_k``);
+the table gives the average over the indices every run has and the last node's.
+
+Writes ``nees.png`` (curves with bounds), ``nodes.png`` (the node NEES per node, with bounds),
 ``calibration.png`` (with calibration states: t_d and the extrinsic errors against time, with
-their 1-sigma), ``nees.npz`` and ``consistency.json`` into DIR.
+their 1-sigma), ``nees.npz`` (with ``node_nees`` / ``node_t`` (N, K), NaN past a run's last node)
+and ``consistency.json`` (``backend_nodes``) into DIR.
 """
 
 from __future__ import annotations
