@@ -31,7 +31,7 @@ import numpy as np
 from frontend.mekf.state import XBA, XBG, XP, XPC, XQ, XQC, XV
 
 __all__ = ["OutputError", "check_out_dir", "staged_out_dir", "write_states", "write_edges_csv",
-           "write_nodes_csv", "write_outputs", "write_vo_only_outputs"]
+           "node_marginals_w", "write_nodes_csv", "write_outputs", "write_vo_only_outputs"]
 
 
 class OutputError(ValueError):
@@ -114,13 +114,13 @@ def write_edges_csv(path: Path, edges) -> None:
                              + [f"{v:.12g}" for v in (*e.translation, e.yaw, *e.covariance)] + cross) + "\n")
 
 
-def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict, edges=()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``nodes.csv`` (see the module docstring) from the back end's batch map ``pg``, each part placed
-    in W by its frame ``T0`` (:func:`tools.replay.part_frames`: node 0's pose ``T_WN0`` for node 0's
-    part, the front end's chain of ``edges`` for a later one; gravity-aligned: ``p_W = R0 p + t0``,
-    ``yaw_W = yaw0 + yaw``, ``C_W = M C M^T``, ``M = blkdiag(R0, 1)``; the covariance of a later part
-    is relative to its own first node); nodes without an image time in ``t_of`` are left out.
-    Returns ``(nodes (K,), pose4_W (K, 4), C_W (K, 4, 4))``."""
+def node_marginals_w(be, pg, T_WN0, t_of: dict, edges=()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What ``nodes.csv`` holds: the back end's batch map ``pg``, each part placed in W by its frame
+    ``T0`` (:func:`tools.replay.part_frames`: node 0's pose ``T_WN0`` for node 0's part, the front
+    end's chain of ``edges`` for a later one; gravity-aligned: ``p_W = R0 p + t0``, ``yaw_W = yaw0 +
+    yaw``, ``C_W = M C M^T``, ``M = blkdiag(R0, 1)``; the covariance of a later part is relative to
+    its own first node); nodes without an image time in ``t_of`` are left out. Returns
+    ``(nodes (K,), pose4_W (K, 4), C_W (K, 4, 4))``."""
     from tools.replay import part_frames
 
     nodes, P, C = be.node_marginals(pg)
@@ -135,6 +135,12 @@ def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict, edges=()) -> tuple[np
                            P[:, 3] + np.arctan2(T0[:, 1, 0], T0[:, 0, 0])]).reshape(-1, 4)
     P_W[:, 3] = (P_W[:, 3] + np.pi) % (2 * np.pi) - np.pi
     C_W = np.einsum("kij,kjl,kml->kim", M, C, M)
+    return nodes, P_W, C_W
+
+
+def write_nodes_csv(path: Path, be, pg, T_WN0, t_of: dict, edges=()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``nodes.csv`` (see the module docstring) of :func:`node_marginals_w`; returns its arrays."""
+    nodes, P_W, C_W = node_marginals_w(be, pg, T_WN0, t_of, edges)
     with open(path, "w") as f:
         f.write("node,t,x,y,z,yaw," + ",".join(f"c{i}{j}" for i in range(4) for j in range(4)) + "\n")
         for n, p, c in zip(nodes, P_W, C_W):
