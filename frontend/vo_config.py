@@ -15,6 +15,7 @@ __all__ = ["VoConfig", "kinect_profile"]
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
+NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
 Frac = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 PosInt = Annotated[int, msgspec.Meta(ge=1)]
 
@@ -77,6 +78,10 @@ class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     cov_inflation: Pos = 2.0  # constant factor on the covariance, calibrated on rendered pairs (refine.py)
     image_sigma_rot: NonNeg = 0.0  # rad per axis, each image's own pose error the residuals cannot show (odometry.py)
     image_sigma_trans: NonNeg = 0.0  # m per axis, likewise
+    image_rate_sigma_s: NonNeg = 0.0  # s, an image's rotation error grows as this x its angular rate (rad per axis)
+    image_sigma_trans_rel: NonNeg = 0.0  # m per m of the image's median feature depth, translation per axis
+    cov_cluster_cols: NonNegInt = 0  # >0 (with rows): cluster-robust covariance over a cols x rows grid (refine.py)
+    cov_cluster_rows: NonNegInt = 0
     max_position_sigma: Pos = 0.2  # m, an estimate less certain than this is rejected as "degenerate"
 
     # --- keyframe policy (paper's code: 0.25 m or 0.15 rad) ---
@@ -126,4 +131,5 @@ def kinect_profile() -> VoConfig:
       (timing, shutter model, and the ground truth's own error, which these data cannot separate).
     """
     return VoConfig(estimate_depth_noise=True, motion_from_estimates=True, rolling_shutter_s=0.015,
+                    cov_cluster_cols=8, cov_cluster_rows=6,
                     cov_inflation=66.9, image_sigma_rot=2.41e-3, image_sigma_trans=1.07e-3)

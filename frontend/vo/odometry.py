@@ -31,8 +31,11 @@ Real cameras (all off by default, on in :func:`frontend.vo_config.kinect_profile
   ray is moved to the middle row's instant (:meth:`KeyframeVO._ideal`);
 - ``motion_from_estimates``: without a gyro, the twist of the image's own estimate and the
   previous one, then the refinement again with it (:meth:`KeyframeVO._second_pass`);
-- ``image_sigma_rot`` / ``image_sigma_trans``: a per-image pose error added to the covariance
-  (:meth:`KeyframeVO._add_image_floor`).
+- ``image_sigma_rot`` / ``image_sigma_trans``, ``image_rate_sigma_s``, ``image_sigma_trans_rel``:
+  each image's own pose error (constant, growing with the image's angular rate, and with its
+  depth) added to the covariance for both images of the estimate (:func:`image_error_cov`);
+- ``cov_cluster_cols`` / ``cov_cluster_rows``: the cluster-robust covariance over image cells
+  (:mod:`.refine`), for errors shared by neighbouring features.
 """
 
 from __future__ import annotations
@@ -54,7 +57,33 @@ from frontend.vo.pnp import pnp_ransac
 from frontend.vo.refine import refine_pose
 from frontend.vo_config import VoConfig
 
-__all__ = ["VoResult", "KeyframeVO"]
+__all__ = ["VoResult", "KeyframeVO", "image_error_cov", "image_cov"]
+
+
+def image_cov(cfg: VoConfig, z_m: float, rate_rad_s: float) -> np.ndarray:
+    """One image's own pose error covariance F (6x6, ``[omega, v]``, right perturbation of that
+    camera's pose): ``diag((s_r^2 + (tau |omega|)^2) I3, (s_t^2 + (rho z)^2) I3)`` with
+    ``s_r = image_sigma_rot`` (rad), ``tau = image_rate_sigma_s`` (s), ``s_t = image_sigma_trans``
+    (m), ``rho = image_sigma_trans_rel`` (m/m); z_m the image's median feature depth (m),
+    rate_rad_s the norm of its angular rate (rad/s). The rate term: an error of the image's
+    effective time / shutter model of tau turns the camera by |omega| tau (its direction is
+    taken as unknown: isotropic); the depth term: a translation error proportional to the scene
+    depth (a relative depth / registration error of the image)."""
+    vr = cfg.image_sigma_rot ** 2 + (cfg.image_rate_sigma_s * rate_rad_s) ** 2
+    vt = cfg.image_sigma_trans ** 2 + (cfg.image_sigma_trans_rel * z_m) ** 2
+    return np.diag([vr] * 3 + [vt] * 3)
+
+
+def image_error_cov(cfg: VoConfig, T_CrC: np.ndarray, z_C: float, rate_C: float, z_K: float,
+                    rate_K: float) -> np.ndarray:
+    """Covariance of ``T_CrC``'s error from the two images' own pose errors: with the keyframe
+    camera's error ``a ~ N(0, F_K)`` and the current camera's ``b ~ N(0, F_C)`` (right
+    perturbations of their poses, :func:`image_cov` of each image's depth and rate), ``T_CrC`` is
+    off by ``Exp(b - Ad(T_CrC^-1) a)`` to first order, so the covariance is
+    ``F_C + Ad F_K Ad^T``."""
+    Ad = se3_adjoint(se3_inv(T_CrC))
+    out = image_cov(cfg, z_C, rate_C) + Ad @ image_cov(cfg, z_K, rate_K) @ Ad.T
+    return 0.5 * (out + out.T)
 
 
 @dataclass(frozen=True)
@@ -102,6 +131,7 @@ class KeyframeVO:
         self._depth_dt = 0.0
         self._tracks = None  # the last refinement's LK tracks (keyframe indices, raw uv, sigmas)
         self._motion_prev = None  # (t, T_CrC, keyframe seq) of the last estimate, for the own twist
+        self._kf_image = (-1, 1.0, 0.0)  # (keyframe seq, median feature depth m, angular rate rad/s)
         self._orb = make_detector(self.cfg)
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self.keyframe: VoKeyframe | None = None
@@ -174,7 +204,7 @@ class KeyframeVO:
         if self.cfg.motion_from_estimates:
             est = self._second_pass(t, kf, est, depth_m, info)
         T_CrC, cov, n_inl, overlap = est
-        cov = self._add_image_floor(T_CrC, cov)
+        cov = self._add_image_floor(T_CrC, cov, kf, info)
         angle = float(np.linalg.norm(so3_log(T_CrC[:3, :3])))
         dist = float(np.linalg.norm(T_CrC[:3, 3]))
         want_kf = (dist > self.cfg.kf_translation or angle > self.cfg.kf_rotation
@@ -197,18 +227,27 @@ class KeyframeVO:
                         failure=None, keyframe_seq=kf.seq, info=info)
 
     # ------------------------------------------------------------------------------------
-    def _add_image_floor(self, T_CrC: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    def _add_image_floor(self, T_CrC: np.ndarray, cov: np.ndarray, kf: VoKeyframe | None = None,
+                         info: dict | None = None) -> np.ndarray:
         """The covariance plus each image's own pose error, which the residuals cannot reveal
-        (``image_sigma_rot`` rad and ``image_sigma_trans`` m per axis, isotropic): with the
-        keyframe camera's error ``a`` and the current camera's ``b`` (right perturbations of their
-        poses), ``T_CrC`` is off by ``Exp(b - Ad(T_CrC^-1) a)``, so the covariance gains
-        ``F + Ad F Ad^T``, ``F = diag(s_rot^2 I, s_trans^2 I)``."""
-        sr, st = self.cfg.image_sigma_rot, self.cfg.image_sigma_trans
-        if sr == 0.0 and st == 0.0:
+        (:func:`image_error_cov`): the current image's median track depth (in C) and angular rate
+        (its twist, if known, else 0), the keyframe's from when it became the keyframe. The four
+        numbers go into ``info["image_terms"]`` (``z_C, rate_C, z_K, rate_K``) for calibration."""
+        cfg = self.cfg
+        z_K, rate_K = 1.0, 0.0
+        if kf is not None and self._kf_image[0] == kf.seq:
+            z_K, rate_K = self._kf_image[1], self._kf_image[2]
+        z_C = z_K
+        if kf is not None and self._tracks is not None and self._tracks[0].size:
+            p = (kf.P_Cr[self._tracks[0]] - T_CrC[:3, 3]) @ T_CrC[:3, :3]  # rows: R^T (P - t)
+            z_C = float(np.median(p[:, 2]))
+        rate_C = float(np.linalg.norm(self._twist[:3])) if self._twist is not None else 0.0
+        if info is not None:
+            info["image_terms"] = (z_C, rate_C, z_K, rate_K)
+        if (cfg.image_sigma_rot == 0.0 and cfg.image_sigma_trans == 0.0 and cfg.image_rate_sigma_s == 0.0
+                and cfg.image_sigma_trans_rel == 0.0):
             return cov
-        F = np.diag([sr * sr] * 3 + [st * st] * 3)
-        Ad = se3_adjoint(se3_inv(T_CrC))
-        out = cov + F + Ad @ F @ Ad.T
+        out = cov + image_error_cov(cfg, T_CrC, z_C, rate_C, z_K, rate_K)
         return 0.5 * (out + out.T)
 
     def _set_twist(self, twist_C) -> None:
@@ -273,7 +312,7 @@ class KeyframeVO:
         """Sanity checks of a refined pose: enough inliers, a usable covariance, a plausible jump."""
         cfg = self.cfg
         n_inl = int(res.inliers.sum())
-        info.update(s2=res.s2, k_pixel=res.k_pixel, k_depth=res.k_depth)
+        info.update(s2=res.s2, k_pixel=res.k_pixel, k_depth=res.k_depth, n_clusters=res.n_clusters)
         if n_inl < cfg.min_inliers:
             return None, quality.FEW_INLIERS, info
         pos_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(res.cov[3:, 3:]))))
@@ -337,7 +376,7 @@ class KeyframeVO:
             sz = depth_sigma(np.nan_to_num(z_c, nan=1.0), self.cfg) * np.sqrt(vf)
         Sigma_P = (kf.Sigma_P_depth if patch_track else kf.Sigma_P)[i_kf]
         return refine_pose(T0, kf.P_Cr[i_kf], Sigma_P, uv, sig_uv, self.K, self.cfg, z_c, sz,
-                           kf.Sigma_P_depth[i_kf])
+                           kf.Sigma_P_depth[i_kf], (self.camera.width, self.camera.height))
 
     def _detect(self, gray) -> Features:
         """ORB features of the image, with their ideal pixels when the camera has distortion."""
@@ -373,7 +412,11 @@ class KeyframeVO:
         if self.cam.distorted or self._rs_active():  # ideal pixels with this image's final twist
             feats = Features(uv=feats.uv, desc=feats.desc, scale=feats.scale, uv_ideal=self._ideal(feats.uv))
         z, vf = sample_depth_moved(depth_m, feats.uv.astype(np.float64), feats.ideal, self.cam, self.cfg, self._T_CD)
-        return make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg, z, vf)
+        nk = make_keyframe(t, self._n_keyframes, feats, rgb, depth_m, gray, self.K, self.cfg, z, vf)
+        if nk is not None:  # the keyframe image's own error terms (image_error_cov), fixed now
+            rate = float(np.linalg.norm(self._twist[:3])) if self._twist is not None else 0.0
+            self._kf_image = (nk.seq, float(np.median(nk.P_Cr[:, 2])) if len(nk) else 1.0, rate)
+        return nk
 
     def _project(self, P_Cr: np.ndarray, T_CCr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(ideal, raw) pixels (N, 2) of keyframe points P_Cr seen from C (T_CCr); NaN behind."""

@@ -41,6 +41,23 @@ err alike). Such a common error does not shrink with the number of features, so 
 treats the features as worth half their number: the covariance is doubled. The factor was
 fitted on one set of rendered pairs and checked on others (``python -m tools.bench.vo``: mean
 NEES 5.7-7.1 per gap size, 6.4 overall, and about 6 on a rendered sequence).
+
+Errors shared by neighbouring features (``VoConfig.cov_cluster_cols`` x ``cov_cluster_rows`` > 0,
+the Kinect profile; off by default): the residual model above treats every feature as
+independent, so an error common to the features of one image region (depth misregistration at
+an object's edge, a repeated texture, the shutter model's error over a band of rows) averages
+down with their number in ``H^-1`` but not in the pose. With the image cut into G cells
+(current pixel), the cluster-robust ("sandwich") covariance (Liang & Zeger 1986; Cameron &
+Miller, "A Practitioner's Guide to Cluster-Robust Inference", J. Human Resources 2015, eq. 11)
+
+    cov = G / (G - 1) H^-1 (sum_g s_g s_g^T) H^-1,   s_g = sum_{i in g} J_i^T C_i^-1 r_i
+
+(whitened scores summed per cell; ``H`` the Gauss-Newton Hessian) replaces ``H^-1 max(1, s^2)``:
+it measures the spread of the cells' scores, so an error shared within cells counts once per
+cell, and for independent errors it equals ``H^-1`` on average (``tests/test_vo_covariance.py``
+checks both by Monte Carlo). It needs at least ``_MIN_CLUSTERS`` occupied cells (the sum has
+rank G - 1 at most: the scores add to zero at the optimum), else the model covariance is kept.
+``cov_inflation`` multiplies either.
 """
 
 from __future__ import annotations
@@ -56,12 +73,14 @@ __all__ = ["RefineResult", "refine_pose", "point_jacobians"]
 
 _K_MIN, _K_MAX = 0.05, 20.0  # bounds of the pixel-noise factor k
 _D_MIN, _D_MAX = 0.3, 10.0  # bounds of the depth-noise factor d (two-component estimation)
+_MIN_CLUSTERS = 12  # occupied cells needed for the cluster-robust covariance (2 x the 6 dof)
 
 
 @dataclass(frozen=True)
 class RefineResult:
     """T_CrC (4x4), cov (6x6, [omega, v], rad^2/m^2), inlier mask (N,), residual variance factor
-    s2 (1 when the noise model fits), pixel-noise factor k, whitened chi2 per point (N,)."""
+    s2 (1 when the noise model fits), pixel-noise factor k, whitened chi2 per point (N,);
+    n_clusters: occupied cells of the cluster-robust covariance (0: the model covariance)."""
 
     T_CrC: np.ndarray
     cov: np.ndarray
@@ -70,6 +89,30 @@ class RefineResult:
     k_pixel: float
     chi2: np.ndarray
     k_depth: float = 1.0
+    n_clusters: int = 0
+
+
+def cluster_cells(uv: np.ndarray, cols: int, rows: int, width: float, height: float) -> np.ndarray:
+    """Cell index (N,) of pixels uv (N, 2) on a cols x rows grid over a width x height image
+    (pixels outside are put in the border cells)."""
+    c = np.clip((uv[:, 0] * (cols / width)).astype(int), 0, cols - 1)
+    r = np.clip((uv[:, 1] * (rows / height)).astype(int), 0, rows - 1)
+    return c * rows + r
+
+
+def cluster_covariance(Jw: np.ndarray, e: np.ndarray, cells: np.ndarray, Hi: np.ndarray) -> tuple[np.ndarray, int]:
+    """``G/(G-1) H^-1 (sum_g s_g s_g^T) H^-1`` with ``s_g = sum_{i in g} Jw_i^T e_i`` (module
+    docstring): Jw (N, m, 6) whitened Jacobians, e (N, m) whitened residuals, cells (N,) cell
+    index, Hi (6, 6) the inverse Hessian. Returns (covariance, G occupied cells)."""
+    score = np.einsum("nki,nk->ni", Jw, e)
+    u, inv = np.unique(cells, return_inverse=True)
+    S = np.zeros((u.size, 6))
+    np.add.at(S, inv, score)
+    G = int(u.size)
+    if G < 2:
+        return Hi, G
+    M = S.T @ S * (G / (G - 1.0))
+    return Hi @ M @ Hi, G
 
 
 def point_jacobians(p_C: np.ndarray, K: np.ndarray, with_depth: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -250,14 +293,17 @@ def _fit_two_factors(prob: _Problem, r, J, A, B, D, active, iters: int = 12) -> 
 def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C: np.ndarray,
                 sigma_uv: np.ndarray, K: np.ndarray, cfg: VoConfig,
                 z_C: np.ndarray | None = None, sigma_z: np.ndarray | None = None,
-                Sigma_P_depth: np.ndarray | None = None) -> RefineResult | None:
+                Sigma_P_depth: np.ndarray | None = None, image_wh: tuple[float, float] | None = None
+                ) -> RefineResult | None:
     """Robust Gauss-Newton from T0_CrC, outlier rejection, pixel-noise estimation, covariance.
 
     P_Cr (N, 3) m, Sigma_P (N, 3, 3) m^2, uv_C (N, 2) px, sigma_uv (N,) px (prior pixel sigmas,
     rescaled by the estimated factor k), K 3x3; z_C (N,) m current depth at uv_C (NaN where
     unknown) and sigma_z (N,) m. Sigma_P_depth (N, 3, 3): the depth part of Sigma_P; with it and
     ``cfg.estimate_depth_noise`` the depth noise is scaled by a second factor d estimated with k
-    (:func:`_fit_two_factors`). Returns None if the problem is singular or diverges.
+    (:func:`_fit_two_factors`). image_wh: the image's (width, height) in pixels for the cells of
+    the cluster-robust covariance (``cfg.cov_cluster_cols``; default ``2 cx, 2 cy``). Returns None
+    if the problem is singular or diverges.
     """
     prob = _Problem(P_Cr, Sigma_P, uv_C, sigma_uv, K, z_C, sigma_z, Sigma_P_depth)
     two = bool(cfg.estimate_depth_noise and prob.with_depth and Sigma_P_depth is not None)
@@ -306,13 +352,20 @@ def refine_pose(T0_CrC: np.ndarray, P_Cr: np.ndarray, Sigma_P: np.ndarray, uv_C:
     H = Jf.T @ Jf
     s2 = float(chi2[active].sum() / prob.dof(active))
     try:
-        cov = np.linalg.inv(H)
+        Hi = np.linalg.inv(H)
     except np.linalg.LinAlgError:
         return None
-    if cfg.scale_by_residuals:
-        cov = cov * max(1.0, s2)
+    cov = Hi * max(1.0, s2) if cfg.scale_by_residuals else Hi
+    n_cl = 0
+    if cfg.cov_cluster_cols > 0 and cfg.cov_cluster_rows > 0:
+        w, h = image_wh if image_wh is not None else (2.0 * K[0, 2], 2.0 * K[1, 2])
+        cells = cluster_cells(prob.uv[active], cfg.cov_cluster_cols, cfg.cov_cluster_rows, w, h)
+        e = np.matmul(Li[active], r[active][:, :, None])[:, :, 0]
+        cov_cl, G = cluster_covariance(Li[active] @ J[active], e, cells, Hi)
+        if G >= _MIN_CLUSTERS and np.linalg.eigvalsh(0.5 * (cov_cl + cov_cl.T))[0] > 0:
+            cov, n_cl = cov_cl, G
     cov = 0.5 * (cov + cov.T) * cfg.cov_inflation
     if not np.all(np.isfinite(cov)) or not np.all(np.isfinite(T)):
         return None
     return RefineResult(T_CrC=T, cov=cov, inliers=active, s2=s2, k_pixel=float(np.sqrt(k2)), chi2=chi2,
-                        k_depth=float(np.sqrt(d2)))
+                        k_depth=float(np.sqrt(d2)), n_clusters=n_cl)

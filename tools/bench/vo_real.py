@@ -1,7 +1,7 @@
 """Benchmark: relnav's keyframe VO on a real RGB-D recording beside Open3D's RGB-D odometry.
 
     python -m tools.bench.vo_real DATA [--truth-offset S] [--no-open3d] [--ablation]
-    python -m tools.bench.vo_real DATA --calibrate
+    python -m tools.bench.vo_real DATA --calibrate [--cov-only]
 
 DATA: a TUM RGB-D folder with ground truth (e.g. the benchmark's freiburg1_rpy). All methods run
 on the same frames in one process, one core (OMP_NUM_THREADS=1, cv2.setNumThreads(1)), so their
@@ -17,10 +17,15 @@ gross errors, ms per frame), the NEES also for the first and second half of the 
 1. the colour camera's rolling-shutter readout time (grid 10-25 ms) and the offset between the
    image stamps and the ground-truth clock (grid -30..+15 ms): the pair with the smallest RMS
    rotation error of the estimates;
-2. the covariance model ``c cov_res + F + Ad F Ad^T`` (:meth:`KeyframeVO._add_image_floor`):
-   the inflation ``c`` of the residual covariance and the per-image floors ``image_sigma_rot``,
-   ``image_sigma_trans`` by maximum likelihood of the errors (Gaussian, each estimate
-   independent), from a run with ``c = 1`` and no floor.
+2. the covariance model ``c cov_res + F_C + Ad F_K Ad^T`` (:func:`frontend.vo.odometry.image_error_cov`,
+   ``F_j = diag((s_r^2 + (tau |omega_j|)^2) I3, (s_t^2 + (rho z_j)^2) I3)`` per image j, its angular
+   rate and median feature depth): the inflation ``c`` of the residual covariance (the cluster-robust
+   one with the profile's ``cov_cluster_*``) and ``image_sigma_rot`` (s_r), ``image_sigma_trans``
+   (s_t), ``image_rate_sigma_s`` (tau), ``image_sigma_trans_rel`` (rho) by maximum likelihood of the
+   errors (Gaussian, each estimate independent), from a run with ``c = 1`` and no image terms.
+   Printed for the first half (fit) and the second (check), and, as a second check of the model's
+   form, fitted on the second half and checked on the first.
+``--cov-only`` skips step 1 (the profile's readout time and ``--truth-offset``).
 """
 
 from __future__ import annotations
@@ -40,17 +45,41 @@ from frontend.vo_config import VoConfig, kinect_profile  # noqa: E402
 from tools import vo as V  # noqa: E402
 from tools.vo import FR1_RPY_TRUTH_OFFSET_S  # noqa: E402
 
-__all__ = ["fit_covariance", "covariance_model", "nees_stats", "main"]
+__all__ = ["fit_covariance", "covariance_model", "model_bases", "nees_stats", "main"]
+
+PARAM_NAMES = ("cov_inflation", "image_sigma_rot", "image_sigma_trans", "image_rate_sigma_s", "image_sigma_trans_rel")
 
 
-def covariance_model(params, C: np.ndarray, T_KC: np.ndarray) -> np.ndarray:
-    """``c C + F + Ad(T_KC^-1) F Ad^T`` per estimate, params = (c, sigma_rot rad, sigma_trans m)."""
+def model_bases(T_KC: np.ndarray, terms: np.ndarray | None = None) -> np.ndarray:
+    """(N, 4, 6, 6): the image-error covariance per unit square of (s_r, s_t, tau, rho), so that
+    :func:`frontend.vo.odometry.image_error_cov` = ``sum_k p_k^2 B_k``. terms (N, 4): ``z_C,
+    rate_C, z_K, rate_K`` (``VoResult.info["image_terms"]``; None: depth 1 m, rate 0)."""
     from shared.geometry import se3_adjoint, se3_inv
 
-    c, sr, st = params
-    F = np.diag([sr * sr] * 3 + [st * st] * 3)
+    n = len(T_KC)
+    if terms is None:
+        terms = np.tile([1.0, 0.0, 1.0, 0.0], (n, 1))
     Ad = np.array([se3_adjoint(se3_inv(T)) for T in T_KC])
-    return c * C + F + Ad @ F @ np.transpose(Ad, (0, 2, 1))
+    AdT = np.transpose(Ad, (0, 2, 1))
+    Ir, It = np.diag([1.0] * 3 + [0.0] * 3), np.diag([0.0] * 3 + [1.0] * 3)
+
+    def both(gc, gk, I):  # F_C + Ad F_K Ad^T with F_j = g_j I
+        return gc[:, None, None] * I + Ad @ (gk[:, None, None] * I) @ AdT
+
+    one = np.ones(n)
+    zc, wc, zk, wk = terms.T
+    return np.stack([both(one, one, Ir), both(one, one, It), both(wc ** 2, wk ** 2, Ir),
+                     both(zc ** 2, zk ** 2, It)], axis=1)
+
+
+def covariance_model(params, C: np.ndarray, T_KC: np.ndarray, terms: np.ndarray | None = None,
+                     bases: np.ndarray | None = None) -> np.ndarray:
+    """``c C + F_C + Ad(T_KC^-1) F_K Ad^T`` per estimate, params = (c, s_r rad, s_t m, tau s,
+    rho m/m) (a 3-tuple: tau = rho = 0), terms as in :func:`model_bases`."""
+    p = np.zeros(5)
+    p[:len(params)] = params
+    B = model_bases(T_KC, terms) if bases is None else bases
+    return p[0] * C + np.einsum("k,nkij->nij", p[1:] ** 2, B)
 
 
 def nees_stats(E: np.ndarray, S: np.ndarray) -> dict:
@@ -62,19 +91,37 @@ def nees_stats(E: np.ndarray, S: np.ndarray) -> dict:
             "per_axis": np.mean(E ** 2 / np.diagonal(S, axis1=1, axis2=2), axis=0).round(2).tolist()}
 
 
-def fit_covariance(E: np.ndarray, C: np.ndarray, T_KC: np.ndarray) -> tuple[float, float, float]:
-    """Maximum-likelihood (c, sigma_rot, sigma_trans) of :func:`covariance_model` for errors E."""
+def fit_covariance(E: np.ndarray, C: np.ndarray, T_KC: np.ndarray, terms: np.ndarray | None = None,
+                   free: tuple[bool, ...] = (True, True, True, False, False)) -> tuple[float, ...]:
+    """Maximum-likelihood (c, s_r, s_t, tau, rho) of :func:`covariance_model` for errors E; the
+    parameters not ``free`` are 0 (c is always free). Nelder-Mead in the logarithms, restarted
+    from its own result until the likelihood stops improving."""
     from scipy.optimize import minimize
 
-    def nll(p):
-        S = covariance_model(np.exp(p), C, T_KC)
-        _, ld = np.linalg.slogdet(S)
+    B = model_bases(T_KC, terms)
+    on = np.flatnonzero(free)
+
+    def nll(lp):
+        p = np.zeros(5)
+        p[on] = np.exp(lp)
+        S = covariance_model(p, C, T_KC, bases=B)
+        sign, ld = np.linalg.slogdet(S)
+        if np.any(sign <= 0):
+            return 1e300
         q = np.einsum("ni,ni->n", E, np.linalg.solve(S, E[..., None])[..., 0])
         return 0.5 * float(np.sum(ld + q))
 
-    r = minimize(nll, np.log([10.0, 0.003, 0.003]), method="Nelder-Mead",
-                 options={"maxiter": 20000, "xatol": 1e-6, "fatol": 1e-6})
-    return tuple(float(x) for x in np.exp(r.x))
+    x = np.log(np.array([10.0, 0.003, 0.003, 0.001, 0.001])[on])
+    best = np.inf
+    for _ in range(5):
+        r = minimize(nll, x, method="Nelder-Mead", options={"maxiter": 20000, "xatol": 1e-7, "fatol": 1e-7})
+        x = r.x
+        if best - r.fun < 1e-6:
+            break
+        best = r.fun
+    p = np.zeros(5)
+    p[on] = np.exp(x)
+    return tuple(float(v) for v in p)
 
 
 def _halves(fe):
@@ -83,43 +130,58 @@ def _halves(fe):
     return first, ~first
 
 
-def calibrate(rec, frames) -> int:
+def calibrate(rec, frames, cov_only: bool = False, truth_offset: float = FR1_RPY_TRUTH_OFFSET_S) -> int:
     """See the module docstring (``--calibrate``)."""
     base = kinect_profile()
-    print("1. rolling-shutter readout and truth clock offset (fit: first half; rms rotation error, deg)")
-    best = None
-    offsets = np.round(np.arange(-0.030, 0.0151, 0.005), 3)
-    runs = {}
-    for tau in (0.010, 0.015, 0.020, 0.025):
-        cfg = msgspec.structs.replace(base, rolling_shutter_s=tau, cov_inflation=1.0, image_sigma_rot=0.0,
-                                      image_sigma_trans=0.0)
-        recs = V.run_relnav(frames, rec.camera, cfg)
-        runs[tau] = recs
-        row = []
-        for off in offsets:
-            fe = V.frame_errors(recs, V.shift_truth(rec.truth, off))
-            first, second = _halves(fe)
-            r1 = float(np.degrees(np.sqrt(np.mean(np.sum(fe["e"][first, :3] ** 2, axis=1)))))
-            r2 = float(np.degrees(np.sqrt(np.mean(np.sum(fe["e"][second, :3] ** 2, axis=1)))))
-            row.append(f"{1e3 * off:+.0f}ms {r1:.3f}/{r2:.3f}")
-            if best is None or r1 < best[0]:
-                best = (r1, tau, off, r2)
-        print(f"  tau {1e3 * tau:4.1f} ms: " + "  ".join(row))
-    _, tau, off, r2 = best
-    print(f"  -> rolling_shutter_s = {tau:g}, truth offset = {off:+.3f} s (first half {best[0]:.3f} deg, "
-          f"second half {r2:.3f} deg)")
-    recs = runs[tau]
+    zero = dict(cov_inflation=1.0, image_sigma_rot=0.0, image_sigma_trans=0.0, image_rate_sigma_s=0.0,
+                image_sigma_trans_rel=0.0)
+    if cov_only:
+        tau, off = base.rolling_shutter_s, truth_offset
+        recs = V.run_relnav(frames, rec.camera, msgspec.structs.replace(base, **zero))
+        print(f"1. skipped (--cov-only): rolling_shutter_s = {tau:g}, truth offset = {off:+.3f} s")
+    else:
+        print("1. rolling-shutter readout and truth clock offset (fit: first half; rms rotation error, deg)")
+        best = None
+        offsets = np.round(np.arange(-0.030, 0.0151, 0.005), 3)
+        runs = {}
+        for tau in (0.010, 0.015, 0.020, 0.025):
+            cfg = msgspec.structs.replace(base, rolling_shutter_s=tau, **zero)
+            recs = V.run_relnav(frames, rec.camera, cfg)
+            runs[tau] = recs
+            row = []
+            for off in offsets:
+                fe = V.frame_errors(recs, V.shift_truth(rec.truth, off))
+                first, second = _halves(fe)
+                r1 = float(np.degrees(np.sqrt(np.mean(np.sum(fe["e"][first, :3] ** 2, axis=1)))))
+                r2 = float(np.degrees(np.sqrt(np.mean(np.sum(fe["e"][second, :3] ** 2, axis=1)))))
+                row.append(f"{1e3 * off:+.0f}ms {r1:.3f}/{r2:.3f}")
+                if best is None or r1 < best[0]:
+                    best = (r1, tau, off, r2)
+            print(f"  tau {1e3 * tau:4.1f} ms: " + "  ".join(row))
+        _, tau, off, r2 = best
+        print(f"  -> rolling_shutter_s = {tau:g}, truth offset = {off:+.3f} s (first half {best[0]:.3f} deg, "
+              f"second half {r2:.3f} deg)")
+        recs = runs[tau]
     fe = V.frame_errors(recs, V.shift_truth(rec.truth, off))
     first, second = _halves(fe)
     C = np.array([recs[i].cov for i in fe["idx"]])
     T = np.array([recs[i].T_KC for i in fe["idx"]])
-    p = fit_covariance(fe["e"][first], C[first], T[first])
-    print(f"2. covariance (fit: first half, {int(first.sum())} estimates): cov_inflation = {p[0]:.1f}, "
-          f"image_sigma_rot = {p[1]:.2e} rad ({np.degrees(p[1]):.3f} deg), image_sigma_trans = {p[2]:.2e} m")
-    for name, sel in (("first half (fit)", first), ("second half (check)", second)):
-        s = nees_stats(fe["e"][sel], covariance_model(p, C[sel], T[sel]))
-        print(f"   {name:20s} n {s['n']}: NEES per dof {s['per_dof']:.2f}, in 95% {100 * s['in95']:.1f}% "
-              f"(below {100 * s['low']:.1f}%, above {100 * s['high']:.1f}%), per axis {s['per_axis']}")
+    terms = np.array([recs[i].info.get("image_terms", (1.0, 0.0, 1.0, 0.0)) for i in fe["idx"]], float)
+    kind = "cluster-robust" if base.cov_cluster_cols > 0 else "model"
+    print(f"2. covariance ({kind} residual covariance; fit: first half, {int(first.sum())} estimates)")
+    models = (("constant image error (c, s_r, s_t)", (True, True, True, False, False)),
+              ("+ rate and depth terms (the profile)", (True, True, True, True, True)))
+    for label, free in models:
+        p = fit_covariance(fe["e"][first], C[first], T[first], terms[first], free)
+        print(f"   {label}: " + ", ".join(f"{n} = {v:.3g}" for n, v, f in zip(PARAM_NAMES, p, free) if f))
+        for name, sel in (("first half (fit)", first), ("second half (check)", second)):
+            s = nees_stats(fe["e"][sel], covariance_model(p, C[sel], T[sel], terms[sel]))
+            print(f"     {name:20s} n {s['n']}: NEES per dof {s['per_dof']:.2f}, in 95% {100 * s['in95']:.1f}% "
+                  f"(below {100 * s['low']:.1f}%, above {100 * s['high']:.1f}%), per axis {s['per_axis']}")
+        p2 = fit_covariance(fe["e"][second], C[second], T[second], terms[second], free)
+        s = nees_stats(fe["e"][first], covariance_model(p2, C[first], T[first], terms[first]))
+        print(f"     {'reverse: fit second, check first':20s}: NEES per dof {s['per_dof']:.2f}, in 95% "
+              f"{100 * s['in95']:.1f}%")
     return 0
 
 
@@ -142,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-open3d", action="store_true", help="only relnav")
     ap.add_argument("--ablation", action="store_true", help="also relnav with parts of the Kinect profile off")
     ap.add_argument("--calibrate", action="store_true", help="fit the profile's constants on the first half")
+    ap.add_argument("--cov-only", action="store_true", help="with --calibrate: only the covariance (step 2)")
     args = ap.parse_args(argv)
     import cv2
 
@@ -157,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = list(rec.frames())
     print(f"{rec.path}: {len(frames)} frames; " + "; ".join(rec.notes), file=sys.stderr)
     if args.calibrate:
-        return calibrate(rec, frames)
+        return calibrate(rec, frames, args.cov_only, args.truth_offset)
     truth = V.shift_truth(rec.truth, args.truth_offset)
     prof = kinect_profile()
     methods = {"relnav (Kinect profile)": lambda: V.run_relnav(frames, rec.camera, prof)}
