@@ -125,11 +125,18 @@ def kinect_profile() -> VoConfig:
       twist of the image's own last two estimates is twice as accurate as a constant-velocity
       prediction (18 vs 33 deg/s RMS against the motion capture's) and drives the two corrections.
     - ``rolling_shutter_s`` = 0.015 (fitted): the colour camera's readout time.
-    - ``cov_inflation``, ``image_sigma_rot``, ``image_sigma_trans`` (fitted): the errors against
-      the motion capture are ~10x what the residuals explain, mostly shared by all images of one
-      keyframe and the same for the estimate and its reverse, i.e. errors common to an image
-      (timing, shutter model, and the ground truth's own error, which these data cannot separate).
+    - ``cov_cluster_cols`` x ``cov_cluster_rows`` = 8 x 6: the cluster-robust covariance
+      (refine.py). Real tracking errors are shared by neighbouring features (on fr1_rpy the
+      cluster-robust covariance is 4-6x the model one; for independent errors they agree).
+    - ``cov_inflation``, ``image_sigma_rot``, ``image_sigma_trans``, ``image_rate_sigma_s``,
+      ``image_sigma_trans_rel`` (fitted by maximum likelihood): each image's own pose error, which
+      the residuals cannot show (timing, shutter model, depth registration, and the ground truth's
+      own error, which these data cannot separate), shared by every estimate that uses the image:
+      per axis sqrt(0.81 mrad^2 + (2.3 ms x its angular rate)^2) in rotation, 1.35 mm per metre of
+      its median feature depth in translation (the constant translation part fitted to 0). The fit preferred
+      these to an error growing with the motion from the keyframe: the errors do not grow with
+      the true motion (shared/MODEL.md, "VO covariance on a real Kinect").
     """
     return VoConfig(estimate_depth_noise=True, motion_from_estimates=True, rolling_shutter_s=0.015,
-                    cov_cluster_cols=8, cov_cluster_rows=6,
-                    cov_inflation=66.9, image_sigma_rot=2.41e-3, image_sigma_trans=1.07e-3)
+                    cov_cluster_cols=8, cov_cluster_rows=6, cov_inflation=12.3, image_sigma_rot=8.1e-4,
+                    image_sigma_trans=0.0, image_rate_sigma_s=2.3e-3, image_sigma_trans_rel=1.35e-3)

@@ -48,15 +48,16 @@ independent, so an error common to the features of one image region (depth misre
 an object's edge, a repeated texture, the shutter model's error over a band of rows) averages
 down with their number in ``H^-1`` but not in the pose. With the image cut into G cells
 (current pixel), the cluster-robust ("sandwich") covariance (Liang & Zeger 1986; Cameron &
-Miller, "A Practitioner's Guide to Cluster-Robust Inference", J. Human Resources 2015, eq. 11)
+Miller, "A Practitioner's Guide to Cluster-Robust Inference", J. Human Resources 2015)
 
     cov = G / (G - 1) H^-1 (sum_g s_g s_g^T) H^-1,   s_g = sum_{i in g} J_i^T C_i^-1 r_i
 
 (whitened scores summed per cell; ``H`` the Gauss-Newton Hessian) replaces ``H^-1 max(1, s^2)``:
 it measures the spread of the cells' scores, so an error shared within cells counts once per
 cell, and for independent errors it equals ``H^-1`` on average (``tests/test_vo_covariance.py``
-checks both by Monte Carlo). It needs at least ``_MIN_CLUSTERS`` occupied cells (the sum has
-rank G - 1 at most: the scores add to zero at the optimum), else the model covariance is kept.
+checks both by Monte Carlo). It needs at least ``_MIN_CLUSTERS`` occupied cells (the scores add to
+about zero at the optimum, so the sum has about G - 1 degrees of freedom for 6 x 6 numbers), else
+the model covariance is kept.
 ``cov_inflation`` multiplies either.
 """
 

@@ -45,7 +45,7 @@ from frontend.vo_config import VoConfig, kinect_profile  # noqa: E402
 from tools import vo as V  # noqa: E402
 from tools.vo import FR1_RPY_TRUTH_OFFSET_S  # noqa: E402
 
-__all__ = ["fit_covariance", "covariance_model", "model_bases", "nees_stats", "main"]
+__all__ = ["fit_covariance", "covariance_model", "model_bases", "nees_stats", "previous_covariance", "main"]
 
 PARAM_NAMES = ("cov_inflation", "image_sigma_rot", "image_sigma_trans", "image_rate_sigma_s", "image_sigma_trans_rel")
 
@@ -80,6 +80,15 @@ def covariance_model(params, C: np.ndarray, T_KC: np.ndarray, terms: np.ndarray 
     p[:len(params)] = params
     B = model_bases(T_KC, terms) if bases is None else bases
     return p[0] * C + np.einsum("k,nkij->nij", p[1:] ** 2, B)
+
+
+def previous_covariance(cfg: VoConfig) -> VoConfig:
+    """``cfg`` with the Kinect profile's covariance before the cluster-robust and rate / depth
+    terms (model covariance x 66.9 + constant per-image floors 2.41e-3 rad, 1.07e-3 m, fitted the
+    same way), for the ablation row."""
+    return msgspec.structs.replace(cfg, cov_cluster_cols=0, cov_cluster_rows=0, cov_inflation=66.9,
+                                   image_sigma_rot=2.41e-3, image_sigma_trans=1.07e-3, image_rate_sigma_s=0.0,
+                                   image_sigma_trans_rel=0.0)
 
 
 def nees_stats(E: np.ndarray, S: np.ndarray) -> dict:
@@ -233,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         methods["relnav, no depth-time comp."] = lambda: V.run_relnav(
             frames, rec.camera, prof, compensate_depth_time=False)
         methods["relnav + CV prior"] = lambda: V.run_relnav(frames, rec.camera, prof, motion_prior=True)
+        methods["relnav, previous covariance"] = lambda: V.run_relnav(frames, rec.camera, previous_covariance(prof))
     if not args.no_open3d:
         methods["open3d Intensity"] = lambda: V.run_open3d(frames, rec.camera, "Intensity")
         methods["open3d Hybrid"] = lambda: V.run_open3d(frames, rec.camera, "Hybrid")
