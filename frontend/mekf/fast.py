@@ -524,3 +524,350 @@ def process_intervals(k0, k1, x, P, imu_t, imu_u, cap, son_t, son_z, son_first, 
             son_counts[st] += 1
         snap_x[b, :] = x
         snap_P[b, :, :] = P
+
+
+# ---------------------------------------------------------------------------------------------
+# VO update: twin of measurements.vo_full / vo_split + update.kalman_update (m = 3 or 6)
+# ---------------------------------------------------------------------------------------------
+# Small dense helpers (explicit loops: no BLAS call for 3x3 .. 6x6 products).
+
+@njit(cache=True)
+def _mm(A, B):
+    """A @ B (small dense)."""
+    n, k = A.shape
+    m = B.shape[1]
+    C = np.zeros((n, m))
+    for i in range(n):
+        for l in range(k):
+            a = A[i, l]
+            for j in range(m):
+                C[i, j] += a * B[l, j]
+    return C
+
+
+@njit(cache=True)
+def _rot(x, o):
+    """R (3x3) of the quaternion x[o:o+4] (xyzw, normalised first): shared.geometry.quat_to_rot."""
+    R = np.empty((3, 3))
+    _rot_into(x, o, R)
+    return R
+
+
+@njit(cache=True)
+def _se3(R, p0, p1, p2):
+    T = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            T[i, j] = R[i, j]
+    T[0, 3], T[1, 3], T[2, 3] = p0, p1, p2
+    return T
+
+
+@njit(cache=True)
+def _se3_inv(T):
+    """shared.geometry.se3_inv: (R^T, -R^T p)."""
+    Ti = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            Ti[i, j] = T[j, i]
+    for i in range(3):
+        Ti[i, 3] = -(T[0, i] * T[0, 3] + T[1, i] * T[1, 3] + T[2, i] * T[2, 3])
+    return Ti
+
+
+@njit(cache=True)
+def _skew(a, b, c):
+    K = np.zeros((3, 3))
+    K[0, 1] = -c; K[0, 2] = b; K[1, 0] = c; K[1, 2] = -a; K[2, 0] = -b; K[2, 1] = a
+    return K
+
+
+@njit(cache=True)
+def _so3_V(p0, p1, p2, left):
+    """``left``: the V matrix of the SE(3) exponential (shared.geometry._se3_V); else the
+    Rodrigues rotation (so3_exp): I + A K + B K^2 with the same small-angle series."""
+    th2 = p0 * p0 + p1 * p1 + p2 * p2
+    K = _skew(p0, p1, p2)
+    K2 = _mm(K, K)
+    if left:
+        if th2 < 1e-8:
+            a, b = 0.5, 1.0 / 6.0
+        else:
+            th = math.sqrt(th2)
+            a, b = (1.0 - math.cos(th)) / th2, (th - math.sin(th)) / (th2 * th)
+    else:
+        if th2 < 1e-8:
+            a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0
+            b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
+        else:
+            th = math.sqrt(th2)
+            a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    M = np.eye(3)
+    for i in range(3):
+        for j in range(3):
+            M[i, j] += a * K[i, j] + b * K2[i, j]
+    return M
+
+
+@njit(cache=True)
+def _se3_exp(xi):
+    """shared.geometry.se3_exp: [omega, v] -> T."""
+    R = _so3_V(xi[0], xi[1], xi[2], False)
+    V = _so3_V(xi[0], xi[1], xi[2], True)
+    t0 = V[0, 0] * xi[3] + V[0, 1] * xi[4] + V[0, 2] * xi[5]
+    t1 = V[1, 0] * xi[3] + V[1, 1] * xi[4] + V[1, 2] * xi[5]
+    t2 = V[2, 0] * xi[3] + V[2, 1] * xi[4] + V[2, 2] * xi[5]
+    return _se3(R, t0, t1, t2)
+
+
+@njit(cache=True)
+def _solve(A, B):
+    """X with A X = B (A m x m, B m x k): Gaussian elimination with partial pivoting (the
+    algorithm of LAPACK gesv behind np.linalg.solve). A and B are not modified."""
+    m = A.shape[0]
+    k = B.shape[1]
+    M = A.copy()
+    X = B.copy()
+    for c in range(m):
+        p = c
+        for i in range(c + 1, m):
+            if abs(M[i, c]) > abs(M[p, c]):
+                p = i
+        if p != c:
+            for j in range(m):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+            for j in range(k):
+                X[c, j], X[p, j] = X[p, j], X[c, j]
+        d = M[c, c]
+        for i in range(c + 1, m):
+            f = M[i, c] / d
+            if f != 0.0:
+                for j in range(c + 1, m):
+                    M[i, j] -= f * M[c, j]
+                for j in range(k):
+                    X[i, j] -= f * X[c, j]
+    for c in range(m - 1, -1, -1):
+        d = M[c, c]
+        for j in range(k):
+            s = X[c, j]
+            for i in range(c + 1, m):
+                s -= M[c, i] * X[i, j]
+            X[c, j] = s / d
+    return X
+
+
+@njit(cache=True)
+def _se3_log(T):
+    """shared.geometry.se3_log: T -> [omega, v]; the rotation through the quaternion
+    (quat_from_rot, Shepperd, w >= 0; then quat_log), v = V(omega)^-1 t."""
+    tr = T[0, 0] + T[1, 1] + T[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        qx, qy, qz, qw = (T[2, 1] - T[1, 2]) / s, (T[0, 2] - T[2, 0]) / s, (T[1, 0] - T[0, 1]) / s, 0.25 * s
+    elif T[0, 0] > T[1, 1] and T[0, 0] > T[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + T[0, 0] - T[1, 1] - T[2, 2])
+        qx, qy, qz, qw = 0.25 * s, (T[0, 1] + T[1, 0]) / s, (T[0, 2] + T[2, 0]) / s, (T[2, 1] - T[1, 2]) / s
+    elif T[1, 1] > T[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + T[1, 1] - T[0, 0] - T[2, 2])
+        qx, qy, qz, qw = (T[0, 1] + T[1, 0]) / s, 0.25 * s, (T[1, 2] + T[2, 1]) / s, (T[0, 2] - T[2, 0]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + T[2, 2] - T[0, 0] - T[1, 1])
+        qx, qy, qz, qw = (T[0, 2] + T[2, 0]) / s, (T[1, 2] + T[2, 1]) / s, 0.25 * s, (T[1, 0] - T[0, 1]) / s
+    for _ in range(2):  # quat_normalize, twice (quat_from_rot, then quat_log)
+        n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        sg = -1.0 / n if qw < 0 else 1.0 / n
+        qx, qy, qz, qw = qx * sg, qy * sg, qz * sg, qw * sg
+    nv = math.sqrt(qx * qx + qy * qy + qz * qz)
+    if nv < 1e-12:
+        f = 2.0
+    else:
+        f = 2.0 * math.atan2(nv, qw) / nv
+    xi = np.empty(6)
+    xi[0], xi[1], xi[2] = f * qx, f * qy, f * qz
+    t = np.empty((3, 1))
+    t[0, 0], t[1, 0], t[2, 0] = T[0, 3], T[1, 3], T[2, 3]
+    v = _solve(_so3_V(xi[0], xi[1], xi[2], True), t)
+    xi[3], xi[4], xi[5] = v[0, 0], v[1, 0], v[2, 0]
+    return xi
+
+
+@njit(cache=True)
+def _se3_adjoint(T):
+    """shared.geometry.se3_adjoint, [omega, v] order: [[R, 0], [[p]x R, R]]."""
+    Ad = np.zeros((6, 6))
+    for i in range(3):
+        for j in range(3):
+            Ad[i, j] = T[i, j]
+            Ad[i + 3, j + 3] = T[i, j]
+    K = _skew(T[0, 3], T[1, 3], T[2, 3])
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                s += K[i, k] * T[k, j]
+            Ad[i + 3, j] = s
+    return Ad
+
+
+@njit(cache=True)
+def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n):
+    """Twin of measurements.vo_predict + vo_full: returns ``(r (6), H (6 x n), T_hat)``."""
+    nx = x.size
+    if prm[EXT] > 0:
+        T_BC = _se3(_rot(x, 15), x[19], x[20], x[21])
+    else:
+        T_BC = T_BC_fixed.copy()
+    R_NB = _rot(x, 3)
+    T_NB = _se3(R_NB, x[0], x[1], x[2])
+    xi = np.empty(6)  # body twist [w_B, v_B]
+    xi[0], xi[1], xi[2], xi[3], xi[4], xi[5] = w_B[0], w_B[1], w_B[2], x[7], x[8], x[9]
+    if shift != 0.0:
+        T_NB = _mm(T_NB, _se3_exp(shift * xi))
+    T_NCr = _mm(_se3(_rot(x, nx - 5), 0.0, 0.0, 0.0), T_BC)
+    T_hat = _mm(_mm(_se3_inv(T_NCr), T_NB), T_BC)
+    T_hat_inv = _se3_inv(T_hat)
+    r = _se3_log(_mm(T_hat_inv, T_meas))
+    Ad_CB = _se3_adjoint(_se3_inv(T_BC))
+    Ad_inv = _se3_adjoint(T_hat_inv)
+    M = Ad_CB
+    if shift != 0.0:
+        M = _mm(Ad_CB, _se3_adjoint(_se3_exp(-shift * xi)))
+    H = np.zeros((6, n))
+    for i in range(6):
+        for j in range(3):
+            H[i, 3 + j] = M[i, j]  # dth
+            H[i, j] = M[i, 3] * R_NB[j, 0] + M[i, 4] * R_NB[j, 1] + M[i, 5] * R_NB[j, 2]  # dp: M_v R_NB^T
+    if shift != 0.0:
+        for i in range(6):
+            for j in range(3):
+                H[i, 6 + j] += shift * Ad_CB[i, 3 + j]
+                H[i, 9 + j] -= shift * Ad_CB[i, j]
+    if prm[EXT] > 0:  # Mc = I - Ad_inv on [dth_c, R_BC^T dp_c]
+        for i in range(6):
+            for j in range(3):
+                H[i, 14 + j] = (1.0 if i == j else 0.0) - Ad_inv[i, j]
+                s = 0.0
+                for k in range(3):
+                    s += ((1.0 if i == 3 + k else 0.0) - Ad_inv[i, 3 + k]) * T_BC[j, k]
+                H[i, 17 + j] = s
+    ec = int(prm[ECLONE])
+    if ec >= 0:
+        AA = _mm(Ad_inv, Ad_CB)
+        for i in range(6):
+            for j in range(3):
+                H[i, ec + j] = -AA[i, j]
+    et = int(prm[ETD])
+    if et >= 0:
+        for i in range(6):
+            s = 0.0
+            for k in range(6):
+                s += Ad_CB[i, k] * xi[k]
+            H[i, et] = s
+    return r, H, T_hat
+
+
+@njit(cache=True)
+def _kalman_m(x, P, r, H, R, gate, prm):
+    """Twin of update.kalman_update for any m (here 3 or 6): ``S = H P H^T + R`` (symmetrised
+    for the solve), gate on ``d2 = r^T S^-1 r``, ``K = P H^T S^-1`` (zero rows for the last
+    ``prm[NCONS]`` consider states), Joseph form in rank-m arithmetic as in :func:`_kalman`
+    (``P - K H P - (K H P)^T + K S K^T``, upper triangle then mirrored), injection. In place;
+    returns (accepted, d2)."""
+    n = P.shape[0]
+    m = r.size
+    nk = n - int(prm[NCONS])
+    HP = np.zeros((m, n))
+    for i in range(m):
+        for k in range(n):
+            a = H[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    HP[i, j] += a * P[k, j]
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            s = 0.0
+            for k in range(n):
+                s += HP[i, k] * H[j, k]
+            S[i, j] = s + R[i, j]
+    Ss = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            Ss[i, j] = 0.5 * (S[i, j] + S[j, i])
+    B = np.empty((m, n + 1))  # [r | H P]
+    for i in range(m):
+        B[i, 0] = r[i]
+        for j in range(n):
+            B[i, j + 1] = HP[i, j]
+    X = _solve(Ss, B)
+    d2 = 0.0
+    for i in range(m):
+        d2 += r[i] * X[i, 0]
+    if not np.isfinite(d2) or d2 > gate:
+        return False, d2
+    Kt = np.zeros((m, n))  # K^T = S^-1 H P on the states with a gain
+    for k in range(m):
+        for i in range(nk):
+            Kt[k, i] = X[k, i + 1]
+    KSt = np.zeros((m, n))  # (K S)^T
+    for j in range(m):
+        for i in range(nk):
+            s = 0.0
+            for k in range(m):
+                s += Kt[k, i] * Ss[k, j]
+            KSt[j, i] = s
+    for i in range(nk):
+        for j in range(i, n):
+            s = 0.0
+            for k in range(m):
+                s += -Kt[k, i] * HP[k, j] - Kt[k, j] * HP[k, i] + KSt[k, i] * Kt[k, j]
+            P[i, j] += s
+    for i in range(n):
+        for j in range(i + 1, n):
+            P[j, i] = P[i, j]
+    dx = np.zeros(n)
+    for i in range(nk):
+        s = 0.0
+        for k in range(m):
+            s += Kt[k, i] * r[k]
+        dx[i] = s
+    _inject(x, dx, prm)
+    return True, d2
+
+
+@njit(cache=True)
+def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm, out):
+    """Twin of RelativeMekf._apply_vo's updates (measurements.vo_full, or vo_split's position then
+    attitude update at the state after it, each through update.kalman_update). In place.
+    ``out[2 i], out[2 i + 1]``: accepted (1/0) and d2 of update i; returns the number of updates."""
+    n = P.shape[0]
+    if not split:
+        r, H, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+        ok, d2 = _kalman_m(x, P, r, H, C6, gate6, prm)
+        out[0], out[1] = 1.0 if ok else 0.0, d2
+        return 1
+    # position: r_p = t_meas - t^ (in Cr), H_p = R^_CrC H6_v, R_p = R_meas S_vv R_meas^T
+    r6, H6, T_hat = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+    rp = np.empty(3)
+    Hp = np.zeros((3, n))
+    Rp = np.empty((3, 3))
+    for i in range(3):
+        rp[i] = T_meas[i, 3] - T_hat[i, 3]
+        for k in range(3):
+            a = T_hat[i, k]
+            for j in range(n):
+                Hp[i, j] += a * H6[3 + k, j]
+    Rm = np.ascontiguousarray(T_meas[:3, :3])
+    RS = _mm(Rm, np.ascontiguousarray(C6[3:6, 3:6]))
+    Rp0 = _mm(RS, np.ascontiguousarray(Rm.T))
+    for i in range(3):
+        for j in range(3):
+            Rp[i, j] = 0.5 * (Rp0[i, j] + Rp0[j, i])
+    ok, d2 = _kalman_m(x, P, rp, Hp, Rp, gate3, prm)
+    out[0], out[1] = 1.0 if ok else 0.0, d2
+    # attitude at the state after the position update: r_q = Log(R^^T R_meas), R_q = S_ww
+    r6, H6, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+    ok, d2 = _kalman_m(x, P, np.ascontiguousarray(r6[:3]), np.ascontiguousarray(H6[:3]),
+                       np.ascontiguousarray(C6[:3, :3]), gate3, prm)
+    out[2], out[3] = 1.0 if ok else 0.0, d2
+    return 2

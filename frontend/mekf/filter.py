@@ -215,6 +215,9 @@ class RelativeMekf:
         self._vo_gates = [chi2.ppf(cfg.gate_prob, 6)] if cfg.vo_mode == "full" else [chi2.ppf(cfg.gate_prob, 3)] * 2
         self.ops = _FastOps(self.p, self.prm, L) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm, L)
         self.T_BC = vehicle.camera.T_BC
+        # the compiled VO update (fast.vo_update) takes the fixed T_BC as a C-contiguous float array
+        self._vo_fast = np.ascontiguousarray(self.T_BC, float) if cfg.kernels == "numba" else None
+        self._vo_out = np.zeros(4)
         self._x0 = None if x0 is None else self._complete_x0(x0)
         self._P0_default = P0 is None
         self.P = self._default_P0() if P0 is None else np.array(P0, dtype=float)
@@ -874,7 +877,18 @@ class RelativeMekf:
         x, P, L = self.x, self.P, self.L
         vo = av.vo
         shift = float(x[L.xtd]) - av.tau if L.td else 0.0  # t_d^ now minus t_d^ when it arrived
-        if vo.T_CrC is not None:
+        if vo.T_CrC is not None and self._vo_fast is not None:  # the numba twin of the branch below
+            out = self._vo_out
+            m = fast.vo_update(x, P, np.ascontiguousarray(vo.T_CrC, float), np.ascontiguousarray(self._vo_cov(vo.cov)),
+                               self._vo_fast, np.ascontiguousarray(w_B, float), shift, self.cfg.vo_mode == "split",
+                               self._vo_gates[0], self._vo_gates[-1], self.prm, out)
+            for i in range(m):
+                self.last_vo_d2 = d2 = float(out[2 * i + 1])
+                if out[2 * i]:
+                    self.counts["vo_accepted"] += 1
+                else:
+                    self._warn("vo_gated", f"VO result at t={vo.t_img:.6f} failed the Mahalanobis gate (d2={d2:.1f})")
+        elif vo.T_CrC is not None:
             mode = self.cfg.vo_mode
             args = (x, np.asarray(vo.T_CrC, float), self._vo_cov(vo.cov), self.T_BC, L, w_B, shift)
             parts = [measurements.vo_full(*args)] if mode == "full" else measurements.vo_split(*args)

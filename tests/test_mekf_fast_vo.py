@@ -1,0 +1,106 @@
+"""The compiled VO update (fast.vo_update) against the numpy reference (measurements.vo_full /
+vo_split + update.kalman_update) on random states, covariances and measurements, in every layout
+the VO model depends on (extrinsics, keyframe clone, time offset with a shift, consider states)."""
+
+import numpy as np
+import pytest
+
+from shared.config import VehicleConfig
+from shared.geometry import quat_exp, quat_normalize, se3_exp
+from frontend.config import FilterConfig
+from frontend.mekf import fast, measurements, update
+from frontend.mekf.filter import build_params
+from frontend.mekf.state import layout_of
+
+VEH = VehicleConfig()
+LAYOUTS = [dict(), dict(use_extrinsics=True), dict(keyframe_clone=False, edge_cross_covariance=False),
+           dict(use_extrinsics=True, estimate_time_offset=True, global_covariance=True),
+           dict(accel_bias_z=False, estimate_time_offset=True)]
+
+
+def random_case(rng, L):
+    x = np.zeros(L.nx)
+    x[0:3] = rng.normal(0, 1.0, 3)
+    x[3:7] = quat_normalize(rng.normal(size=4))
+    x[7:10] = rng.normal(0, 0.5, 3)
+    x[10:15] = rng.normal(0, 0.02, 5)
+    if L.ext:
+        x[15:19] = quat_normalize(np.array([0.5, 0.5, 0.5, 0.5]) + rng.normal(0, 0.05, 4))
+        x[19:22] = rng.normal(0, 0.1, 3)
+    if L.baz:
+        x[L.xbaz] = rng.normal(0, 0.05)
+    if L.td:
+        x[L.xtd] = rng.normal(0, 0.01)
+    x[-5:-1] = quat_normalize(np.array([*rng.normal(0, 0.1, 2), 0.0, 1.0]))
+    x[-1] = -1.0
+    A = rng.normal(size=(L.n, L.n)) * 0.05
+    P = A @ A.T + 1e-4 * np.eye(L.n)
+    B = rng.normal(size=(6, 6)) * 0.01
+    C6 = B @ B.T + 1e-5 * np.eye(6)
+    w_B = rng.normal(0, 0.5, 3)
+    return x, P, C6, w_B
+
+
+def numpy_vo(x, P, T, C6, T_BC, L, w_B, shift, split, gates):
+    args = (T, C6, T_BC, L, w_B, shift)
+    parts = measurements.vo_split(x, *args) if split else [measurements.vo_full(x, *args)]
+    res = []
+    for i, gate in enumerate(gates):
+        if i > 0:
+            parts = measurements.vo_split(x, *args)
+        r, H, R = parts[i]
+        xn, Pn, ok, d2 = update.kalman_update(x, P, r, H, R, gate, L)
+        if ok:
+            x, P = xn, Pn
+        res.append((ok, d2))
+    return x, P, res
+
+
+@pytest.mark.parametrize("split", [False, True])
+@pytest.mark.parametrize("lay", LAYOUTS)
+def test_compiled_vo_update_equals_numpy_reference(lay, split):
+    cfg = FilterConfig(vo_mode="split" if split else "full", **lay)
+    L = layout_of(cfg)
+    _, prm = build_params(cfg, VEH, L)
+    rng = np.random.default_rng(7)
+    T_BC = np.ascontiguousarray(VEH.camera.T_BC, float)
+    n_acc = n_gated = 0
+    for trial in range(30):
+        x, P, C6, w_B = random_case(rng, L)
+        shift = float(rng.normal(0, 0.02)) if L.td and trial % 3 else 0.0
+        T_hat, _ = measurements.vo_predict(x, T_BC, L, shift, w_B)
+        # a measurement near the prediction; every 5th far off and gated (x, P unchanged)
+        noise = rng.normal(0, 0.02 if trial % 5 else 1.0, 6)
+        T = T_hat @ se3_exp(noise)
+        gates = [1e-6 if trial % 5 == 0 else 1e9] * (2 if split else 1)
+        xr, Pr, res = numpy_vo(x.copy(), P.copy(), T, C6, T_BC, L, w_B, shift, split, gates)
+        xf, Pf, out = x.copy(), P.copy(), np.zeros(4)
+        m = fast.vo_update(xf, Pf, np.ascontiguousarray(T), C6, T_BC, w_B, shift, split, gates[0], gates[-1], prm, out)
+        assert m == len(res)
+        for i, (ok, d2) in enumerate(res):
+            assert bool(out[2 * i]) == ok
+            assert abs(out[2 * i + 1] - d2) <= 1e-9 * max(1.0, abs(d2))
+            n_acc += ok
+            n_gated += not ok
+        assert np.max(np.abs(xf - xr)) < 1e-12
+        assert np.max(np.abs(Pf - Pr)) < 1e-12 * max(1.0, np.abs(P).max())
+        assert np.array_equal(Pf, Pf.T)
+    assert n_acc > 20 and n_gated >= 6  # both branches exercised
+
+
+def test_se3_helpers_match_shared_geometry():
+    """The kernel's SE(3) log/exp/adjoint against shared.geometry, including the small-angle
+    series and angles near pi (every branch of Shepperd's method)."""
+    from shared.geometry import se3_adjoint, se3_log
+
+    rng = np.random.default_rng(3)
+    for scale in (1e-9, 1e-5, 0.3, 2.0, 3.1):
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            xi = np.concatenate([axis / np.linalg.norm(axis) * scale, rng.normal(size=3)])
+            T = se3_exp(xi)
+            assert np.max(np.abs(fast._se3_exp(xi) - T)) < 1e-14
+            assert np.max(np.abs(fast._se3_log(np.ascontiguousarray(T)) - se3_log(T))) < 1e-12
+            assert np.max(np.abs(fast._se3_adjoint(np.ascontiguousarray(T)) - se3_adjoint(T))) < 1e-14
+    q = quat_exp(np.array([np.pi - 1e-6, 0.0, 0.0]))
+    assert np.isfinite(q).all()
