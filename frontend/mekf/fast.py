@@ -871,3 +871,37 @@ def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm
                        np.ascontiguousarray(C6[:3, :3]), gate3, prm)
     out[2], out[3] = 1.0 if ok else 0.0, d2
     return 2
+
+
+@njit(cache=True)
+def symmetrize_check_pd(P):
+    """Twin of the test in RelativeMekf._check_spd: ``P <- (P + P^T) / 2`` in place (bitwise the
+    numpy expression), then True if ``P + 1e-15 max(1, max diag P) I`` has a Cholesky factor
+    (every pivot positive and finite; LAPACK potrf's criterion), False otherwise (the caller
+    repairs P)."""
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = v
+            P[j, i] = v
+    dmax = 1.0
+    for i in range(n):
+        if P[i, i] > dmax:
+            dmax = P[i, i]
+    jit = 1e-15 * dmax
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = P[j, j] + jit
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # (also NaN)
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = P[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    return True

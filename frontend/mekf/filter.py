@@ -377,6 +377,8 @@ class RelativeMekf:
 
     def _check_spd(self) -> None:
         """Keep P symmetric positive definite; repair (eigenvalue floor) if round-off broke it."""
+        if self._vo_fast is not None and fast.symmetrize_check_pd(self.P):  # compiled twin of the test
+            return
         P = 0.5 * (self.P + self.P.T)
         try:
             # exact zeros are legitimate (dp right after a reset): test with a negligible jitter

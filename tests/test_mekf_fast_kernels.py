@@ -1,6 +1,7 @@
-"""The compiled VO update (fast.vo_update) against the numpy reference (measurements.vo_full /
-vo_split + update.kalman_update) on random states, covariances and measurements, in every layout
-the VO model depends on (extrinsics, keyframe clone, time offset with a shift, consider states)."""
+"""Compiled kernels of fast.py against their numpy twins: the VO update (fast.vo_update against
+measurements.vo_full / vo_split + update.kalman_update) on random states, covariances and
+measurements in every layout the VO model depends on (extrinsics, keyframe clone, time offset with
+a shift, consider states), its SE(3) helpers, and the covariance health test of _check_spd."""
 
 import numpy as np
 import pytest
@@ -104,3 +105,44 @@ def test_se3_helpers_match_shared_geometry():
             assert np.max(np.abs(fast._se3_adjoint(np.ascontiguousarray(T)) - se3_adjoint(T))) < 1e-14
     q = quat_exp(np.array([np.pi - 1e-6, 0.0, 0.0]))
     assert np.isfinite(q).all()
+
+
+def _numpy_pd(P):
+    P = 0.5 * (P + P.T)
+    try:
+        np.linalg.cholesky(P + np.eye(len(P)) * (1e-15 * max(1.0, float(P.diagonal().max()))))
+        return True, P
+    except np.linalg.LinAlgError:
+        return False, P
+
+
+def test_symmetrize_check_pd_equals_the_numpy_test():
+    """Symmetrisation bitwise as numpy's (P + P^T) / 2; the PD verdict as LAPACK's Cholesky, on
+    SPD, singular (a zero block, as right after a reset) and indefinite matrices; False on NaN."""
+    rng = np.random.default_rng(5)
+    cases = []
+    for _ in range(20):
+        A = rng.normal(size=(23, 23))
+        P = A @ A.T
+        P[0, 5] += 1e-13  # not quite symmetric
+        cases.append(P)
+    Z = cases[0].copy()
+    Z[0:3, :] = 0.0
+    Z[:, 0:3] = 0.0
+    cases.append(Z)  # PSD with exact zeros: passes thanks to the jitter
+    w, V = np.linalg.eigh(cases[1])
+    cases.append((V * np.where(np.arange(23) == 4, -1e-3, w)) @ V.T)  # one negative eigenvalue
+    N = cases[2].copy()
+    N[3, 3] = np.nan
+    cases.append(N)
+    verdicts = []
+    for P in cases:
+        ok_ref, P_ref = _numpy_pd(P)
+        Pf = P.copy()
+        ok = fast.symmetrize_check_pd(Pf)
+        # LAPACK's potrf passes NaN pivots; the kernel says False and _check_spd then runs the
+        # numpy test, so the filter's verdict is numpy's in every case
+        assert ok == ok_ref or (not ok and np.isnan(P).any())
+        assert np.array_equal(Pf, P_ref, equal_nan=True)
+        verdicts.append(ok)
+    assert verdicts[-3:] == [True, False, False] and all(verdicts[:20])
