@@ -41,7 +41,7 @@ def short():
 # ------------------------------------------------------------------ fast path == reference
 @pytest.mark.parametrize("ext,extra", [(False, {}), (True, {}),
                                        (True, dict(estimate_time_offset=True, global_covariance=True, drag_decimation=3)),
-                                       (False, dict(accel_bias_z=False, edge_cross_covariance=False))])
+                                       (False, dict(accel_bias_z=False, edge_cross_covariance=False, vo_mode="split"))])
 def test_numba_kernels_equal_numpy_reference(short, ext, extra):
     fl, vo, _ = short
     ev = [e for e in modelsim.merge_events(fl, vo) if e[0] <= 3.0]
