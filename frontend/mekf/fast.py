@@ -1,9 +1,12 @@
-"""Numba kernels for the fixed-size hot path: propagation, the sonar and accelerometer updates, and
-processing a run of IMU intervals from the history (on-time steps and delayed-VO replays alike).
+"""Numba kernels for the fixed-size hot path: propagation, the sonar and accelerometer updates,
+processing a run of IMU intervals from the history (on-time steps and delayed-VO replays alike),
+the VO update (:func:`vo_update`) and the covariance health test (:func:`symmetrize_check_pd`).
 
 Each kernel is the twin of a numpy reference function (``dynamics.propagate``,
-``measurements.sonar`` / ``accel_xy`` + ``update.kalman_update``); ``tests/test_mekf_filter.py``
-checks that a whole run agrees with the reference to ~1e-10. Arrays are float64, C-contiguous;
+``measurements.sonar`` / ``accel_xy`` / ``vo_full`` / ``vo_split`` + ``update.kalman_update``,
+the test of ``RelativeMekf._check_spd``); ``tests/test_mekf_filter.py`` checks that a whole run
+agrees with the reference to ~1e-10, ``tests/test_mekf_fast_kernels.py`` the VO and health kernels
+one call at a time. Arrays are float64, C-contiguous;
 ``x`` and ``P`` are updated in place.
 
 ``prm`` (float64 array, indices below): ``[mu_over_m, g, gamma, dt_max, sonar_var, accel_var,
