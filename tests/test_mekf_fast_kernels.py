@@ -146,3 +146,25 @@ def test_symmetrize_check_pd_equals_the_numpy_test():
         assert np.array_equal(Pf, P_ref, equal_nan=True)
         verdicts.append(ok)
     assert verdicts[-3:] == [True, False, False] and all(verdicts[:20])
+
+
+def test_vo_update_with_a_finite_pose_that_is_no_rotation_is_gated_not_raised():
+    """A VO pose passes the filter's checks when finite; a rotation block that is no rotation
+    (zeros, scaled, a reflection) makes no exception in the kernel: gated like the numpy path
+    (d2 not finite or beyond the gate), x and P unchanged."""
+    cfg = FilterConfig()
+    L = layout_of(cfg)
+    _, prm = build_params(cfg, VEH, L)
+    rng = np.random.default_rng(11)
+    x, P, C6, w_B = random_case(rng, L)
+    T_BC = np.ascontiguousarray(VEH.camera.T_BC, float)
+    gate = 16.8  # chi2.ppf(0.99, 6)
+    for R in (np.zeros((3, 3)), 5.0 * np.eye(3), np.diag([1.0, 1.0, -1.0]), np.diag([0.0, 0.0, -1.0])):
+        T = np.eye(4)
+        T[:3, :3] = R
+        with np.errstate(all="ignore"):
+            _, _, res = numpy_vo(x.copy(), P.copy(), T, C6, T_BC, L, w_B, 0.0, False, [gate])
+        xf, Pf, out = x.copy(), P.copy(), np.zeros(4)
+        fast.vo_update(xf, Pf, T, C6, T_BC, w_B, 0.0, False, gate, gate, prm, out)
+        assert out[0] == 0.0 and not res[0][0]
+        assert np.array_equal(xf, x) and np.array_equal(Pf, P)

@@ -532,9 +532,11 @@ def process_intervals(k0, k1, x, P, imu_t, imu_u, cap, son_t, son_z, son_first, 
 # ---------------------------------------------------------------------------------------------
 # VO update: twin of measurements.vo_full / vo_split + update.kalman_update (m = 3 or 6)
 # ---------------------------------------------------------------------------------------------
-# Small dense helpers (explicit loops: no BLAS call for 3x3 .. 6x6 products).
+# Small dense helpers (explicit loops: no BLAS call for 3x3 .. 6x6 products). error_model="numpy":
+# a division by zero (a finite VO pose whose rotation block is no rotation) gives inf / NaN as in
+# numpy, so the update is gated (d2 not finite) instead of raising.
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _mm(A, B):
     """A @ B (small dense)."""
     n, k = A.shape
@@ -548,7 +550,7 @@ def _mm(A, B):
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rot(x, o):
     """R (3x3) of the quaternion x[o:o+4] (xyzw, normalised first): shared.geometry.quat_to_rot."""
     R = np.empty((3, 3))
@@ -556,7 +558,7 @@ def _rot(x, o):
     return R
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _se3(R, p0, p1, p2):
     T = np.eye(4)
     for i in range(3):
@@ -566,7 +568,7 @@ def _se3(R, p0, p1, p2):
     return T
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _se3_inv(T):
     """shared.geometry.se3_inv: (R^T, -R^T p)."""
     Ti = np.eye(4)
@@ -578,14 +580,14 @@ def _se3_inv(T):
     return Ti
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _skew(a, b, c):
     K = np.zeros((3, 3))
     K[0, 1] = -c; K[0, 2] = b; K[1, 0] = c; K[1, 2] = -a; K[2, 0] = -b; K[2, 1] = a
     return K
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _so3_V(p0, p1, p2, left):
     """``left``: the V matrix of the SE(3) exponential (shared.geometry._se3_V); else the
     Rodrigues rotation (so3_exp): I + A K + B K^2 with the same small-angle series."""
@@ -612,7 +614,7 @@ def _so3_V(p0, p1, p2, left):
     return M
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _se3_exp(xi):
     """shared.geometry.se3_exp: [omega, v] -> T."""
     R = _so3_V(xi[0], xi[1], xi[2], False)
@@ -623,7 +625,7 @@ def _se3_exp(xi):
     return _se3(R, t0, t1, t2)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _solve(A, B):
     """X with A X = B (A m x m, B m x k): Gaussian elimination with partial pivoting (the
     algorithm of LAPACK gesv behind np.linalg.solve). A and B are not modified."""
@@ -659,7 +661,7 @@ def _solve(A, B):
     return X
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _se3_log(T):
     """shared.geometry.se3_log: T -> [omega, v]; the rotation through the quaternion
     (quat_from_rot, Shepperd, w >= 0; then quat_log), v = V(omega)^-1 t."""
@@ -694,7 +696,7 @@ def _se3_log(T):
     return xi
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _se3_adjoint(T):
     """shared.geometry.se3_adjoint, [omega, v] order: [[R, 0], [[p]x R, R]]."""
     Ad = np.zeros((6, 6))
@@ -712,7 +714,7 @@ def _se3_adjoint(T):
     return Ad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n):
     """Twin of measurements.vo_predict + vo_full: returns ``(r (6), H (6 x n), T_hat)``."""
     nx = x.size
@@ -769,7 +771,7 @@ def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n):
     return r, H, T_hat
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _kalman_m(x, P, r, H, R, gate, prm):
     """Twin of update.kalman_update for any m (here 3 or 6): ``S = H P H^T + R`` (symmetrised
     for the solve), gate on ``d2 = r^T S^-1 r``, ``K = P H^T S^-1`` (zero rows for the last
@@ -838,7 +840,7 @@ def _kalman_m(x, P, r, H, R, gate, prm):
     return True, d2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm, out):
     """Twin of RelativeMekf._apply_vo's updates (measurements.vo_full, or vo_split's position then
     attitude update at the state after it, each through update.kalman_update). In place.
@@ -876,7 +878,7 @@ def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm
     return 2
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def symmetrize_check_pd(P):
     """Twin of the test in RelativeMekf._check_spd: ``P <- (P + P^T) / 2`` in place (bitwise the
     numpy expression), then True if ``P + 1e-15 max(1, max diag P) I`` has a Cholesky factor
