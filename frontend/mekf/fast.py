@@ -377,13 +377,15 @@ def _kalman(x, P, r, H, R, gate, nc, prm, ws):
     # (I - K H) P (I - K H)^T + K R K^T = P - K HP - (K HP)^T + K S K^T for any gain K: upper
     # triangle (rows with a gain; the consider block is unchanged), term by term in the order of
     # the measurement index k, then mirrored.
-    if m == 2:  # both terms in one pass over the row (the same additions in the same order)
-        for i in range(nk):
+    if m == 2:  # both terms in one pass over the row (the same additions in the same order),
+        for i in range(nk):  # each entry mirrored as it is written
             a0, c0, d0 = Kt[0, i], HP[0, i], KSt[0, i]
             a1, c1, d1 = Kt[1, i], HP[1, i], KSt[1, i]
             for j in range(i, n):
-                P[i, j] = (P[i, j] + (-a0 * HP[0, j] - Kt[0, j] * c0 + d0 * Kt[0, j])) + (
+                v = (P[i, j] + (-a0 * HP[0, j] - Kt[0, j] * c0 + d0 * Kt[0, j])) + (
                     -a1 * HP[1, j] - Kt[1, j] * c1 + d1 * Kt[1, j])
+                P[i, j] = v
+                P[j, i] = v
     else:
         for i in range(nk):
             for k in range(m):
@@ -392,7 +394,9 @@ def _kalman(x, P, r, H, R, gate, nc, prm, ws):
                 d = KSt[k, i]
                 for j in range(i, n):
                     P[i, j] += -a * HP[k, j] - Kt[k, j] * c + d * Kt[k, j]
-    for i in range(n):
+            for j in range(i + 1, n):
+                P[j, i] = P[i, j]
+    for i in range(nk, n):  # the consider block (unchanged): mirrored as before
         for j in range(i + 1, n):
             P[j, i] = P[i, j]
     for i in range(n):
