@@ -103,6 +103,7 @@ class FrontEnd:
         self.mekf = RelativeMekf(self.cfg.filter, vehicle, x0=x0, yaw_WN0=yaw0, recorder=recorder)
         self.vo = KeyframeVO(vehicle.camera, self.cfg.vo)
         self.T_BC = vehicle.camera.T_BC
+        self._depth_dt = float(getattr(vehicle.camera, "depth_time_offset_s", 0.0))
         self.vo_delay_s = float(self.cfg.vo_delay_s)
         self.state_every = max(1, int(state_every))
         self.keyframe_images = keyframe_images
@@ -134,7 +135,8 @@ class FrontEnd:
         kf = self.vo.keyframe
         if kf is None or kf.seq != prior_seq:
             prior = None  # the VO moved to a new keyframe since the prior was made
-        res = self.vo.process(frame, prior)
+        # depth_dt: the declared depth exposure minus colour stamp (vehicle.toml; 0 for a synchronised camera)
+        res = self.vo.process(frame, prior, depth_dt=self._depth_dt)
         return _Pending(frame.t + self.vo_delay_s, res, self.vo.keyframe if res.new_keyframe else None)
 
     def _work(self) -> None:

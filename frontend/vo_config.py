@@ -11,7 +11,7 @@ from typing import Annotated
 
 import msgspec
 
-__all__ = ["VoConfig", "kinect_profile"]
+__all__ = ["VoConfig", "kinect_profile", "sim_kinect_profile", "profile_for_camera", "SIM_KINECT_COVARIANCE"]
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -127,3 +127,50 @@ def kinect_profile() -> VoConfig:
     """
     return VoConfig(estimate_depth_noise=True, motion_from_estimates=True, rolling_shutter_s=0.015,
                     cov_inflation=66.9, image_sigma_rot=2.41e-3, image_sigma_trans=1.07e-3)
+
+
+#: The covariance constants of the VO on SIMULATED Kinect images (``tools/sim/render.py``'s
+#: ``kinect`` camera profile), the one place they live. Fitted like :func:`kinect_profile`'s by
+#: maximum likelihood of the errors against the simulator's truth (``python -m tools.bench.vo_sim
+#: REC --calibrate``, REC a simulated kinect flight with truth.csv; a training flight with
+#: seed != 0, checked on the main job's seed 0). Refit them with that command whenever the
+#: renderer or the VO's covariance model changes.
+SIM_KINECT_COVARIANCE: dict[str, float] = {"cov_inflation": 2.0, "image_sigma_rot": 0.0, "image_sigma_trans": 0.0}
+
+def sim_kinect_profile(camera=None) -> VoConfig:
+    """The settings for SIMULATED Kinect v1 images (a recording whose ``vehicle.toml`` has
+    ``camera.profile = "kinect"``, written by ``relnav simulate``).
+
+    The physical corrections of :func:`kinect_profile` (depth-noise factor, the image's own twist
+    for the rolling-shutter and colour-to-depth time corrections; distortion comes from the
+    camera itself), with the rolling-shutter readout the recording declares
+    (``camera.rolling_shutter_s``, 27 ms for the simulated Kinect; :func:`kinect_profile`'s
+    15 ms when it declares none) and the covariance constants of :data:`SIM_KINECT_COVARIANCE`:
+    the simulator's images are easier than a real Kinect's (no truth error, a perfect shutter
+    model, exactly known time offsets), so the real-data constants of :func:`kinect_profile`
+    (inflation 66.9) make the VO's covariance several times too large there."""
+    import msgspec
+
+    rs = float(getattr(camera, "rolling_shutter_s", 0.0) or 0.0) if camera is not None else 0.0
+    base = kinect_profile()
+    return msgspec.structs.replace(base, rolling_shutter_s=rs if rs > 0 else base.rolling_shutter_s,
+                                   **SIM_KINECT_COVARIANCE)
+
+
+def profile_for_camera(camera) -> tuple[VoConfig, str, str]:
+    """The VO settings that fit a recording's declared camera (``vehicle.toml`` ``[camera]``, a
+    :class:`shared.config.CameraConfig`): ``(config, name, why)``.
+
+    - ``camera.profile == "kinect"`` (images rendered by the simulator's Kinect profile):
+      :func:`sim_kinect_profile`, name ``"kinect-sim"``;
+    - anything else (the ideal simulated camera, a real camera's bag): ``VoConfig()``, ``"default"``.
+    """
+    prof = getattr(camera, "profile", "ideal")
+    if prof == "kinect":
+        return (sim_kinect_profile(camera), "kinect-sim",
+                "vehicle.toml declares camera.profile = \"kinect\" (images rendered like a Kinect v1): "
+                "frontend.vo_config.sim_kinect_profile() (distortion from vehicle.toml, rolling shutter "
+                f"{1e3 * float(getattr(camera, 'rolling_shutter_s', 0.0)):g} ms, depth time offset "
+                f"{1e3 * float(getattr(camera, 'depth_time_offset_s', 0.0)):+g} ms, covariance fitted on simulated "
+                "Kinect flights)")
+    return VoConfig(), "default", f"vehicle.toml declares camera.profile = {prof!r}: the [vo] defaults"

@@ -328,7 +328,8 @@ def vo_md(vs: dict | None) -> list[str]:
     return ["## Visual odometry", "",
             f"{vs['frames']} frames, {vs['estimates']} estimates, {vs['accepted']} applied by the filter "
             f"({vs['gated']} gated, {vs['too_old']} too old), {vs['keyframes']} keyframes declared, "
-            f"{vs['nodes']} nodes created.", "", f"No estimate (reason = count): {fails}.", ""]
+            f"{vs['nodes']} nodes created.", "", f"No estimate (reason = count): {fails}.", ""] + (
+                [f"VO configuration: {vs['vo_config']}.", ""] if vs.get("vo_config") else [])
 
 
 def report_md(m: dict, figures: list[tuple[str, str]] | None = None, title: str = "relnav run") -> str:

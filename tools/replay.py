@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from backend.service import BackEnd
 
 __all__ = ["RunConfig", "RunOutput", "collect_output", "interp_poses", "start_pose", "run_recording",
-           "replay_filter", "replay_frontend", "vo_statistics", "node_poses"]
+           "replay_filter", "replay_frontend", "vo_statistics", "node_poses", "select_vo_config"]
 
 
 class RunConfig(FrontendConfig):
@@ -269,7 +269,7 @@ def replay_filter(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_even
 def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo: str = "synthetic",
                   progress: bool = True, init: str = "accel", global_covariance: bool = True,
                   backend: bool = False, place_recognition: bool = False,
-                  edit_messages=None) -> tuple[RunOutput, dict | None, VehicleConfig]:
+                  edit_messages=None, vo_profile: str = "auto") -> tuple[RunOutput, dict | None, VehicleConfig]:
     """Run over a recording directory (a rosbag2 bag + ``vehicle.toml``, ``truth.csv`` optional).
     Returns ``(output, truth or None, vehicle)``.
 
@@ -282,6 +282,11 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     with ``backend=True`` the back end takes the filter's edges (no keyframes).
     ``edit_messages(iterable) -> iterable``: applied to the recording's message stream before the
     run (tests inject bad frames with it).
+
+    ``vo_profile`` (``vo="real"``): ``"auto"`` (default) gives a ``cfg`` whose ``[vo]`` is the
+    defaults the VO settings that fit the recording's camera (:func:`select_vo_config`);
+    ``"given"`` keeps ``cfg.vo`` as it is (``relnav run --config`` with a ``[vo]`` section). The
+    choice and its reason are in ``output.vo_stats["vo_config"]`` and the run's ``report.md``.
 
     ``global_covariance`` turns on the filter's global consider states (when the configuration has
     the keyframe clones) so that the chained global position has a covariance; the estimate is
@@ -314,6 +319,9 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     if global_covariance and cfg.filter.keyframe_clone and not cfg.filter.global_covariance:
         cfg = msgspec.structs.replace(cfg, filter=msgspec.structs.replace(cfg.filter, global_covariance=True))
     vehicle = read_vehicle(input_dir)
+    vo_choice = None
+    if vo == "real":
+        cfg, vo_choice = select_vo_config(cfg, vehicle, vo_profile)
     truth = read_truth(input_dir) if (input_dir / "truth.csv").exists() else None
     if truth is not None and truth["t"].size < 2:
         truth = None
@@ -403,4 +411,27 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
         if bar is not None:
             bar.close()
     out.config = cfg
+    if vo_choice is not None and out.vo_stats is not None:
+        out.vo_stats["vo_config"] = vo_choice
     return out, truth, vehicle
+
+
+def select_vo_config(cfg: RunConfig, vehicle: VehicleConfig, vo_profile: str = "auto") -> tuple[RunConfig, str]:
+    """``(cfg, what)``: the run's configuration with the VO settings for this recording, and one
+    line saying which and why.
+
+    ``vo_profile="given"``, or a ``cfg.vo`` that differs from the defaults (a caller's own
+    settings): ``cfg`` unchanged. ``"auto"`` with the default ``[vo]``: the profile of
+    :func:`frontend.vo_config.profile_for_camera` for the recording's declared camera
+    (``vehicle.toml`` ``[camera] profile``; ``"kinect"`` for a flight simulated with the Kinect
+    camera gets :func:`frontend.vo_config.sim_kinect_profile`)."""
+    from frontend.vo_config import VoConfig, profile_for_camera
+
+    if vo_profile not in ("auto", "given"):
+        raise ValueError(f"vo_profile must be 'auto' or 'given', got {vo_profile!r}")
+    if vo_profile == "given":
+        return cfg, "given: the [vo] of --config (an explicit [vo] always wins over the camera's profile)"
+    if cfg.vo != VoConfig():
+        return cfg, "given: the caller's own [vo] settings"
+    vo_cfg, name, why = profile_for_camera(vehicle.camera)
+    return msgspec.structs.replace(cfg, vo=vo_cfg), f"{name}: {why}"

@@ -75,8 +75,11 @@ def main(args: argparse.Namespace) -> int:
     try:
         check_out_dir(Path(args.out), force)  # before the run, not after it
         cfg = load(args.config, RunConfig) if args.config else RunConfig()
+        # an explicit [vo] in --config always wins; else the VO settings of the recording's camera
+        vo_profile = "given" if args.config and has_section(args.config, "vo") else "auto"
         out, truth, _ = run_recording(args.input, cfg, seed=args.seed, vo=args.vo, progress=not args.quiet,
-                                      backend=backend, place_recognition=getattr(args, "place_recognition", False))
+                                      backend=backend, place_recognition=getattr(args, "place_recognition", False),
+                                      vo_profile=vo_profile)
         lost = lost_imu(out.counts, out.t.size)
         if lost:
             return error(lost)
@@ -93,6 +96,8 @@ def main(args: argparse.Namespace) -> int:
         fails = ", ".join(f"{k}={v}" for k, v in vs["failures"].items()) or "none"
         print(f"VO: {vs['frames']} frames, {vs['estimates']} estimates, {vs['accepted']} applied, "
               f"{vs['keyframes']} keyframes; no estimate: {fails}")
+        if vs.get("vo_config"):
+            print(f"VO configuration: {vs['vo_config']}")
     if m is not None:
         print("\n".join(table_i_md(m)))
         for name, tr in m["trajectory"].items():
@@ -102,6 +107,17 @@ def main(args: argparse.Namespace) -> int:
         print("no truth.csv: no accuracy numbers")
     print(f"report: {(Path(args.out) / 'report.md').resolve()}")
     return 0
+
+
+def has_section(path: str, name: str) -> bool:
+    """True when the TOML file at ``path`` has a top-level table ``name`` (it was loaded
+    already, so a file that fails to parse here has no such table)."""
+    import tomllib
+
+    try:
+        return isinstance(tomllib.loads(Path(path).read_text()).get(name), dict)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False
 
 
 def lost_imu(counts: dict, n_used: int) -> str | None:

@@ -128,11 +128,12 @@ def open_recording(path: str | Path, warn: bool = True) -> Recording:
             T_WB[:, :3, 3] = tr["p_W"]
             truth = (tr["t"], T_WB @ vehicle.camera.T_BC)
         reader = read_bag(p, vehicle)
+        depth_dt = float(vehicle.camera.depth_time_offset_s)  # declared depth exposure - colour stamp
 
         def frames():
             for m in reader:
                 if isinstance(m, RgbdFrame):
-                    yield m, 0.0
+                    yield m, depth_dt
 
         return Recording("bag", p, vehicle.camera, truth, frames, reader.stats)
     raise ValueError(f"{p}: neither a TUM RGB-D folder (rgb.txt + depth.txt) nor a relnav recording "
@@ -510,13 +511,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def vo_config_for(rec: Recording, path: str | None = None):
     """The VO configuration: ``--config`` FILE, else the Kinect profile for TUM folders
-    (:func:`frontend.vo_config.kinect_profile`), else the defaults."""
+    (:func:`frontend.vo_config.kinect_profile`), else the profile of the recording's declared
+    camera (:func:`frontend.vo_config.profile_for_camera`: a flight simulated with the Kinect
+    camera gets :func:`frontend.vo_config.sim_kinect_profile`, anything else the defaults)."""
     from shared.config import load
-    from frontend.vo_config import VoConfig, kinect_profile
+    from frontend.vo_config import VoConfig, kinect_profile, profile_for_camera
 
     if path:
         return load(path, VoConfig)
-    return kinect_profile() if rec.kind == "tum" else VoConfig()
+    return kinect_profile() if rec.kind == "tum" else profile_for_camera(rec.camera)[0]
+
+
+def _bag_profile(rec: Recording) -> str:
+    from frontend.vo_config import profile_for_camera
+
+    return {"kinect-sim": "simulated-Kinect profile"}.get(profile_for_camera(rec.camera)[1], "defaults")
 
 
 def _limited(it, n):
@@ -557,7 +566,7 @@ def main(args: argparse.Namespace) -> int:
     notes = list(rec.notes)
     if hasattr(rec.stats, "summary"):
         notes.append("input: " + rec.stats.summary())
-    notes.append(f"VO: {'Kinect profile' if rec.kind == 'tum' and not args.config else (args.config or 'defaults')}, "
+    notes.append(f"VO: {'Kinect profile' if rec.kind == 'tum' and not args.config else (args.config or _bag_profile(rec))}, "
                  f"prior {args.prior}")
     print(f"relnav vo: {len(recs)} frames in {wall:.1f} s, {n_ok} estimates, "
           f"{sum(r.new_keyframe for r in recs)} keyframes; no estimate: "
