@@ -130,12 +130,15 @@ def kinect_profile() -> VoConfig:
 
 
 #: The covariance constants of the VO on SIMULATED Kinect images (``tools/sim/render.py``'s
-#: ``kinect`` camera profile), the one place they live. Fitted like :func:`kinect_profile`'s by
-#: maximum likelihood of the errors against the simulator's truth (``python -m tools.bench.vo_sim
-#: REC --calibrate``, REC a simulated kinect flight with truth.csv; a training flight with
-#: seed != 0, checked on the main job's seed 0). Refit them with that command whenever the
-#: renderer or the VO's covariance model changes.
-SIM_KINECT_COVARIANCE: dict[str, float] = {"cov_inflation": 2.0, "image_sigma_rot": 0.0, "image_sigma_trans": 0.0}
+#: ``kinect`` camera profile), the one place they live; produced by ``python -m tools.bench.vo_sim
+#: TRAIN --filter`` (TRAIN: the 24 s ``manual`` flight, seed 1, 640 x 480, simulated with the
+#: kinect camera; checked on the main job's seed 0 with ``python -m tools.bench.kinect_run``).
+#: The maximum-likelihood fit of the errors against the simulator's truth (each estimate
+#: independent, as ``tools/bench/vo_real.py --calibrate`` does on real data) gives inflation 33.7
+#: and no per-image floor; the filter, which takes the correlated estimates of one keyframe as
+#: independent, needs 3.3x that (shared/MODEL.md "VO settings for the recording's camera").
+#: Refit with that command whenever the renderer or the VO's covariance model changes.
+SIM_KINECT_COVARIANCE: dict[str, float] = {"cov_inflation": 111.0, "image_sigma_rot": 0.0, "image_sigma_trans": 0.0}
 
 def sim_kinect_profile(camera=None) -> VoConfig:
     """The settings for SIMULATED Kinect v1 images (a recording whose ``vehicle.toml`` has

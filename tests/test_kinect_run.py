@@ -78,9 +78,10 @@ def _run(rec, out, config=None) -> dict:
     return tomllib.loads((out / "config.toml").read_text())
 
 
+@pytest.mark.slow
 def test_relnav_run_records_the_vo_it_used(kinect_flight, tmp_path, capsys):
     """The CLI end to end: config.toml holds the VO settings used, report.md says which and why;
-    a --config with a [vo] section is used as given (even when it only sets the defaults)."""
+    a --config with a [vo] section is used as given."""
     from shared.bag import read_vehicle
 
     veh = read_vehicle(kinect_flight)
@@ -94,9 +95,17 @@ def test_relnav_run_records_the_vo_it_used(kinect_flight, tmp_path, capsys):
     f.write_text("[vo]\nn_features = 800\n")
     got = _run(kinect_flight, tmp_path / "given", f)
     assert got["vo"] == msgspec.to_builtins(VoConfig(n_features=800))
+
+
+def test_has_section(tmp_path):
+    from tools.run import has_section
+
+    f = tmp_path / "c.toml"
     f.write_text("vo_delay_s = 0.1\n[filter]\ngamma = 1.0\n")  # no [vo]: the camera's profile
-    got = _run(kinect_flight, tmp_path / "nofilevo", f)
-    assert got["vo"] == msgspec.to_builtins(sim_kinect_profile(veh.camera))
+    assert has_section(f, "filter") and not has_section(f, "vo")
+    f.write_text("[vo]\n")
+    assert has_section(f, "vo")
+    assert not has_section(tmp_path / "missing.toml", "vo")
 
 
 def test_single_run_bounds_cover_a_correlated_series():
@@ -126,3 +135,31 @@ def test_single_run_bounds_cover_a_correlated_series():
     q2 = 4.0 * q
     lo, hi, _ = single_run_bounds(q2, 3)
     assert not lo <= q2.mean() <= hi
+
+
+@pytest.mark.slow
+def test_kinect_flight_filter_nees_inside_the_runs_own_bound(tmp_path):
+    """A 12 s kinect-camera flight (seed 3: neither the fit's seed 1 nor the main job's 0) at the
+    main job's 640 x 480 through relnav run's path (real VO, the camera's VO profile): each VO-driven
+    block's mean NEES is inside the run's own single-run 95% interval
+    (:func:`tools.bench.kinect_run.single_run_bounds`, from the NEES series' autocorrelation)
+    at the 99% level (Bonferroni: 95% for the 5 blocks jointly), and no more than a tenth of the VO
+    results fail the gate (before the profile: a quarter)."""
+    from scipy.stats import chi2
+
+    from tools.evaluate import dof_of, errors, nees_series
+    from tools.replay import run_recording
+    from tools.sim.simulate import simulate
+
+    d = tmp_path / "rec"
+    simulate("manual", d, duration_s=12.0, seed=3, width=640, height=480, progress=False, camera_profile="kinect")
+    out, truth, _ = run_recording(d, RunConfig(), vo="real", progress=False)
+    assert out.vo_stats["vo_config"].startswith("kinect-sim")
+    assert out.vo_stats["gated"] <= 0.1 * out.vo_stats["estimates"]
+    nees = nees_series(errors(out, truth), out.P, out)
+    dof = dof_of(out)
+    for k in ("position", "attitude", "velocity", "gyro bias", "accel bias"):
+        q = nees[k]
+        _, _, n_eff = single_run_bounds(q, dof[k])
+        lo, hi = (chi2.ppf(a, dof[k] * n_eff) / n_eff for a in (0.005, 0.995))
+        assert lo <= q.mean() <= hi, f"{k}: mean NEES {q.mean():.2f} outside [{lo:.2f}, {hi:.2f}] (n_eff {n_eff:.0f})"

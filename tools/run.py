@@ -9,6 +9,12 @@ optimiser; ``--place-recognition`` searches keyframes for loop closures) on ever
 keyframe, in one process. ``--no-backend`` runs the front end only. ``--vo synthetic`` draws the VO
 results from the truth instead (images unused; the back end takes the edges, without keyframes).
 
+The VO settings follow the recording's camera unless ``--config`` has a ``[vo]`` section (which
+always wins): a flight simulated with the Kinect camera (``vehicle.toml`` ``camera.profile =
+"kinect"``) gets :func:`frontend.vo_config.sim_kinect_profile`, anything else the ``[vo]``
+defaults (:func:`tools.replay.select_vo_config`); ``config.toml`` holds the settings used and
+``report.md`` says which and why.
+
 Writes into DIR the files of :mod:`tools.outputs` (states, edges, global trajectory, configuration,
 the map and report; with truth also metrics and figures).
 
