@@ -78,7 +78,6 @@ def _run(rec, out, config=None) -> dict:
     return tomllib.loads((out / "config.toml").read_text())
 
 
-@pytest.mark.slow
 def test_relnav_run_records_the_vo_it_used(kinect_flight, tmp_path, capsys):
     """The CLI end to end: config.toml holds the VO settings used, report.md says which and why;
     a --config with a [vo] section is used as given."""
