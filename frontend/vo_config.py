@@ -11,7 +11,7 @@ from typing import Annotated
 
 import msgspec
 
-__all__ = ["VoConfig", "kinect_profile"]
+__all__ = ["VoConfig", "kinect_profile", "sim_kinect_profile", "profile_for_camera", "SIM_KINECT_COVARIANCE"]
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -140,3 +140,58 @@ def kinect_profile() -> VoConfig:
     return VoConfig(estimate_depth_noise=True, motion_from_estimates=True, rolling_shutter_s=0.015,
                     cov_cluster_cols=8, cov_cluster_rows=6, cov_inflation=12.3, image_sigma_rot=8.1e-4,
                     image_sigma_trans=0.0, image_rate_sigma_s=2.3e-3, image_sigma_trans_rel=1.35e-3)
+
+
+#: The covariance constants of the VO on SIMULATED Kinect images (``tools/sim/render.py``'s
+#: ``kinect`` camera profile), the one place they live; produced by ``python -m tools.bench.vo_sim
+#: TRAIN --filter`` (TRAIN: the 24 s ``manual`` flight, seed 1, 640 x 480, simulated with the
+#: kinect camera; checked on the main job's seed 0 with ``python -m tools.bench.kinect_run``).
+#: The maximum-likelihood fit of the errors against the simulator's truth (each estimate
+#: independent, as ``tools/bench/vo_real.py --calibrate`` does on real data) gives inflation 33.7
+#: and no per-image floor; the filter, which takes the correlated estimates of one keyframe as
+#: independent, needs 3.3x that (shared/MODEL.md "VO settings for the recording's camera").
+#: Refit with that command whenever the renderer or the VO's covariance model changes. The
+#: real-Kinect profile's cluster-robust covariance and per-image rate / depth terms (fitted on
+#: fr1_rpy after these constants) are off here: the fit above was made without them.
+SIM_KINECT_COVARIANCE: dict[str, float] = {"cov_inflation": 111.0, "image_sigma_rot": 0.0, "image_sigma_trans": 0.0,
+                                           "image_rate_sigma_s": 0.0, "image_sigma_trans_rel": 0.0,
+                                           "cov_cluster_cols": 0, "cov_cluster_rows": 0}
+
+
+def sim_kinect_profile(camera=None) -> VoConfig:
+    """The settings for SIMULATED Kinect v1 images (a recording whose ``vehicle.toml`` has
+    ``camera.profile = "kinect"``, written by ``relnav simulate``).
+
+    The physical corrections of :func:`kinect_profile` (depth-noise factor, the image's own twist
+    for the rolling-shutter and colour-to-depth time corrections; distortion comes from the
+    camera itself), with the rolling-shutter readout the recording declares
+    (``camera.rolling_shutter_s``, 27 ms for the simulated Kinect; :func:`kinect_profile`'s
+    15 ms when it declares none) and the covariance constants of :data:`SIM_KINECT_COVARIANCE`:
+    the simulator's images are easier than a real Kinect's (no truth error, a perfect shutter
+    model, exactly known time offsets), so the real-data constants of :func:`kinect_profile`
+    (inflation 66.9) make the VO's covariance several times too large there."""
+    import msgspec
+
+    rs = float(getattr(camera, "rolling_shutter_s", 0.0) or 0.0) if camera is not None else 0.0
+    base = kinect_profile()
+    return msgspec.structs.replace(base, rolling_shutter_s=rs if rs > 0 else base.rolling_shutter_s,
+                                   **SIM_KINECT_COVARIANCE)
+
+
+def profile_for_camera(camera) -> tuple[VoConfig, str, str]:
+    """The VO settings that fit a recording's declared camera (``vehicle.toml`` ``[camera]``, a
+    :class:`shared.config.CameraConfig`): ``(config, name, why)``.
+
+    - ``camera.profile == "kinect"`` (images rendered by the simulator's Kinect profile):
+      :func:`sim_kinect_profile`, name ``"kinect-sim"``;
+    - anything else (the ideal simulated camera, a real camera's bag): ``VoConfig()``, ``"default"``.
+    """
+    prof = getattr(camera, "profile", "ideal")
+    if prof == "kinect":
+        return (sim_kinect_profile(camera), "kinect-sim",
+                "vehicle.toml declares camera.profile = \"kinect\" (images rendered like a Kinect v1): "
+                "frontend.vo_config.sim_kinect_profile() (distortion from vehicle.toml, rolling shutter "
+                f"{1e3 * float(getattr(camera, 'rolling_shutter_s', 0.0)):g} ms, depth time offset "
+                f"{1e3 * float(getattr(camera, 'depth_time_offset_s', 0.0)):+g} ms, covariance fitted on simulated "
+                "Kinect flights)")
+    return VoConfig(), "default", f"vehicle.toml declares camera.profile = {prof!r}: the [vo] defaults"

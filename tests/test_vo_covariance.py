@@ -26,7 +26,7 @@ import pytest
 from scipy.stats import chi2
 
 from shared.config import CameraConfig
-from shared.geometry import se3_adjoint, se3_exp, se3_inv, se3_log
+from shared.geometry import se3_exp, se3_inv, se3_log
 from frontend.vo.keyframe import back_project
 from frontend.vo.odometry import KeyframeVO, image_cov, image_error_cov
 from frontend.vo.refine import cluster_cells, refine_pose
