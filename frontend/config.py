@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 
 import msgspec
 
-from shared.config import NonNeg, Pos, Prob  # noqa: F401  (re-exported constraint aliases)
+from shared.config import NonNeg, Pos, Prob, Vec3  # noqa: F401  (re-exported constraint aliases)
 from frontend.vo_config import VoConfig
 
 __all__ = ["FilterConfig", "FrontendConfig"]
@@ -86,6 +86,11 @@ class FilterConfig(_Section):
     # Standard deviation (m/s^2) of one (averaged) drag measurement; 0: the white-noise value
     # accel_noise_density * sqrt(imu.rate_hz / drag_decimation).
     drag_noise_std: NonNeg = 0.0
+    # Position (m, in B FRD) of the drag centre M (centre of mass / rotor plane) relative to the
+    # IMU (B's origin). Non-zero: the lateral accelerometer is referred to M before the drag update,
+    # z = a_xy + [w' x p_BM + w x (w x p_BM) + (mu/m) w x p_BM]_xy from the gyro (shared/MODEL.md
+    # "Drag lever arm"; relnav euroc-drag fits it). Default: the IMU at M (no correction).
+    drag_p_BM: Vec3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
     use_sonar: bool = True
     sonar_max_tilt_cos: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.7  # skip sonar if (R_NB)_zz below
     kernels: Literal["numba", "numpy"] = "numba"  # compiled kernels or the numpy reference

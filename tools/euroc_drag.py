@@ -100,10 +100,13 @@ def fit_drag(a_lat: np.ndarray, v_lat: np.ndarray, window: int = 1, window_s: fl
                    float(np.sqrt(np.mean(res**2))), n)
 
 
-def euroc_lateral_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None):
-    """Lateral specific force and lateral body velocity at the truth's times (200 Hz), ``trim_s``
-    inside the IMU's span (and inside ``t_range``, absolute seconds, when given)."""
-    t_imu, _, acc = read_euroc_imu(folder / "imu0.csv")
+def euroc_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None) -> dict:
+    """At the truth's times (200 Hz), ``trim_s`` inside the IMU's span (and inside ``t_range``,
+    absolute seconds, when given), all in the IMU frame S: ``t`` (s), specific force ``a_S``
+    (m/s^2, interpolated), gyro ``w_S`` (rad/s, interpolated), its backward difference ``wdot_S``
+    (rad/s^2, as the filter forms it), truth velocity ``v_S`` (m/s); the lateral basis ``E`` (2x3)
+    of the mean thrust axis over those samples and the sample period ``dt`` (s)."""
+    t_imu, gyro, acc = read_euroc_imu(folder / "imu0.csv")
     t_gt, p_W, q_WS = read_tum(folder / "groundtruth-200hz.tum")
     keep = (t_gt > t_imu[0] + trim_s) & (t_gt < t_imu[-1] - trim_s)
     if t_range is not None:
@@ -114,9 +117,79 @@ def euroc_lateral_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[floa
     R_WS = np.array([quat_to_rot(q) for q in q_WS])
     v_S = np.einsum("kji,kj->ki", R_WS, v_W)
     acc_gt = np.column_stack([np.interp(t_gt, t_imu, acc[:, i]) for i in range(3)])
-    acc_gt, v_S = acc_gt[keep], v_S[keep]
-    E = lateral_basis(thrust_axis(acc_gt))
-    return acc_gt @ E.T, v_S @ E.T, float(np.median(np.diff(t_gt)))
+    w_gt = np.column_stack([np.interp(t_gt, t_imu, gyro[:, i]) for i in range(3)])
+    wdot = np.zeros_like(w_gt)
+    wdot[1:] = np.diff(w_gt, axis=0) / np.diff(t_gt)[:, None]
+    acc_gt, v_S, w_gt, wdot = acc_gt[keep], v_S[keep], w_gt[keep], wdot[keep]
+    wdot[0] = wdot[1] if len(wdot) > 1 else 0.0
+    return {"t": t_gt[keep], "a_S": acc_gt, "w_S": w_gt, "wdot_S": wdot, "v_S": v_S,
+            "E": lateral_basis(thrust_axis(acc_gt)), "dt": float(np.median(np.diff(t_gt)))}
+
+
+def euroc_lateral_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None):
+    """Lateral specific force and lateral body velocity at the truth's times (200 Hz), ``trim_s``
+    inside the IMU's span (and inside ``t_range``, absolute seconds, when given)."""
+    s = euroc_signals(folder, trim_s, t_range)
+    return s["a_S"] @ s["E"].T, s["v_S"] @ s["E"].T, s["dt"]
+
+
+@dataclass(frozen=True)
+class LeverFit:
+    """Drag with the IMU off the drag centre M (shared/MODEL.md "Drag lever arm"):
+    ``a_lat = -(mu/m) v_lat + b - [w' x p + w x (w x p) + (mu/m) w x p]_lat``, ``p = p_SM`` the
+    position of M relative to the IMU in S (m)."""
+    window_s: float
+    mu_over_m: float  # 1/s
+    bias: tuple[float, float]  # m/s^2 in the lateral basis
+    p_SM: tuple[float, float, float]  # m, in the IMU frame S
+    r2: float  # fraction of lateral specific-force variance explained, with the lever arm
+    r2_drag_only: float  # the same for the plain drag model (fit_drag), same samples and window
+    samples: int
+
+
+def lever_correction_S(w_S, wdot_S, p_SM, mu_over_m: float) -> np.ndarray:
+    """(K, 3) in S: ``w' x p + w x (w x p) + (mu/m) w x p`` (what the filter adds to the
+    accelerometer, :func:`frontend.mekf.measurements.drag_lever_correction`, written again here
+    row-wise for the fit)."""
+    p = np.asarray(p_SM, float)
+    wxp = np.cross(w_S, p)
+    return np.cross(wdot_S, p) + np.cross(w_S, wxp) + mu_over_m * wxp
+
+
+def fit_drag_lever(sig: dict, window_s: float = 0.1) -> LeverFit:
+    """Least squares of :class:`LeverFit`'s model on ``window_s`` moving averages of
+    :func:`euroc_signals`' output: linear in (mu/m, b, p) except the small ``(mu/m) w x p`` term,
+    which is fixed at the previous iterate's mu/m (three passes)."""
+    E, dt = sig["E"], sig["dt"]
+    n_win = max(1, int(round(window_s / dt)))
+    a = _moving_average(sig["a_S"] @ E.T, n_win)
+    v = _moving_average(sig["v_S"] @ E.T, n_win)
+    n = len(a)
+    y = np.concatenate([a[:, 0], a[:, 1]])
+    k = fit_drag(sig["a_S"] @ E.T, sig["v_S"] @ E.T, n_win).mu_over_m
+    for _ in range(3):
+        X = np.zeros((2 * n, 6))
+        for i in range(2):
+            X[i * n:(i + 1) * n, 0] = -v[:, i]
+            X[i * n:(i + 1) * n, 1 + i] = 1.0
+        for j in range(3):
+            f = _moving_average(lever_correction_S(sig["w_S"], sig["wdot_S"], np.eye(3)[j], k) @ E.T, n_win)
+            X[:n, 3 + j], X[n:, 3 + j] = -f[:, 0], -f[:, 1]
+        coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+        k = float(coef[0])
+    res = y - X @ coef
+    centred = (a - a.mean(axis=0)).reshape(-1, order="F")
+    plain = fit_drag(sig["a_S"] @ E.T, sig["v_S"] @ E.T, n_win, window_s)
+    return LeverFit(window_s, k, (float(coef[1]), float(coef[2])), tuple(float(c) for c in coef[3:6]),
+                    float(1.0 - res.var() / centred.var()), plain.r2, n)
+
+
+def lever_residual(sig: dict, fit: LeverFit) -> np.ndarray:
+    """(K, 2) lateral residual at the IMU rate of the lever-arm drag model: the corrected
+    specific force minus ``-(mu/m) v_lat + b``."""
+    E = sig["E"]
+    z = (sig["a_S"] + lever_correction_S(sig["w_S"], sig["wdot_S"], fit.p_SM, fit.mu_over_m)) @ E.T
+    return z - (-fit.mu_over_m * (sig["v_S"] @ E.T) + np.asarray(fit.bias))
 
 
 def euroc_drag_table(folder: Path = DEFAULT_DIR, windows_s=(0.005, 0.1, 0.25, 0.5, 1.0),
@@ -147,9 +220,14 @@ class NoiseFit:
 
 
 def vibration_noise_table(folder: Path = DEFAULT_DIR, decimations=(1, 2, 5, 10, 20, 40, 80),
-                          window_s: float = 0.5, t_range: tuple[float, float] | None = None) -> list[NoiseFit]:
+                          window_s: float = 0.5, t_range: tuple[float, float] | None = None,
+                          lever: bool = False) -> list[NoiseFit]:
     """The drag residual's noise per decimation m (see the module docstring), with mu/m and the
-    biases of the ``window_s`` fit (over ``t_range``, absolute seconds, when given)."""
+    biases of the ``window_s`` fit (over ``t_range``, absolute seconds, when given); ``lever``:
+    the residual of the lever-arm model (:func:`fit_drag_lever`) instead of the plain one."""
+    if lever:
+        sig = euroc_signals(Path(folder), t_range=t_range)
+        return noise_fits(lever_residual(sig, fit_drag_lever(sig, window_s)), decimations)
     a_lat, v_lat, dt = euroc_lateral_signals(Path(folder), t_range=t_range)
     f = fit_drag(a_lat, v_lat, max(1, int(round(window_s / dt))), window_s)
     res = a_lat - (-f.mu_over_m * v_lat + np.asarray(f.bias))

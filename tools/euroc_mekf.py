@@ -65,7 +65,7 @@ def load(folder: Path, trim_s: float = 2.0, duration_s: float | None = None):
     v_W = np.gradient(p_W, t_gt, axis=0)
     v_B = np.einsum("kji,kj->ki", R_WB, v_W)
     truth = {"t": t_gt, "p_W": p_W, "q_WB_xyzw": np.array([quat_from_rot(R) for R in R_WB]), "v_B": v_B,
-             "b_g": np.full((t_gt.size, 3), np.nan), "b_a": np.full((t_gt.size, 3), np.nan)}
+             "b_g": np.full((t_gt.size, 3), np.nan), "b_a": np.full((t_gt.size, 3), np.nan), "R_SB": R_SB}
     return t_imu, gyro_B, acc_B, truth
 
 
@@ -92,20 +92,54 @@ def euroc_vehicle(acc_B: np.ndarray, rate_hz: float, mu_over_m: float, gyro_dens
         "airframe.mu_over_m": mu_over_m, "airframe.gravity": 9.81})
 
 
-def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | None = None) -> dict:
+#: The table's rows: name -> (VO, drag update, drag model). Drag models: "white" (every IMU
+#: sample, the vibration's variance), "coloured" (decimated means with the fitted long-run std),
+#: "lever" (the IMU referred to the fitted drag centre, then the coloured model refitted on that
+#: residual, decimations up to LEVER_DECIMATIONS).
+VARIANTS = {
+    "VO + sonar + drag, lever arm + coloured noise": (True, True, "lever"),
+    "VO + sonar + drag, coloured-noise model": (True, True, "coloured"),
+    "VO + sonar + drag": (True, True, "white"),
+    "VO + sonar, no drag": (True, False, None),
+    "sonar + drag, lever arm + coloured noise (no VO)": (False, True, "lever"),
+    "sonar + drag, coloured-noise model (no VO)": (False, True, "coloured"),
+    "sonar + drag (no VO)": (False, True, "white"),
+    # neither VO nor drag: nothing observes roll/pitch or the vertical channel but the sonar; the
+    # paper's dead reckoning, without b_az
+    "sonar only (no VO, no drag)": (False, False, None),
+}
+LEVER_DECIMATIONS = (1, 2, 5, 10, 20, 40, 80, 160, 320)
+
+
+def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | None = None,
+                 fit_fraction: float = 0.5, names=None, overrides: dict | None = None) -> dict:
+    """Each row of :data:`VARIANTS` (or those in ``names``) over the flight. Every constant
+    (mu/m, the noise densities, the drag noise model, the lever arm) is fitted on the first
+    ``fit_fraction`` of the samples used; the metrics are over the rest (the filter runs the whole
+    flight). Per row: RMS body-velocity and roll/pitch errors, the mean velocity NEES (3 for a
+    consistent filter) and the fraction of samples whose NEES is inside its 95% interval."""
+    from scipy.stats import chi2
+
     from frontend.config import FilterConfig, FrontendConfig
     from tools.replay import interp_poses, replay_filter
     from tools.synthetic.vo import SyntheticVoConfig, draw_vo
     from shared.geometry import rot_z, se3
-    from tools.euroc_drag import euroc_drag_table
-    from tools.evaluate import errors
+    from tools.euroc_drag import (euroc_drag_table, euroc_signals, fit_drag_lever, recommended_noise,
+                                  vibration_noise_table)
+    from tools.evaluate import errors, nees_series
 
-    from tools.euroc_drag import recommended_noise, vibration_noise_table
-
+    if not 0.0 < fit_fraction < 1.0:
+        raise ValueError(f"the fit fraction must be in (0, 1), got {fit_fraction:g}")
     t_imu, gyro_B, acc_B, truth = load(folder, duration_s=duration_s)
-    mu = euroc_drag_table(folder, windows_s=(0.5,), t_range=(t_imu[0], t_imu[-1]))[0].mu_over_m  # same span
-    noise = recommended_noise(vibration_noise_table(folder, t_range=(t_imu[0], t_imu[-1])))
-    veh = euroc_vehicle(acc_B, 200.0, mu, gyro_vibration_density(t_imu, gyro_B, truth, 200.0))
+    t_fit = t_imu[0] + fit_fraction * (t_imu[-1] - t_imu[0])  # constants from [t_imu[0], t_fit]
+    fit = t_imu <= t_fit
+    span = (t_imu[0], t_fit)
+    mu = euroc_drag_table(folder, windows_s=(0.5,), t_range=span)[0].mu_over_m
+    noise = recommended_noise(vibration_noise_table(folder, t_range=span))
+    lever = fit_drag_lever(euroc_signals(folder, t_range=span), window_s=0.5)
+    lever_noise = recommended_noise(vibration_noise_table(folder, LEVER_DECIMATIONS, t_range=span, lever=True))
+    p_BM = truth["R_SB"].T @ np.array(lever.p_SM)  # the drag centre in B (m)
+    veh = euroc_vehicle(acc_B[fit], 200.0, mu, gyro_vibration_density(t_imu[fit], gyro_B[fit], truth, 200.0))
     rng = np.random.default_rng(seed)
     imu = [ImuSample(t=float(t), gyro=g.tolist(), accel=a.tolist()) for t, g, a in zip(t_imu, gyro_B, acc_B)]
     t_son = t_imu[::5]
@@ -126,26 +160,35 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     x0 = make_state(q_NB_xyzw=quat_from_rot(R_rel), v_B=truth["v_B"][i0])
     res = {"mu_over_m": mu, "accel_density": veh.imu.accel_noise_density,
            "gyro_density": veh.imu.gyro_noise_density, "duration_s": float(t_imu[-1] - t_imu[0]),
-           "drag_decimation": noise.decimation, "drag_noise_std": noise.update_std}
-    coloured = dict(drag_decimation=noise.decimation, drag_noise_std=noise.update_std,
-                    history_s=max(0.5, 1.5 * noise.decimation / veh.imu.rate_hz))
-    for name, use_vo, drag, kw in (("VO + sonar + drag, coloured-noise model", True, True, coloured),
-                                   ("VO + sonar + drag", True, True, {}),  # white at the IMU rate
-                                   ("VO + sonar, no drag", True, False, {}),
-                                   ("sonar + drag, coloured-noise model (no VO)", False, True, coloured),
-                                   ("sonar + drag (no VO)", False, True, {}),
-                                   # neither VO nor drag: nothing observes roll/pitch or the vertical
-                                   # channel but the sonar; the paper's dead reckoning, without b_az
-                                   ("sonar only (no VO, no drag)", False, False, {"accel_bias_z": False})):
-        # b_az: the ADIS16448's z bias after its factory calibration is of the order of 1 mg
+           "fit_s": float(t_fit - t_imu[0]),
+           "drag_decimation": noise.decimation, "drag_noise_std": noise.update_std,
+           "p_BM": p_BM.tolist(), "lever_mu_over_m": lever.mu_over_m,
+           "lever_decimation": lever_noise.decimation, "lever_noise_std": lever_noise.update_std}
+
+    def coloured(n):
+        return dict(drag_decimation=n.decimation, drag_noise_std=n.update_std,
+                    history_s=max(0.5, 1.5 * n.decimation / veh.imu.rate_hz))
+
+    models = {"white": {}, None: {}, "coloured": coloured(noise),
+              "lever": dict(coloured(lever_noise), drag_p_BM=p_BM.tolist())}
+    lo, hi = chi2.ppf(0.025, 3), chi2.ppf(0.975, 3)
+    for name in (VARIANTS if names is None else names):
+        use_vo, drag, model = VARIANTS[name]
+        kw = dict(models[model], **(overrides or {}))
+        if not use_vo and not drag:
+            kw["accel_bias_z"] = False  # b_az: the ADIS16448's z bias after its factory calibration is ~1 mg
         cfg = FrontendConfig(filter=FilterConfig(use_accel_drag=drag, init_std_gyro_bias=0.1,
                                                  init_std_accel_bias=0.3, init_std_accel_bias_z=0.01,
                                                  init_std_vel=0.1, **kw))
         out = replay_filter(msgs, veh, cfg, vo_events if use_vo else [], T_WN0=T_WN0, x0=x0)
         err = errors(out, truth)
+        ev = out.t > t_fit
+        nees = nees_series(err, out.P)["velocity"][ev]
         res[name] = {
-            "velocity u/v/w (m/s)": np.sqrt(np.mean(err["velocity"] ** 2, axis=0)).tolist(),
-            "roll/pitch (rad)": np.sqrt(np.mean(err["euler"][:, :2] ** 2, axis=0)).tolist(),
+            "velocity u/v/w (m/s)": np.sqrt(np.mean(err["velocity"][ev] ** 2, axis=0)).tolist(),
+            "roll/pitch (rad)": np.sqrt(np.mean(err["euler"][ev, :2] ** 2, axis=0)).tolist(),
+            "velocity NEES": float(np.mean(nees)),
+            "NEES in 95%": float(np.mean((nees > lo) & (nees < hi))),
             "nodes": int(out.node_id.size - 1),
         }
     return res

@@ -211,6 +211,7 @@ class RelativeMekf:
         self.recorder = recorder
         self.n_model = L.n_model
         self.p, self.prm = build_params(cfg, vehicle, L)
+        self._p_BM = np.array(cfg.drag_p_BM, float) if any(cfg.drag_p_BM) else None  # drag lever arm, m
         # Mahalanobis gates of the VO updates (chi2.ppf is slow; the configuration is fixed)
         self._vo_gates = [chi2.ppf(cfg.gate_prob, 6)] if cfg.vo_mode == "full" else [chi2.ppf(cfg.gate_prob, 3)] * 2
         self.ops = _FastOps(self.p, self.prm, L) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm, L)
@@ -488,6 +489,8 @@ class RelativeMekf:
         g, a = s.gyro, s.accel
         h.imu_t[b] = s.t
         h.imu_u[b] = (g[0], g[1], g[2], a[0], a[1], a[2])
+        if self._p_BM is not None:
+            self._refer_to_drag_centre(b, None)  # nothing is known of w' across the gap
         h.acc_status[b] = fast.SKIPPED
         self.accel_counts[fast.SKIPPED] += 1
         first = self._pending_son
@@ -522,6 +525,8 @@ class RelativeMekf:
         u, o = h.imu_u_mv, 6 * b
         u[o] = g[0]; u[o + 1] = g[1]; u[o + 2] = g[2]; u[o + 3] = a[0]; u[o + 4] = a[1]; u[o + 5] = a[2]
         h.acc_status_mv[b] = 0  # fast.PENDING
+        if self._p_BM is not None:
+            self._refer_to_drag_centre(b, (k - 1) % h.cap)
         first = self._pending_son
         cnt = 0
         n_son = h.son_n
@@ -596,6 +601,8 @@ class RelativeMekf:
         h.imu_t[0] = s.t
         h.imu_u[0, 0:3] = s.gyro
         h.imu_u[0, 3:6] = s.accel
+        if self._p_BM is not None:
+            self._refer_to_drag_centre(0, None)
         h.snap_x[0], h.snap_P[0] = self.x, self.P
         h.son_first[0] = h.son_count[0] = 0
         self._emit(0, 0)
@@ -795,6 +802,21 @@ class RelativeMekf:
             s = 0.0 if tb <= ta else min(max((t - ta) / (tb - ta), 0.0), 1.0)
             w = h.imu_u[a, :3] + s * (h.imu_u[b, :3] - h.imu_u[a, :3])
         return np.asarray(w, float) - self.x[XBG]
+
+    def _refer_to_drag_centre(self, b: int, prev: int | None) -> None:
+        """Refer the lateral accelerometer of history slot ``b`` to the drag centre
+        (``[filter] drag_p_BM``, :func:`measurements.drag_lever_correction`): ``w`` the measured
+        rate, ``w'`` the backward difference to slot ``prev`` (0 without one or across a gap longer
+        than ``max_imu_gap_s``). Every later use of the sample (decimated means, replays, both
+        kernels) reads the corrected value."""
+        h = self.hist
+        w = h.imu_u[b, :3]
+        wdot = np.zeros(3)
+        if prev is not None:
+            dt = h.imu_t[b] - h.imu_t[prev]
+            if 0.0 < dt <= self.cfg.max_imu_gap_s:
+                wdot = (w - h.imu_u[prev, :3]) / dt
+        h.imu_u[b, 3:5] += measurements.drag_lever_correction(w, wdot, self._p_BM, self.p.mu_over_m)
 
     def _accel_xy(self, k: int) -> tuple[float, float] | None:
         """The drag measurement of interval k: sample k's lateral accelerometer, or with

@@ -11,7 +11,7 @@ import numpy as np
 from shared.geometry import quat_to_rot, se3, se3_adjoint, se3_exp, se3_inv, se3_log, skew
 from frontend.mekf.state import EBA, EBG, EP, EPC, ETH, ETHC, EV, XBA, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, has_ext
 
-__all__ = ["sonar", "accel_xy", "vo_predict", "vo_full", "vo_split", "body_twist"]
+__all__ = ["sonar", "accel_xy", "drag_lever_correction", "vo_predict", "vo_full", "vo_split", "body_twist"]
 
 
 def sonar(x, z_range: float, var: float, L: Layout):
@@ -39,6 +39,21 @@ def accel_xy(x, a_xy, mu_over_m: float, var: float, L: Layout):
     H[0, EV.start] = H[1, EV.start + 1] = -mu_over_m
     H[:, EBA] = np.eye(2)
     return np.asarray(a_xy, float) - h, H, var * np.eye(2)
+
+
+def drag_lever_correction(w_B, wdot_B, p_BM, mu_over_m: float) -> np.ndarray:
+    """The 2-vector added to the lateral accelerometer reading (m/s^2) to refer it to the drag
+    centre M at ``p_BM`` (m, in B; B's origin is the IMU): ``z = a_xy + c``, with
+
+    ``c = [w' x p_BM + w x (w x p_BM) + (mu/m) w x p_BM]_xy``
+
+    (shared/MODEL.md "Drag lever arm"): rigid-body kinematics ``a_IMU = a_M + w' x p_MB + w x (w x
+    p_MB)`` with ``p_MB = -p_BM``, and the drag acting on M's velocity ``v_M = v_B + w x p_BM``.
+    ``w_B`` body rate (rad/s), ``wdot_B`` its derivative (rad/s^2)."""
+    w = np.asarray(w_B, float)
+    r = np.asarray(p_BM, float)
+    wxr = np.cross(w, r)
+    return (np.cross(np.asarray(wdot_B, float), r) + np.cross(w, wxr) + mu_over_m * wxr)[:2]
 
 
 def body_twist(x, w_B) -> np.ndarray:
