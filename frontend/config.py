@@ -91,11 +91,18 @@ class FilterConfig(_Section):
     # z = a_xy + [w' x p_BM + w x (w x p_BM) + (mu/m) w x p_BM]_xy from the gyro (shared/MODEL.md
     # "Drag lever arm"; relnav euroc-drag fits it). Default: the IMU at M (no correction).
     drag_p_BM: Vec3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # The x/y accelerometer as a propagation input (strapdown, shared/MODEL.md "Lateral
+    # accelerometer as input"): v_xy' = ... + a_xy,m - b_a with the accelerometer's noise density,
+    # instead of the drag model -(mu/m) v_xy; the drag then acts only through the x/y update, whose
+    # slow error (the rotor-drag residual) no longer drives the velocity. numpy kernels only so far.
+    accel_xy_input: bool = False
     use_sonar: bool = True
     sonar_max_tilt_cos: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.7  # skip sonar if (R_NB)_zz below
     kernels: Literal["numba", "numpy"] = "numba"  # compiled kernels or the numpy reference
 
     def __post_init__(self) -> None:
+        if self.accel_xy_input and self.kernels != "numpy":
+            raise ValueError('filter.accel_xy_input needs filter.kernels = "numpy" (not yet in the numba kernels)')
         if self.global_covariance and not self.keyframe_clone:
             raise ValueError("filter.global_covariance needs filter.keyframe_clone = true")
         if self.estimate_time_offset and not self.keyframe_clone:

@@ -248,6 +248,40 @@ def noise_fits(res: np.ndarray, decimations) -> list[NoiseFit]:
     return out
 
 
+#: Lags (s) of :func:`residual_statistics`' autocorrelation and its PSD bands (Hz).
+ACF_LAGS_S = (0.005, 0.01, 0.1, 0.5, 1.0, 2.0, 5.0)
+PSD_BANDS_HZ = ((0.05, 0.3), (0.3, 1.0), (1.0, 3.0), (3.0, 10.0), (10.0, 30.0), (30.0, 100.0))
+
+
+def residual_statistics(res: np.ndarray, dt: float) -> dict:
+    """Autocorrelation (both axes pooled, at :data:`ACF_LAGS_S`) and mean one-sided PSD
+    ((m/s^2)^2/Hz, Welch, 20 s segments, axes averaged) per :data:`PSD_BANDS_HZ` of a lateral
+    residual (K, 2) sampled every ``dt`` s."""
+    from scipy.signal import welch
+
+    r = np.asarray(res, float) - np.mean(res, axis=0)
+    den = float(np.sum(r * r))
+    acf = {}
+    for lag_s in ACF_LAGS_S:
+        lag = int(round(lag_s / dt))
+        acf[lag_s] = float(np.sum(r[lag:] * r[:-lag]) / den) if 0 < lag < len(r) else float("nan")
+    f, P = welch(r, fs=1.0 / dt, nperseg=min(len(r), int(round(20.0 / dt))), axis=0)
+    P = P.mean(axis=1)
+    psd = {b: float(P[(f >= b[0]) & (f < b[1])].mean()) if np.any((f >= b[0]) & (f < b[1])) else float("nan")
+           for b in PSD_BANDS_HZ}
+    return {"acf": acf, "psd": psd}
+
+
+def format_residual_table(rows: dict[str, dict]) -> str:
+    head = ("| residual | " + " | ".join(f"ACF {l:g} s" for l in ACF_LAGS_S) + " | "
+            + " | ".join(f"PSD {a:g}-{b:g} Hz" for a, b in PSD_BANDS_HZ) + " |")
+    lines = [head, "|---" * (1 + len(ACF_LAGS_S) + len(PSD_BANDS_HZ)) + "|"]
+    for name, st in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in st["acf"].values()) + " | "
+                     + " | ".join(f"{v:.1e}" for v in st["psd"].values()) + " |")
+    return "\n".join(lines)
+
+
 def recommended_noise(fits: list[NoiseFit]) -> NoiseFit:
     """The row with the largest long-run noise density (the drag model's error is largest at low
     frequency, where it matters for the velocity): its decimation and update_std are the
@@ -293,4 +327,35 @@ def main(args) -> int:
     print(format_table(fits))
     print("\nvibration noise of the drag measurement (residual of the 0.5 s fit, block means of m samples):")
     print(format_noise_table(vibration_noise_table(folder)))
+    sig = euroc_signals(folder)
+    t0, t1 = sig["t"][0], sig["t"][-1]
+    half = euroc_signals(folder, t_range=(t0, t0 + 0.5 * (t1 - t0)))
+    lev = fit_drag_lever(half, window_s=0.5)
+    plain = fit_drag(half["a_S"] @ half["E"].T, half["v_S"] @ half["E"].T, int(round(0.5 / half["dt"])), 0.5)
+    print(f"\ndrag with the IMU's lever arm from the drag centre, fitted on the first half ({t1 - t0:.0f} s flight): "
+          f"mu/m = {lev.mu_over_m:.3f} 1/s, p_SM = ({', '.join(f'{c:.3f}' for c in lev.p_SM)}) m in the IMU frame")
+    print("| window (s) | R^2 drag only (fit half) | R^2 with lever arm (fit half) | R^2 drag only (other half) | "
+          "R^2 with lever arm (other half) |\n|---|---|---|---|---|")
+    rest = euroc_signals(folder, t_range=(t0 + 0.5 * (t1 - t0), t1))
+    for w in (0.1, 0.5, 1.0):
+        fw = fit_drag_lever(half, window_s=w)
+        n = max(1, int(round(w / rest["dt"])))
+        pw = fit_drag(half["a_S"] @ half["E"].T, half["v_S"] @ half["E"].T, n, w)
+        print(f"| {w:g} | {fw.r2_drag_only:.3f} | {fw.r2:.3f} | {_r2_on(rest, pw.mu_over_m, pw.bias, None, n):.3f} | "
+              f"{_r2_on(rest, fw.mu_over_m, fw.bias, fw.p_SM, n):.3f} |")
+    res_plain = half["a_S"] @ half["E"].T - (-plain.mu_over_m * (half["v_S"] @ half["E"].T) + np.asarray(plain.bias))
+    print("\nresidual at the IMU rate (first half): autocorrelation and PSD ((m/s^2)^2/Hz)")
+    print(format_residual_table({"drag only": residual_statistics(res_plain, half["dt"]),
+                                 "drag with lever arm": residual_statistics(lever_residual(half, lev), half["dt"])}))
     return 0
+
+
+def _r2_on(sig: dict, mu: float, bias, p_SM, n_win: int) -> float:
+    """R^2 on other samples of a model fitted elsewhere (the mean of these samples removed from
+    the variance; the fitted bias kept): ``n_win``-sample moving averages."""
+    E = sig["E"]
+    a = sig["a_S"] if p_SM is None else sig["a_S"] + lever_correction_S(sig["w_S"], sig["wdot_S"], p_SM, mu)
+    z = _moving_average(a @ E.T, n_win)
+    raw = _moving_average(sig["a_S"] @ E.T, n_win)
+    r = z - (-mu * _moving_average(sig["v_S"] @ E.T, n_win) + np.asarray(bias))
+    return float(1.0 - np.mean(r ** 2) / np.mean((raw - raw.mean(axis=0)) ** 2))

@@ -95,12 +95,16 @@ def euroc_vehicle(acc_B: np.ndarray, rate_hz: float, mu_over_m: float, gyro_dens
 #: The table's rows: name -> (VO, drag update, drag model). Drag models: "white" (every IMU
 #: sample, the vibration's variance), "coloured" (decimated means with the fitted long-run std),
 #: "lever" (the IMU referred to the fitted drag centre, then the coloured model refitted on that
-#: residual, decimations up to LEVER_DECIMATIONS).
+#: residual, decimations up to LEVER_DECIMATIONS), "input" (that drag update, and the x/y
+#: accelerometer as a propagation input instead of the drag term of the dynamics, numpy kernels).
 VARIANTS = {
+    "VO + sonar + drag, accelerometer input + lever arm + coloured noise": (True, True, "input"),
+    "VO + sonar, accelerometer input, no drag update": (True, False, "input"),
     "VO + sonar + drag, lever arm + coloured noise": (True, True, "lever"),
     "VO + sonar + drag, coloured-noise model": (True, True, "coloured"),
     "VO + sonar + drag": (True, True, "white"),
     "VO + sonar, no drag": (True, False, None),
+    "sonar + drag, accelerometer input + lever arm + coloured noise (no VO)": (False, True, "input"),
     "sonar + drag, lever arm + coloured noise (no VO)": (False, True, "lever"),
     "sonar + drag, coloured-noise model (no VO)": (False, True, "coloured"),
     "sonar + drag (no VO)": (False, True, "white"),
@@ -171,6 +175,7 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
 
     models = {"white": {}, None: {}, "coloured": coloured(noise),
               "lever": dict(coloured(lever_noise), drag_p_BM=p_BM.tolist())}
+    models["input"] = dict(models["lever"], accel_xy_input=True, kernels="numpy")
     lo, hi = chi2.ppf(0.025, 3), chi2.ppf(0.975, 3)
     for name in (VARIANTS if names is None else names):
         use_vo, drag, model = VARIANTS[name]
@@ -198,6 +203,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("folder", nargs="?", default=str(DEFAULT_DIR), help="EuRoC folder (imu0.csv, groundtruth-200hz.tum)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, metavar="S", help="only the first S seconds")
+    p.add_argument("--fit-fraction", type=float, default=0.5, metavar="F",
+                   help="fit every constant on the first F of the samples, report errors on the rest (default 0.5)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -209,20 +216,27 @@ def main(args: argparse.Namespace) -> int:
         return error(f"--seed must be >= 0, got {args.seed}")
     if args.duration is not None and not args.duration >= 5.0:
         return error(f"--duration must be at least 5 s, got {args.duration}")
+    if not 0.1 <= args.fit_fraction <= 0.9:
+        return error(f"--fit-fraction must be in [0.1, 0.9], got {args.fit_fraction}")
     try:
         check_folder(Path(args.folder))
-        res = run_variants(Path(args.folder), args.seed, args.duration)
+        res = run_variants(Path(args.folder), args.seed, args.duration, args.fit_fraction)
     except (OSError, ValueError) as e:
         print(f"relnav euroc-mekf: error: {e}", file=sys.stderr)
         return 2
     print(f"EuRoC V1_01, {res['duration_s']:.0f} s of real IMU at 200 Hz; sonar and VO synthesised from mocap; "
           f"mu/m = {res['mu_over_m']:.3f} 1/s; in-flight noise (vibration) gyro {res['gyro_density']:.3g} rad/s/sqrt(Hz), "
           f"lateral accel {res['accel_density']:.3g} m/s^2/sqrt(Hz); coloured-noise drag model: one update per "
-          f"{res['drag_decimation']} samples, std {res['drag_noise_std']:.3f} m/s^2 (relnav euroc-drag)")
-    print("| filter | body velocity RMS u/v/w (m/s) | roll/pitch RMS (rad) | nodes |")
-    print("|---|---|---|---|")
+          f"{res['drag_decimation']} samples, std {res['drag_noise_std']:.3f} m/s^2 (relnav euroc-drag); "
+          f"lever arm p_BM = ({', '.join(f'{c:.3f}' for c in res['p_BM'])}) m, then one update per "
+          f"{res['lever_decimation']} samples, std {res['lever_noise_std']:.3f} m/s^2. Constants fitted on the first "
+          f"{res['fit_s']:.0f} s, errors over the remaining {res['duration_s'] - res['fit_s']:.0f} s")
+    print("| filter | body velocity RMS u/v/w (m/s) | roll/pitch RMS (rad) | velocity NEES mean (3 if consistent) "
+          "| NEES inside its 95% interval | nodes |")
+    print("|---|---|---|---|---|---|")
     for k, v in res.items():
         if isinstance(v, dict):
             print(f"| {k} | {' / '.join(f'{a:.3f}' for a in v['velocity u/v/w (m/s)'])} | "
-                  f"{' / '.join(f'{a:.4f}' for a in v['roll/pitch (rad)'])} | {v['nodes']} |")
+                  f"{' / '.join(f'{a:.4f}' for a in v['roll/pitch (rad)'])} | {v['velocity NEES']:.2f} | "
+                  f"{100 * v['NEES in 95%']:.0f}% | {v['nodes']} |")
     return 0

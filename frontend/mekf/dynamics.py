@@ -6,6 +6,11 @@ Inputs ``u = [w_m (3, rad/s, B), a_z (1, m/s^2, B z specific force)]``. The true
 ``w = w_m - b_g - n_g``, ``a_z = a_z,m - b_az - n_a`` (``b_az`` the z accelerometer bias, a state
 when the layout has it, shared/MODEL.md Part II; else 0); noise vector ``n = [n_g (3), n_a (1)]``
 with continuous densities ``G = diag(s_g^2 I3, s_a^2)``.
+
+With ``Params.accel_xy_input`` (``[filter] accel_xy_input``, shared/MODEL.md "Lateral
+accelerometer as input") the x/y accelerometer is an input too: ``u = [w_m, a_z, a_x, a_y]`` (6),
+``v_xy' = (v x w + R^T g_N)_xy + a_xy,m - b_a - n_axy`` in place of the drag term ``-(mu/m) v_xy``,
+noise ``n = [n_g (3), n_a (1), n_ax, n_ay]`` with ``G = diag(s_g^2 I3, s_a^2, s_a^2, s_a^2)``.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.geometry import quat_mul, quat_to_rot, skew
-from frontend.mekf.state import EBG, EP, ETH, EV, XBG, XP, XQ, XV, Layout
+from frontend.mekf.state import EBG, EP, ETH, EV, XBA, XBG, XP, XQ, XV, Layout
 
 #: Most steps one propagation call takes (a longer span gets longer steps; the filter restarts the
 #: propagation after gaps longer than its bridge, so this only bounds the time of a bad call).
@@ -37,6 +42,7 @@ class Params:
     G_diag: np.ndarray
     Q_diag: np.ndarray
     dt_max: float = 0.01
+    accel_xy_input: bool = False  # the x/y accelerometer drives v_xy (inputs u[4:6]) instead of -D v
 
 
 def state_derivative(x: np.ndarray, u: np.ndarray, p: Params, L: Layout) -> np.ndarray:
@@ -52,7 +58,11 @@ def state_derivative(x: np.ndarray, u: np.ndarray, p: Params, L: Layout) -> np.n
     d[XQ] = 0.5 * quat_mul(x[XQ], np.array([w[0], w[1], w[2], 0.0]))
     gN = np.array([0.0, 0.0, p.g])
     b_az = x[L.xbaz] if L.baz else 0.0
-    d[XV] = np.cross(v, w) + R.T @ gN - p.mu_over_m * np.array([v[0], v[1], 0.0]) + np.array([0.0, 0.0, u[3] - b_az])
+    if p.accel_xy_input:  # strapdown on x/y: the measured specific force minus its bias
+        f_xy = np.asarray(u[4:6], float) - x[XBA]
+    else:
+        f_xy = -p.mu_over_m * v[:2]
+    d[XV] = np.cross(v, w) + R.T @ gN + np.array([f_xy[0], f_xy[1], u[3] - b_az])
     return d
 
 
@@ -73,7 +83,8 @@ def jacobian_A(x: np.ndarray, u: np.ndarray, p: Params, L: Layout) -> np.ndarray
     """Error-dynamics matrix A (n x n), shared/MODEL.md "Error dynamics" (+ Part II's b_az):
 
     dp'  = R dv - R [v]x dth;  dth' = -[w]x dth - db_g;
-    dv'  = -[w]x dv - [v]x db_g + [R^T g_N]x dth - D dv - e_z db_az.
+    dv'  = -[w]x dv - [v]x db_g + [R^T g_N]x dth - D dv - e_z db_az;
+    with ``accel_xy_input``: no ``- D dv``, and ``dv_xy' = ... - db_a``.
     """
     n = L.n
     R = quat_to_rot(x[XQ])
@@ -86,26 +97,33 @@ def jacobian_A(x: np.ndarray, u: np.ndarray, p: Params, L: Layout) -> np.ndarray
     A[ETH, ETH] = -skew(w)
     A[ETH, EBG] = -np.eye(3)
     A[EV, ETH] = skew(gB)
-    A[EV, EV] = -skew(w) - np.diag([p.mu_over_m, p.mu_over_m, 0.0])
+    if p.accel_xy_input:
+        A[EV, EV] = -skew(w)
+        A[6, 12] = A[7, 13] = -1.0  # dv_xy' = ... - db_a
+    else:
+        A[EV, EV] = -skew(w) - np.diag([p.mu_over_m, p.mu_over_m, 0.0])
     A[EV, EBG] = -skew(v)
     if L.baz:
         A[8, L.ebaz] = -1.0
     return A
 
 
-def jacobian_B(x: np.ndarray, L: Layout) -> np.ndarray:
-    """Input-noise matrix B (n x 4) for ``n = [n_g, n_a]``: dth' = -n_g, dv' = -[v]x n_g - e_z n_a."""
+def jacobian_B(x: np.ndarray, L: Layout, accel_xy_input: bool = False) -> np.ndarray:
+    """Input-noise matrix B (n x 4) for ``n = [n_g, n_a]``: dth' = -n_g, dv' = -[v]x n_g - e_z n_a;
+    with ``accel_xy_input`` n x 6 for ``n = [n_g, n_a, n_ax, n_ay]``: also dv_xy' = -n_axy."""
     v = x[XV]
-    B = np.zeros((L.n, 4))
+    B = np.zeros((L.n, 6 if accel_xy_input else 4))
     B[ETH, 0:3] = -np.eye(3)
     B[EV, 0:3] = -skew(v)
     B[8, 3] = -1.0
+    if accel_xy_input:
+        B[6, 4] = B[7, 5] = -1.0
     return B
 
 
 def process_noise(x: np.ndarray, p: Params, L: Layout) -> np.ndarray:
     """Continuous ``Qc = gamma (B G B^T + Q)`` (n x n), paper eq. 24."""
-    B = jacobian_B(x, L)
+    B = jacobian_B(x, L, p.accel_xy_input)
     return p.gamma * (B @ np.diag(p.G_diag) @ B.T + np.diag(p.Q_diag))
 
 

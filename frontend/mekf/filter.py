@@ -113,8 +113,10 @@ def build_params(cfg: FilterConfig, vehicle: VehicleConfig, L: Layout) -> tuple[
         Q[L.ebaz] = imu.accel_bias_walk ** 2
     if L.td:
         Q[L.etd] = cfg.q_time_offset
+    if cfg.accel_xy_input:  # the x/y accelerometer's noise drives v_xy too (shared/MODEL.md)
+        G = np.concatenate([G, [imu.accel_noise_density ** 2] * 2])
     p = Params(mu_over_m=vehicle.airframe.mu_over_m, g=vehicle.airframe.gravity, gamma=cfg.gamma,
-               G_diag=G, Q_diag=Q, dt_max=cfg.max_step_s)
+               G_diag=G, Q_diag=Q, dt_max=cfg.max_step_s, accel_xy_input=cfg.accel_xy_input)
     prm = np.zeros(fast.NPRM)
     prm[fast.MU], prm[fast.GRAV], prm[fast.GAMMA], prm[fast.DTMAX] = p.mu_over_m, p.g, p.gamma, p.dt_max
     prm[fast.SONVAR] = vehicle.sonar.noise_std ** 2
@@ -211,7 +213,11 @@ class RelativeMekf:
         self.recorder = recorder
         self.n_model = L.n_model
         self.p, self.prm = build_params(cfg, vehicle, L)
-        self._p_BM = np.array(cfg.drag_p_BM, float) if any(cfg.drag_p_BM) else None  # drag lever arm, m
+        p_BM = np.array(cfg.drag_p_BM, float) if any(cfg.drag_p_BM) else None  # drag lever arm, m
+        # referred at storage (both kernels read it), or with the accelerometer as input (which
+        # needs the raw IMU value) at the drag update
+        self._p_BM = None if cfg.accel_xy_input else p_BM
+        self._p_BM_update = p_BM if cfg.accel_xy_input else None
         # Mahalanobis gates of the VO updates (chi2.ppf is slow; the configuration is fixed)
         self._vo_gates = [chi2.ppf(cfg.gate_prob, 6)] if cfg.vo_mode == "full" else [chi2.ppf(cfg.gate_prob, 3)] * 2
         self.ops = _FastOps(self.p, self.prm, L) if cfg.kernels == "numba" else _NumpyOps(self.p, self.prm, L)
@@ -803,12 +809,11 @@ class RelativeMekf:
             w = h.imu_u[a, :3] + s * (h.imu_u[b, :3] - h.imu_u[a, :3])
         return np.asarray(w, float) - self.x[XBG]
 
-    def _refer_to_drag_centre(self, b: int, prev: int | None) -> None:
-        """Refer the lateral accelerometer of history slot ``b`` to the drag centre
+    def _drag_centre_correction(self, b: int, prev: int | None, p_BM: np.ndarray) -> np.ndarray:
+        """The lateral accelerometer's correction to the drag centre of history slot ``b``
         (``[filter] drag_p_BM``, :func:`measurements.drag_lever_correction`): ``w`` the measured
         rate, ``w'`` the backward difference to slot ``prev`` (0 without one or across a gap longer
-        than ``max_imu_gap_s``). Every later use of the sample (decimated means, replays, both
-        kernels) reads the corrected value."""
+        than ``max_imu_gap_s``)."""
         h = self.hist
         w = h.imu_u[b, :3]
         wdot = np.zeros(3)
@@ -816,7 +821,12 @@ class RelativeMekf:
             dt = h.imu_t[b] - h.imu_t[prev]
             if 0.0 < dt <= self.cfg.max_imu_gap_s:
                 wdot = (w - h.imu_u[prev, :3]) / dt
-        h.imu_u[b, 3:5] += measurements.drag_lever_correction(w, wdot, self._p_BM, self.p.mu_over_m)
+        return measurements.drag_lever_correction(w, wdot, p_BM, self.p.mu_over_m)
+
+    def _refer_to_drag_centre(self, b: int, prev: int | None) -> None:
+        """Refer the stored lateral accelerometer of slot ``b`` to the drag centre: every later use
+        of the sample (decimated means, replays, both kernels) reads the corrected value."""
+        self.hist.imu_u[b, 3:5] += self._drag_centre_correction(b, prev, self._p_BM)
 
     def _accel_xy(self, k: int) -> tuple[float, float] | None:
         """The drag measurement of interval k: sample k's lateral accelerometer, or with
@@ -824,11 +834,18 @@ class RelativeMekf:
         h, m = self.hist, self.cfg.drag_decimation
         if m <= 1:
             b = h.slot(k)
-            return float(h.imu_u[b, 3]), float(h.imu_u[b, 4])
+            z = h.imu_u[b, 3:5].copy()
+            if self._p_BM_update is not None:  # raw samples stored: refer them here
+                z += self._drag_centre_correction(b, h.slot(k - 1) if k > 0 else None, self._p_BM_update)
+            return float(z[0]), float(z[1])
         if k % m or k < m - 1:
             return None
         idx = [h.slot(k - i) for i in range(m)]
-        return float(np.mean(h.imu_u[idx, 3])), float(np.mean(h.imu_u[idx, 4]))
+        z = np.mean(h.imu_u[idx, 3:5], axis=0)
+        if self._p_BM_update is not None:
+            z = z + np.mean([self._drag_centre_correction(h.slot(k - i), h.slot(k - i - 1) if k - i > 0 else None,
+                                                          self._p_BM_update) for i in range(m)], axis=0)
+        return float(z[0]), float(z[1])
 
     def _process_interval_py(self, k: int, vos: list[_AppliedVo] | None, resume_t: float | None = None,
                              skip: int = 0) -> None:
@@ -838,8 +855,12 @@ class RelativeMekf:
         h, x, P, ops = self.hist, self.x, self.P, self.ops
         a, b = h.slot(k - 1), h.slot(k)
         ta, tb = h.imu_t[a], h.imu_t[b]
-        ua = np.array([*h.imu_u[a, :3], h.imu_u[a, 5]])
-        ub = np.array([*h.imu_u[b, :3], h.imu_u[b, 5]])
+        if self.cfg.accel_xy_input:  # u = [w_m, a_z, a_x, a_y] (dynamics.Params.accel_xy_input)
+            ua = h.imu_u[a, [0, 1, 2, 5, 3, 4]]
+            ub = h.imu_u[b, [0, 1, 2, 5, 3, 4]]
+        else:
+            ua = np.array([*h.imu_u[a, :3], h.imu_u[a, 5]])
+            ub = np.array([*h.imu_u[b, :3], h.imu_u[b, 5]])
         events = [(h.son_t[j % h.son_cap], 0, j % h.son_cap)
                   for j in range(h.son_first[b], h.son_first[b] + h.son_count[b])]
         for i, av in enumerate(vos or []):
