@@ -54,3 +54,30 @@ def test_command_takes_the_folder_and_names_a_bad_one(tmp_path):
                        text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and r.stderr.strip() == (f"relnav euroc-drag: error: {tmp_path}: no groundtruth-200hz.tum "
                                                       "(expected EuRoC V1_01's imu0.csv and groundtruth-200hz.tum)")
+
+
+def test_lever_arm_fit_recovers_a_known_drag_centre():
+    """Synthetic rigid body: lateral specific force at an IMU 0.1 m from the drag centre (rates
+    up to ~1 rad/s, 0.5 m/s^2 of vibration): the fit recovers mu/m, the bias and p_SM, and the
+    plain drag fit of the same samples explains less."""
+    from tools.euroc_drag import fit_drag_lever, lever_correction_S
+
+    rng = np.random.default_rng(3)
+    dt = 0.005
+    t = np.arange(0, 150, dt)
+    u = np.array([1.0, 0.0, 0.0])  # thrust along S x, as EuRoC's IMU
+    E = lateral_basis(u)
+    w = np.column_stack([0.3 * np.sin(0.9 * t), 0.8 * np.sin(1.7 * t + 1), 0.7 * np.cos(1.1 * t)])
+    wdot = np.zeros_like(w)
+    wdot[1:] = np.diff(w, axis=0) / dt
+    wdot[0] = wdot[1]
+    v = np.column_stack([0.1 * np.sin(0.2 * t), 0.6 * np.sin(0.4 * t), 0.5 * np.cos(0.27 * t + 1)])
+    k, b, p_SM = 0.2, np.array([0.03, -0.01]), np.array([-0.02, -0.015, -0.10])
+    lat = -k * v - lever_correction_S(w, wdot, p_SM, k)  # a_IMU = a_M - (w' x p + w x (w x p)), v_M = v + w x p
+    a = 9.8 * u + (lat @ E.T + b + rng.normal(0, 0.5, (t.size, 2))) @ E
+    sig = {"t": t, "a_S": a, "w_S": w, "wdot_S": wdot, "v_S": v, "E": E, "dt": dt}
+    f = fit_drag_lever(sig, window_s=0.1)
+    assert abs(f.mu_over_m - k) < 0.01, f
+    assert np.allclose(f.bias, b, atol=0.01), f
+    assert np.allclose(f.p_SM, p_SM, atol=0.01), f
+    assert f.r2 > f.r2_drag_only + 0.03, f  # here the lever arm adds ~6% of the variance

@@ -12,7 +12,13 @@ noise (the vibration's variance), with the coloured-noise model fitted on the sa
 (:func:`tools.euroc_drag.vibration_noise_table`: one update per ``drag_decimation`` samples with the
 mean of those samples and ``drag_noise_std``), the filter without the x/y accelerometer (drag)
 updates, and the same without VO (IMU + sonar only, where the drag model is what bounds the body
-velocity and the roll/pitch). Metrics: RMS body-velocity and roll/pitch errors.
+velocity and the roll/pitch). Also: the IMU's lever arm from the drag centre (``[filter] drag_p_BM``,
+:func:`tools.euroc_drag.fit_drag_lever`) with the coloured-noise model refitted on its residual,
+and that drag update with the x/y accelerometer as a propagation input (``[filter]
+accel_xy_input``, numpy kernels), with and without the drag update. Every constant is fitted on
+the first ``fit_fraction`` (default half) of the samples used and the metrics are over the rest:
+RMS body-velocity and roll/pitch errors, the mean velocity NEES and the fraction of samples inside
+its 95% interval (and, for comparison only, the velocity RMS over the whole flight).
 """
 
 from __future__ import annotations
@@ -192,6 +198,7 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
         res[name] = {
             "velocity u/v/w (m/s)": np.sqrt(np.mean(err["velocity"][ev] ** 2, axis=0)).tolist(),
             "roll/pitch (rad)": np.sqrt(np.mean(err["euler"][ev, :2] ** 2, axis=0)).tolist(),
+            "velocity whole flight (m/s)": np.sqrt(np.mean(err["velocity"] ** 2, axis=0)).tolist(),
             "velocity NEES": float(np.mean(nees)),
             "NEES in 95%": float(np.mean((nees > lo) & (nees < hi))),
             "nodes": int(out.node_id.size - 1),
@@ -232,11 +239,12 @@ def main(args: argparse.Namespace) -> int:
           f"{res['lever_decimation']} samples, std {res['lever_noise_std']:.3f} m/s^2. Constants fitted on the first "
           f"{res['fit_s']:.0f} s, errors over the remaining {res['duration_s'] - res['fit_s']:.0f} s")
     print("| filter | body velocity RMS u/v/w (m/s) | roll/pitch RMS (rad) | velocity NEES mean (3 if consistent) "
-          "| NEES inside its 95% interval | nodes |")
-    print("|---|---|---|---|---|---|")
+          "| NEES inside its 95% interval | nodes | whole flight u/v/w (m/s, includes the fit span) |")
+    print("|---|---|---|---|---|---|---|")
     for k, v in res.items():
         if isinstance(v, dict):
             print(f"| {k} | {' / '.join(f'{a:.3f}' for a in v['velocity u/v/w (m/s)'])} | "
                   f"{' / '.join(f'{a:.4f}' for a in v['roll/pitch (rad)'])} | {v['velocity NEES']:.2f} | "
-                  f"{100 * v['NEES in 95%']:.0f}% | {v['nodes']} |")
+                  f"{100 * v['NEES in 95%']:.0f}% | {v['nodes']} | "
+                  f"{' / '.join(f'{a:.3f}' for a in v['velocity whole flight (m/s)'])} |")
     return 0
