@@ -100,12 +100,32 @@ def fit_drag(a_lat: np.ndarray, v_lat: np.ndarray, window: int = 1, window_s: fl
                    float(np.sqrt(np.mean(res**2))), n)
 
 
-def euroc_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None) -> dict:
+def true_thrust_axis(folder: Path, t_range: tuple[float, float] | None = None, trim_s: float = 5.0) -> np.ndarray:
+    """Unit vector in S along the mean TRUE specific force (the thrust axis) over ``t_range``: the
+    motion capture's acceleration minus gravity, rotated into S. Unlike :func:`thrust_axis` of the
+    accelerometer's mean it is not tilted by the accelerometer's bias (on V1_01 0.55 m/s^2 across
+    the thrust, 3.2 degrees)."""
+    t_imu, _, _ = read_euroc_imu(folder / "imu0.csv")
+    t_gt, p_W, q_WS = read_tum(folder / "groundtruth-200hz.tum")
+    keep = (t_gt > t_imu[0] + trim_s) & (t_gt < t_imu[-1] - trim_s)
+    if t_range is not None:
+        keep &= (t_gt >= t_range[0]) & (t_gt <= t_range[1])
+    if keep.sum() < 10:
+        raise ValueError(f"{folder}: too little overlap of IMU and truth for the thrust axis")
+    a_W = np.gradient(np.gradient(p_W, t_gt, axis=0), t_gt, axis=0)
+    R_WS = np.array([quat_to_rot(q) for q in q_WS[keep]])
+    f_S = np.einsum("kji,kj->ki", R_WS, a_W[keep] + [0.0, 0.0, 9.81])  # W is z-up: f = a - g
+    return thrust_axis(f_S)
+
+
+def euroc_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None,
+                  u_S: np.ndarray | None = None) -> dict:
     """At the truth's times (200 Hz), ``trim_s`` inside the IMU's span (and inside ``t_range``,
     absolute seconds, when given), all in the IMU frame S: ``t`` (s), specific force ``a_S``
     (m/s^2, interpolated), gyro ``w_S`` (rad/s, interpolated), its backward difference ``wdot_S``
     (rad/s^2, as the filter forms it), truth velocity ``v_S`` (m/s); the lateral basis ``E`` (2x3)
-    of the mean thrust axis over those samples and the sample period ``dt`` (s)."""
+    of the thrust axis ``u_S`` (None: the accelerometer's mean over those samples) and the sample
+    period ``dt`` (s)."""
     t_imu, gyro, acc = read_euroc_imu(folder / "imu0.csv")
     t_gt, p_W, q_WS = read_tum(folder / "groundtruth-200hz.tum")
     keep = (t_gt > t_imu[0] + trim_s) & (t_gt < t_imu[-1] - trim_s)
@@ -123,13 +143,15 @@ def euroc_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float
     acc_gt, v_S, w_gt, wdot = acc_gt[keep], v_S[keep], w_gt[keep], wdot[keep]
     wdot[0] = wdot[1] if len(wdot) > 1 else 0.0
     return {"t": t_gt[keep], "a_S": acc_gt, "w_S": w_gt, "wdot_S": wdot, "v_S": v_S,
-            "E": lateral_basis(thrust_axis(acc_gt)), "dt": float(np.median(np.diff(t_gt)))}
+            "E": lateral_basis(thrust_axis(acc_gt) if u_S is None else np.asarray(u_S, float)),
+            "dt": float(np.median(np.diff(t_gt)))}
 
 
-def euroc_lateral_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None):
+def euroc_lateral_signals(folder: Path, trim_s: float = 5.0, t_range: tuple[float, float] | None = None,
+                          u_S: np.ndarray | None = None):
     """Lateral specific force and lateral body velocity at the truth's times (200 Hz), ``trim_s``
     inside the IMU's span (and inside ``t_range``, absolute seconds, when given)."""
-    s = euroc_signals(folder, trim_s, t_range)
+    s = euroc_signals(folder, trim_s, t_range, u_S)
     return s["a_S"] @ s["E"].T, s["v_S"] @ s["E"].T, s["dt"]
 
 
@@ -193,8 +215,8 @@ def lever_residual(sig: dict, fit: LeverFit) -> np.ndarray:
 
 
 def euroc_drag_table(folder: Path = DEFAULT_DIR, windows_s=(0.005, 0.1, 0.25, 0.5, 1.0),
-                     t_range: tuple[float, float] | None = None) -> list[DragFit]:
-    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder), t_range=t_range)
+                     t_range: tuple[float, float] | None = None, u_S: np.ndarray | None = None) -> list[DragFit]:
+    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder), t_range=t_range, u_S=u_S)
     return [fit_drag(a_lat, v_lat, max(1, int(round(w / dt))), w) for w in windows_s]
 
 
@@ -221,14 +243,14 @@ class NoiseFit:
 
 def vibration_noise_table(folder: Path = DEFAULT_DIR, decimations=(1, 2, 5, 10, 20, 40, 80),
                           window_s: float = 0.5, t_range: tuple[float, float] | None = None,
-                          lever: bool = False) -> list[NoiseFit]:
+                          lever: bool = False, u_S: np.ndarray | None = None) -> list[NoiseFit]:
     """The drag residual's noise per decimation m (see the module docstring), with mu/m and the
     biases of the ``window_s`` fit (over ``t_range``, absolute seconds, when given); ``lever``:
     the residual of the lever-arm model (:func:`fit_drag_lever`) instead of the plain one."""
     if lever:
-        sig = euroc_signals(Path(folder), t_range=t_range)
+        sig = euroc_signals(Path(folder), t_range=t_range, u_S=u_S)
         return noise_fits(lever_residual(sig, fit_drag_lever(sig, window_s)), decimations)
-    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder), t_range=t_range)
+    a_lat, v_lat, dt = euroc_lateral_signals(Path(folder), t_range=t_range, u_S=u_S)
     f = fit_drag(a_lat, v_lat, max(1, int(round(window_s / dt))), window_s)
     res = a_lat - (-f.mu_over_m * v_lat + np.asarray(f.bias))
     return noise_fits(res, decimations)

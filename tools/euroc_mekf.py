@@ -49,11 +49,12 @@ def body_frame(accel_S: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def load(folder: Path, trim_s: float = 2.0, duration_s: float | None = None):
+def load(folder: Path, trim_s: float = 2.0, duration_s: float | None = None, u_S: np.ndarray | None = None):
     """IMU in B and truth in W (NED, floor 0.1 m below the lowest truth point), over the IMU
     samples used: ``trim_s`` inside the truth's span, the first ``duration_s`` of them (all: None).
     Everything (the body frame, the floor) comes from those samples only, so a longer recording of
-    the same flight gives the same answer."""
+    the same flight gives the same answer. ``u_S``: the thrust axis in S (B's -z; None: the
+    accelerometer's mean over the samples used)."""
     t_imu, gyro_S, acc_S = read_euroc_imu(folder / "imu0.csv")
     t_gt, p_E, q_ES = read_tum(folder / "groundtruth-200hz.tum")
     keep = (t_imu > t_gt[0] + trim_s) & (t_imu < t_gt[-1] - trim_s)
@@ -61,7 +62,7 @@ def load(folder: Path, trim_s: float = 2.0, duration_s: float | None = None):
         keep &= t_imu < t_imu[keep][0] + duration_s
     if keep.sum() < 2:
         raise ValueError(f"{folder}: the IMU and the truth overlap by less than {2 * trim_s:g} s")
-    R_SB = body_frame(acc_S[keep])
+    R_SB = body_frame(acc_S[keep]) if u_S is None else body_frame(np.asarray(u_S, float)[None, :])
     t_imu, gyro_B, acc_B = t_imu[keep], gyro_S[keep] @ R_SB, acc_S[keep] @ R_SB
     used = (t_gt >= t_imu[0] - trim_s) & (t_gt <= t_imu[-1] + trim_s)
     t_gt, p_E, q_ES = t_gt[used], p_E[used], q_ES[used]
@@ -122,12 +123,16 @@ LEVER_DECIMATIONS = (1, 2, 5, 10, 20, 40, 80, 160, 320)
 
 
 def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | None = None,
-                 fit_fraction: float = 0.5, names=None, overrides: dict | None = None) -> dict:
+                 fit_fraction: float = 0.5, names=None, overrides: dict | None = None,
+                 thrust: str = "accel") -> dict:
     """Each row of :data:`VARIANTS` (or those in ``names``) over the flight. Every constant
     (mu/m, the noise densities, the drag noise model, the lever arm) is fitted on the first
     ``fit_fraction`` of the samples used; the metrics are over the rest (the filter runs the whole
     flight). Per row: RMS body-velocity and roll/pitch errors, the mean velocity NEES (3 for a
-    consistent filter) and the fraction of samples whose NEES is inside its 95% interval."""
+    consistent filter) and the fraction of samples whose NEES is inside its 95% interval.
+    ``thrust``: B's z axis (the drag model's thrust axis) from the accelerometer's mean over the
+    samples used ("accel", :func:`load`) or from the motion capture's true specific force over the
+    fit span ("truth", :func:`tools.euroc_drag.true_thrust_axis`)."""
     from scipy.stats import chi2
 
     from frontend.config import FilterConfig, FrontendConfig
@@ -135,19 +140,27 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     from tools.synthetic.vo import SyntheticVoConfig, draw_vo
     from shared.geometry import rot_z, se3
     from tools.euroc_drag import (euroc_drag_table, euroc_signals, fit_drag_lever, recommended_noise,
-                                  vibration_noise_table)
+                                  true_thrust_axis, vibration_noise_table)
     from tools.evaluate import errors, nees_series
 
     if not 0.0 < fit_fraction < 1.0:
         raise ValueError(f"the fit fraction must be in (0, 1), got {fit_fraction:g}")
+    if thrust not in ("accel", "truth"):
+        raise ValueError(f'thrust must be "accel" or "truth", got {thrust!r}')
     t_imu, gyro_B, acc_B, truth = load(folder, duration_s=duration_s)
     t_fit = t_imu[0] + fit_fraction * (t_imu[-1] - t_imu[0])  # constants from [t_imu[0], t_fit]
     fit = t_imu <= t_fit
     span = (t_imu[0], t_fit)
-    mu = euroc_drag_table(folder, windows_s=(0.5,), t_range=span)[0].mu_over_m
-    noise = recommended_noise(vibration_noise_table(folder, t_range=span))
-    lever = fit_drag_lever(euroc_signals(folder, t_range=span), window_s=0.5)
-    lever_noise = recommended_noise(vibration_noise_table(folder, LEVER_DECIMATIONS, t_range=span, lever=True))
+    u_S = None
+    if thrust == "truth":
+        u_S = true_thrust_axis(folder, span)
+        t_imu, gyro_B, acc_B, truth = load(folder, duration_s=duration_s, u_S=u_S)
+    # else B's z from the accelerometer's mean over the samples used (load), and the drag fits'
+    # lateral plane from its mean over the fit span (u_S None)
+    mu = euroc_drag_table(folder, windows_s=(0.5,), t_range=span, u_S=u_S)[0].mu_over_m
+    noise = recommended_noise(vibration_noise_table(folder, t_range=span, u_S=u_S))
+    lever = fit_drag_lever(euroc_signals(folder, t_range=span, u_S=u_S), window_s=0.5)
+    lever_noise = recommended_noise(vibration_noise_table(folder, LEVER_DECIMATIONS, t_range=span, lever=True, u_S=u_S))
     p_BM = truth["R_SB"].T @ np.array(lever.p_SM)  # the drag centre in B (m)
     veh = euroc_vehicle(acc_B[fit], 200.0, mu, gyro_vibration_density(t_imu[fit], gyro_B[fit], truth, 200.0))
     rng = np.random.default_rng(seed)
@@ -170,7 +183,7 @@ def run_variants(folder: Path = DEFAULT_DIR, seed: int = 0, duration_s: float | 
     x0 = make_state(q_NB_xyzw=quat_from_rot(R_rel), v_B=truth["v_B"][i0])
     res = {"mu_over_m": mu, "accel_density": veh.imu.accel_noise_density,
            "gyro_density": veh.imu.gyro_noise_density, "duration_s": float(t_imu[-1] - t_imu[0]),
-           "fit_s": float(t_fit - t_imu[0]),
+           "fit_s": float(t_fit - t_imu[0]), "thrust": thrust, "u_S": (-truth["R_SB"][:, 2]).tolist(),
            "drag_decimation": noise.decimation, "drag_noise_std": noise.update_std,
            "p_BM": p_BM.tolist(), "lever_mu_over_m": lever.mu_over_m,
            "lever_decimation": lever_noise.decimation, "lever_noise_std": lever_noise.update_std}

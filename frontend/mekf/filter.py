@@ -834,18 +834,20 @@ class RelativeMekf:
         h, m = self.hist, self.cfg.drag_decimation
         if m <= 1:
             b = h.slot(k)
-            z = h.imu_u[b, 3:5].copy()
-            if self._p_BM_update is not None:  # raw samples stored: refer them here
-                z += self._drag_centre_correction(b, h.slot(k - 1) if k > 0 else None, self._p_BM_update)
-            return float(z[0]), float(z[1])
+            if self._p_BM_update is None:
+                return float(h.imu_u[b, 3]), float(h.imu_u[b, 4])
+            # raw samples stored (the accelerometer is also an input): refer them here
+            c = self._drag_centre_correction(b, h.slot(k - 1) if k > 0 else None, self._p_BM_update)
+            return float(h.imu_u[b, 3] + c[0]), float(h.imu_u[b, 4] + c[1])
         if k % m or k < m - 1:
             return None
         idx = [h.slot(k - i) for i in range(m)]
-        z = np.mean(h.imu_u[idx, 3:5], axis=0)
+        zx, zy = float(np.mean(h.imu_u[idx, 3])), float(np.mean(h.imu_u[idx, 4]))
         if self._p_BM_update is not None:
-            z = z + np.mean([self._drag_centre_correction(h.slot(k - i), h.slot(k - i - 1) if k - i > 0 else None,
-                                                          self._p_BM_update) for i in range(m)], axis=0)
-        return float(z[0]), float(z[1])
+            c = np.mean([self._drag_centre_correction(h.slot(k - i), h.slot(k - i - 1) if k - i > 0 else None,
+                                                      self._p_BM_update) for i in range(m)], axis=0)
+            zx, zy = zx + float(c[0]), zy + float(c[1])
+        return zx, zy
 
     def _process_interval_py(self, k: int, vos: list[_AppliedVo] | None, resume_t: float | None = None,
                              skip: int = 0) -> None:
