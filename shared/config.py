@@ -110,6 +110,8 @@ class CameraConfig(_Section):
     depth_noise_z2: NonNeg = 0.0  # 1/m: > 0 = disparity noise, sigma(1/z) constant, sigma(z) = this * z^2
     depth_disparity_step: NonNeg = 0.0  # 1/m: 1/z quantised in these steps (Kinect 1/(8 f b)); 0 = off
     depth_noise_corr: Prob = 0.0  # share of the depth noise variance that is spatially correlated (4x4 px box)
+    depth_pattern_inv_m: Annotated[float, msgspec.Meta(ge=0.0, le=0.05)] = 0.0  # 1/m rms of a fixed per-pixel 1/z offset
+    depth_pattern_px: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 3.0  # its Gaussian smoothing sigma (px at 640 wide)
     depth_border_frac: Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)] = msgspec.field(
         default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # no depth in this share of the width/height: left right top bottom
     depth_shadow_baseline_m: NonNeg = 0.0  # IR projector at +x_C this far: background it cannot light is a hole

@@ -337,3 +337,54 @@ def test_kinect_profile_is_the_fit_on_the_real_kinect_and_the_report_shows_both(
     assert f"{KINECT.depth_noise_corr:g} in 4x4 px" in rows["depth residual autocorrelation lag 1 / 2 / 4 px"]
     sigma = rows["depth sigma / z^2, total incl. quantisation (1/m)"]
     assert _fmt(math.sqrt(KINECT.depth_noise_z2 ** 2 + KINECT.depth_disparity_step ** 2 / 12)) in sigma
+
+
+# --------------------------------------------------------------------------------------------
+def _pattern_frames(world, cam, n, seed):
+    """Depth maps of ``cam`` looking at the bare room's walls and floor from ``n`` seeded poses."""
+    rng = np.random.default_rng(seed)
+    r = Renderer(world, cam)
+    out = []
+    for k in range(n):
+        T = T_look([rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), -rng.uniform(1.0, 1.8)],
+                   yaw=rng.uniform(-math.pi, math.pi), pitch=rng.uniform(-0.5, 0.1), roll=rng.uniform(-0.2, 0.2))
+        out.append(np.nan_to_num(r.render_sensor(T, np.random.default_rng(100 + k))[1].astype(np.float64), nan=0.0))
+    return out
+
+
+def test_fixed_depth_pattern_is_recovered_by_the_measurement_code(bare):
+    """Round trip of ``depth_pattern_inv_m`` / ``depth_pattern_px``: frames rendered with the
+    kinect profile's depth noise, quantisation and fixed pattern (no holes, no distortion) at random
+    poses in the bare room; :func:`tools.kinect_profile.depth_fixed_pattern` (the code that measured
+    the profile on fr1_rpy, tests/data/kinect_profile/fr1_rpy_fit.json) gives on them the values it
+    measured on the real Kinect, within 2 of the real fit's standard errors (rms) and 10 % (sigma),
+    and the rendered values within 10 % (the 48 px planes absorb a few per cent of a pattern); without
+    the pattern it finds less than a fifth of it (the frame noise cancels between the two halves).
+    The pattern itself: the same at every frame, the rms and correlation asked for (an independent
+    check on the generated map)."""
+    from tools.kinect_profile import depth_fixed_pattern
+    from tools.sim.render import depth_pattern
+
+    cam = _plain(KINECT, depth_noise_z2=KINECT.depth_noise_z2, depth_disparity_step=KINECT.depth_disparity_step,
+                 depth_noise_corr=KINECT.depth_noise_corr, distortion=[0.0] * 5, depth_grazing_deg=0.0)
+    assert cam.depth_pattern_inv_m == KINECT.depth_pattern_inv_m > 0
+    pat = depth_pattern(cam)
+    assert pat.shape == (480, 640) and np.all(pat == depth_pattern(cam))
+    assert float(pat.std()) == pytest.approx(cam.depth_pattern_inv_m, rel=1e-9)
+    rho4 = float(np.mean(pat[:, :-4] * pat[:, 4:]) / np.mean(pat * pat))
+    assert rho4 == pytest.approx(math.exp(-16 / (4 * cam.depth_pattern_px ** 2)), abs=0.03)
+
+    K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]])
+    fp = depth_fixed_pattern(_pattern_frames(bare, cam, 16, 0), K)
+    import json
+    from pathlib import Path
+
+    real = json.loads((Path(__file__).parent / "data" / "kinect_profile" / "fr1_rpy_fit.json").read_text())
+    real = real["depth_fixed_pattern"]
+    rms, se = fp["rms_inv_m"]
+    assert se < 0.05 * cam.depth_pattern_inv_m
+    assert abs(rms - real["rms_inv_m"][0]) < 2 * real["rms_inv_m"][1], (fp, real)
+    assert fp["sigma_px"] == pytest.approx(real["sigma_px"], rel=0.10), (fp, real)
+    assert abs(rms / cam.depth_pattern_inv_m - 1) < 0.10 and fp["sigma_px"] == pytest.approx(cam.depth_pattern_px, rel=0.10)
+    off = depth_fixed_pattern(_pattern_frames(bare, msgspec.structs.replace(cam, depth_pattern_inv_m=0.0), 16, 0), K)
+    assert off["rms_inv_m"][0] < 0.2 * cam.depth_pattern_inv_m, off

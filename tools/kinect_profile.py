@@ -38,6 +38,10 @@ What is measured, and how (frames: C = the colour camera, OpenCV optical; z in m
 7. Exposure/gain changes: the log-ratio of the mean brightness of consecutive frames over their
    overlap (after warping by the truth): its std, the lag-1 correlation and the share of steps
    above 5 %, fitted as a first-order Gauss-Markov log gain (std, time constant).
+9. Fixed depth pattern (:func:`depth_fixed_pattern`): the inverse-depth residual of 48 px planes that
+   repeats at the same pixel in the first and the second half of the frames (the Kinect's
+   low-frequency depth distortion): its rms from the cross-product of the two halves' mean maps (noise
+   cancels), and its correlation length.
 8. Colour-depth time offset: the pairing's nominal ``t_depth - t_rgb``, and a check of which instant
    the depth image belongs to: the shift between depth edges and colour edges along the image
    motion, regressed on the image velocity (slope = effective time offset in s; the nominal offset
@@ -55,7 +59,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["TumSequence", "load", "depth_quantisation", "depth_patches", "fit_depth_noise", "hole_stats",
-           "edge_stats", "colour_noise", "blur_fit", "gain_changes", "depth_colour_offset", "main",
+           "edge_stats", "plane_residual_map", "depth_fixed_pattern", "colour_noise", "blur_fit", "gain_changes", "depth_colour_offset", "main",
            "FR1_K", "FR1_DIST"]
 
 #: TUM's calibration of the freiburg1 Kinect's colour camera (px) and its plumb_bob distortion.
@@ -360,6 +364,99 @@ def edge_stats(d: np.ndarray, s2: float, max_dist: int = 8):
     return L, Rr, (n_fly / n_edge if n_edge else float("nan"))
 
 
+def plane_residual_map(d: np.ndarray, K: np.ndarray, P: int = 48, max_rms: float = 4e-3) -> np.ndarray:
+    """Inverse-depth residual (1/m, H x W, NaN elsewhere) of planes ``1/z = a x_n + b y_n + c`` fitted
+    to P x P px patches (on a grid of step P / 2; a pixel keeps the first patch's residual) with at
+    least 90 % valid depth and a residual rms below ``max_rms`` 1/m (planar surfaces only)."""
+    H, W = d.shape
+    xn = (np.arange(W) - K[0, 2]) / K[0, 0]
+    yn = (np.arange(H) - K[1, 2]) / K[1, 1]
+    inv = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), np.nan)
+    out = np.full((H, W), np.nan)
+    for r0 in range(0, H - P + 1, P // 2):
+        for c0 in range(0, W - P + 1, P // 2):
+            z = inv[r0:r0 + P, c0:c0 + P]
+            m = np.isfinite(z)
+            if m.mean() < 0.9:
+                continue
+            X, Y = np.meshgrid(xn[c0:c0 + P], yn[r0:r0 + P])
+            A = np.stack([X[m], Y[m], np.ones(int(m.sum()))], 1)
+            coef, *_ = np.linalg.lstsq(A, z[m], rcond=None)
+            res = z[m] - A @ coef
+            if np.sqrt(np.mean(res ** 2)) > max_rms:
+                continue
+            block = np.full((P, P), np.nan)
+            block[m] = res
+            sub = out[r0:r0 + P, c0:c0 + P]
+            out[r0:r0 + P, c0:c0 + P] = np.where(np.isfinite(sub), sub, block)
+    return out
+
+
+def depth_fixed_pattern(depths: list[np.ndarray], K: np.ndarray, P: int = 48, min_obs: int = 3,
+                        block: int = 40, lag: int = 4) -> dict:
+    """The part of the depth error that stays at its pixel from frame to frame (a Kinect's
+    low-frequency depth distortion), in inverse depth (1/m).
+
+    Each frame's plane residual map (:func:`plane_residual_map`, 48 px planes); the mean map of the
+    first half of the frames ``M_a`` and of the second half ``M_b`` (pixels seen planar in at least
+    ``min_obs`` frames of each half). Frame noise is independent between the halves, so
+    ``v = mean((M_a - mean M_a)(M_b - mean M_b))`` estimates the variance of the fixed pattern alone;
+    ``rms = sqrt(v)``, its standard error by the jackknife over ``block`` x ``block`` px blocks. The
+    same cross-product at a shift of ``lag`` px (rows and columns, averaged) over ``v`` is the
+    pattern's correlation at that lag; for Gaussian-smoothed white noise of sigma s it is
+    ``exp(-lag^2 / (4 s^2))``, so ``s = lag / (2 sqrt(-ln rho))`` (px). Also the rms of the mean of
+    all frames (noise included) and of one frame's residual, for comparison."""
+    n = len(depths)
+    if n < 2 * min_obs:
+        raise ValueError(f"depth_fixed_pattern: {n} frames, need at least {2 * min_obs}")
+    H, W = depths[0].shape
+    S = np.zeros((2, H, W))
+    C = np.zeros((2, H, W))
+    frame_rms = []
+    for k, d in enumerate(depths):
+        r = plane_residual_map(d, K, P)
+        v = np.isfinite(r)
+        h = 0 if k < n // 2 else 1
+        S[h][v] += r[v]
+        C[h][v] += 1
+        if v.any():
+            frame_rms.append(float(np.sqrt(np.mean(r[v] ** 2))))
+    ok = (C[0] >= min_obs) & (C[1] >= min_obs)
+    if ok.sum() < 10 * block * block:
+        raise ValueError(f"depth_fixed_pattern: only {int(ok.sum())} pixels seen planar in both halves")
+    Ma = np.where(ok, S[0] / np.maximum(C[0], 1), np.nan)
+    Mb = np.where(ok, S[1] / np.maximum(C[1], 1), np.nan)
+    Ma -= np.nanmean(Ma)
+    Mb -= np.nanmean(Mb)
+    prod = Ma * Mb
+    # jackknife over blocks
+    hb, wb = H // block, W // block
+    sums, cnts = [], []
+    for i in range(hb):
+        for j in range(wb):
+            x = prod[i * block:(i + 1) * block, j * block:(j + 1) * block]
+            f = np.isfinite(x)
+            if f.sum() > 0:
+                sums.append(float(x[f].sum()))
+                cnts.append(int(f.sum()))
+    sums, cnts = np.array(sums), np.array(cnts)
+    v = float(sums.sum() / cnts.sum())
+    jk = (sums.sum() - sums) / (cnts.sum() - cnts)
+    v_se = float(math.sqrt((len(jk) - 1) / len(jk) * np.sum((jk - jk.mean()) ** 2)))
+    rms = math.sqrt(max(v, 0.0))
+    rms_se = v_se / (2 * rms) if rms > 0 else float("nan")
+    lagged = []
+    for a, b in ((Ma[:, :-lag], Mb[:, lag:]), (Ma[:-lag], Mb[lag:]), (Mb[:, :-lag], Ma[:, lag:]), (Mb[:-lag], Ma[lag:])):
+        x = a * b
+        lagged.append(float(np.nanmean(x)))
+    rho = float(np.mean(lagged) / v) if v > 0 else float("nan")
+    sigma_px = lag / (2 * math.sqrt(-math.log(rho))) if 0 < rho < 1 else float("nan")
+    mean_all = np.where(ok, (S[0] + S[1]) / np.maximum(C[0] + C[1], 1), np.nan)
+    return {"rms_inv_m": (rms, rms_se), "lag_corr": (lag, rho), "sigma_px": sigma_px, "pixels": int(ok.sum()),
+            "mean_map_rms_inv_m": float(np.nanstd(mean_all)), "frame_residual_rms_inv_m": float(np.median(frame_rms)),
+            "frames": n}
+
+
 # --------------------------------------------------------------------------------------------
 # 5. colour noise
 # --------------------------------------------------------------------------------------------
@@ -646,6 +743,8 @@ def analyse(folder, frames: int = 60, pairs: int = 16, verbose: bool = False) ->
     bord = np.array(bord, float)
     out["depth_border_px_lrtb"] = [(float(np.median(bord[:, i])), 1.2533 * _se(bord[:, i])) for i in range(4)]
     out["hole_fraction"] = (float(np.mean([np.mean(d == 0) for d in depths])), _se([np.mean(d == 0) for d in depths]))
+    fp_idx = np.linspace(0, n - 1, min(max(2 * frames, 120), n)).astype(int)
+    out["depth_fixed_pattern"] = depth_fixed_pattern([seq.depth(i) for i in fp_idx], seq.K)
     Ls, Rs, fl = [], [], []
     for d in depths:
         L, R, f = edge_stats(d, s2)
@@ -716,6 +815,13 @@ def report(out: dict, profile=None) -> str:
     ac = out["depth_residual_autocorr_lag_1_2_4"]
     row("depth residual autocorrelation lag 1 / 2 / 4 px", " / ".join(f"{a:.2f}" for a, _ in ac),
         f"{p.depth_noise_corr:g} in 4x4 px")
+    if "depth_fixed_pattern" in out:
+        fp = out["depth_fixed_pattern"]
+        row("fixed depth pattern: rms in 1/z (1/m), 48 px planes", _fmt(*fp["rms_inv_m"]), _fmt(p.depth_pattern_inv_m))
+        row(f"fixed depth pattern: corr. at {fp['lag_corr'][0]} px, Gaussian sigma (px)",
+            f"{fp['lag_corr'][1]:.2f}, {fp['sigma_px']:.3g}", _fmt(p.depth_pattern_px))
+        row("  plane residual 1/z rms: one frame / mean of all (1/m)",
+            f"{fp['frame_residual_rms_inv_m']:.3g} / {fp['mean_map_rms_inv_m']:.3g}", "")
     row("hole fraction (whole image)", _fmt(*out["hole_fraction"]), "see holes(z)")
     bl = out["depth_border_px_lrtb"]
     W0 = 640.0

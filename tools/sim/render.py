@@ -39,7 +39,7 @@ from shared.geometry import se3_exp, se3_inv, se3_log
 from tools.sim.world import World
 
 __all__ = ["Renderer", "pixel_rays", "ray_maps", "distort", "undistort", "project", "depth_sigma", "depth_sigma_total",
-           "object_mask", "object_rects", "GRAZING_DEG", "LIGHTS_W", "MAX_BLUR_SUBFRAMES", "CAMERA_PROFILES",
+           "object_mask", "object_rects", "depth_pattern", "GRAZING_DEG", "LIGHTS_W", "MAX_BLUR_SUBFRAMES", "CAMERA_PROFILES",
            "PROFILE_TRUTH", "profile_names", "camera_profile", "true_camera"]
 
 #: Returns whose ray makes less than this angle with the surface plane are depth holes (deg).
@@ -89,6 +89,12 @@ CAMERA_PROFILES: dict[str, dict] = {
         # 1.22e-3 (the plane fit absorbs part of a correlated error)
         "depth_noise_a": 0.0, "depth_noise_b": 0.0,
         "depth_noise_z2": 1.2e-3, "depth_disparity_step": 2.873e-3, "depth_noise_corr": 1.0,
+        # a fixed inverse-depth pattern (the low-frequency depth distortion, the same at a pixel in
+        # every frame): measured rms 6.0e-4 +- 0.4e-4 1/m (120 frames; 6.2e-4 on all 362), correlation
+        # 0.51 at 4 px (Gaussian sigma 2.45 px); the 48 px plane fits absorb 5 % of a pattern, so
+        # rendered with 6.3e-4 and 2.57 px, for which the same estimator on rendered frames gives
+        # the measured values (tests/test_camera_profile.py)
+        "depth_pattern_inv_m": 6.3e-4, "depth_pattern_px": 2.57,
         # nearest return: the Kinect's 0.5 m (the recording has nothing nearer than 0.63 m);
         # farthest reported 9.8 m
         "depth_min": 0.5, "depth_max": 9.8,
@@ -602,7 +608,7 @@ EDGE_JUMP = 0.08  # a neighbour nearer by more than this share of z marks a dept
 
 @numba.njit(cache=True, nogil=True)
 def _depth_kinect(depth, cosang, n1, n2, u_hole, u_edge, u_fly, table, hole_p, a, b, sigma_w, corr, q, cos_min,
-                  zmin, zmax, border, fb_px, edge_p, fly_p, out):
+                  zmin, zmax, border, fb_px, edge_p, fly_p, pattern, out):
     """Kinect-like depth (H, W) float32 from the ideal z-depth ``depth`` (H, W) (NaN = miss):
 
     - no depth in the border ``border = [left, right, top, bottom]`` px;
@@ -612,6 +618,7 @@ def _depth_kinect(depth, cosang, n1, n2, u_hole, u_edge, u_fly, table, hole_p, a
     - a pixel beside a nearer 4-neighbour (jump > EDGE_JUMP z) is a hole when ``u_edge < edge_p``,
       else a flying pixel when ``u_fly < fly_p``: depth ``z_n + (u_fly / fly_p) (z - z_n)``;
     - grazing returns (``cosang < cos_min``), random holes (``u_hole < hole_p``);
+    - fixed pattern: ``pattern`` (H, W) 1/m added to the inverse depth of every frame (zeros: none);
     - noise: with ``sigma_w > 0`` in inverse depth, ``1/z + sigma_w e`` (constant in disparity,
       ``sigma_z = sigma_w z^2``), else ``z + (a + b (z - 0.4)^2) e``; ``e = sqrt(1 - corr) n1 +
       sqrt(corr) box4(n2)`` (unit variance; box4 = mean over a 4 x 4 px window x 4);
@@ -669,6 +676,8 @@ def _depth_kinect(depth, cosang, n1, n2, u_hole, u_edge, u_fly, table, hole_p, a
                 w = 1.0 / z + sigma_w * e
             else:
                 w = 1.0 / (z + (a + b * (z - 0.4) * (z - 0.4)) * e)
+            if pattern[r, c] != 0.0:
+                w += pattern[r, c]
             if q > 0:
                 w = np.floor(w / q + 0.5) * q
             if not w > 0:
@@ -679,6 +688,26 @@ def _depth_kinect(depth, cosang, n1, n2, u_hole, u_edge, u_fly, table, hole_p, a
                 out[r, c] = np.nan
             else:
                 out[r, c] = zm
+
+
+#: Seed of the fixed depth pattern: one device, the same pattern in every recording.
+DEPTH_PATTERN_SEED = 20110510
+
+
+def depth_pattern(camera: CameraConfig) -> np.ndarray:
+    """The camera's fixed inverse-depth offset (H, W) float64, 1/m: white noise (seed
+    :data:`DEPTH_PATTERN_SEED`) smoothed by a Gaussian of ``depth_pattern_px`` px (scaled with the
+    image width from 640), scaled to the rms ``depth_pattern_inv_m``; zeros when that is 0. A Kinect
+    v1's depth error that stays at its pixel from frame to frame (its low-frequency depth distortion;
+    measured by :func:`tools.kinect_profile.depth_fixed_pattern`)."""
+    H, W = camera.height, camera.width
+    if camera.depth_pattern_inv_m <= 0:
+        return np.zeros((H, W))
+    from scipy.ndimage import gaussian_filter
+
+    x = np.random.default_rng(DEPTH_PATTERN_SEED).standard_normal((H, W))
+    x = gaussian_filter(x, camera.depth_pattern_px * W / 640.0, mode="wrap")
+    return (x - x.mean()) / x.std() * camera.depth_pattern_inv_m
 
 
 # --------------------------------------------------------------------------------------------
@@ -725,7 +754,9 @@ class Renderer:
         c = camera
         self.kinect_depth = bool(c.depth_noise_z2 > 0 or c.depth_disparity_step > 0 or c.depth_noise_corr > 0
                                  or any(v > 0 for v in c.depth_border_frac) or c.depth_shadow_baseline_m > 0
-                                 or c.depth_edge_hole_prob > 0 or c.depth_flying_prob > 0)
+                                 or c.depth_edge_hole_prob > 0 or c.depth_flying_prob > 0
+                                 or c.depth_pattern_inv_m > 0)
+        self._pattern = depth_pattern(c)
         self._border = np.array([int(round(c.depth_border_frac[0] * c.width)), int(round(c.depth_border_frac[1] * c.width)),
                                  int(round(c.depth_border_frac[2] * c.height)),
                                  int(round(c.depth_border_frac[3] * c.height))], np.int64)
@@ -863,7 +894,7 @@ class Renderer:
                       float(cam.depth_noise_z2), float(cam.depth_noise_corr), float(cam.depth_disparity_step),
                       self._cos_min, float(cam.depth_min), float(cam.depth_max), self._border,
                       float(cam.fx * cam.depth_shadow_baseline_m), float(cam.depth_edge_hole_prob),
-                      float(cam.depth_flying_prob), out)
+                      float(cam.depth_flying_prob), self._pattern, out)
         return rgb.reshape(H, W, 3), out
 
     def render_sensor(self, T_WC, rng: np.random.Generator, T_WC_end=None) -> tuple[np.ndarray, np.ndarray]:
