@@ -218,3 +218,39 @@ def test_gain_varies_like_configured(runs):
     means0 = np.array([_rgb(b).mean() for b in f0])
     assert np.std(np.log(means0)) < 0.05
     assert GAIN_STD / 2 < np.std(np.log(means)) < GAIN_STD * 2
+
+
+def test_kinect_recording_carries_the_fixed_depth_pattern(tmp_path):
+    """A ``kinect`` recording writes the fixed depth pattern's parameters into vehicle.toml (what the
+    renderer used), and its depth images carry the pattern: on a hovering camera (1 s, 160 x 120) the
+    per-pixel mean over frames of the inverse depth, minus a 12 px plane fit (what the pattern is
+    measured against), regressed on the renderer's pattern map has a slope between 0.7 and 1.05 (1
+    less what the plane fits absorb; the quantisation's own frame-to-frame repeatable error at a
+    static camera is uncorrelated with the pattern), and the same flight with the pattern off a slope
+    within +-0.15. A vehicle.toml without the keys means no pattern."""
+    from tools.kinect_profile import plane_residual_map
+    from tools.sim.render import CAMERA_PROFILES, depth_pattern
+
+    corr = {}
+    for name, extra in (("on", {}), ("off", {"camera.depth_pattern_inv_m": 0.0})):
+        sc = msgspec.structs.replace(load_scenario("hover"), camera_profile="kinect", takeoff=False,
+                                     vehicle_overrides=extra)
+        res = simulate(sc, tmp_path / name / "f", duration_s=1.0, seed=SEED, width=W, height=H, progress=False)
+        cam = read_vehicle(res.out_dir).camera
+        if name == "on":
+            assert cam.depth_pattern_inv_m == CAMERA_PROFILES["kinect"]["depth_pattern_inv_m"] > 0
+            assert cam.depth_pattern_px == CAMERA_PROFILES["kinect"]["depth_pattern_px"]
+            pat = depth_pattern(cam)
+        frames = _frames(res)[-12:]  # hovering: the camera hardly moves
+        K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]])
+        maps = [plane_residual_map(np.nan_to_num(_depth_m(f), nan=0.0), K, P=12, max_rms=1e-2) for f in frames]
+        stack = np.array(maps)
+        ok = np.isfinite(stack).sum(0) >= 6
+        m = np.nanmean(np.where(ok[None], stack, np.nan), 0)[ok]
+        x = pat[ok] - pat[ok].mean()
+        assert ok.mean() > 0.3
+        corr[name] = float(np.sum(x * (m - m.mean())) / np.sum(x * x))
+    assert 0.7 < corr["on"] < 1.05 and abs(corr["off"]) < 0.15, corr
+    from shared.config import CameraConfig
+
+    assert CameraConfig().depth_pattern_inv_m == 0.0 and not depth_pattern(CameraConfig()).any()
