@@ -254,3 +254,44 @@ def test_kinect_recording_carries_the_fixed_depth_pattern(tmp_path):
     from shared.config import CameraConfig
 
     assert CameraConfig().depth_pattern_inv_m == 0.0 and not depth_pattern(CameraConfig()).any()
+
+
+def test_sim_vs_real_per_frame_numbers():
+    """``tools.bench.sim_vs_real.per_frame`` / ``binned`` on a synthetic truth turning at a constant
+    30 deg/s about the optical axis while moving 0.1 m/s: the true rate, the rotation and translation
+    from the keyframe (closed form), and each estimate's error (a known perturbation Exp(d) of the
+    true T_KC) come back; a frame without an estimate counts as a failure in its bin."""
+    from shared.geometry import se3, se3_exp, se3_inv
+    from tools.bench.sim_vs_real import binned, per_frame
+    from tools.vo import FrameRecord
+
+    w = math.radians(30.0)
+    tt = np.arange(0.0, 3.0, 0.01)
+    T = np.array([se3(Rotation.from_rotvec([0, 0, w * t]).as_matrix(), [0.1 * t, 0, 0]) for t in tt])
+    truth = (tt, T)
+    d = np.array([0.01, 0.0, 0.0, 0.0, 0.005, 0.0])  # [omega rad, v m]
+    recs, t_k = [], 0.5
+    for k, t in enumerate(np.arange(0.5, 2.5, 1 / 15)):
+        T_C = se3(Rotation.from_rotvec([0, 0, w * t]).as_matrix(), [0.1 * t, 0, 0])
+        T_K = se3(Rotation.from_rotvec([0, 0, w * t_k]).as_matrix(), [0.1 * t_k, 0, 0])
+        if k == 0:
+            recs.append(FrameRecord(t=t, keyframe_t=None, T_KC=None, cov=None, status="first", T_WC=T_C,
+                                    new_keyframe=True))
+        elif k == 5:
+            recs.append(FrameRecord(t=t, keyframe_t=None, T_KC=None, cov=None, status="few_inliers", T_WC=T_C))
+        else:
+            recs.append(FrameRecord(t=t, keyframe_t=t_k, T_KC=se3_inv(T_K) @ T_C @ se3_exp(d), cov=None,
+                                    status="ok", T_WC=T_C, info={"n_klt": 100}))
+    pf = per_frame(recs, truth)
+    inner = slice(1, -1)
+    assert np.allclose(pf["rate_dps"][inner], 30.0, rtol=1e-6)
+    t = pf["t"]
+    assert np.allclose(pf["rot_kf_deg"][1:], 30.0 * (t[1:] - t_k), atol=1e-6)
+    assert np.allclose(pf["trans_kf_m"][1:], 0.1 * (t[1:] - t_k), atol=1e-9)
+    ok = pf["status"] == "ok"
+    assert np.allclose(pf["err_r_deg"][ok], math.degrees(0.01)) and np.allclose(pf["err_t_m"][ok], 0.005)
+    assert np.all(np.isnan(pf["err_t_m"][~ok]))
+    b = binned(pf)["rate_dps"]
+    row = [r for r in b if r["lo"] <= 30 < r["hi"]][0]
+    assert row["n"] == len(recs) - 1 and row["fail"] == 1 and row["n_est"] == len(recs) - 2
+    assert row["err_t_mm"] == pytest.approx(5.0) and row["klt"] == 100
