@@ -41,7 +41,8 @@ def _plain(cam: CameraConfig, **kw) -> CameraConfig:
     """``cam`` without any random part (no colour noise, no holes, no depth noise, no blur)."""
     base = dict(image_noise_std=0.0, depth_hole_prob=0.0, depth_noise_a=0.0, depth_noise_b=0.0, depth_noise_z2=0.0,
                 depth_disparity_step=0.0, depth_edge_hole_prob=0.0, depth_flying_prob=0.0,
-                depth_border_frac=[0.0] * 4, depth_shadow_baseline_m=0.0, exposure_s=0.0, gain_std=0.0)
+                depth_border_frac=[0.0] * 4, depth_shadow_baseline_m=0.0, exposure_s=0.0, gain_std=0.0,
+                depth_pattern_inv_m=0.0)
     base.update(kw)
     return msgspec.structs.replace(cam, **base)
 
@@ -366,8 +367,9 @@ def test_fixed_depth_pattern_is_recovered_by_the_measurement_code(bare):
     from tools.sim.render import depth_pattern
 
     cam = _plain(KINECT, depth_noise_z2=KINECT.depth_noise_z2, depth_disparity_step=KINECT.depth_disparity_step,
-                 depth_noise_corr=KINECT.depth_noise_corr, distortion=[0.0] * 5, depth_grazing_deg=0.0)
-    assert cam.depth_pattern_inv_m == KINECT.depth_pattern_inv_m > 0
+                 depth_noise_corr=KINECT.depth_noise_corr, distortion=[0.0] * 5, depth_grazing_deg=0.0,
+                 depth_pattern_inv_m=KINECT.depth_pattern_inv_m)
+    assert cam.depth_pattern_inv_m > 0 and cam.depth_pattern_px == KINECT.depth_pattern_px
     pat = depth_pattern(cam)
     assert pat.shape == (480, 640) and np.all(pat == depth_pattern(cam))
     assert float(pat.std()) == pytest.approx(cam.depth_pattern_inv_m, rel=1e-9)
