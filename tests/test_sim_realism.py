@@ -246,7 +246,7 @@ def test_kinect_recording_carries_the_fixed_depth_pattern(tmp_path):
         maps = [plane_residual_map(np.nan_to_num(_depth_m(f), nan=0.0), K, P=12, max_rms=1e-2) for f in frames]
         stack = np.array(maps)
         ok = np.isfinite(stack).sum(0) >= 6
-        m = np.nanmean(np.where(ok[None], stack, np.nan), 0)[ok]
+        m = np.nanmean(stack[:, ok], 0)
         x = pat[ok] - pat[ok].mean()
         assert ok.mean() > 0.3
         corr[name] = float(np.sum(x * (m - m.mean())) / np.sum(x * x))
