@@ -218,3 +218,80 @@ def test_gain_varies_like_configured(runs):
     means0 = np.array([_rgb(b).mean() for b in f0])
     assert np.std(np.log(means0)) < 0.05
     assert GAIN_STD / 2 < np.std(np.log(means)) < GAIN_STD * 2
+
+
+def test_kinect_recording_carries_the_fixed_depth_pattern(tmp_path):
+    """A ``kinect`` recording writes the fixed depth pattern's parameters into vehicle.toml (what the
+    renderer used), and its depth images carry the pattern: on a hovering camera (1 s, 160 x 120) the
+    per-pixel mean over frames of the inverse depth, minus a 12 px plane fit (what the pattern is
+    measured against), regressed on the renderer's pattern map has a slope between 0.7 and 1.05 (1
+    less what the plane fits absorb; the quantisation's own frame-to-frame repeatable error at a
+    static camera is uncorrelated with the pattern), and the same flight with the pattern off a slope
+    within +-0.15. A vehicle.toml without the keys means no pattern."""
+    from tools.kinect_profile import plane_residual_map
+    from tools.sim.render import CAMERA_PROFILES, depth_pattern
+
+    corr = {}
+    for name, extra in (("on", {}), ("off", {"camera.depth_pattern_inv_m": 0.0})):
+        sc = msgspec.structs.replace(load_scenario("hover"), camera_profile="kinect", takeoff=False,
+                                     vehicle_overrides=extra)
+        res = simulate(sc, tmp_path / name / "f", duration_s=1.0, seed=SEED, width=W, height=H, progress=False)
+        cam = read_vehicle(res.out_dir).camera
+        if name == "on":
+            assert cam.depth_pattern_inv_m == CAMERA_PROFILES["kinect"]["depth_pattern_inv_m"] > 0
+            assert cam.depth_pattern_px == CAMERA_PROFILES["kinect"]["depth_pattern_px"]
+            pat = depth_pattern(cam)
+        frames = _frames(res)[-12:]  # hovering: the camera hardly moves
+        K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]])
+        maps = [plane_residual_map(np.nan_to_num(_depth_m(f), nan=0.0), K, P=12, max_rms=1e-2) for f in frames]
+        stack = np.array(maps)
+        ok = np.isfinite(stack).sum(0) >= 6
+        m = np.nanmean(stack[:, ok], 0)
+        x = pat[ok] - pat[ok].mean()
+        assert ok.mean() > 0.3
+        corr[name] = float(np.sum(x * (m - m.mean())) / np.sum(x * x))
+    assert 0.7 < corr["on"] < 1.05 and abs(corr["off"]) < 0.15, corr
+    from shared.config import CameraConfig
+
+    assert CameraConfig().depth_pattern_inv_m == 0.0 and not depth_pattern(CameraConfig()).any()
+
+
+def test_sim_vs_real_per_frame_numbers():
+    """``tools.bench.sim_vs_real.per_frame`` / ``binned`` on a synthetic truth turning at a constant
+    30 deg/s about the optical axis while moving 0.1 m/s: the true rate, the rotation and translation
+    from the keyframe (closed form), and each estimate's error (a known perturbation Exp(d) of the
+    true T_KC) come back; a frame without an estimate counts as a failure in its bin."""
+    from shared.geometry import se3, se3_exp, se3_inv
+    from tools.bench.sim_vs_real import binned, per_frame
+    from tools.vo import FrameRecord
+
+    w = math.radians(30.0)
+    tt = np.arange(0.0, 3.0, 0.01)
+    T = np.array([se3(Rotation.from_rotvec([0, 0, w * t]).as_matrix(), [0.1 * t, 0, 0]) for t in tt])
+    truth = (tt, T)
+    d = np.array([0.01, 0.0, 0.0, 0.0, 0.005, 0.0])  # [omega rad, v m]
+    recs, t_k = [], 0.5
+    for k, t in enumerate(np.arange(0.5, 2.5, 1 / 15)):
+        T_C = se3(Rotation.from_rotvec([0, 0, w * t]).as_matrix(), [0.1 * t, 0, 0])
+        T_K = se3(Rotation.from_rotvec([0, 0, w * t_k]).as_matrix(), [0.1 * t_k, 0, 0])
+        if k == 0:
+            recs.append(FrameRecord(t=t, keyframe_t=None, T_KC=None, cov=None, status="first", T_WC=T_C,
+                                    new_keyframe=True))
+        elif k == 5:
+            recs.append(FrameRecord(t=t, keyframe_t=None, T_KC=None, cov=None, status="few_inliers", T_WC=T_C))
+        else:
+            recs.append(FrameRecord(t=t, keyframe_t=t_k, T_KC=se3_inv(T_K) @ T_C @ se3_exp(d), cov=None,
+                                    status="ok", T_WC=T_C, info={"n_klt": 100}))
+    pf = per_frame(recs, truth)
+    inner = slice(1, -1)
+    assert np.allclose(pf["rate_dps"][inner], 30.0, rtol=1e-6)
+    t = pf["t"]
+    assert np.allclose(pf["rot_kf_deg"][1:], 30.0 * (t[1:] - t_k), atol=1e-6)
+    assert np.allclose(pf["trans_kf_m"][1:], 0.1 * (t[1:] - t_k), atol=1e-9)
+    ok = pf["status"] == "ok"
+    assert np.allclose(pf["err_r_deg"][ok], math.degrees(0.01)) and np.allclose(pf["err_t_m"][ok], 0.005)
+    assert np.all(np.isnan(pf["err_t_m"][~ok]))
+    b = binned(pf)["rate_dps"]
+    row = [r for r in b if r["lo"] <= 30 < r["hi"]][0]
+    assert row["n"] == len(recs) - 1 and row["fail"] == 1 and row["n_est"] == len(recs) - 2
+    assert row["err_t_mm"] == pytest.approx(5.0) and row["klt"] == 100
