@@ -11,7 +11,7 @@ from typing import Annotated
 
 import msgspec
 
-from shared.config import Pos
+from shared.config import Pos, Section
 
 __all__ = ["BackendConfig", "Limits"]
 
@@ -19,7 +19,7 @@ Prob01 = Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)]
 PosInt = Annotated[int, msgspec.Meta(ge=1)]
 
 
-class Limits(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, frozen=True):
+class Limits(Section, frozen=True):
     """The content bounds of :mod:`backend.validation` (``[limits]`` of ``relnav backend --config``,
     ``[backend.limits]`` of ``relnav run``): wide enough for any real flight; a message beyond one is
     refused with a ``Reject`` naming it."""
@@ -41,7 +41,7 @@ class Limits(msgspec.Struct, forbid_unknown_fields=True, kw_only=True, frozen=Tr
             raise ValueError("limits.max_eig must exceed limits.min_eig")
 
 
-class BackendConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class BackendConfig(Section):
     """Screening probabilities, the keyframe candidate search and the process's periods."""
 
     # Loop-closure screening (backend/loop_closure.py, backend/outliers.py)

@@ -16,17 +16,13 @@ from typing import Annotated, Literal
 
 import msgspec
 
-from shared.config import NonNeg, Pos, Prob, Vec3  # noqa: F401  (re-exported constraint aliases)
+from shared.config import NonNeg, Pos, Prob, Section, Vec3  # noqa: F401  (re-exported constraint aliases)
 from frontend.vo_config import VoConfig
 
 __all__ = ["FilterConfig", "FrontendConfig"]
 
 
-class _Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    pass
-
-
-class FilterConfig(_Section):
+class FilterConfig(Section):
     """Tuning of the relative MEKF (shared/MODEL.md, paper eq. 24)."""
 
     gamma: Pos = 1.0  # tuning factor on the process noise, P' = A P + P A^T + gamma (B G B^T + Q)
@@ -109,7 +105,7 @@ class FilterConfig(_Section):
             raise ValueError("filter.estimate_time_offset needs filter.keyframe_clone = true")
 
 
-class FrontendConfig(_Section):
+class FrontendConfig(Section):
     """The front end's whole configuration (``relnav frontend --config FILE``; ``relnav run`` adds
     its own sections): ``[filter]``, ``[vo]`` and ``vo_delay_s``, the time after its image at which
     an inline VO result reaches the filter (offline runs, ``threaded=False``: as if the VO had taken

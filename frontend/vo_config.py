@@ -11,6 +11,8 @@ from typing import Annotated
 
 import msgspec
 
+from shared.config import Section
+
 __all__ = ["VoConfig", "kinect_profile", "sim_kinect_profile", "profile_for_camera", "SIM_KINECT_COVARIANCE"]
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
@@ -20,7 +22,7 @@ Frac = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 PosInt = Annotated[int, msgspec.Meta(ge=1)]
 
 
-class VoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class VoConfig(Section):
     """Keyframe RGB-D VO settings (features, PnP, refinement, covariance, keyframes, image checks)."""
 
     # --- features (ORB: FAST corners + rotated BRIEF, OpenCV) ---

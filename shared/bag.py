@@ -38,11 +38,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import msgspec
 import numpy as np
 
 from shared import datasets
-from shared.config import ConfigError, VehicleConfig
+from shared.config import ConfigError, Section, VehicleConfig
 from shared.geometry import (
     R_FLU_FRD,
     pose_enu_flu_from_ned_frd,
@@ -67,7 +66,7 @@ class BagError(ValueError):
     """A bag or recording file is missing, corrupt or inconsistent; the message names the file."""
 
 
-class TopicMap(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+class TopicMap(Section):
     """Topic names. Defaults are what ``relnav simulate`` writes; change them for real drivers
     (e.g. RealSense: ``depth="/camera/aligned_depth_to_color/image_raw"``)."""
 
@@ -80,7 +79,7 @@ class TopicMap(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     tf_static: str = "/tf_static"
 
 
-class FrameIds(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+class FrameIds(Section):
     """TF frame names (REP-105): ``world`` is ENU, ``base`` is the FLU body frame at the IMU."""
 
     world: str = "map"

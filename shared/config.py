@@ -27,7 +27,7 @@ from typing import Annotated, Any, TypeVar
 import msgspec
 
 __all__ = [
-    "ConfigError", "ImuConfig", "SonarConfig", "CameraConfig", "MocapConfig", "AirframeConfig",
+    "Section", "ConfigError", "ImuConfig", "SonarConfig", "CameraConfig", "MocapConfig", "AirframeConfig",
     "VehicleConfig", "VEHICLE_REQUIRED", "load", "loads", "load_vehicle", "dump", "dumps", "save", "merge_overrides",
 ]
 
@@ -45,11 +45,12 @@ class ConfigError(ValueError):
     """A configuration file or value is invalid; the message names the file and the key."""
 
 
-class _Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    pass
+class Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The base of every relnav configuration section and TOML-backed record: keyword-only fields,
+    and an unknown key is an error that names it (a typo never passes silently as a default)."""
 
 
-class ImuConfig(_Section):
+class ImuConfig(Section):
     """Strapdown IMU, body frame FRD; the accelerometer measures specific force."""
 
     rate_hz: Pos = 100.0
@@ -62,7 +63,7 @@ class ImuConfig(_Section):
     latency_s: NonNeg = 0.0
 
 
-class SonarConfig(_Section):
+class SonarConfig(Section):
     """Range finder along body +z (down) to the floor."""
 
     rate_hz: Pos = 40.0
@@ -78,7 +79,7 @@ class SonarConfig(_Section):
             raise ValueError("sonar.max_range must exceed sonar.min_range")
 
 
-class CameraConfig(_Section):
+class CameraConfig(Section):
     """Pinhole RGB-D camera (OpenCV optical frame C) mounted on the body at ``T_BC``."""
 
     rate_hz: Pos = 15.0
@@ -155,20 +156,20 @@ class CameraConfig(_Section):
         return pose_from_quat(self.p_BC, self.q_BC_xyzw)
 
 
-class MocapConfig(_Section):
+class MocapConfig(Section):
     rate_hz: Pos = 100.0
     position_noise_std: NonNeg = 0.0005  # m
     attitude_noise_std: NonNeg = 0.001  # rad
     latency_s: NonNeg = 0.0
 
 
-class AirframeConfig(_Section):
+class AirframeConfig(Section):
     mass_kg: Pos = 3.65
     mu_over_m: NonNeg = 0.3  # 1/s, rotor drag: lateral specific force = -(mu/m) v_xy
     gravity: Pos = 9.80665  # m/s^2
 
 
-class VehicleConfig(_Section):
+class VehicleConfig(Section):
     """``vehicle.toml``: everything a run needs to know about the sensors and airframe."""
 
     airframe: AirframeConfig = msgspec.field(default_factory=AirframeConfig)

@@ -50,6 +50,7 @@ from typing import Callable
 
 import msgspec
 
+from shared.config import Section
 from shared.messages import Ack, Message, MessageError, Reject, decode, digest, encode
 
 __all__ = ["TransportConfig", "Bus", "ReliableSender", "TOPICS", "LogOnce", "ack_key", "stamp", "verify",
@@ -67,7 +68,7 @@ SECRET_ENV = "RELNAV_ACK_SECRET"
 ZENOH_CONFIG_ENV = "RELNAV_ZENOH_CONFIG"
 
 
-class TransportConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class TransportConfig(Section):
     """Where a process listens and whom it connects to (zenoh endpoint strings).
 
     ``zenoh_config``: a zenoh JSON5 configuration file used as the base (its TLS, access control,

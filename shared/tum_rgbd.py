@@ -52,7 +52,7 @@ import cv2
 import msgspec
 import numpy as np
 
-from shared.config import CameraConfig
+from shared.config import CameraConfig, Section
 from shared.messages import RgbdFrame
 
 __all__ = [
@@ -82,7 +82,7 @@ _Size = Annotated[int, msgspec.Meta(ge=16, le=4096)]
 _Vec5 = Annotated[list[float], msgspec.Meta(min_length=5, max_length=5)]
 
 
-class TumCameraFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class TumCameraFile(Section):
     """``camera.toml`` of a TUM folder (pixels; ``depth_scale`` in depth units per metre)."""
 
     fx: _Pos

@@ -42,10 +42,9 @@ import math
 import threading
 from collections import Counter
 
-import msgspec
 import numpy as np
 
-from shared.config import NonNeg, Pos
+from shared.config import NonNeg, Pos, Section
 from shared.geometry import quat_to_rot, yaw_of
 from shared.messages import BodyRateCommand, Edge, FilterState, Goal, GoalReached, Keyframe
 from shared.pose4 import reexpress, wrap
@@ -58,7 +57,7 @@ __all__ = ["AutopilotConfig", "Autopilot", "follow_reference"]
 log = logging.getLogger("relnav.autopilot")
 
 
-class AutopilotConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class AutopilotConfig(Section):
     """``relnav autopilot --config FILE`` (TOML). Metres, seconds, radians."""
 
     radius_m: Pos = 0.25  # vehicle radius: the simulator counts a collision when the centre comes closer

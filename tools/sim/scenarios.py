@@ -37,7 +37,7 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
-from shared.config import ConfigError, VehicleConfig, merge_overrides
+from shared.config import ConfigError, Section, VehicleConfig, merge_overrides
 from shared.pose4 import wrap
 from tools.sim.controller import Controller, ControllerGains, MinJerkSegment, ReferencePlan, SplineSegment, min_jerk_duration
 from tools.sim.layouts import Layout, get_layout
@@ -58,11 +58,7 @@ Waypoint = Annotated[list[float], msgspec.Meta(min_length=3, max_length=4)]
 OverrideValue = float | int | bool | list
 
 
-class _Strict(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    pass
-
-
-class Wander(_Strict):
+class Wander(Section):
     """Random-walk parameters of ``kind = "wander"``."""
 
     leg_min_m: Pos = 1.0  # length of one leg between random waypoints
@@ -86,7 +82,7 @@ class Wander(_Strict):
 Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 
 
-class Handheld(_Strict):
+class Handheld(Section):
     """Motion of ``kind = "handheld"``: a camera held in the hand near one spot and turned about
     its roll, pitch and yaw axes (like TUM RGB-D freiburg1_rpy), not flown. Attitude (ZYX Euler:
     roll, pitch, yaw) = the start attitude (``start_yaw_deg``, ``pitch0_deg``, level) plus, per
@@ -111,7 +107,7 @@ class Handheld(_Strict):
             raise ValueError("handheld.freq_max_hz must be >= handheld.freq_min_hz")
 
 
-class Realism(_Strict):
+class Realism(Section):
     """Optional sensor imperfections (all off by default: an ideal, exactly calibrated camera).
 
     - ``camera_time_offset_s``: camera-IMU time-sync error. The camera's header stamps are
@@ -150,7 +146,7 @@ class Realism(_Strict):
         return self != Realism()
 
 
-class Scenario(_Strict):
+class Scenario(Section):
     """One flight. Units: metres, seconds, degrees (``*_deg``); positions in W NED except altitudes."""
 
     name: str = ""  # defaults to the file's stem

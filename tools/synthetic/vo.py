@@ -19,7 +19,7 @@ from typing import Annotated
 import msgspec
 import numpy as np
 
-from shared.config import NonNeg, Pos
+from shared.config import NonNeg, Pos, Section
 from shared.geometry import euler_zyx_from_rot, rot_z, se3, se3_exp, se3_inv, so3_log
 from frontend.mekf.filter import VoMeasurement
 
@@ -28,7 +28,7 @@ Vec6 = Annotated[list[float], msgspec.Meta(min_length=6, max_length=6)]
 __all__ = ["SyntheticVoConfig", "SyntheticVo", "draw_vo", "node_frames", "relative_truth", "read_calibration_truth"]
 
 
-class SyntheticVoConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+class SyntheticVoConfig(Section):
     """VO results drawn from the truth (``--vo synthetic``): ``T_meas = T_true Exp(n)``, n ~ N(0, cov)."""
 
     std: Vec6 = msgspec.field(default_factory=lambda: [0.005, 0.005, 0.005, 0.01, 0.01, 0.01])  # [rad x3, m x3]
