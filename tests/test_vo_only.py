@@ -229,6 +229,79 @@ def test_pose_candidates_find_overlapping_views():
 
 
 # ---------------------------------------------------------------------------------------------
+# The graph's edge covariance: the VO's covariance without its own per-image terms
+# ---------------------------------------------------------------------------------------------
+def _keyframe_jacobian(T: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """d Log(T^-1 (T_K Exp(a))^-1 T_C) / d a at a = 0 (T = T_K^-1 T_C; the keyframe camera's right
+    perturbation a), by central differences: independent of ``se3_adjoint``."""
+    J = np.zeros((6, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        J[:, k] = (se3_log(se3_inv(T) @ se3_inv(se3_exp(d)) @ T) - se3_log(se3_inv(T) @ se3_inv(se3_exp(-d)) @ T)) / (2 * h)
+    return J
+
+
+def test_edge_cov_removes_both_images_terms_as_the_vo_added_them():
+    """A synthetic VO result whose covariance is a residual part R plus the two images' own errors,
+    written out here from the model (shared/MODEL.md "VO covariance on a real Kinect": per image
+    ``(s_r^2 + (tau |w|)^2)`` rad^2 and ``(s_t^2 + (rho z)^2)`` m^2 per axis; the keyframe image's
+    mapped by the finite-difference Jacobian of T_CrC's error): ``edge_cov`` returns
+    ``residual_scale R``. Without the image terms only the constant part would go (the old
+    behaviour), leaving the rate and depth terms in the edge: a large difference here."""
+    import msgspec
+
+    from frontend.vo_config import kinect_profile
+    from tools.vo_only import GraphConfig, VoOnlyConfig
+
+    rng = np.random.default_rng(7)
+    vo = msgspec.structs.replace(kinect_profile(), image_sigma_trans=1.5e-3)  # all four terms nonzero
+    cfg = VoOnlyConfig(vo=vo, graph=GraphConfig(residual_scale=0.4, image_sigma_rot=5e-3, image_sigma_trans=6e-3))
+    for _ in range(5):
+        T = _pose(rng, rot=0.15, trans=0.1)
+        R = _spd(rng, 1e-3, 2e-3)
+        z_C, z_K = rng.uniform(0.8, 3.0, 2)
+        w_C, w_K = rng.uniform(0.2, 1.5, 2)  # rad/s
+        F = lambda z, w: np.diag([vo.image_sigma_rot ** 2 + (vo.image_rate_sigma_s * w) ** 2] * 3
+                                 + [vo.image_sigma_trans ** 2 + (vo.image_sigma_trans_rel * z) ** 2] * 3)
+        J = _keyframe_jacobian(T)
+        C = R + F(z_C, w_C) + J @ F(z_K, w_K) @ J.T
+        got = cfg.edge_cov(T, C, (z_C, w_C, z_K, w_K))
+        assert np.allclose(got, 0.4 * R, rtol=1e-6, atol=1e-6 * np.abs(R).max()), np.abs(got / (0.4 * R) - 1).max()
+        old = cfg.edge_cov(T, C)  # constant part only
+        assert np.trace(old) > 1.2 * np.trace(0.4 * R)
+
+
+def test_edge_cov_of_real_vo_results_is_the_vos_residual_covariance(monkeypatch):
+    """On the fixture's real frames: the covariance the VO had before it added the image terms
+    (captured at ``_add_image_floor``) is what ``edge_cov`` returns (over residual_scale) from the
+    result's covariance and ``info["image_terms"]``."""
+    from frontend.vo import KeyframeVO
+    from tools import vo as V
+    from tools.vo_only import load_config
+
+    captured = []
+    orig = KeyframeVO._add_image_floor
+
+    def spy(self, T_CrC, cov, kf=None, info=None):
+        captured.append(np.array(cov, float))
+        return orig(self, T_CrC, cov, kf, info)
+
+    monkeypatch.setattr(KeyframeVO, "_add_image_floor", spy)
+    rec = V.open_recording(FIXTURE)
+    cfg = load_config(None, True)
+    frames = list(rec.frames())[:6]
+    recs = V.run_relnav(frames, rec.camera, cfg.vo)
+    ok = [r for r in recs if r.status == "ok"]
+    assert len(ok) >= 4 and len(captured) == len(ok)
+    terms = np.array([r.info["image_terms"] for r in ok])
+    assert (terms[:, [0, 2]] > 0.3).all() and (terms[:, 1] > 0).sum() >= 3  # depth and rate terms are in
+    for r, R in zip(ok, captured):
+        got = cfg.edge_cov(r.T_KC, r.cov, r.info["image_terms"]) / cfg.graph.residual_scale
+        assert np.allclose(got, R, rtol=1e-6, atol=1e-9 * np.abs(R).max())
+
+
+# ---------------------------------------------------------------------------------------------
 # The run on real frames
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")

@@ -137,16 +137,21 @@ class VoOnlyConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     loops: LoopConfig = msgspec.field(default_factory=LoopConfig)
     graph: GraphConfig = msgspec.field(default_factory=GraphConfig)
 
-    def edge_cov(self, T_ij, cov) -> np.ndarray:
-        """The graph's covariance of an edge the VO measured as ``(T_ij, cov)`` (:class:`GraphConfig`)."""
-        from shared.geometry import se3_adjoint, se3_inv
+    def edge_cov(self, T_ij, cov, image_terms=None) -> np.ndarray:
+        """The graph's covariance of an edge the VO measured as ``(T_ij, cov)`` (:class:`GraphConfig`):
+        ``residual_scale (C - F_vo)`` with ``F_vo`` the VO's own per-image terms of both images
+        exactly as the VO added them (:func:`frontend.vo.odometry.image_error_cov` with
+        ``image_terms = (z_C, rate_C, z_K, rate_K)``, the result's ``info["image_terms"]``: the
+        constant, angular-rate and depth terms of the current and the keyframe image). Without
+        ``image_terms`` only the constant part (rate 0, depth 0) is removed. If the difference is
+        not positive definite the VO's covariance is kept (then scaled)."""
+        from frontend.vo.odometry import image_error_cov
 
         C = np.asarray(cov, float)
-        sr, st = self.vo.image_sigma_rot, self.vo.image_sigma_trans
-        if sr or st:
-            F = np.diag([sr * sr] * 3 + [st * st] * 3)
-            Ad = se3_adjoint(se3_inv(np.asarray(T_ij, float)))
-            R = C - F - Ad @ F @ Ad.T
+        v = self.vo
+        if v.image_sigma_rot or v.image_sigma_trans or v.image_rate_sigma_s or v.image_sigma_trans_rel:
+            z_C, rate_C, z_K, rate_K = (0.0, 0.0, 0.0, 0.0) if image_terms is None else map(float, image_terms)
+            R = C - image_error_cov(v, np.asarray(T_ij, float), z_C, rate_C, z_K, rate_K)
             if np.linalg.eigvalsh(0.5 * (R + R.T))[0] > 0:
                 C = R
         C = self.graph.residual_scale * C
@@ -395,7 +400,7 @@ class VoOnlySlam:
         prev = self.nodes[node.node - 1]
         if record.status == "ok" and record.T_KC is not None and record.cov is not None:
             T = np.asarray(record.T_KC, float)
-            return T, self.cfg.edge_cov(T, record.cov), "vo"
+            return T, self.cfg.edge_cov(T, record.cov, (record.info or {}).get("image_terms")), "vo"
         # lost: measure the edge again, seeded by the prediction, then by place recognition
         T_pred = se3_inv(prev.T_WC_vo) @ node.T_WC_vo
         res = self._measure(prev, node, T_pred)
@@ -446,7 +451,8 @@ class VoOnlySlam:
 
     def _measure(self, a: Node, b: Node, T_prior):
         """The VO's estimate of ``T_{C_a C_b}`` (node a as its keyframe, node b's image) seeded by
-        ``T_prior``, with node b's twist and depth time; ``(T, cov)`` or None."""
+        ``T_prior``, with node b's twist and depth time; ``(T, cov, image_terms)`` (the VO's
+        ``info["image_terms"]``, for :meth:`VoOnlyConfig.edge_cov`) or None."""
         import msgspec as _m
 
         from frontend.vo import KeyframeVO
@@ -466,7 +472,7 @@ class VoOnlySlam:
             self.timing["measure_n"] += 1
         if not res.ok:
             return None
-        return np.asarray(res.T_CrC, float), np.asarray(res.cov, float)
+        return np.asarray(res.T_CrC, float), np.asarray(res.cov, float), res.info.get("image_terms")
 
     def _search(self, node: Node) -> None:
         from backend.graph6 import pose_candidates, view_overlap
