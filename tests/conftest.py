@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 #: The repository root: child processes run from here with it on their PYTHONPATH.
@@ -100,3 +101,24 @@ def endpoint() -> str:
 def child_env() -> dict[str, str]:
     """The environment of a child process that imports this checkout (unbuffered output)."""
     return dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+
+
+def synthetic_scene(rng, K, n: int = 200, z_range=(1.0, 5.0), motion_sigma: float = 0.1):
+    """A random rigid scene for the VO refinement's Monte Carlo tests: ``n`` keyframe pixels
+    ``uv_r`` with true depths in ``z_range`` (m), the true motion ``T`` (current camera in the
+    keyframe's, ``se3_exp`` of a draw with ``motion_sigma`` per axis), the keyframe's points
+    back-projected from depths with the Kinect-like noise ``sigma_z = 0.0012 + 0.0019 (z - 0.4)^2``
+    (``P_meas`` and its covariances ``S``), the points in the current camera ``p`` and their exact
+    pixels ``uv``. Returns a dict of those arrays."""
+    from frontend.vo.keyframe import back_project
+    from shared.geometry import se3_exp
+
+    uv_r = np.stack([rng.uniform(20, 620, n), rng.uniform(20, 460, n)], 1)
+    z = rng.uniform(z_range[0], z_range[1], n)
+    T = se3_exp(np.concatenate([rng.normal(0, motion_sigma, 3), rng.normal(0, motion_sigma, 3)]))
+    P_true, _ = back_project(uv_r, z, np.zeros(n), np.zeros(n), K)
+    sz_r = 0.0012 + 0.0019 * (z - 0.4) ** 2
+    P_meas, S = back_project(uv_r, z + rng.normal(0, 1, n) * sz_r, np.zeros(n), sz_r, K)
+    p = (P_true - T[:3, 3]) @ T[:3, :3]
+    uv = np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], 1)
+    return {"uv_r": uv_r, "z": z, "T": T, "P_true": P_true, "P_meas": P_meas, "S": S, "p": p, "uv": uv}

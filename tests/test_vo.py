@@ -12,8 +12,8 @@ import msgspec
 import numpy as np
 import pytest
 
+from conftest import synthetic_scene
 from frontend.vo import KeyframeVO
-from frontend.vo.keyframe import back_project
 from frontend.vo.refine import point_jacobians, refine_pose
 from frontend.vo_config import VoConfig
 from shared.config import CameraConfig, loads
@@ -64,14 +64,8 @@ def test_refinement_covariance_is_consistent_on_its_own_noise_model():
     values, ks = [], []
     for _ in range(150):
         n = 200
-        uv_r = np.stack([rng.uniform(20, 620, n), rng.uniform(20, 460, n)], 1)
-        z = rng.uniform(1.0, 5.0, n)
-        T = se3_exp(np.concatenate([rng.normal(0, 0.1, 3), rng.normal(0, 0.1, 3)]))
-        P_true, _ = back_project(uv_r, z, np.zeros(n), np.zeros(n), K)
-        sz_r = 0.0012 + 0.0019 * (z - 0.4) ** 2
-        P_meas, S = back_project(uv_r, z + rng.normal(0, 1, n) * sz_r, np.zeros(n), sz_r, K)
-        p = (P_true - T[:3, 3]) @ T[:3, :3]
-        uv = np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], 1)
+        sc = synthetic_scene(rng, K, n, (1.0, 5.0), 0.1)
+        T, P_meas, S, p, uv = sc["T"], sc["P_meas"], sc["S"], sc["p"], sc["uv"]
         uv += rng.normal(0, 0.3, uv.shape)
         szc = 0.0012 + 0.0019 * (p[:, 2] - 0.4) ** 2
         zc = p[:, 2] + rng.normal(0, 1, n) * szc

@@ -27,6 +27,7 @@ from scipy.stats import chi2
 
 from shared.config import CameraConfig
 from shared.geometry import se3_exp, se3_inv, se3_log
+from conftest import synthetic_scene
 from frontend.vo.keyframe import back_project
 from frontend.vo.odometry import KeyframeVO, image_cov, image_error_cov
 from frontend.vo.refine import cluster_cells, refine_pose
@@ -47,14 +48,8 @@ def _monte_carlo(rng, shared_px: float, trials: int, cfg: VoConfig):
     E, C_cl, C_model, used = [], [], [], []
     for _ in range(trials):
         n = 200
-        uv_r = np.stack([rng.uniform(20, 620, n), rng.uniform(20, 460, n)], 1)
-        z = rng.uniform(1.0, 4.0, n)
-        T = se3_exp(np.concatenate([rng.normal(0, 0.05, 3), rng.normal(0, 0.05, 3)]))
-        P_true, _ = back_project(uv_r, z, np.zeros(n), np.zeros(n), K)
-        sz_r = 0.0012 + 0.0019 * (z - 0.4) ** 2
-        P_meas, S = back_project(uv_r, z + rng.normal(0, 1, n) * sz_r, np.zeros(n), sz_r, K)
-        p = (P_true - T[:3, 3]) @ T[:3, :3]
-        uv = np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], 1)
+        sc = synthetic_scene(rng, K, n, (1.0, 4.0), 0.05)
+        T, P_meas, S, p, uv = sc["T"], sc["P_meas"], sc["S"], sc["p"], sc["uv"]
         cells = cluster_cells(uv, 8, 6, 640, 480)
         offset = rng.normal(0, shared_px, (48, 2))
         uv_meas = uv + rng.normal(0, 0.25, uv.shape) + offset[cells]
