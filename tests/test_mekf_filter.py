@@ -113,6 +113,15 @@ def test_bad_sonar_and_vo_are_rejected_and_counted(short):
     f.on_vo(VoMeasurement(t_img=0.45, node=0, T_CrC=np.eye(4), cov=bad_cov))
     f.on_vo(VoMeasurement(t_img=0.46, node=0, T_CrC=np.full((4, 4), np.nan), cov=np.eye(6)))
     assert f.counts["vo_bad_covariance"] == 1 and f.counts["vo_nonfinite"] == 1
+    # a finite pose that is no rigid transform (a scaled rotation, a reflection, a projective last
+    # row) is refused before it reaches the update, counted, the state untouched
+    x_b, P_b = f.state()
+    for T_bad in (se3(1.01 * np.eye(3), [0.0, 0, 0]), se3(np.diag([1.0, 1.0, -1.0]), [0.0, 0, 0]),
+                  np.vstack([np.eye(4)[:3], [0.0, 0.0, 0.1, 1.0]])):
+        f.on_vo(VoMeasurement(t_img=0.455, node=0, T_CrC=T_bad, cov=np.eye(6) * 1e-4))
+    assert f.counts["vo_bad_pose"] == 3
+    x_a, P_a = f.state()
+    assert np.array_equal(x_a, x_b) and np.array_equal(P_a, P_b)
     # a gross VO outlier fails the Mahalanobis gate and leaves the state alone
     x0, P0 = f.state()
     f.on_vo(VoMeasurement(t_img=0.47, node=0, T_CrC=se3(np.eye(3), [5.0, 0, 0]), cov=np.eye(6) * 1e-4))

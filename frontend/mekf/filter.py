@@ -703,6 +703,12 @@ class RelativeMekf:
             except np.linalg.LinAlgError:
                 self._warn("vo_bad_covariance", f"VO covariance at t={vo.t_img:.6f} is not positive definite; dropped")
                 return
+            R = T[:3, :3]
+            if (np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) <= 0.0
+                    or np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9):
+                self._warn("vo_bad_pose", f"VO pose at t={vo.t_img:.6f} is not a rigid transform (rotation not "
+                           "orthonormal, a reflection, or a last row other than 0 0 0 1); dropped")
+                return
         if self._hold(vo):
             return
         if self.initialised and vo.t_img > self.t + self._bridge_s:
