@@ -551,14 +551,16 @@ def run_vehicle(veh: LiveVehicle, transport, out_dir: Path, *, duration_s: float
             if wait > 0:
                 stop.wait(min(wait, 0.005))
         wall = time.monotonic() - clock.t0
-    veh.write(out_dir)
-    s = veh.summary()
-    s.update(wall_s=round(wall, 2), cpu_s=round(time.process_time() - cpu0, 2), realtime_lag=lag,
-             t0_monotonic=clock.t0, lag_series=lag_series,
-             realtime={"factor": round(veh.t / max(wall, 1e-9), 4), "waited_s": round(clock.waited, 2),
-                       "loop_waits": waits["count"], "loop_waits_given_up": waits["gave_up"],
-                       "self_waits": waits["self"]})
-    (out_dir / "vehicle.json").write_text(json.dumps(s, indent=2))
+        # the files first, then the bus: closing a zenoh session whose peer was killed can take
+        # long enough for a supervisor to kill this process, and the flight's record must survive it
+        veh.write(out_dir)
+        s = veh.summary()
+        s.update(wall_s=round(wall, 2), cpu_s=round(time.process_time() - cpu0, 2), realtime_lag=lag,
+                 t0_monotonic=clock.t0, lag_series=lag_series,
+                 realtime={"factor": round(veh.t / max(wall, 1e-9), 4), "waited_s": round(clock.waited, 2),
+                           "loop_waits": waits["count"], "loop_waits_given_up": waits["gave_up"],
+                           "self_waits": waits["self"]})
+        (out_dir / "vehicle.json").write_text(json.dumps(s, indent=2))
     return s
 
 
