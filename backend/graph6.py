@@ -605,7 +605,6 @@ def save_map6(directory, pg: PoseGraph6, keyframes: dict | None = None, extra: d
     from pathlib import Path
 
     from backend.g2o import G2oGraph, write_g2o
-    from shared.messages import encode
 
     directory = Path(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
@@ -624,15 +623,9 @@ def save_map6(directory, pg: PoseGraph6, keyframes: dict | None = None, extra: d
         if pg.first_node is not None:
             g.fixed = [pg.first_node]
         write_g2o(tmp / "graph.g2o", g)
-        kdir = tmp / "keyframes"
-        kdir.mkdir()
-        for node, kf in sorted((keyframes or {}).items()):
-            (kdir / f"{node:08d}.msgpack").write_bytes(encode(kf))
-            if kf.color:
-                import cv2
+        from backend.store import write_keyframes
 
-                img = np.frombuffer(kf.color, np.uint8).reshape(kf.height, kf.width, 3)
-                cv2.imwrite(str(kdir / f"{node:08d}.png"), img[:, :, ::-1])
+        write_keyframes(tmp / "keyframes", keyframes)
         meta = {"format": MAP6_FORMAT, "format_version": 1, "frame": "W = the first keyframe's camera "
                 "(OpenCV optical axes); nodes are keyframe camera poses T_WC", "first_node": pg.first_node,
                 "n_nodes": len(g.poses), "n_edges": len(g.edges), "edges": kinds,

@@ -263,15 +263,7 @@ def save_map(directory, pg: PoseGraph, keyframes: dict[int, Keyframe] | None = N
             part_meta.append({"anchor": parts[0][0], "n_nodes": len(parts[0]), "first": parts[0][0],
                               "last": parts[0][-1], "file": "graph.g2o"})
         write_g2o(tmp / "graph.g2o", g)
-        kdir = tmp / "keyframes"
-        kdir.mkdir()
-        for node, kf in sorted((keyframes or {}).items()):
-            (kdir / f"{node:08d}.msgpack").write_bytes(encode(kf))
-            if kf.color:
-                import cv2
-
-                img = np.frombuffer(kf.color, np.uint8).reshape(kf.height, kf.width, 3)
-                cv2.imwrite(str(kdir / f"{node:08d}.png"), img[:, :, ::-1])
+        write_keyframes(tmp / "keyframes", keyframes)
         from importlib.metadata import PackageNotFoundError, version
 
         try:
@@ -369,6 +361,19 @@ def load_map(directory) -> tuple[PoseGraph, dict[int, Keyframe], dict]:
     pg.estimate = vals
     pg.relinearize()  # correlated factors at the saved estimate
     return pg, read_keyframes(directory, meta.get("keyframes", [])), meta
+
+
+def write_keyframes(kdir: Path, keyframes: dict[int, Keyframe] | None) -> None:
+    """A saved map's ``keyframes/`` folder (new): ``NNNNNNNN.msgpack`` per node and, for a keyframe
+    with a colour image, ``NNNNNNNN.png`` beside it; :func:`read_keyframes` reads it back."""
+    kdir.mkdir()
+    for node, kf in sorted((keyframes or {}).items()):
+        (kdir / f"{node:08d}.msgpack").write_bytes(encode(kf))
+        if kf.color:
+            import cv2
+
+            img = np.frombuffer(kf.color, np.uint8).reshape(kf.height, kf.width, 3)
+            cv2.imwrite(str(kdir / f"{node:08d}.png"), img[:, :, ::-1])
 
 
 def read_keyframes(directory: Path, nodes, error: type[Exception] = StoreError) -> dict[int, Keyframe]:
