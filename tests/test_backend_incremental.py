@@ -31,9 +31,8 @@ def _batch_reference(edges, lcs):
     return np.array([[*v.atPose3(n).translation()] for n in pg.nodes()])
 
 
-def test_core_matches_batch_lm():
-    truth, edges, lcs = _flight()
-    ref = _batch_reference(edges, lcs)
+def _fed_core(edges, lcs) -> Isam2Core:
+    """An ``Isam2Core`` given the flight one edge per update, each loop closure with its edge's update."""
     core = Isam2Core()
     lc_at = {lc.to_node: lc for lc in lcs}
     for e in edges:
@@ -41,6 +40,13 @@ def test_core_matches_batch_lm():
         if e.to_node in lc_at:
             core.add(lc_at[e.to_node])
         core.update()
+    return core
+
+
+def test_core_matches_batch_lm():
+    truth, edges, lcs = _flight()
+    ref = _batch_reference(edges, lcs)
+    core = _fed_core(edges, lcs)
     snap = core.snapshot()
     assert list(snap.nodes) == list(range(len(truth)))
     assert np.abs(snap.pose4[:, :3] - ref).max() < 0.05  # iSAM2 relinearises lazily
@@ -137,13 +143,7 @@ def test_core_with_correlated_edges_matches_batch_after_idle_relinearisation():
     and exactly it after batch_lm (measured 0.012 m and 1e-7 m on this flight)."""
     truth, edges, lcs = _correlated_flight()
     ref = _batch_reference(edges, lcs)
-    core = Isam2Core()
-    lc_at = {lc.to_node: lc for lc in lcs}
-    for e in edges:
-        core.add(e)
-        if e.to_node in lc_at:
-            core.add(lc_at[e.to_node])
-        core.update()
+    core = _fed_core(edges, lcs)
     assert len(core.graph.correlated) == len(edges) - 1
     for _ in range(3):
         core.relinearize()
