@@ -4,7 +4,9 @@ when a test leaves it running), and the chromium flags of the browser tests."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -122,3 +124,27 @@ def synthetic_scene(rng, K, n: int = 200, z_range=(1.0, 5.0), motion_sigma: floa
     p = (P_true - T[:3, 3]) @ T[:3, :3]
     uv = np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], 1)
     return {"uv_r": uv_r, "z": z, "T": T, "P_true": P_true, "P_meas": P_meas, "S": S, "p": p, "uv": uv}
+
+
+#: The headless Chromium of the browser tests (Debian's package) and its flags.
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader", "--disable-quic"]
+
+
+@contextlib.contextmanager
+def browser_page(profile_dir, url: str, size=(1000, 700)):
+    """A page of a real headless Chromium (a fresh user-data dir ``profile_dir``, passed by
+    playwright as --user-data-dir) at ``url``, once its canvas is there; the browser closes after."""
+    from playwright import sync_api as playwright
+
+    with playwright.sync_playwright() as pw:
+        browser = pw.chromium.launch_persistent_context(str(profile_dir), executable_path=CHROMIUM, args=CHROMIUM_ARGS,
+                                                        viewport={"width": size[0], "height": size[1]})
+        try:
+            page = browser.new_page()
+            page.goto(url)
+            page.wait_for_selector("canvas", timeout=30000)
+            yield page
+        finally:
+            browser.close()

@@ -6,12 +6,10 @@ import time
 import numpy as np
 import pytest
 
+from conftest import browser_page
 from shared.datasets import read_tum
 from tools.viewer import MapView, Viewer, load_map_view
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--enable-unsafe-swiftshader", "--disable-quic"]
 
 
 def square_map() -> MapView:
@@ -41,19 +39,11 @@ def test_run_folder_loading(tmp_path):
 
 
 def test_browser_shows_map_and_sends_goal(tmp_path, free_port):
-    from playwright import sync_api as playwright
-
     goals = []
     viewer = Viewer(port=free_port(), on_goal=goals.append)
     viewer.show(square_map())
     try:
-        with playwright.sync_playwright() as pw:
-            # a fresh user-data dir each time (playwright passes it as --user-data-dir)
-            browser = pw.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM,
-                                                            args=ARGS, viewport={"width": 1000, "height": 700})
-            page = browser.new_page()
-            page.goto(f"http://127.0.0.1:{viewer.port}/")
-            page.wait_for_selector("canvas", timeout=30000)
+        with browser_page(tmp_path / "profile", f"http://127.0.0.1:{viewer.port}/") as page:
             page.get_by_text("40 nodes, 39 edges, 1 loop closures").wait_for(timeout=30000)
             page.get_by_role("button", name="Send goal").click()
             deadline = time.monotonic() + 10
@@ -64,7 +54,6 @@ def test_browser_shows_map_and_sends_goal(tmp_path, free_port):
             shot = tmp_path / "viewer.png"
             time.sleep(1.0)
             page.screenshot(path=str(shot))
-            browser.close()
     finally:
         viewer.close()
     assert len(goals) == 1
@@ -124,7 +113,6 @@ def test_bad_maps_and_arguments_are_one_line_errors(tmp_path, capsys):
     viewer says what is wrong and exits with code 2 before serving anything."""
     import argparse
     import json
-    import shutil
 
     from tools import viewer
 

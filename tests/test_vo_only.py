@@ -378,9 +378,7 @@ def test_screening_rejects_a_wrong_closure_on_real_frames(fixture_run):
 def test_vo_only_map_in_the_browser(fixture_run, tmp_path, free_port):
     """``relnav view RUN`` on a VO-only run: the map's nodes, odometry edges, loop closures and the
     keyframes' point cloud are drawn (headless Chromium screenshot, as tests/test_viewer.py)."""
-    from playwright import sync_api as playwright
-
-    from test_viewer import ARGS, CHROMIUM
+    from conftest import browser_page
     from tools.viewer import R_VIEW_OPTICAL, Viewer, load_map_view
 
     v = load_map_view(fixture_run)
@@ -392,17 +390,11 @@ def test_vo_only_map_in_the_browser(fixture_run, tmp_path, free_port):
     viewer = Viewer(port=free_port())
     viewer.show(v)
     try:
-        with playwright.sync_playwright() as pw:
-            browser = pw.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=CHROMIUM,
-                                                            args=ARGS, viewport={"width": 1000, "height": 700})
-            page = browser.new_page()
-            page.goto(f"http://127.0.0.1:{viewer.port}/")
-            page.wait_for_selector("canvas", timeout=30000)
+        with browser_page(tmp_path / "profile", f"http://127.0.0.1:{viewer.port}/") as page:
             page.get_by_text(f"{n} nodes, {n - 1} edges, {len(v.loops)} loop closures").wait_for(timeout=45000)
             time.sleep(2.0)
             shot = tmp_path / "vo_map.png"
             page.screenshot(path=str(shot))
-            browser.close()
     finally:
         viewer.close()
     import cv2
