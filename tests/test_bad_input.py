@@ -289,6 +289,7 @@ CASES = [
     ("consistency --out {d}/c1 --seeds 0 --quiet", "--seeds must be in [1, 10000]"),
     ("consistency --out {d}/c2 --duration -2 --quiet", "--duration must be in (0, 3600] s"),
     ("consistency --out {d}/nonempty --seeds 1 --quiet", "not empty"),
+    ("consistency --out {d}/c3 --seeds 1 --camera-profile foo --quiet", "unknown --camera-profile 'foo'; known: "),
     ("optimize {d}/nope.g2o", "no such file"),
     ("optimize {d}/bad.g2o", "bad.g2o:1: VERTEX_SE3:QUAT needs 8 values"),
     ("optimize {d}/bad.g2o --max-iterations 0", "--max-iterations 0: must be in [1, 100000]"),

@@ -26,3 +26,28 @@ def test_manual_hard_with_calibration_states_is_consistent(tmp_path):
     # the offset is being learnt: its error at the end is well inside the 20 ms it started with
     e = abs(res["calibration"]["time offset error (ms)"][:, -1])
     assert e.max() < 5.0, e
+
+
+def test_camera_profile_reaches_the_simulated_flights(tmp_path, monkeypatch):
+    """`relnav consistency --camera-profile kinect` simulates every flight with that camera (its
+    vehicle.toml declares it, so relnav run picks the VO settings for it); without the option the
+    scenario's camera (manual: none, so the ideal one)."""
+    import tomllib
+
+    import tools.sim.simulate as sim
+    from tools.consistency import monte_carlo
+
+    seen = []
+    real = sim.simulate
+
+    def spy(scenario, out_dir, **kw):
+        res = real(scenario, out_dir, **kw)
+        with open(out_dir / "vehicle.toml", "rb") as f:
+            seen.append(tomllib.load(f)["camera"].get("profile"))
+        return res
+
+    monkeypatch.setattr(sim, "simulate", spy)
+    for cam, want in (("kinect", "kinect"), (None, "ideal")):
+        res = monte_carlo(range(1, 2), 2.0, RunConfig(), workdir=tmp_path / f"mc-{cam}", progress=False,
+                          backend=False, camera_profile=cam)
+        assert seen[-1] == want and res["camera_profile"] == cam

@@ -9,7 +9,11 @@ with that seed, the filter started from the truth perturbed by a draw from its i
   true exposure times (stamp minus the time offset) through the TRUE camera mounting, while the
   filter has the stamps and ``vehicle.toml``'s mounting: the realism's calibration errors, not its
   exposure changes (the synthetic VO does not look at pixels).
-- ``--vo real``: the keyframe VO on rendered images (``--width``/``--height``, default 320 x 240).
+- ``--vo real``: the keyframe VO on rendered images (``--width``/``--height``, default 320 x 240),
+  with ``relnav run``'s VO settings for the recording's camera; ``--camera-profile kinect``
+  renders them like a Kinect v1 (the realistic camera: depth noise and holes, rolling shutter,
+  blur, distortion with a slightly wrong declared calibration; the default is the scenario's
+  camera, else the ideal one).
 
 NEES of each block (relative position, attitude, velocity, gyro bias, accel bias (3 with the z
 bias state), the time offset and the camera extrinsics when they are states (``--calibration``
@@ -47,7 +51,7 @@ BLOCKS = ["position", "attitude", "velocity", "gyro bias", "accel bias", "time o
 
 
 def run_seed(seed: int, duration_s: float, cfg, workdir: Path, scenario: str = "manual", vo: str = "synthetic",
-             size: tuple[int, int] | None = None, backend: bool = True
+             size: tuple[int, int] | None = None, backend: bool = True, camera_profile: str | None = None
              ) -> tuple[np.ndarray, dict, dict, dict, dict | None]:
     """One flight: ``(t (T,), nees {block: (T,)}, dof {block: d}, calibration {name: (T,)}, nodes)``.
 
@@ -67,7 +71,8 @@ def run_seed(seed: int, duration_s: float, cfg, workdir: Path, scenario: str = "
     if d.exists():
         shutil.rmtree(d)
     w, h = size or ((32, 24) if vo == "synthetic" else (320, 240))
-    simulate(scenario, d, duration_s=duration_s, seed=seed, width=w, height=h, progress=False)
+    simulate(scenario, d, duration_s=duration_s, seed=seed, width=w, height=h, progress=False,
+             camera_profile=camera_profile)
     try:
         out, truth, _ = run_recording(d, cfg, seed=seed, vo=vo, progress=False, init="truth-sampled",
                                       backend=backend)
@@ -141,8 +146,9 @@ def node_summary(node_nees: list[np.ndarray], node_t: list[np.ndarray], dof: int
 
 def monte_carlo(seeds, duration_s: float, cfg=None, workdir: str | Path | None = None, progress: bool = True,
                 scenario: str = "manual", vo: str = "synthetic", size: tuple[int, int] | None = None,
-                backend: bool = True) -> dict:
-    """Run the seeds; returns ``{"t": (T,), "nees": {block: (N, T)}, "bounds": {block: (lo, hi)},
+                backend: bool = True, camera_profile: str | None = None) -> dict:
+    """Run the seeds (``camera_profile``: the simulated camera; None: the scenario's, else ideal);
+    returns ``{"t": (T,), "nees": {block: (N, T)}, "bounds": {block: (lo, hi)},
     "mean": {block: time average of the N-run mean}, "inside": {block: fraction of times inside},
     "dof": {block: d}, "calibration": {name: (N, T)}, "nodes": node_summary(...) or None}`` (blocks
     that are not states are left out; ``nodes``: the back end's node NEES, :func:`node_summary`)."""
@@ -166,7 +172,7 @@ def monte_carlo(seeds, duration_s: float, cfg=None, workdir: str | Path | None =
         it = tqdm(seeds, desc="consistency", unit="run")
     try:
         for s in it:
-            t, nees, dof, cal, nodes = run_seed(s, duration_s, cfg, Path(tmp), scenario, vo, size, backend)
+            t, nees, dof, cal, nodes = run_seed(s, duration_s, cfg, Path(tmp), scenario, vo, size, backend, camera_profile)
             if nodes is not None:
                 node_e.append(nodes["nees"])
                 node_t.append(nodes["t"])
@@ -185,6 +191,7 @@ def monte_carlo(seeds, duration_s: float, cfg=None, workdir: str | Path | None =
     res = {"t": t_ref, "nees": {b: np.asarray(series[b]) for b in blocks}, "bounds": {}, "mean": {},
            "inside": {}, "n_runs": N, "dof": {b: dof[b] for b in blocks},
            "calibration": {k: np.asarray(v) for k, v in calib.items()}, "scenario": scenario, "vo": vo,
+           "camera_profile": camera_profile,
            "duration_s": float(duration_s),
            "nodes": node_summary(node_e, node_t) if backend and len(node_e) == N else None}
     for b in blocks:
@@ -315,6 +322,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulator scenario (manual, manual-hard: time offset, extrinsic error, exposure)")
     parser.add_argument("--vo", default="synthetic", choices=["synthetic", "real"],
                         help="VO drawn from the truth (default) or the keyframe VO on rendered images")
+    parser.add_argument("--camera-profile", metavar="NAME",
+                        help="simulated camera (ideal, kinect: the realistic Kinect-like one; default: the "
+                             "scenario's, else ideal); with --vo real, relnav run's VO settings for that camera")
     parser.add_argument("--width", type=int, metavar="W", help="image width (default 32 synthetic, 320 real)")
     parser.add_argument("--height", type=int, metavar="H", help="image height (default 24 synthetic, 240 real)")
     parser.add_argument("--calibration", action="store_true",
@@ -353,9 +363,15 @@ def main(args: argparse.Namespace) -> int:
         from tools.sim.scenarios import load_scenario
 
         load_scenario(args.scenario)
+        cam = getattr(args, "camera_profile", None)
+        if cam is not None:
+            from tools.sim.render import CAMERA_PROFILES
+
+            if cam not in CAMERA_PROFILES:
+                raise ValueError(f"unknown --camera-profile {cam!r}; known: {', '.join(CAMERA_PROFILES)}")
         res = monte_carlo(range(1, args.seeds + 1), args.duration, cfg, progress=not args.quiet,
                           scenario=args.scenario, vo=args.vo, size=size,
-                          backend=not getattr(args, "no_backend", False))
+                          backend=not getattr(args, "no_backend", False), camera_profile=cam)
         nd = res.get("nodes")
         with staged_out_dir(out, force) as stage:
             plot(res, stage / "nees.png")
@@ -367,7 +383,8 @@ def main(args: argparse.Namespace) -> int:
             np.savez_compressed(stage / "nees.npz", t=res["t"], **node_arrays,
                                 **{b.replace(" ", "_"): v for b, v in res["nees"].items()},
                                 **{"cal_" + k.split(" (")[0].replace(" ", "_"): v for k, v in res["calibration"].items()})
-            summary = {k: res[k] for k in ("n_runs", "mean", "bounds", "inside", "dof", "scenario", "vo", "duration_s")}
+            summary = {k: res[k] for k in ("n_runs", "mean", "bounds", "inside", "dof", "scenario", "vo", "duration_s",
+                                            "camera_profile")}
             summary["calibration_last_10s"] = final_calibration(res)
             if nd is not None:
                 summary["backend_nodes"] = {k: nd[k] for k in ("dof", "n_runs", "mean", "mean_per_dof", "last",
@@ -375,7 +392,8 @@ def main(args: argparse.Namespace) -> int:
             (stage / "consistency.json").write_text(json.dumps(summary, indent=2))
     except (ConfigError, OutputError, ValueError, OSError) as e:
         return error(e)
-    print(f"{args.scenario}, {args.vo} VO, {res['n_runs']} runs of {args.duration:.0f} s")
+    print(f"{args.scenario}, {args.vo} VO, {res['n_runs']} runs of {args.duration:.0f} s"
+          + (f", {cam} camera" if cam else ""))
     print(f"{'block':>20} {'dof':>4} {'mean NEES':>10} {'95% interval':>16} {'time inside':>12}")
     for b in res["nees"]:
         lo, hi = res["bounds"][b]
