@@ -18,7 +18,7 @@ import pytest
 from scipy.stats import chi2
 
 from backend import correlated as K
-from backend.graph import PoseGraph, between_factor, cov4_world_from_pose3_cov, edge_pose3, pose4_of
+from backend.graph import PoseGraph, between_factor, edge_pose3, pose4_of
 from backend.loop_closure import candidates_from_estimate
 from backend.outliers import OdometryChain, cycle_covariance, cycle_distance2
 from shared import pose4
@@ -232,51 +232,15 @@ def test_non_markov_errors_are_only_partly_corrected():
     assert 0.1 < r["independent"][0] < 0.2 and 0.35 < r["correlated"][0] < 0.6, r
 
 
-def _nees_runs(n, runs, with_lc, seed):
-    """Per run: NEES of the last node (4 dof) and the joint NEES of 8 nodes spread along the chain
-    (32 dof), optimised node poses against the truth with the graph's joint marginal."""
-    rng = np.random.default_rng(seed)
-    truth = _truth(n)
-    # 1 cm / 0.2 degree edges: the chained yaw stays within a few degrees (first order holds; with
-    # 0.5 degree the 130-node chain's yaw reaches 11 degrees and the 32-dof NEES grows by 8%)
-    noise = S.markov_noise(n, rng, sig_yaw=np.radians(0.2))
-    pairs = S.revisit_pairs(truth, every=10, max_dist=0.5, min_gap=30) if with_lc else []
-    sel = np.linspace(n // 8, n, 8).astype(int)
-    out = {"independent": [], "correlated": []}
-    for _ in range(runs):
-        e = noise.sample(rng)
-        lcs = S.loop_closures(truth, pairs, rng) if with_lc else []
-        for name, with_cross in (("independent", False), ("correlated", True)):
-            pg = _graph(S.correlated_edges(truth, noise, e, with_cross), lcs)
-            pg.optimize()
-            m = pg.marginals()
-            J = m.jointMarginalCovariance([int(k) for k in sel])
-            C6 = np.block([[J.at(int(a), int(b)) for b in sel] for a in sel])
-            err, Ms = [], []
-            for k, node in enumerate(sel):
-                T = pg.estimate.atPose3(int(node))
-                d = truth[node] - pose4_of(T)
-                d[3] = pose4.wrap(d[3])
-                err.append(d)
-                M = np.zeros((4, 6 * len(sel)))
-                M[:3, 6 * k + 3:6 * k + 6] = T.rotation().matrix()
-                M[3, 6 * k + 2] = 1.0
-                Ms.append(M)
-            err = np.concatenate(err)
-            M = np.vstack(Ms)
-            C4 = M @ C6 @ M.T
-            C_last = cov4_world_from_pose3_cov(m.marginalCovariance(n), pg.estimate.atPose3(n).rotation().matrix())
-            out[name].append((float(err[-4:] @ np.linalg.solve(C_last, err[-4:])), float(err @ np.linalg.solve(C4, err))))
-    return {k: np.array(v) for k, v in out.items()}
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("n,runs,with_lc", [(130, 100, False), (130, 100, True), (500, 30, True)])
 def test_node_nees_over_a_monte_carlo(n, runs, with_lc):
     """NEES of the optimised nodes against the truth: the correlated graph inside the 99% chi-square
     interval of the mean (4 dof for the last node, 32 for 8 nodes jointly); the independent-edge
     graph far outside it (measured 3-4 per dof)."""
-    res = _nees_runs(n, runs, with_lc, seed=n + runs)
+    from tools.bench.graph_consistency import nees_runs
+
+    res, _ = nees_runs(n, runs, with_lc, np.random.default_rng(n + runs))
     for col, dof in ((0, 4), (1, 32)):
         lo, hi = chi2.ppf(0.005, dof * runs) / runs, chi2.ppf(0.995, dof * runs) / runs
         corr = res["correlated"][:, col].mean()
