@@ -413,7 +413,7 @@ def test_plane_fit_covariance_factor_for_correlated_depth_errors():
     (as rendered) or correlated over 5 x 5 pixels (as a Kinect's). The planes' centre inverse
     depths against the true plane, normalised by the reported covariance: mean square 1
     (chi-square interval of the count, 99.9%) for independent errors, where the factor is ~1;
-    the factor is large for correlated and large for correlated ones, where without it the covariance is too small by it.
+    for correlated errors the factor is large, and without it the covariance is too small by it.
     For correlated errors the factor is a lower bound (DensePlanes.from_depth): the mean square
     left is about 2 (measured 2.1), bounded here at 3 (without the factor: about 14)."""
     import cv2
