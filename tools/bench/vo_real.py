@@ -17,15 +17,19 @@ gross errors, ms per frame), the NEES also for the first and second half of the 
 1. the colour camera's rolling-shutter readout time (grid 10-25 ms) and the offset between the
    image stamps and the ground-truth clock (grid -30..+15 ms): the pair with the smallest RMS
    rotation error of the estimates;
-2. the covariance model ``c cov_res + F_C + Ad F_K Ad^T`` (:func:`frontend.vo.odometry.image_error_cov`,
+2. the ground truth's clock offset again, by maximum likelihood: the profile likelihood over a 1 ms
+   grid (-20..0 ms) of the covariance model below (:func:`truth_offset_profile`), on the first
+   half; the second half's own maximum is printed as a check;
+3. at that offset, the covariance model ``c cov_res + F_C + Ad F_K Ad^T`` (:func:`frontend.vo.odometry.image_error_cov`,
    ``F_j = diag((s_r^2 + (tau |omega_j|)^2) I3, (s_t^2 + (rho z_j)^2) I3)`` per image j, its angular
    rate and median feature depth): the inflation ``c`` of the residual covariance (the cluster-robust
    one with the profile's ``cov_cluster_*``) and ``image_sigma_rot`` (s_r), ``image_sigma_trans``
    (s_t), ``image_rate_sigma_s`` (tau), ``image_sigma_trans_rel`` (rho) by maximum likelihood of the
    errors (Gaussian, each estimate independent), from a run with ``c = 1`` and no image terms.
    Printed for the first half (fit) and the second (check), and, as a second check of the model's
-   form, fitted on the second half and checked on the first.
-``--cov-only`` skips step 1 (the profile's readout time and ``--truth-offset``).
+   form, fitted on the second half and checked on the first;
+4. a diagnosis of the estimates outside the 6-dof 95% interval (:func:`coverage_diagnosis`).
+``--cov-only`` skips step 1 (the profile's readout time; step 2 starts from ``--truth-offset``).
 """
 
 from __future__ import annotations
@@ -45,7 +49,8 @@ from frontend.vo_config import VoConfig, kinect_profile  # noqa: E402
 from tools import vo as V  # noqa: E402
 from tools.vo import FR1_RPY_TRUTH_OFFSET_S  # noqa: E402
 
-__all__ = ["fit_covariance", "covariance_model", "model_bases", "nees_stats", "previous_covariance", "main"]
+__all__ = ["fit_covariance", "covariance_model", "model_bases", "nees_stats", "gaussian_nll", "truth_offset_profile",
+           "coverage_diagnosis", "previous_covariance", "main"]
 
 PARAM_NAMES = ("cov_inflation", "image_sigma_rot", "image_sigma_trans", "image_rate_sigma_s", "image_sigma_trans_rel")
 
@@ -100,6 +105,16 @@ def nees_stats(E: np.ndarray, S: np.ndarray) -> dict:
             "per_axis": np.mean(E ** 2 / np.diagonal(S, axis1=1, axis2=2), axis=0).round(2).tolist()}
 
 
+def gaussian_nll(E: np.ndarray, S: np.ndarray) -> float:
+    """``1/2 sum_n (log det S_n + e_n^T S_n^-1 e_n)``: the negative log-likelihood of errors E (N, 6)
+    under N(0, S_n) each (the constant ``3 N log 2 pi`` left out); inf if an S_n is not positive."""
+    sign, ld = np.linalg.slogdet(S)
+    if np.any(sign <= 0):
+        return float("inf")
+    q = np.einsum("ni,ni->n", E, np.linalg.solve(S, E[..., None])[..., 0])
+    return 0.5 * float(np.sum(ld + q))
+
+
 def fit_covariance(E: np.ndarray, C: np.ndarray, T_KC: np.ndarray, terms: np.ndarray | None = None,
                    free: tuple[bool, ...] = (True, True, True, False, False)) -> tuple[float, ...]:
     """Maximum-likelihood (c, s_r, s_t, tau, rho) of :func:`covariance_model` for errors E; the
@@ -113,12 +128,7 @@ def fit_covariance(E: np.ndarray, C: np.ndarray, T_KC: np.ndarray, terms: np.nda
     def nll(lp):
         p = np.zeros(5)
         p[on] = np.exp(lp)
-        S = covariance_model(p, C, T_KC, bases=B)
-        sign, ld = np.linalg.slogdet(S)
-        if np.any(sign <= 0):
-            return 1e300
-        q = np.einsum("ni,ni->n", E, np.linalg.solve(S, E[..., None])[..., 0])
-        return 0.5 * float(np.sum(ld + q))
+        return min(gaussian_nll(E, covariance_model(p, C, T_KC, bases=B)), 1e300)
 
     x = np.log(np.array([10.0, 0.003, 0.003, 0.001, 0.001])[on])
     best = np.inf
@@ -133,10 +143,93 @@ def fit_covariance(E: np.ndarray, C: np.ndarray, T_KC: np.ndarray, terms: np.nda
     return tuple(float(v) for v in p)
 
 
-def _halves(fe):
+def _halves(fe, t_split: float | None = None):
+    """(first, second) masks of the estimates: frame time before / from ``t_split`` (default the
+    median frame time of ``fe``)."""
     t = fe["t"]
-    first = t < np.median(t)
+    first = t < (np.median(t) if t_split is None else t_split)
     return first, ~first
+
+
+def _run_arrays(recs, truth, offset):
+    """(frame errors, C, T_KC, image terms) of a run against the truth shifted by ``offset`` s."""
+    fe = V.frame_errors(recs, V.shift_truth(truth, offset))
+    C = np.array([recs[i].cov for i in fe["idx"]])
+    T = np.array([recs[i].T_KC for i in fe["idx"]])
+    terms = np.array([recs[i].info.get("image_terms", (1.0, 0.0, 1.0, 0.0)) for i in fe["idx"]], float)
+    return fe, C, T, terms
+
+
+def truth_offset_profile(recs, truth, offsets, half: int = 0, free=(True,) * 5,
+                         t_split: float | None = None) -> np.ndarray:
+    """Profile likelihood of the ground truth's clock offset: for each offset (s; truth time = image
+    stamp + offset) the errors of the estimates of one half (0: first, 1: second; split at
+    ``t_split``, default the median frame time of the estimates), the maximum-likelihood covariance
+    model (:func:`fit_covariance`) on them and its negative log-likelihood (:func:`gaussian_nll`).
+    Returns the (len(offsets),) NLLs; the offset is the argmin. A common clock offset error ``d``
+    makes every estimate err by ``d (xi_C - Ad(T_KC^-1) xi_K)`` (its twist difference), so the
+    covariance's likelihood measures it, weighting each estimate by its own covariance (the
+    unweighted RMS rotation error of step 1 is dominated by the fast turns' large errors)."""
+    if t_split is None:
+        t_split = float(np.median(V.frame_errors(recs, V.shift_truth(truth, float(offsets[len(offsets) // 2])))["t"]))
+    out = []
+    for off in offsets:
+        fe, C, T, terms = _run_arrays(recs, truth, float(off))
+        sel = _halves(fe, t_split)[half]
+        p = fit_covariance(fe["e"][sel], C[sel], T[sel], terms[sel], free)
+        out.append(gaussian_nll(fe["e"][sel], covariance_model(p, C[sel], T[sel], terms[sel])))
+    return np.array(out)
+
+
+def coverage_diagnosis(fe, S: np.ndarray, records) -> list[str]:
+    """Lines of the diagnosis of the estimates outside the 6-dof 95% interval under covariances S
+    (N, 6, 6): how many below / above, whether they cluster by keyframe (permutation test of the
+    number of same-keyframe pairs of outside estimates), the NEES by the estimate's position in its
+    keyframe's run, the excess kurtosis of the whitened errors and the share of the log NEES's
+    variance between keyframes."""
+    from scipy import stats
+
+    E = fe["e"]
+    q = np.einsum("ni,ni->n", E, np.linalg.solve(S, E[..., None])[..., 0])
+    lo, hi = V.CHI2_6_95
+    kt = np.array([records[i].keyframe_t for i in fe["idx"]])
+    kid = np.unique(kt, return_inverse=True)[1]
+    pos = np.zeros(kid.size, int)
+    for k in np.unique(kid):
+        m = np.flatnonzero(kid == k)
+        pos[m] = np.arange(m.size)
+    out = [f"outside: {int(np.sum(q < lo))} below {lo:.2f} (covariance too large), {int(np.sum(q > hi))} above "
+           f"{hi:.2f} (too small), of {q.size}"]
+    rng = np.random.default_rng(0)
+
+    def pairs(ind):
+        c = np.bincount(kid, weights=ind.astype(float))
+        return float(np.sum(c * (c - 1)))
+
+    for name, ind in (("below", q < lo), ("above", q > hi)):
+        s0 = pairs(ind)
+        null = np.array([pairs(rng.permutation(ind)) for _ in range(2000)])
+        out.append(f"  {name}: same-keyframe pairs {s0:.0f} (shuffled {null.mean():.1f}, p = {np.mean(null >= s0):.3f})")
+    row = []
+    for a, b in ((0, 0), (1, 1), (2, 2), (3, 99)):
+        m = (pos >= a) & (pos <= b)
+        if m.any():
+            row.append(f"{a if a == b else f'{a}+'}: n {int(m.sum())} NEES/dof {q[m].mean() / 6:.2f} below "
+                       f"{100 * np.mean(q[m] < lo):.0f}% above {100 * np.mean(q[m] > hi):.0f}%")
+    out.append("  by position in the keyframe's run: " + "; ".join(row))
+    ev, U = np.linalg.eigh(S)
+    w = np.einsum("nji,nj->ni", U, E) / np.sqrt(ev)
+    out.append("  excess kurtosis of the whitened errors (S's eigenbasis, small to large): "
+               + " ".join(f"{k:.2f}" for k in stats.kurtosis(w, axis=0)) + f"; E[q^2] {np.mean(q ** 2):.1f} (chi2: 48)")
+    lq = np.log(q)
+    groups = [lq[kid == k] for k in np.unique(kid) if np.sum(kid == k) >= 2]
+    allq = np.concatenate(groups)
+    n0 = np.mean([g.size for g in groups])
+    msb = sum(g.size * (g.mean() - allq.mean()) ** 2 for g in groups) / (len(groups) - 1)
+    msw = sum(((g - g.mean()) ** 2).sum() for g in groups) / (allq.size - len(groups))
+    out.append(f"  log NEES: variance {lq.var():.2f} (chi2 6: 0.39), share between keyframes (ICC) "
+               f"{(msb - msw) / (msb + (n0 - 1) * msw):.2f}")
+    return out
 
 
 def calibrate(rec, frames, cov_only: bool = False, truth_offset: float = FR1_RPY_TRUTH_OFFSET_S) -> int:
@@ -171,13 +264,22 @@ def calibrate(rec, frames, cov_only: bool = False, truth_offset: float = FR1_RPY
         print(f"  -> rolling_shutter_s = {tau:g}, truth offset = {off:+.3f} s (first half {best[0]:.3f} deg, "
               f"second half {r2:.3f} deg)")
         recs = runs[tau]
-    fe = V.frame_errors(recs, V.shift_truth(rec.truth, off))
-    first, second = _halves(fe)
-    C = np.array([recs[i].cov for i in fe["idx"]])
-    T = np.array([recs[i].T_KC for i in fe["idx"]])
-    terms = np.array([recs[i].info.get("image_terms", (1.0, 0.0, 1.0, 0.0)) for i in fe["idx"]], float)
+    t_split = float(np.median(V.frame_errors(recs, V.shift_truth(rec.truth, off))["t"]))
+    offsets = np.round(np.arange(-0.020, 0.0005, 0.001), 3)
+    print("2. ground-truth clock offset: profile likelihood of the covariance model (the profile's form, "
+          "1 ms grid; fit: first half)")
+    nll = {h: truth_offset_profile(recs, rec.truth, offsets, h, t_split=t_split) for h in (0, 1)}
+    best = {h: float(offsets[int(np.argmin(nll[h]))]) for h in (0, 1)}
+    for h, name in ((0, "first half (fit)"), (1, "second half (check)")):
+        print(f"   {name:20s}: " + " ".join(f"{1e3 * o:+.0f}:{v - nll[h].min():.0f}" for o, v in zip(offsets, nll[h]))
+              + f"  -> {1e3 * best[h]:+.0f} ms")
+    print(f"   (step 1's RMS rotation criterion, or --truth-offset with --cov-only: {1e3 * off:+.0f} ms)")
+    off = best[0]
+    fe, C, T, terms = _run_arrays(recs, rec.truth, off)
+    first, second = _halves(fe, t_split)
     kind = "cluster-robust" if base.cov_cluster_cols > 0 else "model"
-    print(f"2. covariance ({kind} residual covariance; fit: first half, {int(first.sum())} estimates)")
+    print(f"3. covariance at truth offset {1e3 * off:+.0f} ms ({kind} residual covariance; fit: first half, "
+          f"{int(first.sum())} estimates)")
     models = (("constant image error (c, s_r, s_t)", (True, True, True, False, False)),
               ("+ rate and depth terms (the profile)", (True, True, True, True, True)))
     for label, free in models:
@@ -190,7 +292,13 @@ def calibrate(rec, frames, cov_only: bool = False, truth_offset: float = FR1_RPY
         p2 = fit_covariance(fe["e"][second], C[second], T[second], terms[second], free)
         s = nees_stats(fe["e"][first], covariance_model(p2, C[first], T[first], terms[first]))
         print(f"     {'reverse: fit second, check first':20s}: NEES per dof {s['per_dof']:.2f}, in 95% "
-              f"{100 * s['in95']:.1f}%")
+              f"{100 * s['in95']:.1f}% (below {100 * s['low']:.1f}%, above {100 * s['high']:.1f}%)")
+    print("4. diagnosis of the estimates outside the interval (the profile's form fitted on the first half)")
+    S = covariance_model(p, C, T, terms)
+    for name, sel in (("first half", first), ("second half", second)):
+        sub = {k: (v[sel] if isinstance(v, np.ndarray) and v.shape[:1] == sel.shape else v) for k, v in fe.items()}
+        print(f"   {name}:")
+        print("\n".join("     " + x for x in coverage_diagnosis(sub, S[sel], recs)))
     return 0
 
 
