@@ -134,14 +134,16 @@ def kinect_profile() -> VoConfig:
       ``image_sigma_trans_rel`` (fitted by maximum likelihood): each image's own pose error, which
       the residuals cannot show (timing, shutter model, depth registration, and the ground truth's
       own error, which these data cannot separate), shared by every estimate that uses the image:
-      per axis sqrt(0.81 mrad^2 + (2.3 ms x its angular rate)^2) in rotation, 1.35 mm per metre of
+      per axis sqrt(0.41 mrad^2 + (2.1 ms x its angular rate)^2) in rotation, 1.1 mm per metre of
       its median feature depth in translation (the constant translation part fitted to 0). The fit preferred
       these to an error growing with the motion from the keyframe: the errors do not grow with
-      the true motion (shared/MODEL.md, "VO covariance on a real Kinect").
+      the true motion (shared/MODEL.md, "VO covariance on a real Kinect"). Fitted against the
+      ground truth at image stamp -6 ms (``tools.vo.FR1_RPY_TRUTH_OFFSET_S``, the same profile-
+      likelihood fit's maximum, on either half).
     """
     return VoConfig(estimate_depth_noise=True, motion_from_estimates=True, rolling_shutter_s=0.015,
-                    cov_cluster_cols=8, cov_cluster_rows=6, cov_inflation=12.3, image_sigma_rot=8.1e-4,
-                    image_sigma_trans=0.0, image_rate_sigma_s=2.3e-3, image_sigma_trans_rel=1.35e-3)
+                    cov_cluster_cols=8, cov_cluster_rows=6, cov_inflation=14.8, image_sigma_rot=4.1e-4,
+                    image_sigma_trans=0.0, image_rate_sigma_s=2.1e-3, image_sigma_trans_rel=1.1e-3)
 
 
 #: The covariance constants of the VO on SIMULATED Kinect images (``tools/sim/render.py``'s

@@ -53,10 +53,13 @@ __all__ = ["Recording", "FrameRecord", "MotionModel", "open_recording", "run_rel
 
 CHI2_6_95 = (1.2373442457, 14.4493753760)  # chi-square 6 dof, 2.5% and 97.5% quantiles
 #: Offset of the TUM freiburg1_rpy ground truth's clock from its colour image stamps: the camera pose
-#: at image stamp t is the motion capture's at t - 0.010 s. Fitted (5 ms grid, the smallest RMS
-#: rotation error of relnav's estimates) on the first half of tum-rgbd-fr1-rpy-15hz, the same
-#: minimum on the second half (``python -m tools.bench.vo_real DATA --calibrate``).
-FR1_RPY_TRUTH_OFFSET_S = -0.010
+#: at image stamp t is the motion capture's at t - 0.006 s. Fitted by maximum likelihood of the VO's
+#: covariance model (profile likelihood, 1 ms grid) on the first half of tum-rgbd-fr1-rpy-15hz, the
+#: same maximum on the second half (keyframe-block bootstrap 90% interval [-7, -5] ms on each;
+#: ``python -m tools.bench.vo_real DATA --calibrate --cov-only``). The unweighted RMS rotation error
+#: it replaces put the minimum at -10 ms on the first half, -8 ms on the second (intervals [-14, -6]
+#: and [-9, -7]): it is dominated by the fast turns' large errors.
+FR1_RPY_TRUTH_OFFSET_S = -0.006
 GROSS_FACTOR = 10.0  # a frame whose error exceeds 10x the median error is a gross failure
 
 
