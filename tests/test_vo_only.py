@@ -16,7 +16,7 @@ from backend.graph6 import Chain6, LoopScreen6, PoseGraph6, _cycle, pose_candida
 from shared.geometry import se3_exp, se3_inv, se3_log
 
 FIXTURE = Path(__file__).parent / "data" / "tum_fr1_rpy_mini"
-OFFSET = -0.010  # tools.vo.FR1_RPY_TRUTH_OFFSET_S
+OFFSET = -0.006  # tools.vo.FR1_RPY_TRUTH_OFFSET_S
 
 
 def _spd(rng, sr=0.01, st=0.01) -> np.ndarray:
