@@ -74,6 +74,14 @@ class FilterConfig(Section):
     vo_cov_floor_rad: NonNeg = 0.0
     vo_cov_floor_m: NonNeg = 0.0
     vo_mode: Literal["full", "split"] = "full"  # one 6-DoF VO update, or the paper's position + attitude
+    # The current keyframe image's VO error as 6 error states db_K (shared/MODEL.md "Keyframe-image
+    # VO error"): every VO estimate against one keyframe shares the keyframe image's depth and
+    # feature errors, which the filter otherwise takes as independent. Of the VO covariance C (after
+    # vo_cov_scale / floors) the share vo_keyframe_share (rho) is the keyframe's: the update uses
+    # R = (1 - rho) C, and the first estimate against a keyframe sets P[db_K] = rho C. Reset to
+    # 0 (marginalised) at every new keyframe. vo_mode = "full" only.
+    vo_keyframe_error: bool = False
+    vo_keyframe_share: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.0
     use_accel_drag: bool = True  # x/y accelerometer updates through the rotor-drag model
     # Drag update every drag_decimation IMU samples with the mean of the last drag_decimation
     # lateral accelerometer samples (rotor vibration is coloured: a low-passed, decimated
@@ -103,6 +111,9 @@ class FilterConfig(Section):
             raise ValueError("filter.global_covariance needs filter.keyframe_clone = true")
         if self.estimate_time_offset and not self.keyframe_clone:
             raise ValueError("filter.estimate_time_offset needs filter.keyframe_clone = true")
+        if self.vo_keyframe_error and self.vo_mode != "full":
+            raise ValueError('filter.vo_keyframe_error needs filter.vo_mode = "full" (the split updates have no '
+                             "keyframe-error model)")
 
 
 class FrontendConfig(Section):

@@ -12,7 +12,7 @@ one call at a time. Arrays are float64, C-contiguous;
 ``prm`` (float64 array, indices below): ``[mu_over_m, g, gamma, dt_max, sonar_var, accel_var,
 gate_chi2_1, gate_chi2_2, sonar_min_cos, use_sonar, use_accel, n_consider, ext (0/1), x index of
 b_az (-1: none), its error index, x index of t_d, its error index, error index of the keyframe
-clone, drag decimation]`` (the layout offsets of :class:`frontend.mekf.state.Layout`).
+clone, drag decimation, x index of the keyframe-image VO error b_K (-1: none), its error index]`` (the layout offsets of :class:`frontend.mekf.state.Layout`).
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from numba import njit
 from frontend.mekf.dynamics import MAX_STEPS  # noqa: F401  (a compile-time constant of propagate)
 
 (MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC, NCONS, EXT, XBAZ, EBAZ,
- XTD, ETD, ECLONE, DRAGM) = range(19)
-NPRM = 19
+ XTD, ETD, ECLONE, DRAGM, XKF, EKF) = range(21)
+NPRM = 21
 # sonar / accel status codes (also the indices of the counts arrays)
 PENDING, ACCEPTED, GATED, SKIPPED = 0, 1, 2, 3
 
@@ -288,6 +288,10 @@ def _inject(x, dx, prm):
         x[int(prm[XBAZ])] += dx[int(prm[EBAZ])]
     if prm[XTD] >= 0:
         x[int(prm[XTD])] += dx[int(prm[ETD])]
+    if prm[XKF] >= 0:  # keyframe-image VO error b_K (additive; the flag after it is not touched)
+        xk, ek = int(prm[XKF]), int(prm[EKF])
+        for i in range(6):
+            x[xk + i] += dx[ek + i]
     c = int(prm[ECLONE])
     if c >= 0:  # keyframe clones -> q_NBr (x[-5:-1]) and d_node (x[-1])
         _qright(x, x.size - 5, dx[c], dx[c + 1], dx[c + 2])
@@ -772,6 +776,11 @@ def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n):
             for k in range(6):
                 s += Ad_CB[i, k] * xi[k]
             H[i, et] = s
+    if prm[XKF] >= 0:  # keyframe-image VO error: r = Log(T^^-1 T_meas) - b^_K, H = I6 on db_K
+        xk, ek = int(prm[XKF]), int(prm[EKF])
+        for i in range(6):
+            r[i] -= x[xk + i]
+            H[i, ek + i] = 1.0
     return r, H, T_hat
 
 

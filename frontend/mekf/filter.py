@@ -128,6 +128,7 @@ def build_params(cfg: FilterConfig, vehicle: VehicleConfig, L: Layout) -> tuple[
     prm[fast.XBAZ], prm[fast.EBAZ] = L.xbaz, L.ebaz
     prm[fast.XTD], prm[fast.ETD] = L.xtd, L.etd
     prm[fast.ECLONE] = L.eclone
+    prm[fast.XKF], prm[fast.EKF] = L.xkf, L.ekf
     prm[fast.GATE1] = chi2.ppf(cfg.gate_prob, 1)
     prm[fast.GATE2] = chi2.ppf(cfg.gate_prob, 2)
     prm[fast.MINCOS] = cfg.sonar_max_tilt_cos
@@ -926,13 +927,40 @@ class RelativeMekf:
             C = C + np.diag([c.vo_cov_floor_rad ** 2] * 3 + [c.vo_cov_floor_m ** 2] * 3)
         return C
 
+    def _keyframe_error_split(self, C: np.ndarray) -> np.ndarray:
+        """The keyframe-image VO error (``[filter] vo_keyframe_error``, shared/MODEL.md
+        "Keyframe-image VO error"): of the VO covariance ``C`` the share ``rho`` is the keyframe
+        image's. Returns the independent part ``R = (1 - rho) C`` for the update; at the first
+        estimate against the keyframe (flag ``x[xkf + 6]`` = 0) first sets ``b^_K = 0``,
+        ``P[db_K] = rho C`` with zero cross-covariance (exact: ``b_K`` is independent of every
+        other state until its first use) and the flag. The flag lives in the state, so snapshots
+        and replays see the same first estimate (replays run the same results in the same order).
+        The initialisation is kept when the update is gated: it is the keyframe's prior, not a
+        measurement."""
+        x, P, L = self.x, self.P, self.L
+        rho = self.cfg.vo_keyframe_share
+        k = L.xkf
+        if x[k + 6] == 0.0:
+            e = slice(L.ekf, L.ekf + 6)
+            P[e, :] = 0.0
+            P[:, e] = 0.0
+            P[e, e] = rho * (0.5 * (C + C.T))
+            x[k:k + 6] = 0.0
+            x[k + 6] = 1.0
+        return (1.0 - rho) * C
+
     def _apply_vo(self, av: _AppliedVo, w_B: np.ndarray) -> None:
         x, P, L = self.x, self.P, self.L
         vo = av.vo
         shift = float(x[L.xtd]) - av.tau if L.td else 0.0  # t_d^ now minus t_d^ when it arrived
+        R_vo = None
+        if vo.T_CrC is not None:
+            R_vo = self._vo_cov(vo.cov)
+            if L.kf_error:
+                R_vo = self._keyframe_error_split(R_vo)
         if vo.T_CrC is not None and self._vo_fast is not None:  # the numba twin of the branch below
             out = self._vo_out
-            m = fast.vo_update(x, P, np.ascontiguousarray(vo.T_CrC, float), np.ascontiguousarray(self._vo_cov(vo.cov)),
+            m = fast.vo_update(x, P, np.ascontiguousarray(vo.T_CrC, float), np.ascontiguousarray(R_vo),
                                self._vo_fast, np.ascontiguousarray(w_B, float), shift, self.cfg.vo_mode == "split",
                                self._vo_gates[0], self._vo_gates[-1], self.prm, out)
             for i in range(m):
@@ -943,7 +971,7 @@ class RelativeMekf:
                     self._warn("vo_gated", f"VO result at t={vo.t_img:.6f} failed the Mahalanobis gate (d2={d2:.1f})")
         elif vo.T_CrC is not None:
             mode = self.cfg.vo_mode
-            args = (x, np.asarray(vo.T_CrC, float), self._vo_cov(vo.cov), self.T_BC, L, w_B, shift)
+            args = (x, np.asarray(vo.T_CrC, float), R_vo, self.T_BC, L, w_B, shift)
             parts = [measurements.vo_full(*args)] if mode == "full" else measurements.vo_split(*args)
             gates = self._vo_gates
             for i, gate in enumerate(gates):

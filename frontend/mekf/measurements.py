@@ -86,6 +86,11 @@ def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float
     + Ad(T_CB) xi dt_d + n`` (shared/MODEL.md Part II), ``xi = [w_B; v_B]`` the body twist at the
     image (``w_B`` rad/s, needed with the time-offset state), ``s = shift_s``; with ``s != 0``
     also ``s Ad(T_CB) [-db_g; dv]`` to first order.
+
+    With the keyframe-image error (``L.kf_error``, shared/MODEL.md "Keyframe-image VO error") the
+    measurement is ``T_meas = T_CrC Exp(b_K + n)``: to first order ``Log(T^_CrC^-1 T_meas) = H dx +
+    b_K + n``, so the residual subtracts the estimate, ``r = Log(T^_CrC^-1 T_meas) - b^_K``, and
+    ``H = I6`` on ``db_K`` (the caller passes ``cov6`` = the independent part ``(1 - rho) C``).
     """
     T_hat, T_BC = vo_predict(x, T_BC_fixed, L, shift_s, w_B)
     T_hat_inv = se3_inv(T_hat)
@@ -110,6 +115,9 @@ def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float
         H[:, L.eclone:L.eclone + 3] = -(Ad_inv @ Ad_CB)[:, 0:3]
     if L.td:
         H[:, L.etd] = Ad_CB @ body_twist(x, w_B)
+    if L.kf_error:
+        r = r - x[L.xkf:L.xkf + 6]
+        H[:, L.ekf:L.ekf + 6] = np.eye(6)
     return r, H, np.asarray(cov6, float)
 
 

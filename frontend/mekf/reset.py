@@ -28,7 +28,8 @@ def _e_psi(x) -> np.ndarray:
 def edge_jacobian(x, L: Layout, w_B=None) -> np.ndarray:
     """J (4 x n) of ``[p_NK, yaw(R_NK)]`` (K: the new keyframe's body frame): ``I3`` on dp,
     ``e_psi = [0, s_phi/c_theta, c_phi/c_theta]`` on dth; with the time offset, ``[R_NB v_B;
-    e_psi . w_B]`` on dt_d. Zero on the consider states."""
+    e_psi . w_B]`` on dt_d. Zero on the consider states and on the keyframe-image VO error db_K
+    (marginalised at the reset: the edge is the body pose, not a measurement)."""
     J = np.zeros((4, L.n))
     J[0:3, EP] = np.eye(3)
     e = _e_psi(x)
@@ -68,7 +69,9 @@ def reset_jacobian_model(x, n: int) -> np.ndarray:
 
 def reset_jacobian(x, L: Layout, w_B=None) -> np.ndarray:
     """Reset Jacobian over the core error state (the consider rows are zero here: see
-    :func:`reset`). With the keyframe clone the old clone's columns are zero, the new clone's rows
+    :func:`reset`). The keyframe-image VO error ``db_K`` (``L.kf_error``) has zero rows and
+    columns: the old keyframe's error is marginalised (no later measurement sees it) and the new
+    one's is set at its first VO estimate. With the keyframe clone the old clone's columns are zero, the new clone's rows
     are the reset attitude error, the new node down is the old one plus p_z. With the time offset
     (the new node at the image's true time): ``dp+ = -R^+ v dt_d``, ``dth+ = N_th dth + (N_th - I) w dt_d``,
     ``dth_r+ = N_th (dth + w dt_d)``, ``dd+ = dd + dp_z + (R v)_z dt_d``."""
@@ -99,11 +102,15 @@ def reset_jacobian(x, L: Layout, w_B=None) -> np.ndarray:
     return N
 
 
-def reset_state(x) -> np.ndarray:
+def reset_state(x, L: Layout | None = None) -> np.ndarray:
     """``p_NB <- 0``, ``q_NB <- q(phi, theta, 0)`` (roll and pitch kept, paper eqs 42-47);
-    ``R_NBr <- q(phi, theta, 0)``, ``d_node <- d_node + p_z``."""
+    ``R_NBr <- q(phi, theta, 0)``, ``d_node <- d_node + p_z``; with the keyframe-image VO error
+    (``L.kf_error``) ``b^_K <- 0`` and its flag 0: the new keyframe's error waits for its first VO
+    estimate (the old one is marginalised: its rows of the reset Jacobian are zero)."""
     phi, theta, _ = euler_zyx_from_quat(x[XQ])
     xn = np.array(x, dtype=float)
+    if L is not None and L.kf_error:
+        xn[L.xkf:L.xkf + 7] = 0.0
     xn[XD] = x[XD] + x[2]  # the new node origin's global down
     xn[XP] = 0.0
     xn[XQ] = quat_from_euler_zyx(phi, theta, 0.0)
@@ -132,4 +139,4 @@ def reset(x, P, L: Layout, psi_WN: float | None = None, w_B=None):
     if L.glob:
         N[L.eglob:L.eglob + 4, :] = global_rows(x, L, 0.0 if psi_WN is None else psi_WN, w_B)
     Pn = N @ P @ N.T
-    return reset_state(x), 0.5 * (Pn + Pn.T)
+    return reset_state(x, L), 0.5 * (Pn + Pn.T)
