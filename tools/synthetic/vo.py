@@ -2,7 +2,11 @@
 
 From the true body poses at the image times, draws the VO results a keyframe VO would report:
 ``T_CrC,meas = T_CrC,true Exp(n)``, ``n ~ N(0, diag(std^2))`` in tangent order ``[omega, v]``, i.e.
-drawn with exactly the covariance it reports. A new keyframe is declared when the true camera
+drawn with exactly the covariance it reports. With ``keyframe_share`` = rho > 0 the error has a
+part shared by every estimate against one keyframe (as the keyframe image's depth and feature
+errors are for a real VO): ``n = b_K + e``, ``b_K ~ N(0, rho cov)`` drawn once per keyframe (at its
+first estimate), ``e ~ N(0, (1 - rho) cov)`` per estimate; the reported covariance (the marginal
+of one estimate) is still ``cov``. A new keyframe is declared when the true camera
 motion since the keyframe exceeds ``keyframe_dist_m`` or ``keyframe_angle_rad`` (the image is
 then measured against the old keyframe and becomes the new one). The first image is declared a
 keyframe without a measurement. Results arrive ``U(delay_min, delay_max)`` after the image, in
@@ -36,6 +40,8 @@ class SyntheticVoConfig(Section):
     delay_max_s: NonNeg = 0.15
     keyframe_dist_m: Pos = 0.25
     keyframe_angle_rad: Pos = 0.15
+    # share of the covariance that every estimate against one keyframe has in common (0: independent)
+    keyframe_share: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.0
 
     def __post_init__(self) -> None:
         if self.delay_max_s < self.delay_min_s:
@@ -59,6 +65,8 @@ def draw_vo(t_img: np.ndarray, T_WB: np.ndarray, T_BC: np.ndarray, cfg: Syntheti
     results, arrivals, kf_t, kf_T = [], [], [], []
     node = 0
     T_WCr = None
+    rho = float(cfg.keyframe_share)
+    b_K = None  # the current keyframe's shared error (drawn at its first estimate)
     last_arrival = -np.inf
     for t, T in zip(t_img, T_WB):
         T_WC = T @ T_BC
@@ -70,10 +78,17 @@ def draw_vo(t_img: np.ndarray, T_WB: np.ndarray, T_BC: np.ndarray, cfg: Syntheti
             T_true = se3_inv(T_WCr) @ T_WC
             moved = (np.linalg.norm(T_true[:3, 3]) > cfg.keyframe_dist_m
                      or np.linalg.norm(so3_log(T_true[:3, :3])) > cfg.keyframe_angle_rad)
-            T_meas = T_true @ se3_exp(rng.normal(size=6) * std)
+            if rho > 0.0:  # (rho = 0: the draws of the independent model, unchanged)
+                if b_K is None:
+                    b_K = np.sqrt(rho) * std * rng.normal(size=6)
+                n = b_K + np.sqrt(1.0 - rho) * std * rng.normal(size=6)
+            else:
+                n = rng.normal(size=6) * std
+            T_meas = T_true @ se3_exp(n)
             res = VoMeasurement(t_img=float(t), node=node, T_CrC=T_meas, cov=cov, new_keyframe=bool(moved))
         if res.new_keyframe:
             T_WCr = T_WC
+            b_K = None
             node += 1
             kf_t.append(float(t))
             kf_T.append(T)
