@@ -13,7 +13,8 @@ import msgspec
 
 from shared.config import Section
 
-__all__ = ["VoConfig", "kinect_profile", "sim_kinect_profile", "profile_for_camera", "SIM_KINECT_COVARIANCE"]
+__all__ = ["VoConfig", "kinect_profile", "sim_kinect_profile", "profile_for_camera", "filter_settings_for_camera",
+           "SIM_KINECT_COVARIANCE", "SIM_KINECT_FILTER", "SIM_KINECT_INDEPENDENT_INFLATION"]
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -160,6 +161,17 @@ SIM_KINECT_COVARIANCE: dict[str, float] = {"cov_inflation": 111.0, "image_sigma_
                                            "cov_cluster_cols": 0, "cov_cluster_rows": 0}
 
 
+#: The ``[filter]`` settings that go with :data:`SIM_KINECT_COVARIANCE`: the keyframe-image VO
+#: error state with the keyframe-shared share of the VO covariance fitted with it (shared/MODEL.md
+#: "Keyframe-image VO error"; :func:`filter_settings_for_camera`).
+SIM_KINECT_FILTER: dict[str, object] = {"vo_keyframe_error": False, "vo_keyframe_share": 0.0}
+
+#: The inflation of the profile before the keyframe-image error state (the filter took every
+#: estimate as independent and needed 3.3x the per-estimate fit): for comparisons
+#: (``python -m tools.bench.kinect_run REC --vo-inflation 111 --config independent.toml``).
+SIM_KINECT_INDEPENDENT_INFLATION = 111.0
+
+
 def sim_kinect_profile(camera=None) -> VoConfig:
     """The settings for SIMULATED Kinect v1 images (a recording whose ``vehicle.toml`` has
     ``camera.profile = "kinect"``, written by ``relnav simulate``).
@@ -197,3 +209,13 @@ def profile_for_camera(camera) -> tuple[VoConfig, str, str]:
                 f"{1e3 * float(getattr(camera, 'depth_time_offset_s', 0.0)):+g} ms, covariance fitted on simulated "
                 "Kinect flights)")
     return VoConfig(), "default", f"vehicle.toml declares camera.profile = {prof!r}: the [vo] defaults"
+
+
+def filter_settings_for_camera(camera) -> dict:
+    """The ``[filter]`` settings that belong to :func:`profile_for_camera`'s VO settings for this
+    camera (``{}``: none). For ``camera.profile == "kinect"``: :data:`SIM_KINECT_FILTER` (the
+    keyframe-image VO error and its share, fitted with the profile's covariance). ``relnav run``
+    applies them with the profile, except the keys its ``--config`` ``[filter]`` sets."""
+    if getattr(camera, "profile", "ideal") == "kinect":
+        return dict(SIM_KINECT_FILTER)
+    return {}

@@ -295,7 +295,8 @@ def replay_filter(messages, vehicle: VehicleConfig, cfg: FrontendConfig, vo_even
 def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo: str = "synthetic",
                   progress: bool = True, init: str = "accel", global_covariance: bool = True,
                   backend: bool = False, place_recognition: bool = False,
-                  edit_messages=None, vo_profile: str = "auto") -> tuple[RunOutput, dict | None, VehicleConfig]:
+                  edit_messages=None, vo_profile: str = "auto",
+                  filter_keys=()) -> tuple[RunOutput, dict | None, VehicleConfig]:
     """Run over a recording directory (a rosbag2 bag + ``vehicle.toml``, ``truth.csv`` optional).
     Returns ``(output, truth or None, vehicle)``.
 
@@ -313,6 +314,8 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     defaults the VO settings that fit the recording's camera (:func:`select_vo_config`);
     ``"given"`` keeps ``cfg.vo`` as it is (``relnav run --config`` with a ``[vo]`` section). The
     choice and its reason are in ``output.vo_stats["vo_config"]`` and the run's ``report.md``.
+    The profile's ``[filter]`` settings (:func:`frontend.vo_config.filter_settings_for_camera`)
+    come with it, except the keys named in ``filter_keys`` (those ``--config``'s ``[filter]`` sets).
 
     ``global_covariance`` turns on the filter's global consider states (when the configuration has
     the keyframe clones) so that the chained global position has a covariance; the estimate is
@@ -347,7 +350,7 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     vehicle = read_vehicle(input_dir)
     vo_choice = None
     if vo == "real":
-        cfg, vo_choice = select_vo_config(cfg, vehicle, vo_profile)
+        cfg, vo_choice = select_vo_config(cfg, vehicle, vo_profile, filter_keys)
     truth = read_truth(input_dir) if (input_dir / "truth.csv").exists() else None
     if truth is not None and truth["t"].size < 2:
         truth = None
@@ -442,7 +445,8 @@ def run_recording(input_dir: str | Path, cfg: FrontendConfig, seed: int = 0, vo:
     return out, truth, vehicle
 
 
-def select_vo_config(cfg: RunConfig, vehicle: VehicleConfig, vo_profile: str = "auto") -> tuple[RunConfig, str]:
+def select_vo_config(cfg: RunConfig, vehicle: VehicleConfig, vo_profile: str = "auto",
+                     filter_keys=()) -> tuple[RunConfig, str]:
     """``(cfg, what)``: the run's configuration with the VO settings for this recording, and one
     line saying which and why.
 
@@ -450,8 +454,10 @@ def select_vo_config(cfg: RunConfig, vehicle: VehicleConfig, vo_profile: str = "
     settings): ``cfg`` unchanged. ``"auto"`` with the default ``[vo]``: the profile of
     :func:`frontend.vo_config.profile_for_camera` for the recording's declared camera
     (``vehicle.toml`` ``[camera] profile``; ``"kinect"`` for a flight simulated with the Kinect
-    camera gets :func:`frontend.vo_config.sim_kinect_profile`)."""
-    from frontend.vo_config import VoConfig, profile_for_camera
+    camera gets :func:`frontend.vo_config.sim_kinect_profile`), with the ``[filter]`` settings
+    that belong to it (:func:`frontend.vo_config.filter_settings_for_camera`: the keyframe-image VO
+    error fitted with the simulated-Kinect covariance) except the keys in ``filter_keys``."""
+    from frontend.vo_config import VoConfig, filter_settings_for_camera, profile_for_camera
 
     if vo_profile not in ("auto", "given"):
         raise ValueError(f"vo_profile must be 'auto' or 'given', got {vo_profile!r}")
@@ -460,4 +466,8 @@ def select_vo_config(cfg: RunConfig, vehicle: VehicleConfig, vo_profile: str = "
     if cfg.vo != VoConfig():
         return cfg, "given: the caller's own [vo] settings"
     vo_cfg, name, why = profile_for_camera(vehicle.camera)
+    fs = {k: v for k, v in filter_settings_for_camera(vehicle.camera).items() if k not in set(filter_keys)}
+    if fs:
+        cfg = msgspec.structs.replace(cfg, filter=msgspec.structs.replace(cfg.filter, **fs))
+        why += "; [filter] " + ", ".join(f"{k} = {str(v).lower() if isinstance(v, bool) else v}" for k, v in fs.items())
     return msgspec.structs.replace(cfg, vo=vo_cfg), f"{name}: {why}"

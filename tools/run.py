@@ -85,7 +85,7 @@ def main(args: argparse.Namespace) -> int:
         vo_profile = "given" if args.config and has_section(args.config, "vo") else "auto"
         out, truth, _ = run_recording(args.input, cfg, seed=args.seed, vo=args.vo, progress=not args.quiet,
                                       backend=backend, place_recognition=getattr(args, "place_recognition", False),
-                                      vo_profile=vo_profile)
+                                      vo_profile=vo_profile, filter_keys=section_keys(args.config, "filter"))
         lost = lost_imu(out.counts, out.t.size)
         if lost:
             return error(lost)
@@ -124,6 +124,19 @@ def has_section(path: str, name: str) -> bool:
         return isinstance(tomllib.loads(Path(path).read_text()).get(name), dict)
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return False
+
+
+def section_keys(path: str | None, name: str) -> frozenset:
+    """The keys of the top-level table ``name`` of the TOML file at ``path`` (empty without one)."""
+    import tomllib
+
+    if not path:
+        return frozenset()
+    try:
+        t = tomllib.loads(Path(path).read_text()).get(name)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return frozenset()
+    return frozenset(t) if isinstance(t, dict) else frozenset()
 
 
 def lost_imu(counts: dict, n_used: int) -> str | None:

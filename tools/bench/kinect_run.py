@@ -1,11 +1,18 @@
 """The filter's consistency on one simulated flight: ``relnav run`` plus single-run NEES bounds.
 
     python -m tools.bench.kinect_run REC --out DIR [--config FILE] [--no-backend] [--init accel|truth-sampled]
+        [--vo-inflation C]
 
 Runs what ``relnav run REC --out DIR`` runs (real VO, the VO settings of the recording's camera
 unless ``--config`` has a ``[vo]``, the back end unless ``--no-backend``), writes the same files
 into DIR, and prints the RMS table (the paper's Table I layout) and, per block, the run's mean NEES
-with its two-sided 95% single-run interval (:func:`single_run_bounds`) and the VO's gated share.
+with its two-sided 95% single-run interval (:func:`single_run_bounds`), the VO's gated share and
+the back end's node NEES (``nodes.csv`` against the true node frames, 4 dof).
+
+``--vo-inflation C``: the VO settings of the recording's camera with ``cov_inflation = C`` and the
+``[filter]`` of ``--config`` alone (the profile's filter settings, e.g. the keyframe-image VO
+error, are not applied): the profile before the keyframe error state is ``--vo-inflation 111``
+(:data:`frontend.vo_config.SIM_KINECT_INDEPENDENT_INFLATION`) with the default ``[filter]``.
 
 A single run's time-averaged NEES has no fixed chi-square distribution: the outputs at 100 Hz
 are strongly correlated. :func:`single_run_bounds` takes the number of independent samples the
@@ -83,13 +90,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init", choices=["accel", "truth-sampled"], default="accel",
                     help="filter start: as in flight (accel, relnav run's) or the truth perturbed by P0")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--vo-inflation", type=float, metavar="C",
+                    help="the camera's VO profile with cov_inflation C, [filter] from --config only")
     args = ap.parse_args(argv)
     from shared.bag import BagError
     from shared.config import ConfigError, load
     from tools.evaluate import table_i_md
     from tools.outputs import write_outputs
     from tools.replay import RunConfig, run_recording
-    from tools.run import has_section
+    from tools.run import has_section, section_keys
 
     out_dir = Path(args.out)
     if out_dir.exists():
@@ -98,8 +107,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load(args.config, RunConfig) if args.config else RunConfig()
         vo_profile = "given" if args.config and has_section(args.config, "vo") else "auto"
+        if args.vo_inflation is not None:
+            if not args.vo_inflation > 0:
+                raise ValueError(f"--vo-inflation must be > 0, got {args.vo_inflation}")
+            import msgspec
+
+            from frontend.vo_config import profile_for_camera
+            from shared.bag import read_vehicle
+
+            vo_cfg = msgspec.structs.replace(profile_for_camera(read_vehicle(args.input).camera)[0],
+                                             cov_inflation=args.vo_inflation)
+            cfg, vo_profile = msgspec.structs.replace(cfg, vo=vo_cfg), "given"
         out, truth, _ = run_recording(args.input, cfg, seed=args.seed, vo="real", progress=False,
-                                      backend=not args.no_backend, init=args.init, vo_profile=vo_profile)
+                                      backend=not args.no_backend, init=args.init, vo_profile=vo_profile,
+                                      filter_keys=section_keys(args.config, "filter"))
         if truth is None:
             raise ValueError(f"{args.input}: no truth.csv")
         m = write_outputs(out_dir, out, out.config, truth)
@@ -115,6 +136,11 @@ def main(argv: list[str] | None = None) -> int:
     for k, r in consistency_table(out, truth).items():
         print(f"| {k} | {r['mean']:.2f} | [{r['lo']:.2f}, {r['hi']:.2f}] | {r['n_eff']:.0f} | {r['dof']} | "
               f"{'yes' if r['inside'] else 'no'} |")
+    bn = m.get("backend_node_nees")
+    if bn and bn.get("nodes"):
+        print(f"back end node NEES (4 dof, {bn['nodes']} nodes): mean {bn['mean']:.2f} ({bn['mean'] / 4:.2f} per dof), "
+              f"median {bn['median']:.2f}, last {bn['last']:.2f}, {100 * bn['fraction_inside_95']:.0f}% of the nodes "
+              "inside one node's 95% interval")
     err_cal = _calibration(out, truth)
     for k, v in err_cal.items():
         print(f"{k}: {v}")

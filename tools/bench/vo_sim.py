@@ -41,11 +41,13 @@ if __name__ == "__main__":  # one core: before numpy / OpenCV load their thread 
 import msgspec  # noqa: E402
 import numpy as np  # noqa: E402
 
-from frontend.vo_config import SIM_KINECT_COVARIANCE, kinect_profile, sim_kinect_profile  # noqa: E402
+from frontend.vo_config import (SIM_KINECT_COVARIANCE, SIM_KINECT_INDEPENDENT_INFLATION, kinect_profile,  # noqa: E402
+                                sim_kinect_profile)
 from tools import vo as V  # noqa: E402
 from tools.bench.vo_real import covariance_model, fit_covariance, nees_stats  # noqa: E402
 
-__all__ = ["neutral_profile", "errors_of", "main"]
+__all__ = ["neutral_profile", "errors_of", "keyframe_groups", "keyframe_nll", "fit_keyframe_share", "group_nees",
+           "main"]
 
 
 def neutral_profile(camera):
@@ -104,6 +106,108 @@ def within_keyframe_correlation(E: np.ndarray, S: np.ndarray, keyframe_t: np.nda
     return (num / npairs / var if npairs else 0.0), float(np.sum(sizes ** 2) / np.sum(sizes))
 
 
+def keyframe_groups(keyframe_t: np.ndarray) -> list[np.ndarray]:
+    """Indices of the estimates of each keyframe (in estimate order: the first is the one the
+    filter initialises the keyframe's error with)."""
+    keyframe_t = np.asarray(keyframe_t, float)
+    return [np.flatnonzero(keyframe_t == k) for k in np.unique(keyframe_t)]
+
+
+def _group_cov(C: np.ndarray, s: float, rho: float) -> np.ndarray:
+    """Joint covariance (6m x 6m) of one keyframe's m stacked errors under the filter's model
+    (shared/MODEL.md "Keyframe-image VO error"): ``e_i = b_K + n_i``, ``b_K ~ N(0, rho s C_1)``
+    (C_1: the first estimate's covariance), ``n_i ~ N(0, (1 - rho) s C_i)``."""
+    m = C.shape[0]
+    S = np.tile(rho * s * C[0], (m, m))
+    for i in range(m):
+        S[6 * i:6 * i + 6, 6 * i:6 * i + 6] += (1.0 - rho) * s * C[i]
+    return S
+
+
+def _group_sums(E: np.ndarray, C: np.ndarray, groups: list[np.ndarray]) -> tuple:
+    """Per keyframe: ``(m, sum C_i^-1, sum C_i^-1 e_i, sum e_i^T C_i^-1 e_i, sum log det C_i, C_1)``
+    (arrays over the keyframes), what :func:`keyframe_nll` needs."""
+    Ci = np.linalg.inv(C)
+    Ce = np.einsum("nij,nj->ni", Ci, E)
+    q = np.einsum("ni,ni->n", E, Ce)
+    ld = np.linalg.slogdet(C)[1]
+    m = np.array([g.size for g in groups], float)
+    M = np.array([Ci[g].sum(axis=0) for g in groups])
+    v = np.array([Ce[g].sum(axis=0) for g in groups])
+    return m, M, v, np.array([q[g].sum() for g in groups]), np.array([ld[g].sum() for g in groups]), \
+        np.array([C[g[0]] for g in groups])
+
+
+def keyframe_nll(E: np.ndarray, C: np.ndarray, groups: list[np.ndarray], s: float, rho: float,
+                 sums: tuple | None = None) -> float:
+    """Negative log-likelihood (constants dropped) of the errors ``E`` (n, 6) with the VO's
+    covariances ``C`` (n, 6, 6) under the random-effects model of :func:`_group_cov`, by the
+    matrix determinant lemma and Woodbury on ``Sigma = D + U A U^T`` (``D = blockdiag(a C_i)``,
+    ``a = (1 - rho) s``, ``U = 1 (x) I6``, ``A = rho s C_1``): with ``G = I + A M / a``, ``M = sum
+    C_i^-1``, ``v = sum C_i^-1 e_i``: ``e^T Sigma^-1 e = q / a - v^T G^-1 A v / a^2`` and
+    ``log det Sigma = 6 m log a + sum log det C_i + log det G`` (6 x 6 per keyframe; equal to the
+    dense 6m x 6m computation, which tests/test_vo_keyframe_fit.py checks)."""
+    m, M, v, q, ld, C1 = _group_sums(E, C, groups) if sums is None else sums
+    a = (1.0 - rho) * s
+    A = rho * s * C1
+    G = np.eye(6) + np.einsum("kij,kjl->kil", A, M) / a
+    sign, ldG = np.linalg.slogdet(G)
+    if np.any(sign <= 0) or not a > 0:
+        return 1e300
+    Av = np.einsum("kij,kj->ki", A, v)
+    quad = q / a - np.einsum("ki,ki->k", v, np.linalg.solve(G, Av[..., None])[..., 0]) / (a * a)
+    return float(0.5 * np.sum(6.0 * m * np.log(a) + ld + ldG + quad))
+
+
+def fit_keyframe_share(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> tuple[float, float, float]:
+    """Maximum-likelihood ``(s, rho, nll)`` of the random-effects model (:func:`_group_cov`): the
+    inflation ``s`` of the VO's covariance and the keyframe-shared share ``rho`` in [0, 1), Nelder-Mead
+    on ``(log s, logit rho)`` restarted from its own result until the likelihood stops improving."""
+    from scipy.optimize import minimize
+
+    groups = keyframe_groups(keyframe_t)
+    sums = _group_sums(E, C, groups)
+
+    def unpack(z):
+        return float(np.exp(z[0])), float(1.0 / (1.0 + np.exp(-z[1])))
+
+    def f(z):
+        return keyframe_nll(E, C, groups, *unpack(z), sums=sums)
+
+    # start: the per-estimate ML inflation (closed form for c C), half shared
+    q = np.einsum("ni,ni->n", E, np.linalg.solve(C, E[..., None])[..., 0])
+    z = np.array([np.log(q.mean() / 6.0), 0.0])
+    best = np.inf
+    for _ in range(5):
+        r = minimize(f, z, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-6, "fatol": 1e-6})
+        z = r.x
+        if best - r.fun < 1e-6:
+            break
+        best = r.fun
+    s, rho = unpack(z)
+    return s, rho, float(r.fun)
+
+
+def group_nees(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray, s: float, rho: float) -> dict:
+    """Per keyframe, the NEES of its stacked errors under the random-effects model (dof 6 m):
+    ``{"per_dof": sum NEES / sum dof, "in95": share of keyframes inside their chi-square 95%
+    interval, "groups": count}``. With ``rho = 0`` the filter's old assumption (independent
+    estimates): a per-estimate covariance that is right on average still gives keyframe NEES far
+    above 1 when the estimates share an error."""
+    from scipy.stats import chi2
+
+    qs, ds, inside = 0.0, 0, 0
+    groups = keyframe_groups(keyframe_t)
+    for g in groups:
+        S = _group_cov(C[g], s, rho)
+        e = E[g].ravel()
+        q = float(e @ np.linalg.solve(S, e))
+        d = e.size
+        qs, ds = qs + q, ds + d
+        inside += chi2.ppf(0.025, d) <= q <= chi2.ppf(0.975, d)
+    return {"per_dof": qs / ds, "in95": inside / len(groups), "groups": len(groups)}
+
+
 def _row(name: str, E, C, T, params) -> str:
     s = nees_stats(E, covariance_model(params, C, T))
     return (f"    {name:34s} NEES per dof {s['per_dof']:6.2f}, in 95% {100 * s['in95']:5.1f}% "
@@ -153,23 +257,47 @@ def main(argv: list[str] | None = None) -> int:
         rho, m = within_keyframe_correlation(E, covariance_model(p, C, T), kft[path])
         print(f"    errors of one keyframe's estimates: correlation {rho:.2f} (whitened, pooled), {m:.1f} estimates "
               f"per keyframe -> design effect 1 + (m - 1) rho = {1 + (m - 1) * rho:.2f}")
+    # the keyframe-shared error (random effects): fitted on TRAIN, keyframe NEES on every set
+    E0, C0, _ = sets[args.train]
+    s_k, rho_k, _ = fit_keyframe_share(E0, C0, kft[args.train])
+    print(f"keyframe-shared error, random-effects fit on {args.train} ({len(keyframe_groups(kft[args.train]))} "
+          f"keyframes): cov_inflation = {s_k:.2f}, vo_keyframe_share = {rho_k:.3f} (per estimate: "
+          f"{p[0]:.2f}, independent)")
+    for path, (E, C, T) in sets.items():
+        print(f"  {path}{' (fit)' if path == args.train else ' (check)'}: NEES per dof of each keyframe's "
+              "stacked errors (6 m dof; 1 = consistent), share of keyframes inside their 95% interval")
+        for name, (sc, rh) in (("random effects (fitted)", (s_k, rho_k)),
+                               ("independent, per-estimate fit", (p[0], 0.0)),
+                               (f"independent, {SIM_KINECT_INDEPENDENT_INFLATION:g} (old profile)",
+                                (SIM_KINECT_INDEPENDENT_INFLATION, 0.0))):
+            g = group_nees(E, C, kft[path], sc, rh)
+            print(f"    {name:34s} {g['per_dof']:6.2f}, in 95% {100 * g['in95']:5.1f}% of {g['groups']}")
     c = p[0]
     if args.filter:
         c = filter_inflation(args.train, p, args.filter_factor)
-    print(f'SIM_KINECT_COVARIANCE = {{"cov_inflation": {c:.3g}, "image_sigma_rot": {p[1]:.3g}, '
-          f'"image_sigma_trans": {p[2]:.3g}}}')
+        n = filter_nees(args.train, (s_k, p[1], p[2]), dict(vo_keyframe_error=True, vo_keyframe_share=rho_k))
+        print(f"   cov_inflation {s_k:7.1f} + keyframe error (share {rho_k:.3f}): "
+              + ", ".join(f"{k} {n[k]:.2f}" for k in n))
+    print(f'independent-estimate profile: cov_inflation {c:.3g}, image_sigma_rot {p[1]:.3g}, '
+          f'image_sigma_trans {p[2]:.3g}')
+    print(f'SIM_KINECT_COVARIANCE = {{"cov_inflation": {s_k:.3g}, "image_sigma_rot": {p[1]:.3g}, '
+          f'"image_sigma_trans": {p[2]:.3g}}}; SIM_KINECT_FILTER = {{"vo_keyframe_error": True, '
+          f'"vo_keyframe_share": {rho_k:.3g}}}')
     return 0
 
 
-def filter_nees(path: str, params) -> dict:
+def filter_nees(path: str, params, filter_settings: dict | None = None) -> dict:
     """Mean NEES per block of ``relnav run``'s filter (real VO, no back end, started as in
-    flight) over ``path`` with the VO constants ``params = (c, sigma_rot, sigma_trans)``."""
+    flight) over ``path`` with the VO constants ``params = (c, sigma_rot, sigma_trans)`` and the
+    ``[filter]`` settings ``filter_settings`` (None: the defaults, no keyframe error state)."""
+    from frontend.config import FilterConfig
     from tools.bench.kinect_run import consistency_table
     from tools.replay import RunConfig, run_recording
 
     vo = msgspec.structs.replace(sim_kinect_profile(V.open_recording(path, warn=False).camera), cov_inflation=params[0],
                                  image_sigma_rot=params[1], image_sigma_trans=params[2])
-    out, truth, _ = run_recording(path, RunConfig(vo=vo), vo="real", progress=False, vo_profile="given")
+    cfg = RunConfig(vo=vo, filter=FilterConfig(**(filter_settings or {})))
+    out, truth, _ = run_recording(path, cfg, vo="real", progress=False, vo_profile="given")
     return {k: r["mean"] for k, r in consistency_table(out, truth).items()}
 
 
