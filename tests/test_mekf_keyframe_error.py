@@ -443,6 +443,54 @@ def test_without_the_block_the_filter_is_overconfident(shared_error_runs):
         assert v > hi and v > 1.8 * res[True][k], (k, v, res)
 
 
+# ------------------------------------------------------------------ edges
+def _edge_errors(fl, vo, edges):
+    """True ``[x, y, z, yaw]`` of node j+1 in node j (the simulator's node frames) minus each edge."""
+    T = node_frames(fl.T_WB(0)[0], vo.keyframe_T_WB)
+    d = []
+    for e, a, b in zip(edges, T[:-1], T[1:]):
+        rel = np.linalg.inv(a) @ b
+        d.append([*(rel[:3, 3] - e.translation), (np.arctan2(rel[1, 0], rel[0, 0]) - e.yaw + np.pi) % (2 * np.pi) - np.pi])
+    return np.array(d)
+
+
+def _edge_stats(rho, on, seeds=range(200, 206)):
+    """Edge NEES (4 dof) and consecutive-edge correlation products (sample, emitted) over 20 s
+    model flights whose VO errors share ``rho`` of their covariance per keyframe."""
+    q, prods, pred = [], [], []
+    for seed in seeds:
+        fl, vo, rng = flight(seed, 20.0, rho=rho, std=[0.005, 0.005, 0.005, 0.05, 0.05, 0.05])
+        f = make(fl, rng, vo_keyframe_error=on, vo_keyframe_share=rho if on else 0.0)
+        edges = modelsim.run_filter(f, modelsim.merge_events(fl, vo))
+        err = _edge_errors(fl, vo, edges)
+        for j in range(2, len(edges)):  # (the first two: start-up)
+            C, Cp, X = edges[j].matrix(), edges[j - 1].matrix(), edges[j].cross_matrix()
+            q.append(err[j] @ np.linalg.solve(C, err[j]))
+            sd = np.sqrt(np.diag(C) * np.diag(Cp))
+            prods.append(err[j] * err[j - 1] / sd)
+            pred.append(np.diag(X) / sd)
+    return np.array(q), np.array(prods), np.array(pred)
+
+
+@pytest.mark.slow
+def test_edges_with_the_block_match_monte_carlo():
+    """VO errors with a keyframe-shared part (rho = 0.6), the block on: the emitted edges are as
+    honest as the default filter's with independent VO errors on the same flights (their mean
+    edge NEES, ~0.8 x 4 on this model either way, agree within 3 standard errors of the
+    difference of two means of n chi-square(4) values, 3 sqrt(2 * 8 / n)), and the emitted
+    cross-covariance of consecutive edges predicts their sample correlation (per component within
+    3 standard errors + 0.05, as tests/test_mekf_extensions.py asks without the block):
+    marginalising the old keyframe's error at the reset keeps the Schmidt edge clone right."""
+    q_ref, _, _ = _edge_stats(0.0, False)
+    q, prods, pred = _edge_stats(0.6, True)
+    n = q.size
+    assert n > 200 and q_ref.size == n
+    assert abs(q.mean() - q_ref.mean()) < 3 * np.sqrt(2 * 8 / n), (q.mean(), q_ref.mean())
+    sample, emitted = prods.mean(axis=0), pred.mean(axis=0)
+    se = np.maximum(prods.std(axis=0) / np.sqrt(n), 1e-3)
+    assert np.all(np.abs(sample - emitted) < 3 * se + 0.05), (sample, emitted, se)
+
+
 # ------------------------------------------------------------------ configuration
 def test_configuration_errors_are_one_line():
     with pytest.raises((ConfigError, ValueError), match='vo_keyframe_error needs filter.vo_mode = "full"'):

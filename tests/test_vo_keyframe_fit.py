@@ -36,20 +36,20 @@ def draw_groups(rng, s, rho, n_groups=300, sizes=(3, 12)):
 @pytest.mark.parametrize("s,rho", [(30.0, 0.6), (5.0, 0.2)])
 def test_random_effects_fit_recovers_known_parameters(s, rho):
     """About 2200 estimates in 300 keyframes: the ML estimates within a few standard errors
-    (s to 5 %, rho to 0.05: the profile likelihood's curvature here gives SEs of ~1.5 % and
-    ~0.015), and the fitted model's keyframe NEES per dof ~1 while the independent model with the
-    same per-estimate covariance is overconfident by about the design effect."""
+    (s to 5 %, rho to 0.05), and the NEES of each keyframe's mean error ~1 per dof under the fitted
+    model, while the independent model with the true per-estimate covariance is overconfident by
+    about the design effect."""
     rng = np.random.default_rng(int(10 * rho))
     E, C, K = draw_groups(rng, s, rho)
     s_hat, rho_hat, nll = fit_keyframe_share(E, C, K)
     assert abs(s_hat / s - 1) < 0.05 and abs(rho_hat - rho) < 0.05, (s_hat, rho_hat)
     groups = keyframe_groups(K)
     assert nll <= keyframe_nll(E, C, groups, s, rho) + 1e-9  # the optimum beats the truth on its data
-    g = group_nees(E, C, K, s_hat, rho_hat)
-    assert 0.95 < g["per_dof"] < 1.05 and g["in95"] > 0.85
+    g = group_nees(E, C, K, s_hat, rho_hat)  # 300 keyframes x 6 dof: sd of the mean per dof 0.033
+    assert 0.88 < g["per_dof"] < 1.12 and 0.88 < g["in95"] < 0.99, g
     g0 = group_nees(E, C, K, s, 0.0)
     m = np.mean([len(x) for x in groups])
-    assert g0["per_dof"] > 1 + 0.5 * (m - 1) * rho  # (the design effect 1 + (m - 1) rho, roughly)
+    assert g0["per_dof"] > 1 + 0.5 * (m - 1) * rho, g0  # about the design effect 1 + (m - 1) rho
 
 
 def test_likelihood_equals_the_dense_computation():

@@ -25,6 +25,16 @@ TRAIN, with the fitted inflation and ``--filter-factor`` times it, and the infla
 for the filter's mean NEES of position, attitude and velocity (geometric mean) to equal their
 dof, 3 (:func:`filter_inflation`); the printed ``cov_inflation`` is that one.
 
+Keyframe-shared error (always printed): the random-effects model of the filter's keyframe-image
+VO error state (``[filter] vo_keyframe_error``, shared/MODEL.md "Keyframe-image VO error"): the
+estimates of one keyframe share ``b_K ~ N(0, rho s C_1)`` (``C_1`` the keyframe's first estimate's
+covariance, the one the filter initialises ``db_K`` with), each has its own ``n ~ N(0, (1 - rho) s
+C_i)``; ``(s, rho)`` by maximum likelihood over TRAIN's keyframes (:func:`fit_keyframe_share`), and
+for every set the NEES of each keyframe's mean error (6 dof) under that model and under the
+independent one (:func:`group_nees`). With ``--filter`` the filter also runs with ``s`` and the
+block (share ``rho``). The last line gives the constants for ``frontend/vo_config.py``
+(``SIM_KINECT_COVARIANCE``'s inflation = ``s``, ``SIM_KINECT_FILTER``).
+
 Exit code 2 with a one-line message on a recording that is not a simulated kinect flight with truth.
 """
 
@@ -189,23 +199,24 @@ def fit_keyframe_share(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> 
 
 
 def group_nees(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray, s: float, rho: float) -> dict:
-    """Per keyframe, the NEES of its stacked errors under the random-effects model (dof 6 m):
-    ``{"per_dof": sum NEES / sum dof, "in95": share of keyframes inside their chi-square 95%
-    interval, "groups": count}``. With ``rho = 0`` the filter's old assumption (independent
-    estimates): a per-estimate covariance that is right on average still gives keyframe NEES far
-    above 1 when the estimates share an error."""
+    """Per keyframe, the NEES (6 dof) of the MEAN of its estimates' errors against that mean's
+    covariance under the random-effects model (``sum_ij Sigma_ij / m^2`` of :func:`_group_cov`):
+    what a filter that averages a keyframe's estimates relies on. ``{"per_dof": mean NEES / 6,
+    "in95": share of keyframes inside the 6-dof 95% interval, "groups": count}``. With ``rho = 0``
+    (the filter's old assumption, independent estimates) the mean's covariance shrinks as 1 / m
+    and, when the estimates share an error, its NEES grows by about the design effect
+    ``1 + (m - 1) rho`` (the per-estimate NEES cannot show that: its mean is the same either way)."""
     from scipy.stats import chi2
 
-    qs, ds, inside = 0.0, 0, 0
-    groups = keyframe_groups(keyframe_t)
-    for g in groups:
-        S = _group_cov(C[g], s, rho)
-        e = E[g].ravel()
-        q = float(e @ np.linalg.solve(S, e))
-        d = e.size
-        qs, ds = qs + q, ds + d
-        inside += chi2.ppf(0.025, d) <= q <= chi2.ppf(0.975, d)
-    return {"per_dof": qs / ds, "in95": inside / len(groups), "groups": len(groups)}
+    lo, hi = chi2.ppf(0.025, 6), chi2.ppf(0.975, 6)
+    qs = []
+    for g in keyframe_groups(keyframe_t):
+        m = g.size
+        S = _group_cov(C[g], s, rho).reshape(m, 6, m, 6).sum(axis=(0, 2)) / (m * m)
+        e = E[g].mean(axis=0)
+        qs.append(float(e @ np.linalg.solve(S, e)))
+    qs = np.asarray(qs)
+    return {"per_dof": float(qs.mean() / 6), "in95": float(np.mean((qs >= lo) & (qs <= hi))), "groups": int(qs.size)}
 
 
 def _row(name: str, E, C, T, params) -> str:
@@ -264,8 +275,8 @@ def main(argv: list[str] | None = None) -> int:
           f"keyframes): cov_inflation = {s_k:.2f}, vo_keyframe_share = {rho_k:.3f} (per estimate: "
           f"{p[0]:.2f}, independent)")
     for path, (E, C, T) in sets.items():
-        print(f"  {path}{' (fit)' if path == args.train else ' (check)'}: NEES per dof of each keyframe's "
-              "stacked errors (6 m dof; 1 = consistent), share of keyframes inside their 95% interval")
+        print(f"  {path}{' (fit)' if path == args.train else ' (check)'}: NEES per dof of each keyframe's mean "
+              "error (6 dof; 1 = consistent), share of keyframes inside the 95% interval")
         for name, (sc, rh) in (("random effects (fitted)", (s_k, rho_k)),
                                ("independent, per-estimate fit", (p[0], 0.0)),
                                (f"independent, {SIM_KINECT_INDEPENDENT_INFLATION:g} (old profile)",
