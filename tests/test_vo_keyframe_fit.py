@@ -11,7 +11,8 @@ import pytest
 from shared.config import CameraConfig, VehicleConfig
 from frontend.config import FilterConfig
 from frontend.vo_config import SIM_KINECT_FILTER, filter_settings_for_camera
-from tools.bench.vo_sim import _group_cov, fit_keyframe_share, group_nees, keyframe_groups, keyframe_nll
+from tools.bench.vo_sim import (_group_cov, fit_keyframe_share, fit_keyframe_share_moments, group_nees, keyframe_groups,
+                                keyframe_nll)
 from tools.replay import RunConfig, select_vo_config
 
 
@@ -45,6 +46,9 @@ def test_random_effects_fit_recovers_known_parameters(s, rho):
     assert abs(s_hat / s - 1) < 0.05 and abs(rho_hat - rho) < 0.05, (s_hat, rho_hat)
     groups = keyframe_groups(K)
     assert nll <= keyframe_nll(E, C, groups, s, rho) + 1e-9  # the optimum beats the truth on its data
+    # the moment fit (a second method) agrees on data of the model, less efficiently
+    s_m, rho_m = fit_keyframe_share_moments(E, C, K)
+    assert abs(s_m / s - 1) < 0.15 and abs(rho_m - rho) < 0.1, (s_m, rho_m)
     g = group_nees(E, C, K, s_hat, rho_hat)  # 300 keyframes x 6 dof: sd of the mean per dof 0.033
     assert 0.88 < g["per_dof"] < 1.12 and 0.88 < g["in95"] < 0.99, g
     g0 = group_nees(E, C, K, s, 0.0)

@@ -56,8 +56,8 @@ from frontend.vo_config import (SIM_KINECT_COVARIANCE, SIM_KINECT_INDEPENDENT_IN
 from tools import vo as V  # noqa: E402
 from tools.bench.vo_real import covariance_model, fit_covariance, nees_stats  # noqa: E402
 
-__all__ = ["neutral_profile", "errors_of", "keyframe_groups", "keyframe_nll", "fit_keyframe_share", "group_nees",
-           "main"]
+__all__ = ["neutral_profile", "errors_of", "keyframe_groups", "keyframe_nll", "fit_keyframe_share",
+           "fit_keyframe_share_moments", "group_nees", "main"]
 
 
 def neutral_profile(camera):
@@ -198,6 +198,42 @@ def fit_keyframe_share(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> 
     return s, rho, float(r.fun)
 
 
+def fit_keyframe_share_moments(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> tuple[float, float]:
+    """``(s, rho)`` of the random-effects model by moments, matched to what the filter uses:
+    the independent part ``s_n = (1 - rho) s`` from the differences of two estimates of one
+    keyframe (``e_i - e_j = n_i - n_j``, covariance ``s_n (C_i + C_j)``: its NEES is ``6 s_n`` on
+    average, whatever the shared part), then the shared part ``s_b = rho s`` such that the NEES of the keyframes' mean
+    errors (:func:`group_nees`) is 1 per dof. The ML fit weighs every estimate's position in its
+    keyframe; the shared error of the simulated VO grows with the motion from the keyframe (the
+    correlation of two estimates of one keyframe decays with their distance in the sequence),
+    which the model's constant ``b_K`` does not have, and the ML compromise then leaves the
+    keyframes' mean error (what the filter effectively averages) too small."""
+    from scipy.optimize import brentq
+
+    num = den = 0.0
+    for g in keyframe_groups(keyframe_t):
+        if g.size < 2:
+            continue
+        i, j = np.triu_indices(g.size, 1)
+        d = E[g][i] - E[g][j]  # = n_i - n_j: b_K cancels, covariance s_n (C_i + C_j)
+        num += float(np.einsum("ni,ni->", d, np.linalg.solve(C[g][i] + C[g][j], d[..., None])[..., 0])) / g.size
+        den += 6 * i.size / g.size  # (each keyframe weighs as its size, not as its number of pairs)
+    if den == 0:
+        raise ValueError("no keyframe with two estimates: the shared share cannot be fitted")
+    s_n = num / den
+
+    def excess(s_b):
+        return group_nees(E, C, keyframe_t, s_b + s_n, s_b / (s_b + s_n))["per_dof"] - 1.0
+
+    if excess(1e-9 * s_n) <= 0:  # the means are no worse than independent errors: nothing shared
+        return s_n, 0.0
+    hi = s_n
+    while excess(hi) > 0:
+        hi *= 4.0
+    s_b = brentq(excess, 1e-9 * s_n, hi, xtol=1e-6 * s_n)
+    return s_b + s_n, s_b / (s_b + s_n)
+
+
 def group_nees(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray, s: float, rho: float) -> dict:
     """Per keyframe, the NEES (6 dof) of the MEAN of its estimates' errors against that mean's
     covariance under the random-effects model (``sum_ij Sigma_ij / m^2`` of :func:`_group_cov`):
@@ -274,10 +310,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"keyframe-shared error, random-effects fit on {args.train} ({len(keyframe_groups(kft[args.train]))} "
           f"keyframes): cov_inflation = {s_k:.2f}, vo_keyframe_share = {rho_k:.3f} (per estimate: "
           f"{p[0]:.2f}, independent)")
+    s_m, rho_m = fit_keyframe_share_moments(E0, C0, kft[args.train])
+    print(f"  by moments (within-keyframe spread, keyframe-mean NEES = 1): cov_inflation = {s_m:.2f}, "
+          f"vo_keyframe_share = {rho_m:.3f}")
     for path, (E, C, T) in sets.items():
         print(f"  {path}{' (fit)' if path == args.train else ' (check)'}: NEES per dof of each keyframe's mean "
               "error (6 dof; 1 = consistent), share of keyframes inside the 95% interval")
-        for name, (sc, rh) in (("random effects (fitted)", (s_k, rho_k)),
+        for name, (sc, rh) in (("random effects, ML", (s_k, rho_k)), ("random effects, moments", (s_m, rho_m)),
                                ("independent, per-estimate fit", (p[0], 0.0)),
                                (f"independent, {SIM_KINECT_INDEPENDENT_INFLATION:g} (old profile)",
                                 (SIM_KINECT_INDEPENDENT_INFLATION, 0.0))):
