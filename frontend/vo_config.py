@@ -161,10 +161,18 @@ SIM_KINECT_COVARIANCE: dict[str, float] = {"cov_inflation": 111.0, "image_sigma_
                                            "cov_cluster_cols": 0, "cov_cluster_rows": 0}
 
 
-#: The ``[filter]`` settings that go with :data:`SIM_KINECT_COVARIANCE`: the keyframe-image VO
-#: error state with the keyframe-shared share of the VO covariance fitted with it (shared/MODEL.md
-#: "Keyframe-image VO error"; :func:`filter_settings_for_camera`).
-SIM_KINECT_FILTER: dict[str, object] = {"vo_keyframe_error": False, "vo_keyframe_share": 0.0}
+#: The ``[filter]`` settings that go with :data:`SIM_KINECT_COVARIANCE` (:func:`filter_settings_for_camera`;
+#: ``relnav run`` applies them with the profile, a ``--config`` ``[filter]`` key wins). Empty: the
+#: keyframe-image VO error state (``vo_keyframe_error``, shared/MODEL.md "Keyframe-image VO
+#: error") is not on for the simulated Kinect. Fitted with it (``python -m tools.bench.vo_sim``
+#: on the 24 s seed-1 flight) and measured on the main job's flight (``python -m
+#: tools.bench.kinect_run``), no setting made every filter block consistent AND kept the back
+#: end's node NEES: maximum likelihood (inflation 39.5, share 0.663) is worse than the
+#: independent 111 everywhere; inflation 111 with share 0.63 puts attitude, velocity and both
+#: biases inside their intervals and halves the position NEES' excess, but raises the back end's
+#: node NEES from 1.51 to 2.33 per dof. The simulated VO's shared error grows with the motion
+#: from the keyframe, which a constant b_K does not model.
+SIM_KINECT_FILTER: dict[str, object] = {}
 
 #: The inflation of the profile before the keyframe-image error state (the filter took every
 #: estimate as independent and needed 3.3x the per-estimate fit): for comparisons

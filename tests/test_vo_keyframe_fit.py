@@ -84,20 +84,26 @@ def _kinect_vehicle() -> VehicleConfig:
     return msgspec.structs.replace(VehicleConfig(), camera=camera_profile("kinect", CameraConfig()))
 
 
-def test_kinect_profile_brings_its_filter_settings():
+def test_kinect_profile_brings_its_filter_settings(monkeypatch):
+    """The mechanism (with the keyframe error on in the profile, whatever the shipped value) and the
+    shipped profile itself."""
     veh = _kinect_vehicle()
     assert filter_settings_for_camera(veh.camera) == SIM_KINECT_FILTER
     assert filter_settings_for_camera(VehicleConfig().camera) == {}
+    cfg, _ = select_vo_config(RunConfig(), veh)
+    assert cfg.filter == msgspec.structs.replace(FilterConfig(), **SIM_KINECT_FILTER)
+    import frontend.vo_config as vc
+
+    prof = {"vo_keyframe_error": True, "vo_keyframe_share": 0.6}
+    monkeypatch.setattr(vc, "SIM_KINECT_FILTER", prof)
     cfg, why = select_vo_config(RunConfig(), veh)
-    want = msgspec.structs.replace(FilterConfig(), **SIM_KINECT_FILTER)
-    assert cfg.filter == want
-    if SIM_KINECT_FILTER["vo_keyframe_error"]:
-        assert "vo_keyframe_error = true" in why
+    assert cfg.filter == msgspec.structs.replace(FilterConfig(), **prof)
+    assert "[filter] vo_keyframe_error = true, vo_keyframe_share = 0.6" in why
     # the keys --config's [filter] sets win; the other profile settings still apply
     mine = RunConfig(filter=FilterConfig(vo_keyframe_error=False, gamma=2.0))
     cfg, _ = select_vo_config(mine, veh, "auto", filter_keys={"vo_keyframe_error", "gamma"})
     assert not cfg.filter.vo_keyframe_error and cfg.filter.gamma == 2.0
-    assert cfg.filter.vo_keyframe_share == SIM_KINECT_FILTER["vo_keyframe_share"]
+    assert cfg.filter.vo_keyframe_share == 0.6
     # an explicit [vo]: the caller's VO covariance, so none of the profile's filter settings
     cfg, _ = select_vo_config(RunConfig(), veh, "given")
     assert cfg.filter == FilterConfig()

@@ -32,8 +32,10 @@ covariance, the one the filter initialises ``db_K`` with), each has its own ``n 
 C_i)``; ``(s, rho)`` by maximum likelihood over TRAIN's keyframes (:func:`fit_keyframe_share`), and
 for every set the NEES of each keyframe's mean error (6 dof) under that model and under the
 independent one (:func:`group_nees`). With ``--filter`` the filter also runs with ``s`` and the
-block (share ``rho``). The last line gives the constants for ``frontend/vo_config.py``
-(``SIM_KINECT_COVARIANCE``'s inflation = ``s``, ``SIM_KINECT_FILTER``).
+block (share ``rho``) of each fit. The last lines give the candidate constants for
+``frontend/vo_config.py`` (``SIM_KINECT_COVARIANCE``'s inflation, ``SIM_KINECT_FILTER``); which
+one the profile ships is decided on the main job's flight with ``python -m tools.bench.kinect_run``
+(shared/MODEL.md "Keyframe-image VO error").
 
 Exit code 2 with a one-line message on a recording that is not a simulated kinect flight with truth.
 """
@@ -325,14 +327,15 @@ def main(argv: list[str] | None = None) -> int:
     c = p[0]
     if args.filter:
         c = filter_inflation(args.train, p, args.filter_factor)
-        n = filter_nees(args.train, (s_k, p[1], p[2]), dict(vo_keyframe_error=True, vo_keyframe_share=rho_k))
-        print(f"   cov_inflation {s_k:7.1f} + keyframe error (share {rho_k:.3f}): "
-              + ", ".join(f"{k} {n[k]:.2f}" for k in n))
+        for sc, rh in ((s_k, rho_k), (s_m, rho_m)):
+            n = filter_nees(args.train, (sc, p[1], p[2]), dict(vo_keyframe_error=True, vo_keyframe_share=rh))
+            print(f"   cov_inflation {sc:7.1f} + keyframe error (share {rh:.3f}): "
+                  + ", ".join(f"{k} {n[k]:.2f}" for k in n))
     print(f'independent-estimate profile: cov_inflation {c:.3g}, image_sigma_rot {p[1]:.3g}, '
           f'image_sigma_trans {p[2]:.3g}')
-    print(f'SIM_KINECT_COVARIANCE = {{"cov_inflation": {s_k:.3g}, "image_sigma_rot": {p[1]:.3g}, '
-          f'"image_sigma_trans": {p[2]:.3g}}}; SIM_KINECT_FILTER = {{"vo_keyframe_error": True, '
-          f'"vo_keyframe_share": {rho_k:.3g}}}')
+    for name, (sc, rh) in (("ML", (s_k, rho_k)), ("moments", (s_m, rho_m))):
+        print(f'with the keyframe error ({name}): SIM_KINECT_COVARIANCE["cov_inflation"] = {sc:.3g}; '
+              f'SIM_KINECT_FILTER = {{"vo_keyframe_error": True, "vo_keyframe_share": {rh:.3g}}}')
     return 0
 
 
