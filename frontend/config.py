@@ -82,6 +82,10 @@ class FilterConfig(Section):
     # 0 (marginalised) at every new keyframe. vo_mode = "full" only.
     vo_keyframe_error: bool = False
     vo_keyframe_share: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.0
+    # "constant": one b_K per keyframe (H = I6 on db_K, P[db_K] = rho C_first at its first estimate);
+    # "scaled": the shared part of estimate i is sqrt(rho) C_i^(1/2) beta_K with beta_K ~ N(0, I6)
+    # (H = sqrt(rho) C_i^(1/2) on dbeta_K): it grows with each estimate's own covariance.
+    vo_keyframe_error_model: Literal["constant", "scaled"] = "constant"
     use_accel_drag: bool = True  # x/y accelerometer updates through the rotor-drag model
     # Drag update every drag_decimation IMU samples with the mean of the last drag_decimation
     # lateral accelerometer samples (rotor vibration is coloured: a low-passed, decimated

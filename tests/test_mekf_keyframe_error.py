@@ -82,9 +82,9 @@ def boxplus(x, dx, L):
     return y
 
 
-def measured_pose(x, T_BC, L, w_m, tau):
+def measured_pose(x, T_BC, L, w_m, tau, G=None):
     """What the VO measures without its independent noise: the camera in the keyframe camera at the
-    image's true time, times the keyframe image's error, ``T_CrC Exp(b_K)``."""
+    image's true time, times the keyframe image's error, ``T_CrC Exp(G b_K)`` (G None: I6)."""
     xk = offsets(L)[0]
     if L.ext:
         T_BC = se3(quat_to_rot(x[15:19]), x[19:22])
@@ -93,7 +93,8 @@ def measured_pose(x, T_BC, L, w_m, tau):
         t_d = x[(22 if L.ext else 15) + int(L.baz)]
         T_NB = T_NB @ se3_exp((t_d - tau) * np.concatenate([w_m - x[10:13], x[7:10]]))
     T_NCr = se3(quat_to_rot(x[-5:-1]), np.zeros(3)) @ T_BC
-    return se3_inv(T_NCr) @ T_NB @ T_BC @ se3_exp(x[xk:xk + 6])
+    b = x[xk:xk + 6] if G is None else G @ x[xk:xk + 6]
+    return se3_inv(T_NCr) @ T_NB @ T_BC @ se3_exp(b)
 
 
 def num_jac(f, n):
@@ -109,12 +110,22 @@ def rel_err(A, B):
     return np.linalg.norm(A - B) / max(np.linalg.norm(B), 1e-6)
 
 
+def random_sqrt_cov(rng, rho=0.5):
+    """``sqrt(rho) C^(1/2)`` of a random VO-like covariance (the "scaled" model's G), symmetric."""
+    A = rng.normal(size=(6, 6)) * np.r_[[2e-3] * 3, [4e-3] * 3][:, None]
+    w, V = np.linalg.eigh(A @ A.T + 1e-6 * np.eye(6))
+    return (V * np.sqrt(rho * w)) @ V.T
+
+
+@pytest.mark.parametrize("scaled", [False, True])
 @pytest.mark.parametrize("name", list(LAYOUTS))
-def test_vo_jacobian_on_the_keyframe_error_matches_finite_differences(name):
+def test_vo_jacobian_on_the_keyframe_error_matches_finite_differences(name, scaled):
     """H (whole row block, db_K's I6 included) against central differences of
     ``Log(h(x^)^-1 h(x^ (+) dx))``, h = :func:`measured_pose`. At b^_K = 0 the model is exact to
     first order (FD agreement ~1e-8); with b^_K of a few mrad/mm the stated model (``H = I6`` on
-    db_K, residual minus b^_K) is first order in b^_K: the error is O(|b^_K|), below 1%."""
+    db_K, residual minus b^_K) is first order in b^_K: the error is O(|b^_K|), below 1%. "Scaled"
+    model: the shared error is ``G b_K`` with a given G (``sqrt(rho) C^(1/2)``), H = G on db_K,
+    b_K standardised (entries of order 1)."""
     L = LAYOUTS[name]
     rng = np.random.default_rng(11)
     xk, ek, _ = offsets(L)
@@ -122,16 +133,20 @@ def test_vo_jacobian_on_the_keyframe_error_matches_finite_differences(name):
     for b_scale, tol in ((0.0, 1e-5), (3e-3, 1e-2)):
         worst = worst_r = 0.0
         for _ in range(60):
+            G = random_sqrt_cov(rng) if scaled else None
             x = random_state(rng, L, b_scale)
+            if scaled:  # b_K standardised: G b_K of the size of the constant model's b_K
+                x[xk:xk + 6] = np.linalg.solve(G, x[xk:xk + 6])
             T_BC = se3(so3_exp(rng.normal(size=3)), 0.2 * rng.normal(size=3))
             w_m = rng.normal(size=3)
             tau = x[L.xtd] if L.td else 0.0
-            h0 = measured_pose(x, T_BC, L, w_m, tau)
+            h0 = measured_pose(x, T_BC, L, w_m, tau, G)
             # a measurement near the prediction: its residual against the nonlinear model
             T_meas = h0 @ se3_exp(0.01 * rng.normal(size=6))
-            r, H, _ = measurements.vo_full(x, T_meas, np.eye(6), T_BC, L, w_m - x[10:13])
-            assert np.array_equal(H[:, ek:ek + 6], np.eye(6))
-            H_fd = num_jac(lambda e: se3_log(se3_inv(h0) @ measured_pose(boxplus(x, e, L), T_BC, L, w_m, tau)), L.n)
+            r, H, _ = measurements.vo_full(x, T_meas, np.eye(6), T_BC, L, w_m - x[10:13], G_kf=G)
+            assert np.array_equal(H[:, ek:ek + 6], np.eye(6) if G is None else G)
+            H_fd = num_jac(lambda e: se3_log(se3_inv(h0) @ measured_pose(boxplus(x, e, L), T_BC, L, w_m, tau, G)),
+                           L.n)
             worst = max(worst, rel_err(H, H_fd))
             r_true = se3_log(se3_inv(h0) @ T_meas)
             worst_r = max(worst_r, np.linalg.norm(r - r_true) / np.linalg.norm(r_true))
@@ -180,6 +195,40 @@ def test_compiled_vo_update_equals_numpy_with_the_block(kw):
     assert n_acc > 20 and n_gated >= 6
 
 
+@pytest.mark.parametrize("kw", KF_CFGS[:2])
+def test_compiled_scaled_update_equals_numpy(kw):
+    """fast.vo_update_kf with a G (the "scaled" model) against vo_full(G_kf=G) + kalman_update."""
+    cfg = FilterConfig(**kw)
+    L = layout_of(cfg)
+    _, prm = build_params(cfg, VEH, L)
+    rng = np.random.default_rng(9)
+    T_BC = np.ascontiguousarray(VEH.camera.T_BC, float)
+    n_acc = 0
+    for trial in range(20):
+        x = random_state(rng, L, 0.5)
+        A = rng.normal(size=(L.n, L.n)) * 0.05
+        P = A @ A.T + 1e-4 * np.eye(L.n)
+        B = rng.normal(size=(6, 6)) * 0.01
+        C6 = B @ B.T + 1e-5 * np.eye(6)
+        G = random_sqrt_cov(rng)
+        w_B = rng.normal(0, 0.5, 3)
+        shift = float(rng.normal(0, 0.02)) if L.td and trial % 3 else 0.0
+        T_hat, _ = measurements.vo_predict(x, T_BC, L, shift, w_B)
+        T = T_hat @ se3_exp(rng.normal(0, 0.02, 6))
+        gate = 1e-6 if trial % 5 == 0 else 1e9
+        r, H, R = measurements.vo_full(x, T, C6, T_BC, L, w_B, shift, G_kf=G)
+        xr, Pr, ok, d2 = update.kalman_update(x, P, r, H, R, gate, L)
+        if not ok:
+            xr, Pr = x, P
+        xf, Pf, out = x.copy(), P.copy(), np.zeros(4)
+        fast.vo_update_kf(xf, Pf, np.ascontiguousarray(T), C6, G, T_BC, w_B, shift, gate, prm, out)
+        assert bool(out[0]) == ok and abs(out[1] - d2) <= 1e-9 * max(1.0, abs(d2))
+        assert np.max(np.abs(xf - xr)) < 1e-12
+        assert np.max(np.abs(Pf - Pr)) < 1e-12 * max(1.0, np.abs(P).max())
+        n_acc += ok
+    assert 10 < n_acc < 20
+
+
 def flight(seed, duration, rho=0.0, **vo_kw):
     rng = np.random.default_rng(seed)
     fl = modelsim.simulate_flight(VEH, duration, rng)
@@ -199,7 +248,7 @@ def short():
     return flight(3, 6.0, rho=0.6)
 
 
-@pytest.mark.parametrize("kw", KF_CFGS[:2])
+@pytest.mark.parametrize("kw", KF_CFGS[:2] + [dict(KF_CFGS[1], vo_keyframe_error_model="scaled")])
 def test_whole_run_compiled_equals_numpy_with_the_block(short, kw):
     """3 s with delayed VO (replays through the history) and keyframe resets, block on."""
     fl, vo, _ = short
@@ -409,15 +458,17 @@ def _nees(fl, vo, r, skip=2.0):
 @pytest.fixture(scope="module")
 def shared_error_runs():
     """8 model flights of 15 s whose synthetic VO errors share rho = 0.7 of their covariance per
-    keyframe; the filter with the block and the true rho, and without it (independent errors)."""
+    keyframe; the filter with the block and the true rho (both models), and without it
+    (independent errors)."""
     rho = 0.7
     res = {}
-    for on in (True, False):
+    for on in (True, False, "scaled"):
         vals = []
         for seed in range(8):
             fl, vo, rng = flight(100 + seed, 15.0, rho=rho)
             rec = FilterRecorder()
-            f = make(fl, rng, recorder=rec, vo_keyframe_error=on, vo_keyframe_share=rho if on else 0.0)
+            kw = dict(vo_keyframe_error_model="scaled") if on == "scaled" else {}
+            f = make(fl, rng, recorder=rec, vo_keyframe_error=bool(on), vo_keyframe_share=rho if on else 0.0, **kw)
             modelsim.run_filter(f, modelsim.merge_events(fl, vo))
             vals.append(_nees(fl, vo, rec.arrays()))
         res[on] = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
@@ -432,6 +483,9 @@ def test_block_with_the_true_share_is_consistent(shared_error_runs):
     lo, hi = chi2.ppf(0.025, 3 * n) / n, chi2.ppf(0.975, 3 * n) / n
     for k, v in res[True].items():
         assert lo < v < hi, (k, v, (lo, hi), res)
+    # the "scaled" model is the same model when every estimate has the same covariance (as here)
+    for k, v in res["scaled"].items():
+        assert abs(v - res[True][k]) < 1e-6 * v, (k, v, res)
 
 
 def test_without_the_block_the_filter_is_overconfident(shared_error_runs):

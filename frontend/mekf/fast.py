@@ -723,8 +723,9 @@ def _se3_adjoint(T):
 
 
 @njit(cache=True, error_model="numpy")
-def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n):
-    """Twin of measurements.vo_predict + vo_full: returns ``(r (6), H (6 x n), T_hat)``."""
+def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n, G):
+    """Twin of measurements.vo_predict + vo_full (``G``: its ``G_kf``, 6x6, read only with the
+    keyframe-image error): returns ``(r (6), H (6 x n), T_hat)``."""
     nx = x.size
     if prm[EXT] > 0:
         T_BC = _se3(_rot(x, 15), x[19], x[20], x[21])
@@ -776,11 +777,14 @@ def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n):
             for k in range(6):
                 s += Ad_CB[i, k] * xi[k]
             H[i, et] = s
-    if prm[XKF] >= 0:  # keyframe-image VO error: r = Log(T^^-1 T_meas) - b^_K, H = I6 on db_K
+    if prm[XKF] >= 0:  # keyframe-image VO error: r = Log(T^^-1 T_meas) - G b^_K, H = G on db_K
         xk, ek = int(prm[XKF]), int(prm[EKF])
         for i in range(6):
-            r[i] -= x[xk + i]
-            H[i, ek + i] = 1.0
+            s = 0.0
+            for k in range(6):
+                s += G[i, k] * x[xk + k]
+                H[i, ek + k] = G[i, k]
+            r[i] -= s
     return r, H, T_hat
 
 
@@ -853,6 +857,19 @@ def _kalman_m(x, P, r, H, R, gate, prm):
     return True, d2
 
 
+_EYE6 = np.eye(6)  # (a compile-time constant of the kernels)
+
+
+@njit(cache=True, error_model="numpy")
+def vo_update_kf(x, P, T_meas, C6, G6, T_BC_fixed, w_B, shift, gate6, prm, out):
+    """The full VO update with the keyframe-image error's ``G_kf = G6`` (measurements.vo_full's):
+    twin of vo_full + update.kalman_update. In place; ``out[0], out[1]``: accepted (1/0), d2."""
+    r, H, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, P.shape[0], G6)
+    ok, d2 = _kalman_m(x, P, r, H, C6, gate6, prm)
+    out[0], out[1] = 1.0 if ok else 0.0, d2
+    return 1
+
+
 @njit(cache=True, error_model="numpy")
 def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm, out):
     """Twin of RelativeMekf._apply_vo's updates (measurements.vo_full, or vo_split's position then
@@ -860,12 +877,12 @@ def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm
     ``out[2 i], out[2 i + 1]``: accepted (1/0) and d2 of update i; returns the number of updates."""
     n = P.shape[0]
     if not split:
-        r, H, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+        r, H, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n, _EYE6)
         ok, d2 = _kalman_m(x, P, r, H, C6, gate6, prm)
         out[0], out[1] = 1.0 if ok else 0.0, d2
         return 1
     # position: r_p = t_meas - t^ (in Cr), H_p = R^_CrC H6_v, R_p = R_meas S_vv R_meas^T
-    r6, H6, T_hat = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+    r6, H6, T_hat = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n, _EYE6)
     rp = np.empty(3)
     Hp = np.zeros((3, n))
     Rp = np.empty((3, 3))
@@ -884,7 +901,7 @@ def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm
     ok, d2 = _kalman_m(x, P, rp, Hp, Rp, gate3, prm)
     out[0], out[1] = 1.0 if ok else 0.0, d2
     # attitude at the state after the position update: r_q = Log(R^^T R_meas), R_q = S_ww
-    r6, H6, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+    r6, H6, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n, _EYE6)
     ok, d2 = _kalman_m(x, P, np.ascontiguousarray(r6[:3]), np.ascontiguousarray(H6[:3]),
                        np.ascontiguousarray(C6[:3, :3]), gate3, prm)
     out[2], out[3] = 1.0 if ok else 0.0, d2

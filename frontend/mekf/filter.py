@@ -927,42 +927,55 @@ class RelativeMekf:
             C = C + np.diag([c.vo_cov_floor_rad ** 2] * 3 + [c.vo_cov_floor_m ** 2] * 3)
         return C
 
-    def _keyframe_error_split(self, C: np.ndarray) -> np.ndarray:
+    def _keyframe_error_split(self, C: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The keyframe-image VO error (``[filter] vo_keyframe_error``, shared/MODEL.md
         "Keyframe-image VO error"): of the VO covariance ``C`` the share ``rho`` is the keyframe
-        image's. Returns the independent part ``R = (1 - rho) C`` for the update; at the first
-        estimate against the keyframe (flag ``x[xkf + 6]`` = 0) first sets ``b^_K = 0``,
-        ``P[db_K] = rho C`` with zero cross-covariance (exact: ``b_K`` is independent of every
-        other state until its first use) and the flag. The flag lives in the state, so snapshots
-        and replays see the same first estimate (replays run the same results in the same order).
-        The initialisation is kept when the update is gated: it is the keyframe's prior, not a
-        measurement."""
+        image's. Returns ``(R, G)``: the independent part ``R = (1 - rho) C`` for the update and
+        the Jacobian ``G`` on ``db_K`` (None: I6, the "constant" model; "scaled":
+        ``sqrt(rho) C^(1/2)``, symmetric square root). At the first estimate against the keyframe
+        (flag ``x[xkf + 6]`` = 0) it first sets ``b^_K = 0``, ``P[db_K] = rho C`` ("constant") or
+        ``I6`` ("scaled", ``b_K`` standardised), with zero cross-covariance (exact: ``b_K`` is
+        independent of every other state until its first use), and the flag. The flag lives in
+        the state, so snapshots and replays see the same first estimate (replays run the same
+        results in the same order). The initialisation is kept when the update is gated: it is
+        the keyframe's prior, not a measurement."""
         x, P, L = self.x, self.P, self.L
         rho = self.cfg.vo_keyframe_share
+        scaled = self.cfg.vo_keyframe_error_model == "scaled"
         k = L.xkf
+        Cs = 0.5 * (C + C.T)
         if x[k + 6] == 0.0:
             e = slice(L.ekf, L.ekf + 6)
             P[e, :] = 0.0
             P[:, e] = 0.0
-            P[e, e] = rho * (0.5 * (C + C.T))
+            P[e, e] = np.eye(6) if scaled else rho * Cs
             x[k:k + 6] = 0.0
             x[k + 6] = 1.0
-        return (1.0 - rho) * C
+        G = None
+        if scaled:
+            w, V = np.linalg.eigh(Cs)
+            G = (V * np.sqrt(rho * np.maximum(w, 0.0))) @ V.T
+        return (1.0 - rho) * C, G
 
     def _apply_vo(self, av: _AppliedVo, w_B: np.ndarray) -> None:
         x, P, L = self.x, self.P, self.L
         vo = av.vo
         shift = float(x[L.xtd]) - av.tau if L.td else 0.0  # t_d^ now minus t_d^ when it arrived
-        R_vo = None
+        R_vo = G_kf = None
         if vo.T_CrC is not None:
             R_vo = self._vo_cov(vo.cov)
             if L.kf_error:
-                R_vo = self._keyframe_error_split(R_vo)
+                R_vo, G_kf = self._keyframe_error_split(R_vo)
         if vo.T_CrC is not None and self._vo_fast is not None:  # the numba twin of the branch below
             out = self._vo_out
-            m = fast.vo_update(x, P, np.ascontiguousarray(vo.T_CrC, float), np.ascontiguousarray(R_vo),
-                               self._vo_fast, np.ascontiguousarray(w_B, float), shift, self.cfg.vo_mode == "split",
-                               self._vo_gates[0], self._vo_gates[-1], self.prm, out)
+            if L.kf_error:  # (full mode only)
+                m = fast.vo_update_kf(x, P, np.ascontiguousarray(vo.T_CrC, float), np.ascontiguousarray(R_vo),
+                                      fast._EYE6 if G_kf is None else np.ascontiguousarray(G_kf), self._vo_fast,
+                                      np.ascontiguousarray(w_B, float), shift, self._vo_gates[0], self.prm, out)
+            else:
+                m = fast.vo_update(x, P, np.ascontiguousarray(vo.T_CrC, float), np.ascontiguousarray(R_vo),
+                                   self._vo_fast, np.ascontiguousarray(w_B, float), shift,
+                                   self.cfg.vo_mode == "split", self._vo_gates[0], self._vo_gates[-1], self.prm, out)
             for i in range(m):
                 self.last_vo_d2 = d2 = float(out[2 * i + 1])
                 if out[2 * i]:
@@ -972,7 +985,7 @@ class RelativeMekf:
         elif vo.T_CrC is not None:
             mode = self.cfg.vo_mode
             args = (x, np.asarray(vo.T_CrC, float), R_vo, self.T_BC, L, w_B, shift)
-            parts = [measurements.vo_full(*args)] if mode == "full" else measurements.vo_split(*args)
+            parts = [measurements.vo_full(*args, G_kf=G_kf)] if mode == "full" else measurements.vo_split(*args)
             gates = self._vo_gates
             for i, gate in enumerate(gates):
                 if i > 0:  # split form: the attitude model at the state after the position update

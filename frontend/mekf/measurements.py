@@ -77,7 +77,7 @@ def vo_predict(x, T_BC_fixed, L: Layout | None = None, shift_s: float = 0.0, w_B
     return se3_inv(T_NCr) @ T_NB @ T_BC, T_BC
 
 
-def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float = 0.0):
+def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float = 0.0, G_kf=None):
     """One 6-DoF VO update: ``r = Log(T^_CrC^-1 T_meas)``, tangent ``[omega, v]``, R = cov6.
 
     With body twist ``xi_B = [dth; R_NB^T dp]``, extrinsic twist ``xi_c = [dth_c; R_BC^T dp_c]`` and
@@ -91,6 +91,8 @@ def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float
     measurement is ``T_meas = T_CrC Exp(b_K + n)``: to first order ``Log(T^_CrC^-1 T_meas) = H dx +
     b_K + n``, so the residual subtracts the estimate, ``r = Log(T^_CrC^-1 T_meas) - b^_K``, and
     ``H = I6`` on ``db_K`` (the caller passes ``cov6`` = the independent part ``(1 - rho) C``).
+    ``G_kf`` (6x6, None: I6): the shared error is ``G_kf b_K`` instead (the "scaled" model,
+    ``G_kf = sqrt(rho) C^(1/2)``): ``r = Log(T^_CrC^-1 T_meas) - G_kf b^_K``, ``H = G_kf`` on ``db_K``.
     """
     T_hat, T_BC = vo_predict(x, T_BC_fixed, L, shift_s, w_B)
     T_hat_inv = se3_inv(T_hat)
@@ -116,8 +118,9 @@ def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float
     if L.td:
         H[:, L.etd] = Ad_CB @ body_twist(x, w_B)
     if L.kf_error:
-        r = r - x[L.xkf:L.xkf + 6]
-        H[:, L.ekf:L.ekf + 6] = np.eye(6)
+        G = np.eye(6) if G_kf is None else np.asarray(G_kf, float)
+        r = r - G @ x[L.xkf:L.xkf + 6]
+        H[:, L.ekf:L.ekf + 6] = G
     return r, H, np.asarray(cov6, float)
 
 
