@@ -11,8 +11,8 @@ import pytest
 from shared.config import CameraConfig, VehicleConfig
 from frontend.config import FilterConfig
 from frontend.vo_config import SIM_KINECT_FILTER, filter_settings_for_camera
-from tools.bench.vo_sim import (_group_cov, fit_keyframe_share, fit_keyframe_share_moments, group_nees, keyframe_groups,
-                                keyframe_nll)
+from tools.bench.vo_sim import (_group_cov, _sqrt_spd, fit_keyframe_share, fit_keyframe_share_moments,
+                                fit_keyframe_share_scaled, group_nees, keyframe_groups, keyframe_nll)
 from tools.replay import RunConfig, select_vo_config
 
 
@@ -54,6 +54,32 @@ def test_random_effects_fit_recovers_known_parameters(s, rho):
     g0 = group_nees(E, C, K, s, 0.0)
     m = np.mean([len(x) for x in groups])
     assert g0["per_dof"] > 1 + 0.5 * (m - 1) * rho, g0  # about the design effect 1 + (m - 1) rho
+
+
+def test_scaled_model_fit_recovers_known_parameters():
+    """Errors of the "scaled" model, ``e_i = sqrt(rho s) C_i^(1/2) beta + n_i``: its ML fit finds
+    (s, rho) (a different data model than draw_groups': the constant-b fit does not), and the
+    keyframe-mean NEES under the fitted scaled model is ~1 per dof."""
+    rng = np.random.default_rng(21)
+    s, rho = 20.0, 0.5
+    E, C, K = [], [], []
+    for k in range(300):
+        m = int(rng.integers(3, 12))
+        Cs = []
+        for _ in range(m):
+            A = rng.normal(size=(6, 6)) * np.r_[[1e-3] * 3, [2e-3] * 3][:, None]
+            Cs.append(A @ A.T + 1e-7 * np.eye(6))
+        beta = rng.normal(size=6)
+        R = _sqrt_spd(np.array(Cs))
+        for Ci, Ri in zip(Cs, R):
+            E.append(np.sqrt(rho * s) * Ri @ beta + np.linalg.cholesky((1 - rho) * s * Ci) @ rng.normal(size=6))
+            C.append(Ci)
+            K.append(float(k))
+    E, C, K = np.array(E), np.array(C), np.array(K)
+    s_hat, rho_hat = fit_keyframe_share_scaled(E, C, K)
+    assert abs(s_hat / s - 1) < 0.05 and abs(rho_hat - rho) < 0.05, (s_hat, rho_hat)
+    g = group_nees(E, C, K, s_hat, rho_hat, scaled=True)
+    assert 0.88 < g["per_dof"] < 1.12 and 0.88 < g["in95"] < 0.99, g
 
 
 def test_likelihood_equals_the_dense_computation():

@@ -59,7 +59,7 @@ from tools import vo as V  # noqa: E402
 from tools.bench.vo_real import covariance_model, fit_covariance, nees_stats  # noqa: E402
 
 __all__ = ["neutral_profile", "errors_of", "keyframe_groups", "keyframe_nll", "fit_keyframe_share",
-           "fit_keyframe_share_moments", "group_nees", "main"]
+           "fit_keyframe_share_moments", "fit_keyframe_share_scaled", "group_nees", "main"]
 
 
 def neutral_profile(camera):
@@ -200,6 +200,39 @@ def fit_keyframe_share(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> 
     return s, rho, float(r.fun)
 
 
+def _sqrt_spd(C: np.ndarray) -> np.ndarray:
+    """Symmetric square roots of SPD matrices (n, 6, 6), as the filter's "scaled" model takes them."""
+    w, V = np.linalg.eigh(C)
+    return np.einsum("nij,nj,nkj->nik", V, np.sqrt(np.maximum(w, 0.0)), V)
+
+
+def fit_keyframe_share_scaled(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> tuple[float, float]:
+    """Maximum-likelihood ``(s, rho)`` of the "scaled" model (``[filter] vo_keyframe_error_model =
+    "scaled"``): ``e_i = sqrt(rho s) C_i^(1/2) beta_K + n_i``, ``beta_K ~ N(0, I6)``, ``n_i ~ N(0, (1 -
+    rho) s C_i)``. Whitened, ``w_i = C_i^(-1/2) e_i``, the keyframe's errors are equicorrelated
+    (correlation rho, variance s per axis): with ``w_bar`` the keyframe's mean, its likelihood
+    needs only ``m |w_bar|^2`` (variance ``s (1 - rho + m rho)``) and ``sum |w_i - w_bar|^2``
+    (variance ``s (1 - rho)``, ``6 (m - 1)`` dof)."""
+    from scipy.optimize import minimize
+
+    W = np.linalg.solve(_sqrt_spd(C), E[..., None])[..., 0]
+    st = []
+    for g in keyframe_groups(keyframe_t):
+        wb = W[g].mean(axis=0)
+        st.append((g.size, g.size * float(wb @ wb), float(np.sum((W[g] - wb) ** 2))))
+    m, qb, qw = (np.array(v, float) for v in zip(*st))
+
+    def nll(z):
+        sc, rho = np.exp(z[0]), 1.0 / (1.0 + np.exp(-z[1]))
+        a, b = sc * (1 - rho + m * rho), sc * (1 - rho)
+        return 0.5 * float(np.sum(6 * np.log(a) + 6 * (m - 1) * np.log(b) + qb / a + qw / b))
+
+    z = np.array([np.log(np.mean(W * W)), 0.0])
+    for _ in range(3):
+        z = minimize(nll, z, method="Nelder-Mead", options={"xatol": 1e-8, "fatol": 1e-8}).x
+    return float(np.exp(z[0])), float(1.0 / (1.0 + np.exp(-z[1])))
+
+
 def fit_keyframe_share_moments(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> tuple[float, float]:
     """``(s, rho)`` of the random-effects model by moments, matched to what the filter uses:
     the independent part ``s_n = (1 - rho) s`` from the differences of two estimates of one
@@ -236,7 +269,8 @@ def fit_keyframe_share_moments(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndar
     return s_b + s_n, s_b / (s_b + s_n)
 
 
-def group_nees(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray, s: float, rho: float) -> dict:
+def group_nees(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray, s: float, rho: float,
+               scaled: bool = False) -> dict:
     """Per keyframe, the NEES (6 dof) of the MEAN of its estimates' errors against that mean's
     covariance under the random-effects model (``sum_ij Sigma_ij / m^2`` of :func:`_group_cov`):
     what a filter that averages a keyframe's estimates relies on. ``{"per_dof": mean NEES / 6,
@@ -248,9 +282,14 @@ def group_nees(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray, s: float, r
 
     lo, hi = chi2.ppf(0.025, 6), chi2.ppf(0.975, 6)
     qs = []
+    R = _sqrt_spd(C) if scaled else None
     for g in keyframe_groups(keyframe_t):
         m = g.size
-        S = _group_cov(C[g], s, rho).reshape(m, 6, m, 6).sum(axis=(0, 2)) / (m * m)
+        if scaled:  # (the "scaled" model: Cov(e_i, e_j) = rho s C_i^(1/2) C_j^(1/2) for i != j)
+            Rb = R[g].mean(axis=0)
+            S = rho * s * Rb @ Rb.T + (1 - rho) * s * C[g].sum(axis=0) / (m * m)
+        else:
+            S = _group_cov(C[g], s, rho).reshape(m, 6, m, 6).sum(axis=(0, 2)) / (m * m)
         e = E[g].mean(axis=0)
         qs.append(float(e @ np.linalg.solve(S, e)))
     qs = np.asarray(qs)
@@ -315,9 +354,14 @@ def main(argv: list[str] | None = None) -> int:
     s_m, rho_m = fit_keyframe_share_moments(E0, C0, kft[args.train])
     print(f"  by moments (within-keyframe spread, keyframe-mean NEES = 1): cov_inflation = {s_m:.2f}, "
           f"vo_keyframe_share = {rho_m:.3f}")
+    s_s, rho_s = fit_keyframe_share_scaled(E0, C0, kft[args.train])
+    print(f"  \"scaled\" model (shared part sqrt(rho) C_i^(1/2) beta_K), ML: cov_inflation = {s_s:.2f}, "
+          f"vo_keyframe_share = {rho_s:.3f}")
     for path, (E, C, T) in sets.items():
         print(f"  {path}{' (fit)' if path == args.train else ' (check)'}: NEES per dof of each keyframe's mean "
               "error (6 dof; 1 = consistent), share of keyframes inside the 95% interval")
+        g = group_nees(E, C, kft[path], s_s, rho_s, scaled=True)
+        print(f"    {'scaled model, ML':34s} {g['per_dof']:6.2f}, in 95% {100 * g['in95']:5.1f}% of {g['groups']}")
         for name, (sc, rh) in (("random effects, ML", (s_k, rho_k)), ("random effects, moments", (s_m, rho_m)),
                                ("independent, per-estimate fit", (p[0], 0.0)),
                                (f"independent, {SIM_KINECT_INDEPENDENT_INFLATION:g} (old profile)",
@@ -327,15 +371,18 @@ def main(argv: list[str] | None = None) -> int:
     c = p[0]
     if args.filter:
         c = filter_inflation(args.train, p, args.filter_factor)
-        for sc, rh in ((s_k, rho_k), (s_m, rho_m)):
-            n = filter_nees(args.train, (sc, p[1], p[2]), dict(vo_keyframe_error=True, vo_keyframe_share=rh))
-            print(f"   cov_inflation {sc:7.1f} + keyframe error (share {rh:.3f}): "
+        for sc, rh, model in ((s_k, rho_k, "constant"), (s_m, rho_m, "constant"), (s_s, rho_s, "scaled")):
+            n = filter_nees(args.train, (sc, p[1], p[2]), dict(vo_keyframe_error=True, vo_keyframe_share=rh,
+                                                               vo_keyframe_error_model=model))
+            print(f"   cov_inflation {sc:7.1f} + keyframe error ({model}, share {rh:.3f}): "
                   + ", ".join(f"{k} {n[k]:.2f}" for k in n))
     print(f'independent-estimate profile: cov_inflation {c:.3g}, image_sigma_rot {p[1]:.3g}, '
           f'image_sigma_trans {p[2]:.3g}')
-    for name, (sc, rh) in (("ML", (s_k, rho_k)), ("moments", (s_m, rho_m))):
+    for name, (sc, rh, model) in (("ML", (s_k, rho_k, "constant")), ("moments", (s_m, rho_m, "constant")),
+                                  ("scaled, ML", (s_s, rho_s, "scaled"))):
         print(f'with the keyframe error ({name}): SIM_KINECT_COVARIANCE["cov_inflation"] = {sc:.3g}; '
-              f'SIM_KINECT_FILTER = {{"vo_keyframe_error": True, "vo_keyframe_share": {rh:.3g}}}')
+              f'SIM_KINECT_FILTER = {{"vo_keyframe_error": True, "vo_keyframe_share": {rh:.3g}, '
+              f'"vo_keyframe_error_model": "{model}"}}')
     return 0
 
 
