@@ -167,11 +167,12 @@ SIM_KINECT_COVARIANCE: dict[str, float] = {"cov_inflation": 111.0, "image_sigma_
 #: error") is not on for the simulated Kinect. Fitted with it (``python -m tools.bench.vo_sim``
 #: on the 24 s seed-1 flight) and measured on the main job's flight (``python -m
 #: tools.bench.kinect_run``), no setting made every filter block consistent AND kept the back
-#: end's node NEES: maximum likelihood (inflation 39.5, share 0.663) is worse than the
-#: independent 111 everywhere; inflation 111 with share 0.63 puts attitude, velocity and both
-#: biases inside their intervals and halves the position NEES' excess, but raises the back end's
-#: node NEES from 1.51 to 2.33 per dof. The simulated VO's shared error grows with the motion
-#: from the keyframe, which a constant b_K does not model.
+#: end's node NEES: the ML fits (inflation 39.5 with share 0.663; "scaled" 24.6 with 0.518) are
+#: worse than the independent 111 everywhere; inflation 111 with the "scaled" model and its
+#: fitted share 0.518 puts all five filter blocks inside their intervals but raises the back
+#: end's node NEES from 1.51 to 1.94 per dof (consecutive edges correlate more than emitted).
+#: To try it: ``[filter] vo_keyframe_error = true, vo_keyframe_share = 0.518,
+#: vo_keyframe_error_model = "scaled"`` (the inflation stays 111).
 SIM_KINECT_FILTER: dict[str, object] = {}
 
 #: The inflation of the profile before the keyframe-image error state (the filter took every
