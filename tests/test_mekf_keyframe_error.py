@@ -332,7 +332,8 @@ def test_first_estimate_against_a_keyframe_initialises_the_block():
     phi, theta = euler_zyx_from_rot(quat_to_rot(x2[3:7]))[:2]
     J[3, 3:6] = [0.0, np.sin(phi) / np.cos(theta), np.cos(phi) / np.cos(theta)]
     # (the attitude moved by the update only slightly: the edge Jacobian at the updated attitude)
-    assert np.max(np.abs(np.reshape(edge.covariance, (4, 4)) - J @ P2_ref @ J.T)) < 1e-3 * np.abs(J @ P2_ref @ J.T).max()
+    C_ref = J @ P2_ref @ J.T
+    assert np.max(np.abs(np.reshape(edge.covariance, (4, 4)) - C_ref)) < 1e-3 * np.abs(C_ref).max()
     # the next estimate (against node 1) initialises the block with its own covariance
     C3 = 2.0 * C
     T_hat, _ = measurements.vo_predict(x3, f.T_BC, L)
@@ -504,7 +505,8 @@ def _edge_errors(fl, vo, edges):
     d = []
     for e, a, b in zip(edges, T[:-1], T[1:]):
         rel = np.linalg.inv(a) @ b
-        d.append([*(rel[:3, 3] - e.translation), (np.arctan2(rel[1, 0], rel[0, 0]) - e.yaw + np.pi) % (2 * np.pi) - np.pi])
+        dyaw = (np.arctan2(rel[1, 0], rel[0, 0]) - e.yaw + np.pi) % (2 * np.pi) - np.pi
+        d.append([*(rel[:3, 3] - e.translation), dyaw])
     return np.array(d)
 
 

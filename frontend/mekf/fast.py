@@ -12,7 +12,8 @@ one call at a time. Arrays are float64, C-contiguous;
 ``prm`` (float64 array, indices below): ``[mu_over_m, g, gamma, dt_max, sonar_var, accel_var,
 gate_chi2_1, gate_chi2_2, sonar_min_cos, use_sonar, use_accel, n_consider, ext (0/1), x index of
 b_az (-1: none), its error index, x index of t_d, its error index, error index of the keyframe
-clone, drag decimation, x index of the keyframe-image VO error b_K (-1: none), its error index]`` (the layout offsets of :class:`frontend.mekf.state.Layout`).
+clone, drag decimation, x index of the keyframe-image VO error b_K (-1: none), its error index]``
+(the layout offsets of :class:`frontend.mekf.state.Layout`).
 """
 
 from __future__ import annotations

@@ -71,8 +71,9 @@ def reset_jacobian(x, L: Layout, w_B=None) -> np.ndarray:
     """Reset Jacobian over the core error state (the consider rows are zero here: see
     :func:`reset`). The keyframe-image VO error ``db_K`` (``L.kf_error``) has zero rows and
     columns: the old keyframe's error is marginalised (no later measurement sees it) and the new
-    one's is set at its first VO estimate. With the keyframe clone the old clone's columns are zero, the new clone's rows
-    are the reset attitude error, the new node down is the old one plus p_z. With the time offset
+    one's is set at its first VO estimate. With the keyframe clone the old clone's columns are zero,
+    the new clone's rows are the reset attitude error, the new node down is the old one plus p_z.
+    With the time offset
     (the new node at the image's true time): ``dp+ = -R^+ v dt_d``, ``dth+ = N_th dth + (N_th - I) w dt_d``,
     ``dth_r+ = N_th (dth + w dt_d)``, ``dd+ = dd + dp_z + (R v)_z dt_d``."""
     n, nm = L.n, L.n_model

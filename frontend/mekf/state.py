@@ -17,7 +17,8 @@ Error state ``dx`` (order binding, shared/MODEL.md):
 ``[dp (3, in N), dth (3, body side: R_NB = R^_NB Exp(dth)), dv (3), db_g (3), db_a (2)]`` (14),
 with extrinsics ``[dth_c (3): R_BC = R^_BC Exp(dth_c), dp_c (3)]`` (20): shared/MODEL.md's
 blocks, which every output carries. Then relnav's (Part II), each optional:
-``db_az`` (1), ``dt_d`` (1, s), ``db_K`` (6: ``b_K = b^_K + db_K``), the keyframe clones ``dth_r`` (3): ``R_NBr = R^_NBr Exp(dth_r)``
+``db_az`` (1), ``dt_d`` (1, s), ``db_K`` (6: ``b_K = b^_K + db_K``), the keyframe clones ``dth_r`` (3):
+``R_NBr = R^_NBr Exp(dth_r)``
 and ``dd`` (1): ``d_node = d^_node + dd``, and last the Schmidt consider states (never corrected):
 the error of the last emitted edge ``[dx, dy, dz, dyaw]`` (4, ``[filter] edge_cross_covariance``)
 and the current node's global pose error ``[dx, dy, dz, dyaw]`` in W (4,
@@ -134,7 +135,8 @@ class Layout:
     def complete_x(self, x0, t_d0: float = 0.0) -> np.ndarray:
         """A full true-state vector from ``x0`` in this layout (``nx`` numbers) or in the layout of
         :func:`make_state` (shared/MODEL.md's 15/22 numbers, optionally followed by ``q_NBr`` and
-        ``d_node``): ``b_az`` = 0, ``t_d`` = ``t_d0`` and ``b_K`` = 0 (not initialised) are inserted, ``q_NBr``/``d_node``
+        ``d_node``): ``b_az`` = 0, ``t_d`` = ``t_d0`` and ``b_K`` = 0 (not initialised) are inserted,
+        ``q_NBr``/``d_node``
         default to identity / 0 (set at the first sample)."""
         x0 = np.array(x0, dtype=float).ravel()
         nb = NX_EXT if self.ext else NX_BASE
