@@ -13,7 +13,8 @@ import msgspec
 
 from shared.config import Section
 
-__all__ = ["VoConfig", "kinect_profile", "sim_kinect_profile", "profile_for_camera", "SIM_KINECT_COVARIANCE"]
+__all__ = ["VoConfig", "kinect_profile", "sim_kinect_profile", "profile_for_camera", "filter_settings_for_camera",
+           "SIM_KINECT_COVARIANCE", "SIM_KINECT_FILTER", "SIM_KINECT_INDEPENDENT_INFLATION"]
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0)]
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
@@ -162,6 +163,26 @@ SIM_KINECT_COVARIANCE: dict[str, float] = {"cov_inflation": 111.0, "image_sigma_
                                            "cov_cluster_cols": 0, "cov_cluster_rows": 0}
 
 
+#: The ``[filter]`` settings that go with :data:`SIM_KINECT_COVARIANCE` (:func:`filter_settings_for_camera`;
+#: ``relnav run`` applies them with the profile, a ``--config`` ``[filter]`` key wins). Empty: the
+#: keyframe-image VO error state (``vo_keyframe_error``, shared/MODEL.md "Keyframe-image VO
+#: error") is not on for the simulated Kinect. Fitted with it (``python -m tools.bench.vo_sim``
+#: on the 24 s seed-1 flight) and measured on the main job's flight (``python -m
+#: tools.bench.kinect_run``), no setting made every filter block consistent AND kept the back
+#: end's node NEES: the ML fits (inflation 39.5 with share 0.663; "scaled" 24.6 with 0.518) are
+#: worse than the independent 111 everywhere; inflation 111 with the "scaled" model and its
+#: fitted share 0.518 puts all five filter blocks inside their intervals but raises the back
+#: end's node NEES from 1.51 to 1.94 per dof (consecutive edges correlate more than emitted).
+#: To try it: ``[filter] vo_keyframe_error = true, vo_keyframe_share = 0.518,
+#: vo_keyframe_error_model = "scaled"`` (the inflation stays 111).
+SIM_KINECT_FILTER: dict[str, object] = {}
+
+#: The inflation of the profile before the keyframe-image error state (the filter took every
+#: estimate as independent and needed 3.3x the per-estimate fit): for comparisons
+#: (``python -m tools.bench.kinect_run REC --vo-inflation 111 --config independent.toml``).
+SIM_KINECT_INDEPENDENT_INFLATION = 111.0
+
+
 def sim_kinect_profile(camera=None) -> VoConfig:
     """The settings for SIMULATED Kinect v1 images (a recording whose ``vehicle.toml`` has
     ``camera.profile = "kinect"``, written by ``relnav simulate``).
@@ -199,3 +220,13 @@ def profile_for_camera(camera) -> tuple[VoConfig, str, str]:
                 f"{1e3 * float(getattr(camera, 'depth_time_offset_s', 0.0)):+g} ms, covariance fitted on simulated "
                 "Kinect flights)")
     return VoConfig(), "default", f"vehicle.toml declares camera.profile = {prof!r}: the [vo] defaults"
+
+
+def filter_settings_for_camera(camera) -> dict:
+    """The ``[filter]`` settings that belong to :func:`profile_for_camera`'s VO settings for this
+    camera (``{}``: none). For ``camera.profile == "kinect"``: :data:`SIM_KINECT_FILTER` (the
+    keyframe-image VO error and its share, fitted with the profile's covariance). ``relnav run``
+    applies them with the profile, except the keys its ``--config`` ``[filter]`` sets."""
+    if getattr(camera, "profile", "ideal") == "kinect":
+        return dict(SIM_KINECT_FILTER)
+    return {}

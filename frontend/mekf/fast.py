@@ -12,7 +12,8 @@ one call at a time. Arrays are float64, C-contiguous;
 ``prm`` (float64 array, indices below): ``[mu_over_m, g, gamma, dt_max, sonar_var, accel_var,
 gate_chi2_1, gate_chi2_2, sonar_min_cos, use_sonar, use_accel, n_consider, ext (0/1), x index of
 b_az (-1: none), its error index, x index of t_d, its error index, error index of the keyframe
-clone, drag decimation]`` (the layout offsets of :class:`frontend.mekf.state.Layout`).
+clone, drag decimation, x index of the keyframe-image VO error b_K (-1: none), its error index]``
+(the layout offsets of :class:`frontend.mekf.state.Layout`).
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ from numba import njit
 from frontend.mekf.dynamics import MAX_STEPS  # noqa: F401  (a compile-time constant of propagate)
 
 (MU, GRAV, GAMMA, DTMAX, SONVAR, ACCVAR, GATE1, GATE2, MINCOS, USESON, USEACC, NCONS, EXT, XBAZ, EBAZ,
- XTD, ETD, ECLONE, DRAGM) = range(19)
-NPRM = 19
+ XTD, ETD, ECLONE, DRAGM, XKF, EKF) = range(21)
+NPRM = 21
 # sonar / accel status codes (also the indices of the counts arrays)
 PENDING, ACCEPTED, GATED, SKIPPED = 0, 1, 2, 3
 
@@ -288,6 +289,10 @@ def _inject(x, dx, prm):
         x[int(prm[XBAZ])] += dx[int(prm[EBAZ])]
     if prm[XTD] >= 0:
         x[int(prm[XTD])] += dx[int(prm[ETD])]
+    if prm[XKF] >= 0:  # keyframe-image VO error b_K (additive; the flag after it is not touched)
+        xk, ek = int(prm[XKF]), int(prm[EKF])
+        for i in range(6):
+            x[xk + i] += dx[ek + i]
     c = int(prm[ECLONE])
     if c >= 0:  # keyframe clones -> q_NBr (x[-5:-1]) and d_node (x[-1])
         _qright(x, x.size - 5, dx[c], dx[c + 1], dx[c + 2])
@@ -719,8 +724,9 @@ def _se3_adjoint(T):
 
 
 @njit(cache=True, error_model="numpy")
-def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n):
-    """Twin of measurements.vo_predict + vo_full: returns ``(r (6), H (6 x n), T_hat)``."""
+def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n, G):
+    """Twin of measurements.vo_predict + vo_full (``G``: its ``G_kf``, 6x6, read only with the
+    keyframe-image error): returns ``(r (6), H (6 x n), T_hat)``."""
     nx = x.size
     if prm[EXT] > 0:
         T_BC = _se3(_rot(x, 15), x[19], x[20], x[21])
@@ -772,6 +778,14 @@ def _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n):
             for k in range(6):
                 s += Ad_CB[i, k] * xi[k]
             H[i, et] = s
+    if prm[XKF] >= 0:  # keyframe-image VO error: r = Log(T^^-1 T_meas) - G b^_K, H = G on db_K
+        xk, ek = int(prm[XKF]), int(prm[EKF])
+        for i in range(6):
+            s = 0.0
+            for k in range(6):
+                s += G[i, k] * x[xk + k]
+                H[i, ek + k] = G[i, k]
+            r[i] -= s
     return r, H, T_hat
 
 
@@ -844,6 +858,19 @@ def _kalman_m(x, P, r, H, R, gate, prm):
     return True, d2
 
 
+_EYE6 = np.eye(6)  # (a compile-time constant of the kernels)
+
+
+@njit(cache=True, error_model="numpy")
+def vo_update_kf(x, P, T_meas, C6, G6, T_BC_fixed, w_B, shift, gate6, prm, out):
+    """The full VO update with the keyframe-image error's ``G_kf = G6`` (measurements.vo_full's):
+    twin of vo_full + update.kalman_update. In place; ``out[0], out[1]``: accepted (1/0), d2."""
+    r, H, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, P.shape[0], G6)
+    ok, d2 = _kalman_m(x, P, r, H, C6, gate6, prm)
+    out[0], out[1] = 1.0 if ok else 0.0, d2
+    return 1
+
+
 @njit(cache=True, error_model="numpy")
 def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm, out):
     """Twin of RelativeMekf._apply_vo's updates (measurements.vo_full, or vo_split's position then
@@ -851,12 +878,12 @@ def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm
     ``out[2 i], out[2 i + 1]``: accepted (1/0) and d2 of update i; returns the number of updates."""
     n = P.shape[0]
     if not split:
-        r, H, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+        r, H, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n, _EYE6)
         ok, d2 = _kalman_m(x, P, r, H, C6, gate6, prm)
         out[0], out[1] = 1.0 if ok else 0.0, d2
         return 1
     # position: r_p = t_meas - t^ (in Cr), H_p = R^_CrC H6_v, R_p = R_meas S_vv R_meas^T
-    r6, H6, T_hat = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+    r6, H6, T_hat = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n, _EYE6)
     rp = np.empty(3)
     Hp = np.zeros((3, n))
     Rp = np.empty((3, 3))
@@ -875,7 +902,7 @@ def vo_update(x, P, T_meas, C6, T_BC_fixed, w_B, shift, split, gate6, gate3, prm
     ok, d2 = _kalman_m(x, P, rp, Hp, Rp, gate3, prm)
     out[0], out[1] = 1.0 if ok else 0.0, d2
     # attitude at the state after the position update: r_q = Log(R^^T R_meas), R_q = S_ww
-    r6, H6, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n)
+    r6, H6, _ = _vo_model(x, T_meas, T_BC_fixed, w_B, shift, prm, n, _EYE6)
     ok, d2 = _kalman_m(x, P, np.ascontiguousarray(r6[:3]), np.ascontiguousarray(H6[:3]),
                        np.ascontiguousarray(C6[:3, :3]), gate3, prm)
     out[2], out[3] = 1.0 if ok else 0.0, d2
