@@ -63,6 +63,9 @@ class FilterConfig(Section):
     init_time_offset_s: Annotated[float, msgspec.Meta(ge=-0.5, le=0.5)] = 0.0  # t_d^ at the start
     init_std_time_offset: Pos = 0.02  # s
     q_time_offset: NonNeg = 0.0  # s^2/s, random walk of t_d
+    # add the covariance of the VO model's second-order term dt_d x (body twist error) to the VO's
+    # (the Jacobian on t_d is taken at the estimated velocity; shared/MODEL.md "Time offset: the bilinear term")
+    time_offset_second_order: bool = True
     # Emit with every edge its cross-covariance with the previous edge (Edge.cross_covariance),
     # from 4 Schmidt consider states carrying the last edge's error (shared/MODEL.md Part II).
     edge_cross_covariance: bool = True

@@ -399,7 +399,8 @@ def reference_outputs(FilterConfig=FilterConfig):
     the default filter and one with extrinsics, time offset and global consider states, both
     kernels. The file was written by this function on the code before the keyframe-image error
     state (commit 11d476d)."""
-    cases = {"default": {}, "all": dict(use_extrinsics=True, estimate_time_offset=True, global_covariance=True)}
+    cases = {"default": {}, "all": dict(use_extrinsics=True, estimate_time_offset=True, global_covariance=True,
+                                        time_offset_second_order=False)}  # (the reference predates that term too)
     out = {}
     for name, kw in cases.items():
         for kernels in ("numba", "numpy"):

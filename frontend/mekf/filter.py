@@ -55,14 +55,14 @@ from scipy.stats import chi2
 
 from shared import pose4
 from shared.config import VehicleConfig
-from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx
+from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx, quat_to_rot, se3, se3_adjoint, se3_inv
 from shared.messages import Edge, FilterState, ImuSample, SonarSample
 from frontend.config import FilterConfig
 from frontend.mekf import dynamics, fast, measurements, reset, update
 from frontend.mekf.dynamics import Params
 from frontend.mekf.history import History
 from frontend.mekf.recorder import FilterRecorder, NodeInfo
-from frontend.mekf.state import XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, layout_of, make_state
+from frontend.mekf.state import EBG, EV, XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, layout_of, make_state
 
 __all__ = ["VoMeasurement", "RelativeMekf", "build_params", "BRIDGE_FACTOR", "CONFIRM", "KEEP_NODES"]
 
@@ -957,6 +957,26 @@ class RelativeMekf:
             G = (V * np.sqrt(rho * np.maximum(w, 0.0))) @ V.T
         return (1.0 - rho) * C, G
 
+    def _time_offset_bilinear_cov(self) -> np.ndarray:
+        """The covariance of the VO model's neglected second-order term in the time offset:
+        ``dt_d Ad(T_CB) dxi`` with ``dxi = [-db_g; dv]`` (the body twist's error), whose first-order
+        Jacobian ``Ad(T_CB) xi^`` is taken at the ESTIMATED twist. For independent ``dt_d`` and
+        ``dxi`` the product's covariance is ``P_tt Ad(T_CB) P_xixi Ad(T_CB)^T`` (shared/MODEL.md
+        "Time offset: the bilinear term"). Large while the velocity is unknown (at rest after the
+        start the offset is not observable, yet the Jacobian at the estimated velocity says it is),
+        it vanishes as the velocity and the gyro bias converge."""
+        x, P, L = self.x, self.P, self.L
+        e = L.etd
+        Pxi = np.zeros((6, 6))
+        Pxi[:3, :3] = P[EBG, EBG]
+        Pxi[3:, 3:] = P[EV, EV]
+        Pxi[:3, 3:] = -P[EBG, EV]
+        Pxi[3:, :3] = -P[EV, EBG]
+        T_BC = se3(quat_to_rot(x[XQC]), x[XPC]) if L.ext else self.T_BC
+        Ad = se3_adjoint(se3_inv(T_BC))
+        C = float(P[e, e]) * (Ad @ Pxi @ Ad.T)
+        return 0.5 * (C + C.T)
+
     def _apply_vo(self, av: _AppliedVo, w_B: np.ndarray) -> None:
         x, P, L = self.x, self.P, self.L
         vo = av.vo
@@ -964,6 +984,8 @@ class RelativeMekf:
         R_vo = G_kf = None
         if vo.T_CrC is not None:
             R_vo = self._vo_cov(vo.cov)
+            if L.td and self.cfg.time_offset_second_order:
+                R_vo = R_vo + self._time_offset_bilinear_cov()
             if L.kf_error:
                 R_vo, G_kf = self._keyframe_error_split(R_vo)
         if vo.T_CrC is not None and self._vo_fast is not None:  # the numba twin of the branch below
