@@ -115,12 +115,27 @@ def gaussian_nll(E: np.ndarray, S: np.ndarray) -> float:
     return 0.5 * float(np.sum(ld + q))
 
 
+def nelder_mead_restarts(f, x0, maxiter: int, tol: float, restarts: int = 5) -> tuple[np.ndarray, float]:
+    """``(x, f(x))``: Nelder-Mead from ``x0``, restarted from its result (a fresh simplex) until a
+    restart improves the minimum by less than 1e-6 (at most ``restarts`` runs); ``tol`` is its
+    ``xatol`` and ``fatol``."""
+    from scipy.optimize import minimize
+
+    x, best = np.asarray(x0, float), np.inf
+    for _ in range(restarts):
+        r = minimize(f, x, method="Nelder-Mead", options={"maxiter": maxiter, "xatol": tol, "fatol": tol})
+        x = r.x
+        if best - r.fun < 1e-6:
+            break
+        best = r.fun
+    return x, float(r.fun)
+
+
 def fit_covariance(E: np.ndarray, C: np.ndarray, T_KC: np.ndarray, terms: np.ndarray | None = None,
                    free: tuple[bool, ...] = (True, True, True, False, False)) -> tuple[float, ...]:
     """Maximum-likelihood (c, s_r, s_t, tau, rho) of :func:`covariance_model` for errors E; the
     parameters not ``free`` are 0 (c is always free). Nelder-Mead in the logarithms, restarted
     from its own result until the likelihood stops improving."""
-    from scipy.optimize import minimize
 
     B = model_bases(T_KC, terms)
     on = np.flatnonzero(free)
@@ -130,14 +145,7 @@ def fit_covariance(E: np.ndarray, C: np.ndarray, T_KC: np.ndarray, terms: np.nda
         p[on] = np.exp(lp)
         return min(gaussian_nll(E, covariance_model(p, C, T_KC, bases=B)), 1e300)
 
-    x = np.log(np.array([10.0, 0.003, 0.003, 0.001, 0.001])[on])
-    best = np.inf
-    for _ in range(5):
-        r = minimize(nll, x, method="Nelder-Mead", options={"maxiter": 20000, "xatol": 1e-7, "fatol": 1e-7})
-        x = r.x
-        if best - r.fun < 1e-6:
-            break
-        best = r.fun
+    x, _ = nelder_mead_restarts(nll, np.log(np.array([10.0, 0.003, 0.003, 0.001, 0.001])[on]), 20000, 1e-7)
     p = np.zeros(5)
     p[on] = np.exp(x)
     return tuple(float(v) for v in p)

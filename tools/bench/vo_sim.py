@@ -56,7 +56,7 @@ import numpy as np  # noqa: E402
 from frontend.vo_config import (SIM_KINECT_COVARIANCE, SIM_KINECT_INDEPENDENT_INFLATION, kinect_profile,  # noqa: E402
                                 sim_kinect_profile)
 from tools import vo as V  # noqa: E402
-from tools.bench.vo_real import covariance_model, fit_covariance, nees_stats  # noqa: E402
+from tools.bench.vo_real import covariance_model, fit_covariance, nees_stats, nelder_mead_restarts  # noqa: E402
 
 __all__ = ["neutral_profile", "errors_of", "keyframe_groups", "keyframe_nll", "fit_keyframe_share",
            "fit_keyframe_share_moments", "fit_keyframe_share_scaled", "group_nees", "main"]
@@ -175,7 +175,6 @@ def fit_keyframe_share(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> 
     """Maximum-likelihood ``(s, rho, nll)`` of the random-effects model (:func:`_group_cov`): the
     inflation ``s`` of the VO's covariance and the keyframe-shared share ``rho`` in [0, 1), Nelder-Mead
     on ``(log s, logit rho)`` restarted from its own result until the likelihood stops improving."""
-    from scipy.optimize import minimize
 
     groups = keyframe_groups(keyframe_t)
     sums = _group_sums(E, C, groups)
@@ -188,16 +187,9 @@ def fit_keyframe_share(E: np.ndarray, C: np.ndarray, keyframe_t: np.ndarray) -> 
 
     # start: the per-estimate ML inflation (closed form for c C), half shared
     q = np.einsum("ni,ni->n", E, np.linalg.solve(C, E[..., None])[..., 0])
-    z = np.array([np.log(q.mean() / 6.0), 0.0])
-    best = np.inf
-    for _ in range(5):
-        r = minimize(f, z, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-6, "fatol": 1e-6})
-        z = r.x
-        if best - r.fun < 1e-6:
-            break
-        best = r.fun
+    z, fun = nelder_mead_restarts(f, np.array([np.log(q.mean() / 6.0), 0.0]), 4000, 1e-6)
     s, rho = unpack(z)
-    return s, rho, float(r.fun)
+    return s, rho, fun
 
 
 def _sqrt_spd(C: np.ndarray) -> np.ndarray:
