@@ -148,3 +148,48 @@ def browser_page(profile_dir, url: str, size=(1000, 700)):
             yield page
         finally:
             browser.close()
+
+
+# ------------------------------------------------------------------ the MEKF on its own model
+def model_flight(seed: int, duration: float, vo_cfg=None, veh=None, **fly):
+    """``(flight, vo, rng)``: a flight of the filter's own model (:func:`tools.synthetic.modelsim.simulate_flight`,
+    ``fly`` its options) and synthetic VO drawn for its images (``vo_cfg``: a SyntheticVoConfig,
+    default the defaults), all from ``default_rng(seed)``; ``veh`` default ``VehicleConfig()``."""
+    from shared.config import VehicleConfig
+    from tools.synthetic import modelsim
+    from tools.synthetic.vo import SyntheticVoConfig, draw_vo
+
+    veh = veh or VehicleConfig()
+    rng = np.random.default_rng(seed)
+    fl = modelsim.simulate_flight(veh, duration, rng, **fly)
+    vo = draw_vo(fl.t[fl.img_idx], fl.T_WB(fl.img_idx), veh.camera.T_BC, vo_cfg or SyntheticVoConfig(), rng)
+    return fl, vo, rng
+
+
+def model_filter(fl, rng=None, recorder=None, veh=None, **kw):
+    """A RelativeMekf (``FilterConfig(**kw)``) started at the flight's truth, perturbed by a draw from
+    its initial covariance with ``rng`` (None: unperturbed; the extrinsics too when it estimates them)."""
+    from shared.config import VehicleConfig
+    from frontend.config import FilterConfig
+    from frontend.mekf.filter import RelativeMekf
+    from tools.synthetic import modelsim
+
+    veh = veh or VehicleConfig()
+    f = RelativeMekf(FilterConfig(**kw), veh, d_node0=float(fl.p_W[0, 2]), recorder=recorder)
+    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, veh.camera if f.cfg.use_extrinsics else None, L=f.L))
+    return f
+
+
+def num_jac(f, n: int, eps: float = 1e-6) -> np.ndarray:
+    """Central-difference Jacobian (m x n) of ``f`` (a function of an n-vector) at 0."""
+    cols = []
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = eps
+        cols.append((f(e) - f(-e)) / (2 * eps))
+    return np.stack(cols, axis=1)
+
+
+def rel_err(A, B) -> float:
+    """``|A - B| / |B|`` (Frobenius; ``|B|`` at least 1e-6)."""
+    return np.linalg.norm(A - B) / max(np.linalg.norm(B), 1e-6)

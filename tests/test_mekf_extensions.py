@@ -13,22 +13,10 @@ from frontend.mekf.filter import KEEP_NODES, RelativeMekf
 from frontend.mekf.recorder import FilterRecorder
 from frontend.mekf.state import make_state
 from tools.synthetic import modelsim
-from tools.synthetic.vo import SyntheticVoConfig, draw_vo, node_frames
+from tools.synthetic.vo import SyntheticVoConfig, node_frames
+from conftest import model_filter as make, model_flight as flight
 
 VEH = VehicleConfig()
-
-
-def flight(seed, duration, vo_cfg=None, veh=VEH, **fly):
-    rng = np.random.default_rng(seed)
-    fl = modelsim.simulate_flight(veh, duration, rng, **fly)
-    vo = draw_vo(fl.t[fl.img_idx], fl.T_WB(fl.img_idx), veh.camera.T_BC, vo_cfg or SyntheticVoConfig(), rng)
-    return fl, vo, rng
-
-
-def make(fl, rng=None, recorder=None, veh=VEH, **kw):
-    f = RelativeMekf(FilterConfig(**kw), veh, d_node0=float(fl.p_W[0, 2]), recorder=recorder)
-    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, L=f.L))
-    return f
 
 
 def true_edges(fl, vo):

@@ -15,22 +15,10 @@ from frontend.mekf.filter import RelativeMekf, VoMeasurement
 from frontend.mekf.global_chain import GlobalChain
 from frontend.mekf.recorder import FilterRecorder
 from shared.pose4 import reexpress
-from tools.synthetic.vo import SyntheticVoConfig, draw_vo, node_frames, relative_truth
+from tools.synthetic.vo import SyntheticVoConfig, node_frames, relative_truth
+from conftest import model_filter as make, model_flight as scenario
 
 VEH = VehicleConfig()
-
-
-def scenario(seed, duration, vo_cfg=None, **fly):
-    rng = np.random.default_rng(seed)
-    fl = modelsim.simulate_flight(VEH, duration, rng, **fly)
-    vo = draw_vo(fl.t[fl.img_idx], fl.T_WB(fl.img_idx), VEH.camera.T_BC, vo_cfg or SyntheticVoConfig(), rng)
-    return fl, vo, rng
-
-
-def make(fl, rng=None, recorder=None, **kw):
-    f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]), recorder=recorder)
-    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, VEH.camera if f.cfg.use_extrinsics else None, L=f.L))
-    return f
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,9 @@ from shared.geometry import (euler_zyx_from_rot, quat_from_rot, quat_mul, quat_n
 from frontend.mekf import dynamics, measurements, reset
 from frontend.mekf.dynamics import Params
 from frontend.mekf.state import Layout
+from conftest import num_jac, rel_err
 
 N_STATES = 200
-EPS = 1e-6
 rng = np.random.default_rng(12345)
 
 #: layouts under test: shared/MODEL.md's (no relnav states), and every relnav state on
@@ -67,19 +67,6 @@ def boxplus(x, dx, L):
         y[-5:-1] = quat_from_rot(quat_to_rot(x[-5:-1]) @ so3_exp(dx[c:c + 3]))
         y[-1] += dx[c + 3]
     return y
-
-
-def num_jac(f, n, eps=EPS):
-    cols = []
-    for i in range(n):
-        e = np.zeros(n)
-        e[i] = eps
-        cols.append((f(e) - f(-e)) / (2 * eps))
-    return np.stack(cols, axis=1)
-
-
-def rel_err(A, B):
-    return np.linalg.norm(A - B) / max(np.linalg.norm(B), 1e-6)
 
 
 # ---------------------------------------------------------------- true nonlinear functions

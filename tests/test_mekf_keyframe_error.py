@@ -18,15 +18,15 @@ from shared.geometry import (euler_zyx_from_rot, quat_from_rot, quat_normalize, 
                              se3, se3_exp, se3_inv, se3_log, so3_exp, so3_log)
 from frontend.config import FilterConfig, FrontendConfig
 from frontend.mekf import fast, measurements, update
-from frontend.mekf.filter import RelativeMekf, VoMeasurement, _AppliedVo, build_params
+from frontend.mekf.filter import VoMeasurement, _AppliedVo, build_params
 from frontend.mekf.recorder import FilterRecorder
 from frontend.mekf.state import Layout, layout_of
 from tools.synthetic import modelsim
-from tools.synthetic.vo import SyntheticVoConfig, draw_vo, node_frames, relative_truth
+from tools.synthetic.vo import SyntheticVoConfig, node_frames, relative_truth
+from conftest import model_filter as make, model_flight, num_jac, rel_err
 
 VEH = VehicleConfig()
 DATA = Path(__file__).parent / "data"
-EPS = 1e-6
 
 LAYOUTS = {
     "kf": Layout(kf_error=True),  # the default filter's states + db_K
@@ -95,19 +95,6 @@ def measured_pose(x, T_BC, L, w_m, tau, G=None):
     T_NCr = se3(quat_to_rot(x[-5:-1]), np.zeros(3)) @ T_BC
     b = x[xk:xk + 6] if G is None else G @ x[xk:xk + 6]
     return se3_inv(T_NCr) @ T_NB @ T_BC @ se3_exp(b)
-
-
-def num_jac(f, n):
-    cols = []
-    for i in range(n):
-        e = np.zeros(n)
-        e[i] = EPS
-        cols.append((f(e) - f(-e)) / (2 * EPS))
-    return np.stack(cols, axis=1)
-
-
-def rel_err(A, B):
-    return np.linalg.norm(A - B) / max(np.linalg.norm(B), 1e-6)
 
 
 def random_sqrt_cov(rng, rho=0.5):
@@ -230,17 +217,7 @@ def test_compiled_scaled_update_equals_numpy(kw):
 
 
 def flight(seed, duration, rho=0.0, **vo_kw):
-    rng = np.random.default_rng(seed)
-    fl = modelsim.simulate_flight(VEH, duration, rng)
-    vo = draw_vo(fl.t[fl.img_idx], fl.T_WB(fl.img_idx), VEH.camera.T_BC,
-                 SyntheticVoConfig(keyframe_share=rho, **vo_kw), rng)
-    return fl, vo, rng
-
-
-def make(fl, rng=None, recorder=None, **kw):
-    f = RelativeMekf(FilterConfig(**kw), VEH, d_node0=float(fl.p_W[0, 2]), recorder=recorder)
-    f.set_initial_state(modelsim.initial_state(fl, f.P, rng, VEH.camera if f.cfg.use_extrinsics else None, L=f.L))
-    return f
+    return model_flight(seed, duration, SyntheticVoConfig(keyframe_share=rho, **vo_kw), VEH)
 
 
 @pytest.fixture(scope="module")
