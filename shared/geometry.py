@@ -26,7 +26,7 @@ __all__ = [
     "rot_x", "rot_y", "rot_z", "rot_from_euler_zyx", "euler_zyx_from_rot", "yaw_of",
     "quat_mul", "quat_conj", "quat_normalize", "quat_to_rot", "quat_from_rot",
     "quat_exp", "quat_log", "quat_from_euler_zyx", "euler_zyx_from_quat", "quat_to_rot_batch", "quat_slerp",
-    "se3", "se3_inv", "se3_exp", "se3_log", "se3_adjoint", "pose_from_quat",
+    "se3", "se3_inv", "se3_exp", "se3_log", "se3_adjoint", "se3_ad", "pose_from_quat",
     "R_ENU_NED", "R_FLU_FRD", "R_B_OPTICAL_FORWARD",
     "pose_enu_flu_from_ned_frd", "pose_ned_frd_from_enu_flu", "vec_enu_from_ned", "vec_ned_from_enu",
     "to_gtsam_rot3", "from_gtsam_rot3", "to_gtsam_pose3", "from_gtsam_pose3",
@@ -312,6 +312,16 @@ def se3_adjoint(T) -> np.ndarray:
     Ad[3:, 3:] = R
     Ad[3:, :3] = skew(p) @ R
     return Ad
+
+
+def se3_ad(xi) -> np.ndarray:
+    """6x6 small adjoint in ``[omega, v]`` order, ``ad(xi) = [[w^, 0], [v^, w^]]``: the derivative
+    of :func:`se3_adjoint` at the identity, ``Ad(Exp(xi)) ~= I + ad(xi)``; ``ad(a) b = -ad(b) a``."""
+    xi = np.asarray(xi, dtype=float).reshape(6)
+    ad = np.zeros((6, 6))
+    ad[:3, :3] = ad[3:, 3:] = skew(xi[:3])
+    ad[3:, :3] = skew(xi[3:])
+    return ad
 
 
 # --------------------------------------------------------------------------------------------

@@ -377,7 +377,7 @@ def reference_outputs(FilterConfig=FilterConfig):
     kernels. The file was written by this function on the code before the keyframe-image error
     state (commit 11d476d)."""
     cases = {"default": {}, "all": dict(use_extrinsics=True, estimate_time_offset=True, global_covariance=True,
-                                        time_offset_second_order=False)}  # (the reference predates that term too)
+                                        time_offset_second_order=False, extrinsics_second_order=False)}  # (the reference predates those terms)
     out = {}
     for name, kw in cases.items():
         for kernels in ("numba", "numpy"):

@@ -55,14 +55,15 @@ from scipy.stats import chi2
 
 from shared import pose4
 from shared.config import VehicleConfig
-from shared.geometry import euler_zyx_from_quat, quat_from_euler_zyx, quat_to_rot, se3, se3_adjoint, se3_inv
+from shared.geometry import (euler_zyx_from_quat, quat_from_euler_zyx, quat_to_rot, se3, se3_ad, se3_adjoint,
+                            se3_inv)
 from shared.messages import Edge, FilterState, ImuSample, SonarSample
 from frontend.config import FilterConfig
 from frontend.mekf import dynamics, fast, measurements, reset, update
 from frontend.mekf.dynamics import Params
 from frontend.mekf.history import History
 from frontend.mekf.recorder import FilterRecorder, NodeInfo
-from frontend.mekf.state import EBG, EV, XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, layout_of, make_state
+from frontend.mekf.state import EBG, EPC, ETHC, EV, XBA, XBG, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, layout_of, make_state
 
 __all__ = ["VoMeasurement", "RelativeMekf", "build_params", "BRIDGE_FACTOR", "CONFIRM", "KEEP_NODES"]
 
@@ -83,6 +84,8 @@ RESTART_YAW_RATE = 0.3
 #: Nodes kept in :attr:`RelativeMekf.nodes` (the recorder keeps them all): a long flight's memory
 #: stays bounded.
 KEEP_NODES = 256
+# c[i, a, b] = ad(u_a)[i, b]: ad(e) y = sum_ab c[:, a, b] e_a y_b (the extrinsic bilinear term)
+_AD_BASIS = np.stack([se3_ad(u) for u in np.eye(6)]).transpose(1, 0, 2).copy()
 
 
 @dataclass(frozen=True)
@@ -977,6 +980,34 @@ class RelativeMekf:
         C = float(P[e, e]) * (Ad @ Pxi @ Ad.T)
         return 0.5 * (C + C.T)
 
+    def _extrinsic_bilinear_cov(self, T_meas: np.ndarray, w_B: np.ndarray, shift: float) -> np.ndarray:
+        """The covariance of the VO model's neglected second-order term in the extrinsics: the
+        first-order Jacobian on ``xi_c = [dth_c; R_BC^T dp_c]``, ``I - Ad(T^_CrC^-1)``, is taken at
+        the ESTIMATED relative pose; with the true one ``T^ Exp(e)`` (``e = H_b dx``, the first-order
+        relative-pose error from every non-extrinsic state) the residual gains ``ad(e) B xi_c``,
+        ``B = (I + Ad(T^_CrC^-1)) / 2`` (half from the Jacobian, half from the BCH product). For
+        jointly Gaussian ``e`` and ``y = B xi_c`` (Isserlis) its covariance is
+        ``sum c_iab c_jcd (P_ee[a,c] P_yy[b,d] + P_ey[a,d] P_ey[c,b])``, ``c_iab = ad(u_a)[i,b]``
+        (shared/MODEL.md "Extrinsics: the bilinear term"). At rest after the start it is as large as
+        the information the first-order model claims (the estimated motion is the velocity error)."""
+        x, P, L = self.x, self.P, self.L
+        _, H, _ = measurements.vo_full(x, np.asarray(T_meas, float), np.eye(6), self.T_BC, L, w_B, shift)
+        T_hat, T_BC = measurements.vo_predict(x, self.T_BC, L, shift, w_B)
+        B = 0.5 * (np.eye(6) + se3_adjoint(se3_inv(T_hat)))
+        J = np.zeros((6, L.n))  # y = B xi_c = B [dth_c; R_BC^T dp_c]
+        J[:, ETHC] = B[:, 0:3]
+        J[:, EPC] = B[:, 3:6] @ T_BC[:3, :3].T
+        Hb = H.copy()
+        Hb[:, ETHC] = 0.0
+        Hb[:, EPC] = 0.0
+        if L.kf_error:  # the keyframe image's error is the measurement's, not the pose's
+            Hb[:, L.ekf:L.ekf + 6] = 0.0
+        Pee, Pyy, Pey = Hb @ P @ Hb.T, J @ P @ J.T, Hb @ P @ J.T
+        c = _AD_BASIS
+        C = (np.einsum("iab,jcd,ac,bd->ij", c, c, Pee, Pyy, optimize=True)
+             + np.einsum("iab,jcd,ad,cb->ij", c, c, Pey, Pey, optimize=True))
+        return 0.5 * (C + C.T)
+
     def _apply_vo(self, av: _AppliedVo, w_B: np.ndarray) -> None:
         x, P, L = self.x, self.P, self.L
         vo = av.vo
@@ -986,6 +1017,8 @@ class RelativeMekf:
             R_vo = self._vo_cov(vo.cov)
             if L.td and self.cfg.time_offset_second_order:
                 R_vo = R_vo + self._time_offset_bilinear_cov()
+            if L.ext and self.cfg.extrinsics_second_order:
+                R_vo = R_vo + self._extrinsic_bilinear_cov(vo.T_CrC, w_B, shift)
             if L.kf_error:
                 R_vo, G_kf = self._keyframe_error_split(R_vo)
         if vo.T_CrC is not None and self._vo_fast is not None:  # the numba twin of the branch below
