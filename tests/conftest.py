@@ -193,3 +193,28 @@ def num_jac(f, n: int, eps: float = 1e-6) -> np.ndarray:
 def rel_err(A, B) -> float:
     """``|A - B| / |B|`` (Frobenius; ``|B|`` at least 1e-6)."""
     return np.linalg.norm(A - B) / max(np.linalg.norm(B), 1e-6)
+
+
+def random_true_state(rng, L, b_scale: float = 0.0) -> np.ndarray:
+    """A random true-state vector in layout ``L`` for the MEKF Jacobian tests, assembled here block
+    by block from shared.geometry (not by frontend.mekf.state); roll and pitch kept realistic but
+    large, pitch away from +-90 deg (Euler singular). With ``L.kf_error`` the keyframe-image error
+    ``b_K`` (``b_scale`` times a standard normal) and its flag (initialised)."""
+    from shared.geometry import euler_zyx_from_rot, quat_from_rot, quat_normalize, quat_to_rot, rot_from_euler_zyx
+
+    r, p, y = euler_zyx_from_rot(quat_to_rot(quat_normalize(rng.normal(size=4))))
+    q = quat_from_rot(rot_from_euler_zyx(np.clip(r, -1.2, 1.2), np.clip(p, -1.0, 1.0), y))
+    x = [rng.normal(size=3), q, rng.normal(size=3), 0.1 * rng.normal(size=3), 0.1 * rng.normal(size=2)]
+    if L.ext:
+        x += [quat_normalize(rng.normal(size=4)), 0.2 * rng.normal(size=3)]
+    if L.baz:
+        x += [0.1 * rng.normal(size=1)]
+    if L.td:
+        x += [0.02 * rng.normal(size=1)]
+    if L.kf_error:
+        x += [b_scale * rng.normal(size=6), [1.0]]
+    # q_NBr (keyframe roll and pitch) and d_node (node down) always end the state
+    x += [quat_from_rot(rot_from_euler_zyx(0.3 * rng.normal(), 0.3 * rng.normal(), 0.0)), [rng.normal()]]
+    x = np.concatenate(x)
+    assert x.size == L.nx
+    return x

@@ -100,7 +100,7 @@ def test_accel_input_A_and_B_match_finite_differences():
     from shared.geometry import so3_exp, so3_right_jacobian_inv
     from frontend.mekf import dynamics
     from frontend.mekf.dynamics import Params
-    from test_mekf_jacobians import LAYOUTS, boxplus, num_jac, random_state, rel_err
+    from test_mekf_jacobians import LAYOUTS, boxplus, num_jac, random_true_state, rel_err
 
     rng = np.random.default_rng(7)
     for name in ("model", "all"):
@@ -119,7 +119,7 @@ def test_accel_input_A_and_B_match_finite_differences():
         p = Params(mu_over_m=0.3, g=9.80665, gamma=1.0, G_diag=np.ones(6), Q_diag=np.zeros(n), accel_xy_input=True)
         worst_A = worst_B = worst_f = 0.0
         for _ in range(100):
-            x = random_state(rng, L)
+            x = random_true_state(rng, L)
             u = np.concatenate([rng.normal(size=3), [-9.8 + rng.normal()], rng.normal(size=2)])
             A = dynamics.jacobian_A(x, u, p, L)
             B = dynamics.jacobian_B(x, L, accel_xy_input=True)

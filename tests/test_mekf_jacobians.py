@@ -6,13 +6,12 @@ shared.geometry only, independently of frontend.mekf."""
 import numpy as np
 import pytest
 
-from shared.geometry import (euler_zyx_from_rot, quat_from_rot, quat_mul, quat_normalize,
-                             quat_to_rot, rot_from_euler_zyx, se3, se3_inv, se3_log, so3_exp, so3_log,
+from shared.geometry import (euler_zyx_from_rot, quat_from_rot, quat_mul, quat_to_rot, rot_from_euler_zyx, se3, se3_inv, se3_log, so3_exp, so3_log,
                              so3_right_jacobian_inv, se3_exp)
 from frontend.mekf import dynamics, measurements, reset
 from frontend.mekf.dynamics import Params
 from frontend.mekf.state import Layout
-from conftest import num_jac, rel_err
+from conftest import num_jac, random_true_state, rel_err
 
 N_STATES = 200
 rng = np.random.default_rng(12345)
@@ -25,26 +24,6 @@ LAYOUTS = {
     "all": Layout(ext=True, baz=True, td=True, clone=True, edge_clone=True, glob=True),
     "td": Layout(ext=False, baz=True, td=True, clone=True, edge_clone=True),
 }
-
-
-def random_state(rng, L):
-    q = quat_normalize(rng.normal(size=4))
-    R = quat_to_rot(q)
-    r, p, y = euler_zyx_from_rot(R)
-    # keep pitch away from +-90 deg (Euler singular) and roll/pitch realistic-ish but large
-    q = quat_from_rot(rot_from_euler_zyx(np.clip(r, -1.2, 1.2), np.clip(p, -1.0, 1.0), y))
-    x = [rng.normal(size=3), q, rng.normal(size=3), 0.1 * rng.normal(size=3), 0.1 * rng.normal(size=2)]
-    if L.ext:
-        x += [quat_normalize(rng.normal(size=4)), 0.2 * rng.normal(size=3)]
-    if L.baz:
-        x += [0.1 * rng.normal(size=1)]
-    if L.td:
-        x += [0.02 * rng.normal(size=1)]
-    # q_NBr (keyframe roll and pitch) and d_node (node down) always end the state
-    x += [quat_from_rot(rot_from_euler_zyx(0.3 * rng.normal(), 0.3 * rng.normal(), 0.0)), [rng.normal()]]
-    x = np.concatenate(x)
-    assert x.size == L.nx
-    return x
 
 
 def boxplus(x, dx, L):
@@ -110,7 +89,7 @@ def test_A_and_B_match_finite_differences(name):
     n = L.n
     worst_A = worst_B = 0.0
     for _ in range(N_STATES):
-        x = random_state(rng, L)
+        x = random_true_state(rng, L)
         u = np.concatenate([rng.normal(size=3), [-G + rng.normal()]])
         A = dynamics.jacobian_A(x, u, params(n), L)
         B = dynamics.jacobian_B(x, L)
@@ -128,7 +107,7 @@ def test_rk4_matches_tight_ode_solution():
     from scipy.integrate import solve_ivp
 
     L = LAYOUTS["clone"]
-    x = random_state(rng, L)
+    x = random_true_state(rng, L)
     u0, u1 = np.array([0.3, -0.5, 0.8, -9.0]), np.array([0.5, -0.2, 0.6, -10.5])
     dt = 0.01
 
@@ -168,7 +147,7 @@ def test_sonar_H(name):
     L = LAYOUTS[name]
     worst = 0.0
     for _ in range(N_STATES):
-        x = random_state(rng, L)
+        x = random_true_state(rng, L)
         x[2] = -abs(x[2]) - 0.3
         _, H, _ = measurements.sonar(x, 1.0, 1e-4, L)
         H_fd = num_jac(lambda e: h_sonar(boxplus(x, e, L)), L.n)
@@ -180,7 +159,7 @@ def test_accel_H():
     L = LAYOUTS["all"]
     worst = 0.0
     for _ in range(N_STATES):
-        x = random_state(rng, L)
+        x = random_true_state(rng, L)
         _, H, _ = measurements.accel_xy(x, [0, 0], MU, 1e-3, L)
         H_fd = num_jac(lambda e: -MU * boxplus(x, e, L)[7:9] + boxplus(x, e, L)[13:15], L.n)
         worst = max(worst, rel_err(H, H_fd))
@@ -207,7 +186,7 @@ def test_vo_full_and_split_H(name):
     n = L.n
     worst_full = worst_p = worst_q = 0.0
     for _ in range(N_STATES // 2):
-        x = random_state(rng, L)
+        x = random_true_state(rng, L)
         T_BC = se3(so3_exp(rng.normal(size=3)), 0.2 * rng.normal(size=3))
         w_m = rng.normal(size=3)
         w_B = w_m - x[10:13]
@@ -230,7 +209,7 @@ def test_vo_time_offset_with_a_shift():
     L = LAYOUTS["td"]
     worst = 0.0
     for _ in range(N_STATES // 4):
-        x = random_state(rng, L)
+        x = random_true_state(rng, L)
         T_BC = se3(so3_exp(rng.normal(size=3)), 0.2 * rng.normal(size=3))
         w_m = rng.normal(size=3)
         tau = x[L.xtd] - 0.003
@@ -244,7 +223,7 @@ def test_vo_time_offset_with_a_shift():
 
 def test_vo_residual_is_log_of_error():
     L = LAYOUTS["model"]
-    x = random_state(rng, L)
+    x = random_true_state(rng, L)
     T_BC = se3(so3_exp([0.1, 0.2, 0.3]), [0.1, 0, 0.05])
     xi = np.array([0.01, -0.02, 0.03, 0.04, -0.05, 0.06])
     Tm = T_CrC_true(x, T_BC, L) @ se3_exp(xi)
@@ -308,7 +287,7 @@ def test_reset_jacobian_N(name):
     worst = 0.0
     core = slice(0, L.n_core)
     for _ in range(N_STATES // 2):
-        x = random_state(rng, L)
+        x = random_true_state(rng, L)
         w_m = rng.normal(size=3)
         tau = x[L.xtd] if L.td else 0.0
         x0 = reset_true(x, L, w_m, tau)
@@ -321,7 +300,7 @@ def test_reset_jacobian_N(name):
 
 def test_reset_jacobian_equals_euler_form_and_not_the_half_bug():
     L = LAYOUTS["model"]
-    x = random_state(rng, L)
+    x = random_true_state(rng, L)
     r, p, _ = euler_zyx_from_rot(quat_to_rot(x[3:7]))
     # E: body attitude error -> ZYX Euler error
     E = np.array([[1, np.sin(r) * np.tan(p), np.cos(r) * np.tan(p)],
@@ -339,7 +318,7 @@ def test_edge_jacobian_J(name):
     L = LAYOUTS[name]
     worst = 0.0
     for _ in range(N_STATES):
-        x = random_state(rng, L)
+        x = random_true_state(rng, L)
         w_m = rng.normal(size=3)
         tau = x[L.xtd] if L.td else 0.0
         y0 = edge_true(x, L, w_m, tau)
@@ -361,7 +340,7 @@ def test_reset_maps_the_edge_clone_and_global_states():
     from shared import pose4
 
     L = LAYOUTS["all"]
-    x = random_state(rng, L)
+    x = random_true_state(rng, L)
     w_B = rng.normal(size=3)
     P = np.eye(L.n)
     psi = 0.7

@@ -14,8 +14,7 @@ import pytest
 from scipy.stats import chi2
 
 from shared.config import ConfigError, VehicleConfig, loads
-from shared.geometry import (euler_zyx_from_rot, quat_from_rot, quat_normalize, quat_to_rot, rot_from_euler_zyx,
-                             se3, se3_exp, se3_inv, se3_log, so3_exp, so3_log)
+from shared.geometry import (euler_zyx_from_rot, quat_from_rot, quat_to_rot, se3, se3_exp, se3_inv, se3_log, so3_exp, so3_log)
 from frontend.config import FilterConfig, FrontendConfig
 from frontend.mekf import fast, measurements, update
 from frontend.mekf.filter import VoMeasurement, _AppliedVo, build_params
@@ -23,7 +22,7 @@ from frontend.mekf.recorder import FilterRecorder
 from frontend.mekf.state import Layout, layout_of
 from tools.synthetic import modelsim
 from tools.synthetic.vo import SyntheticVoConfig, node_frames, relative_truth
-from conftest import model_filter as make, model_flight, num_jac, rel_err
+from conftest import model_filter as make, model_flight, num_jac, random_true_state, rel_err
 
 VEH = VehicleConfig()
 DATA = Path(__file__).parent / "data"
@@ -36,24 +35,6 @@ LAYOUTS = {
 
 
 # ------------------------------------------------------------------ independent model
-def random_state(rng, L, b_scale=0.0):
-    """A true-state vector in layout L, assembled here block by block (not by frontend.mekf.state)."""
-    r, p, y = euler_zyx_from_rot(quat_to_rot(quat_normalize(rng.normal(size=4))))
-    q = quat_from_rot(rot_from_euler_zyx(np.clip(r, -1.2, 1.2), np.clip(p, -1.0, 1.0), y))
-    x = [rng.normal(size=3), q, rng.normal(size=3), 0.1 * rng.normal(size=3), 0.1 * rng.normal(size=2)]
-    if L.ext:
-        x += [quat_normalize(rng.normal(size=4)), 0.2 * rng.normal(size=3)]
-    if L.baz:
-        x += [0.1 * rng.normal(size=1)]
-    if L.td:
-        x += [0.02 * rng.normal(size=1)]
-    x += [b_scale * rng.normal(size=6), [1.0]]  # b_K and its flag (initialised)
-    x += [quat_from_rot(rot_from_euler_zyx(0.3 * rng.normal(), 0.3 * rng.normal(), 0.0)), [rng.normal()]]
-    x = np.concatenate(x)
-    assert x.size == L.nx
-    return x
-
-
 def offsets(L):
     """(true-state index of b_K, error index of db_K, error index of the clone) counted here."""
     nb, ne = (22, 20) if L.ext else (15, 14)
@@ -121,7 +102,7 @@ def test_vo_jacobian_on_the_keyframe_error_matches_finite_differences(name, scal
         worst = worst_r = 0.0
         for _ in range(60):
             G = random_sqrt_cov(rng) if scaled else None
-            x = random_state(rng, L, b_scale)
+            x = random_true_state(rng, L, b_scale)
             if scaled:  # b_K standardised: G b_K of the size of the constant model's b_K
                 x[xk:xk + 6] = np.linalg.solve(G, x[xk:xk + 6])
             T_BC = se3(so3_exp(rng.normal(size=3)), 0.2 * rng.normal(size=3))
@@ -158,7 +139,7 @@ def test_compiled_vo_update_equals_numpy_with_the_block(kw):
     T_BC = np.ascontiguousarray(VEH.camera.T_BC, float)
     n_acc = n_gated = 0
     for trial in range(30):
-        x = random_state(rng, L, 3e-3)
+        x = random_true_state(rng, L, 3e-3)
         A = rng.normal(size=(L.n, L.n)) * 0.05
         P = A @ A.T + 1e-4 * np.eye(L.n)
         B = rng.normal(size=(6, 6)) * 0.01
@@ -192,7 +173,7 @@ def test_compiled_scaled_update_equals_numpy(kw):
     T_BC = np.ascontiguousarray(VEH.camera.T_BC, float)
     n_acc = 0
     for trial in range(20):
-        x = random_state(rng, L, 0.5)
+        x = random_true_state(rng, L, 0.5)
         A = rng.normal(size=(L.n, L.n)) * 0.05
         P = A @ A.T + 1e-4 * np.eye(L.n)
         B = rng.normal(size=(6, 6)) * 0.01
