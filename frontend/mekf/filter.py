@@ -1015,12 +1015,13 @@ class RelativeMekf:
         R_vo = G_kf = None
         if vo.T_CrC is not None:
             R_vo = self._vo_cov(vo.cov)
+            if L.kf_error:  # the keyframe image's share is of the image noise only
+                R_vo, G_kf = self._keyframe_error_split(R_vo)
+            # the second-order terms come from the state's errors, not the images: independent part
             if L.td and self.cfg.time_offset_second_order:
                 R_vo = R_vo + self._time_offset_bilinear_cov()
             if L.ext and self.cfg.extrinsics_second_order:
                 R_vo = R_vo + self._extrinsic_bilinear_cov(vo.T_CrC, w_B, shift)
-            if L.kf_error:
-                R_vo, G_kf = self._keyframe_error_split(R_vo)
         if vo.T_CrC is not None and self._vo_fast is not None:  # the numba twin of the branch below
             out = self._vo_out
             if L.kf_error:  # (full mode only)
