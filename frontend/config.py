@@ -67,8 +67,8 @@ class FilterConfig(Section):
     # (the Jacobian on t_d is taken at the estimated velocity; shared/MODEL.md "Time offset: the bilinear term")
     time_offset_second_order: bool = True
     # add the covariance of the VO model's second-order term (relative-pose error) x (extrinsic
-    # error) to the VO's (the Jacobian on the extrinsics is taken at the estimated relative pose:
-    # at rest it says a spurious motion shows the extrinsics; shared/MODEL.md "Extrinsics: the bilinear term")
+    # error) to the VO's (the Jacobian on the extrinsics is taken at the estimated relative pose;
+    # shared/MODEL.md "Extrinsics: the bilinear term")
     extrinsics_second_order: bool = True
     # Emit with every edge its cross-covariance with the previous edge (Edge.cross_covariance),
     # from 4 Schmidt consider states carrying the last edge's error (shared/MODEL.md Part II).

@@ -56,7 +56,7 @@ def test_bilinear_covariance_matches_a_monte_carlo_of_the_nonlinear_vo_model():
         db, dc = d[k] * ~ext, d[k] * ext
         mixed[k] = r_of(d[k]) - r_of(db) - r_of(dc)
     C_mc = np.cov(mixed.T)
-    C = f._extrinsic_bilinear_cov(T_hat, np.zeros(3), 0.0)
+    C = f._extrinsic_bilinear_cov(np.zeros(3), 0.0)
     # sample-covariance entries have a relative standard error of ~sqrt(2/n) = 0.7%; third-order terms ~2%
     scale = np.sqrt(np.outer(np.diag(C), np.diag(C)))
     assert np.all(np.abs(C_mc - C) <= 0.05 * scale), np.round((C_mc - C) / scale, 3)
@@ -66,7 +66,7 @@ def test_bilinear_covariance_matches_a_monte_carlo_of_the_nonlinear_vo_model():
     from frontend.mekf import filter as mf
     f.P[np.ix_(idx[~ext], idx[ext])] = 0.0
     f.P[np.ix_(idx[ext], idx[~ext])] = 0.0
-    C_ind = f._extrinsic_bilinear_cov(T_hat, np.zeros(3), 0.0)
+    C_ind = f._extrinsic_bilinear_cov(np.zeros(3), 0.0)
     assert np.max(np.abs(C_mc - C_ind) / scale) > 0.1
     assert mf._AD_BASIS.shape == (6, 6, 6)
 

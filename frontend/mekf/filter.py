@@ -980,7 +980,7 @@ class RelativeMekf:
         C = float(P[e, e]) * (Ad @ Pxi @ Ad.T)
         return 0.5 * (C + C.T)
 
-    def _extrinsic_bilinear_cov(self, T_meas: np.ndarray, w_B: np.ndarray, shift: float) -> np.ndarray:
+    def _extrinsic_bilinear_cov(self, w_B: np.ndarray, shift: float) -> np.ndarray:
         """The covariance of the VO model's neglected second-order term in the extrinsics: the
         first-order Jacobian on ``xi_c = [dth_c; R_BC^T dp_c]``, ``I - Ad(T^_CrC^-1)``, is taken at
         the ESTIMATED relative pose; with the true one ``T^ Exp(e)`` (``e = H_b dx``, the first-order
@@ -988,20 +988,16 @@ class RelativeMekf:
         ``B = (I + Ad(T^_CrC^-1)) / 2`` (half from the Jacobian, half from the BCH product). For
         jointly Gaussian ``e`` and ``y = B xi_c`` (Isserlis) its covariance is
         ``sum c_iab c_jcd (P_ee[a,c] P_yy[b,d] + P_ey[a,d] P_ey[c,b])``, ``c_iab = ad(u_a)[i,b]``
-        (shared/MODEL.md "Extrinsics: the bilinear term"). At rest after the start it is as large as
-        the information the first-order model claims (the estimated motion is the velocity error)."""
+        (shared/MODEL.md "Extrinsics: the bilinear term"). The Jacobian does not depend on the
+        measurement, so neither does the term."""
         x, P, L = self.x, self.P, self.L
-        _, H, _ = measurements.vo_full(x, np.asarray(T_meas, float), np.eye(6), self.T_BC, L, w_B, shift)
-        T_hat, T_BC = measurements.vo_predict(x, self.T_BC, L, shift, w_B)
+        T_hat, T_BC, Hb = measurements.vo_jacobian(x, self.T_BC, L, w_B, shift)
         B = 0.5 * (np.eye(6) + se3_adjoint(se3_inv(T_hat)))
         J = np.zeros((6, L.n))  # y = B xi_c = B [dth_c; R_BC^T dp_c]
         J[:, ETHC] = B[:, 0:3]
         J[:, EPC] = B[:, 3:6] @ T_BC[:3, :3].T
-        Hb = H.copy()
-        Hb[:, ETHC] = 0.0
+        Hb[:, ETHC] = 0.0  # e: every non-extrinsic column (vo_jacobian has no keyframe-image ones)
         Hb[:, EPC] = 0.0
-        if L.kf_error:  # the keyframe image's error is the measurement's, not the pose's
-            Hb[:, L.ekf:L.ekf + 6] = 0.0
         Pee, Pyy, Pey = Hb @ P @ Hb.T, J @ P @ J.T, Hb @ P @ J.T
         c = _AD_BASIS
         C = (np.einsum("iab,jcd,ac,bd->ij", c, c, Pee, Pyy, optimize=True)
@@ -1021,7 +1017,7 @@ class RelativeMekf:
             if L.td and self.cfg.time_offset_second_order:
                 R_vo = R_vo + self._time_offset_bilinear_cov()
             if L.ext and self.cfg.extrinsics_second_order:
-                R_vo = R_vo + self._extrinsic_bilinear_cov(vo.T_CrC, w_B, shift)
+                R_vo = R_vo + self._extrinsic_bilinear_cov(w_B, shift)
         if vo.T_CrC is not None and self._vo_fast is not None:  # the numba twin of the branch below
             out = self._vo_out
             if L.kf_error:  # (full mode only)

@@ -11,7 +11,7 @@ import numpy as np
 from shared.geometry import quat_to_rot, se3, se3_adjoint, se3_exp, se3_inv, se3_log, skew
 from frontend.mekf.state import EBA, EBG, EP, EPC, ETH, ETHC, EV, XBA, XD, XP, XPC, XQ, XQC, XQR, XV, Layout, has_ext
 
-__all__ = ["sonar", "accel_xy", "drag_lever_correction", "vo_predict", "vo_full", "vo_split", "body_twist"]
+__all__ = ["sonar", "accel_xy", "drag_lever_correction", "vo_predict", "vo_jacobian", "vo_full", "vo_split", "body_twist"]
 
 
 def sonar(x, z_range: float, var: float, L: Layout):
@@ -77,26 +77,13 @@ def vo_predict(x, T_BC_fixed, L: Layout | None = None, shift_s: float = 0.0, w_B
     return se3_inv(T_NCr) @ T_NB @ T_BC, T_BC
 
 
-def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float = 0.0, G_kf=None):
-    """One 6-DoF VO update: ``r = Log(T^_CrC^-1 T_meas)``, tangent ``[omega, v]``, R = cov6.
-
-    With body twist ``xi_B = [dth; R_NB^T dp]``, extrinsic twist ``xi_c = [dth_c; R_BC^T dp_c]`` and
-    keyframe twist ``xi_r = [dth_r; 0]``:
-    ``r ~= Ad(T_CB) Ad(Exp(-s xi)) xi_B + (I - Ad(T^_CrC^-1)) xi_c - Ad(T^_CrC^-1) Ad(T_CB) xi_r
-    + Ad(T_CB) xi dt_d + n`` (shared/MODEL.md Part II), ``xi = [w_B; v_B]`` the body twist at the
-    image (``w_B`` rad/s, needed with the time-offset state), ``s = shift_s``; with ``s != 0``
-    also ``s Ad(T_CB) [-db_g; dv]`` to first order.
-
-    With the keyframe-image error (``L.kf_error``, shared/MODEL.md "Keyframe-image VO error") the
-    measurement is ``T_meas = T_CrC Exp(b_K + n)``: to first order ``Log(T^_CrC^-1 T_meas) = H dx +
-    b_K + n``, so the residual subtracts the estimate, ``r = Log(T^_CrC^-1 T_meas) - b^_K``, and
-    ``H = I6`` on ``db_K`` (the caller passes ``cov6`` = the independent part ``(1 - rho) C``).
-    ``G_kf`` (6x6, None: I6): the shared error is ``G_kf b_K`` instead (the "scaled" model,
-    ``G_kf = sqrt(rho) C^(1/2)``): ``r = Log(T^_CrC^-1 T_meas) - G_kf b^_K``, ``H = G_kf`` on ``db_K``.
-    """
+def vo_jacobian(x, T_BC_fixed, L: Layout, w_B=None, shift_s: float = 0.0):
+    """``(T^_CrC, T_BC, H)``: the VO prediction (:func:`vo_predict`) and the first-order Jacobian of
+    ``Log(T^_CrC^-1 T_CrC)`` over the error state (``L.n`` columns) that :func:`vo_full` uses, without
+    the keyframe-image error's columns (those belong to the measurement, not the pose). It does not
+    depend on the measurement."""
     T_hat, T_BC = vo_predict(x, T_BC_fixed, L, shift_s, w_B)
     T_hat_inv = se3_inv(T_hat)
-    r = se3_log(T_hat_inv @ T_CrC_meas)
     R_NB = quat_to_rot(x[XQ])
     Ad_CB = se3_adjoint(se3_inv(T_BC))
     Ad_inv = se3_adjoint(T_hat_inv)
@@ -117,6 +104,28 @@ def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float
         H[:, L.eclone:L.eclone + 3] = -(Ad_inv @ Ad_CB)[:, 0:3]
     if L.td:
         H[:, L.etd] = Ad_CB @ body_twist(x, w_B)
+    return T_hat, T_BC, H
+
+
+def vo_full(x, T_CrC_meas, cov6, T_BC_fixed, L: Layout, w_B=None, shift_s: float = 0.0, G_kf=None):
+    """One 6-DoF VO update: ``r = Log(T^_CrC^-1 T_meas)``, tangent ``[omega, v]``, R = cov6.
+
+    With body twist ``xi_B = [dth; R_NB^T dp]``, extrinsic twist ``xi_c = [dth_c; R_BC^T dp_c]`` and
+    keyframe twist ``xi_r = [dth_r; 0]``:
+    ``r ~= Ad(T_CB) Ad(Exp(-s xi)) xi_B + (I - Ad(T^_CrC^-1)) xi_c - Ad(T^_CrC^-1) Ad(T_CB) xi_r
+    + Ad(T_CB) xi dt_d + n`` (shared/MODEL.md Part II), ``xi = [w_B; v_B]`` the body twist at the
+    image (``w_B`` rad/s, needed with the time-offset state), ``s = shift_s``; with ``s != 0``
+    also ``s Ad(T_CB) [-db_g; dv]`` to first order.
+
+    With the keyframe-image error (``L.kf_error``, shared/MODEL.md "Keyframe-image VO error") the
+    measurement is ``T_meas = T_CrC Exp(b_K + n)``: to first order ``Log(T^_CrC^-1 T_meas) = H dx +
+    b_K + n``, so the residual subtracts the estimate, ``r = Log(T^_CrC^-1 T_meas) - b^_K``, and
+    ``H = I6`` on ``db_K`` (the caller passes ``cov6`` = the independent part ``(1 - rho) C``).
+    ``G_kf`` (6x6, None: I6): the shared error is ``G_kf b_K`` instead (the "scaled" model,
+    ``G_kf = sqrt(rho) C^(1/2)``): ``r = Log(T^_CrC^-1 T_meas) - G_kf b^_K``, ``H = G_kf`` on ``db_K``.
+    """
+    T_hat, T_BC, H = vo_jacobian(x, T_BC_fixed, L, w_B, shift_s)
+    r = se3_log(se3_inv(T_hat) @ T_CrC_meas)
     if L.kf_error:
         G = np.eye(6) if G_kf is None else np.asarray(G_kf, float)
         r = r - G @ x[L.xkf:L.xkf + 6]
