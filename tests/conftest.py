@@ -20,7 +20,7 @@ import pytest
 
 #: The repository root: child processes run from here with it on their PYTHONPATH.
 ROOT = Path(__file__).resolve().parents[1]
-#: Data files small enough to live in the repository (tests never read ../shared).
+#: Data files small enough to live in the repository (tests read nothing outside it).
 DATA = Path(__file__).resolve().parent / "data"
 
 
